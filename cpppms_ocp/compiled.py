@@ -1,0 +1,119 @@
+"""Compiled CasADi Functions and fast in-place evaluation from Python.
+
+:func:`compile_function` generates C for a ``casadi.Function`` with CasADi's code
+generator, compiles it with the system C compiler into a cache keyed by the hash of
+the generated source (so a Function is compiled once per machine, not once per
+process), and loads it back with ``casadi.external``.
+
+:class:`BufferedFunction` evaluates a Function in place on preallocated numpy
+arrays through ``Function.buffer()``, which skips CasADi's per-call argument
+conversion (about 8-25 µs per call from Python) and leaves only the evaluation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["BufferedFunction", "cache_dir", "compile_function", "have_compiler"]
+
+
+def cache_dir() -> Path:
+    """Folder of compiled Functions: ``$CPPPMS_CACHE`` or ``~/.cache/cpppms-ocp``."""
+    root = os.environ.get("CPPPMS_CACHE")
+    path = Path(root) if root else Path.home() / ".cache" / "cpppms-ocp"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def have_compiler(cc: str | None = None) -> bool:
+    """True if a C compiler (``$CC``, default ``gcc``) is on the PATH."""
+    return shutil.which(cc or os.environ.get("CC", "gcc")) is not None
+
+
+def compile_function(
+    function: ca.Function, *, flags: tuple[str, ...] = ("-O2",), cc: str | None = None
+) -> ca.Function:
+    """Compile ``function`` to a shared library (cached) and load it.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        Any code-generable Function.
+    flags : tuple of str
+        Compiler optimisation flags.
+    cc : str, optional
+        C compiler; ``$CC`` or ``gcc`` by default.
+
+    Returns
+    -------
+    casadi.Function
+        The compiled Function (same name, inputs and outputs).
+    """
+    cc = cc or os.environ.get("CC", "gcc")
+    if not have_compiler(cc):
+        raise RuntimeError(f"no C compiler {cc!r} on the PATH; install gcc or set CC")
+    name = function.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(function)
+        src_path = Path(cg.generate(tmp + os.sep))
+        source = src_path.read_bytes()
+    key = hashlib.sha256(source + " ".join((cc, *flags)).encode() + ca.__version__.encode())
+    lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
+    if not lib.exists():
+        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+            src = Path(tmp) / f"{name}.c"
+            src.write_bytes(source)
+            out = Path(tmp) / lib.name
+            proc = subprocess.run(
+                [cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), "-lm"],
+                capture_output=True,
+                text=True,
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
+            os.replace(out, lib)  # atomic: concurrent processes never load a partial file
+    return ca.external(name, str(lib))
+
+
+class BufferedFunction:
+    """In-place evaluation of a Function with dense vector inputs and outputs.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        Inputs and outputs must be dense column vectors (or scalars).
+
+    Examples
+    --------
+    >>> fast = BufferedFunction(f)          # doctest: +SKIP
+    >>> out0, out1 = fast(q, w)             # numpy arrays, copies of the outputs
+    """
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self._eval = function.buffer()
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(r))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self.inputs, args):
+            dst[:] = src
+        self._eval()
+        return [r.copy() for r in self.outputs]
+
+    def stats(self) -> dict:
+        """Statistics of the last evaluation (solvers: status, iterations, ...)."""
+        return self._buffer.stats()

@@ -1,0 +1,522 @@
+"""Symbolic CasADi model of the CPPPMS (MODEL.md sections 1-3).
+
+Everything is built once, in SX, when :class:`CpppmsModel` is constructed. Each
+model quantity is a :class:`ModelFunction`: a genuine ``casadi.Function`` (it can
+be evaluated, differentiated, mapped and code-generated) whose numeric calls are
+validated first, so bad input raises a :class:`~cpppms_ocp.errors.ModelInputError`
+naming the quantity and its valid range instead of returning NaN. Symbolic calls
+(SX/MX arguments) pass through unchecked.
+
+Conventions: ``q = [alpha, beta, gamma, h1]`` (rad, rad, rad, m), state
+``x = [q, dq, P]`` (P absolute pressure, Pa), input ``u = [theta_1..5, U_p]``
+(pulley angles in rad, valve voltage in V), actuator forces
+``f = [T_1..T_5, f_p]`` (N).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .errors import ModelInputError
+from .params import Params
+
+__all__ = ["CpppmsModel", "ModelFunction", "rotation_zyx"]
+
+# ----------------------------------------------------------------------------
+# numeric input validation
+# ----------------------------------------------------------------------------
+_SYMBOLIC = (ca.SX, ca.MX)
+
+
+def _as_columns(name: str, value, n: int) -> np.ndarray:
+    """Numeric value as an (n, k) array, or raise naming the quantity."""
+    if isinstance(value, ca.DM):
+        arr = np.array(value.full(), dtype=float)
+    else:
+        try:
+            arr = np.array(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ModelInputError(f"{name} must be numeric, got {value!r}") from exc
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        arr = arr.reshape(-1, 1)
+    if arr.ndim != 2 or arr.shape[0] != n:
+        raise ModelInputError(
+            f"{name} must have shape ({n},) or ({n}, k), got shape {np.shape(value)}"
+        )
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ModelInputError(f"{name}[{bad[0]}] = {arr[tuple(bad)]} is not finite")
+    return arr
+
+
+class _Checks:
+    """Validators for the named inputs of the model functions."""
+
+    def __init__(self, params: Params):
+        self.h1_lo, self.h1_hi = params.h1_range
+        self.p = params
+
+    def q(self, name: str, value) -> None:
+        arr = _as_columns(name, value, 4)
+        beta = arr[1]
+        if np.any(np.abs(beta) >= 0.5 * math.pi - 1e-9):
+            raise ModelInputError(
+                f"{name}[1] = beta = {beta[np.argmax(np.abs(beta))]:.6g} rad is outside the "
+                f"valid range (-pi/2, pi/2) rad (ZYX angles are singular at |beta| = pi/2)"
+            )
+        h1 = arr[3]
+        bad = (h1 <= self.h1_lo) | (h1 >= self.h1_hi)
+        if np.any(bad):
+            v = h1[np.argmax(bad)]
+            raise ModelInputError(
+                f"{name}[3] = h1 = {v:.6g} m is outside the muscle's valid range "
+                f"({self.h1_lo:.4f}, {self.h1_hi:.4f}) m (V > 0 and dV/dS < 0, eq. 15-16)"
+            )
+
+    def pressure(self, name: str, value) -> None:
+        arr = _as_columns(name, value, 1)
+        if np.any(arr <= 0.0):
+            raise ModelInputError(
+                f"{name} = {arr[arr <= 0.0][0]:.6g} Pa must be a positive absolute pressure"
+            )
+
+    def x(self, name: str, value) -> None:
+        arr = _as_columns(name, value, 9)
+        self.q(f"{name}[0:4] (q)", arr[:4])
+        self.pressure(f"{name}[8] (P)", arr[8:9])
+
+    @staticmethod
+    def vector(n: int) -> Callable[[str, object], None]:
+        def check(name: str, value) -> None:
+            _as_columns(name, value, n)
+
+        return check
+
+
+class ModelFunction(ca.Function):
+    """A ``casadi.Function`` whose numeric calls are validated.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        The function to wrap (shared, not copied).
+    checks : sequence of callables
+        One validator ``check(name, value)`` per input, raising
+        :class:`ModelInputError`.
+    """
+
+    def __init__(self, function: ca.Function, checks: Sequence[Callable[[str, object], None]]):
+        super().__init__(function)
+        if len(checks) != function.n_in():
+            raise ValueError("one check per input is required")
+        self._checks = tuple(checks)
+        self._names = tuple(function.name_in())
+
+    def __call__(self, *args, **kwargs):
+        if args:
+            if not any(isinstance(a, _SYMBOLIC) for a in args):
+                if len(args) != len(self._checks):
+                    raise ModelInputError(
+                        f"{self.name()} takes {len(self._checks)} inputs "
+                        f"({', '.join(self._names)}), got {len(args)}"
+                    )
+                for check, name, value in zip(self._checks, self._names, args):
+                    check(f"{self.name()}: {name}", value)
+        elif kwargs and not any(isinstance(a, _SYMBOLIC) for a in kwargs.values()):
+            unknown = sorted(set(kwargs) - set(self._names))
+            if unknown:
+                raise ModelInputError(
+                    f"{self.name()}: unknown input(s) {unknown}; inputs are {list(self._names)}"
+                )
+            for check, name in zip(self._checks, self._names):
+                if name in kwargs:
+                    check(f"{self.name()}: {name}", kwargs[name])
+        return super().__call__(*args, **kwargs)
+
+
+# ----------------------------------------------------------------------------
+# symbolic helpers
+# ----------------------------------------------------------------------------
+def rotation_zyx(alpha, beta, gamma):
+    """Rotation matrix ``R = Rz(alpha) Ry(beta) Rx(gamma)`` of K_C in K_O (eq. 5)."""
+    ca_, sa = ca.cos(alpha), ca.sin(alpha)
+    cb, sb = ca.cos(beta), ca.sin(beta)
+    cg, sg = ca.cos(gamma), ca.sin(gamma)
+    Rz = ca.vertcat(ca.horzcat(ca_, -sa, 0), ca.horzcat(sa, ca_, 0), ca.horzcat(0, 0, 1))
+    Ry = ca.vertcat(ca.horzcat(cb, 0, sb), ca.horzcat(0, 1, 0), ca.horzcat(-sb, 0, cb))
+    Rx = ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, cg, -sg), ca.horzcat(0, sg, cg))
+    return Rz @ Ry @ Rx
+
+
+def smooth_pos(x, eps):
+    """Smoothed ``max(x, 0)``: ``(x + sqrt(x^2 + eps^2)) / 2``; exact as eps -> 0."""
+    return 0.5 * (x + ca.sqrt(x * x + eps * eps))
+
+
+def smooth_step(x, eps):
+    """Smoothed indicator ``[x > 0]``: the derivative of :func:`smooth_pos`."""
+    return 0.5 * (1.0 + x / ca.sqrt(x * x + eps * eps))
+
+
+class CpppmsModel:
+    """Symbolic model of the CPPPMS, built once from :class:`Params`.
+
+    Every attribute listed below is a :class:`ModelFunction` (a ``casadi.Function``)
+    with named inputs and outputs.
+
+    Kinematics (eq. 1-7, 32-36, Appendix A):
+        ``rotation(q) -> R``, ``end_effector(q) -> r_OE``,
+        ``cable_lengths(q) -> S`` (5x1), ``cable_directions(q) -> s`` (3x5),
+        ``cable_jacobian(q) -> J_S = dS/dq`` (5x4),
+        ``cable_length_rates(q, dq) -> dS``,
+        ``jacobian_t(q) -> J_t`` (3x4), ``jacobian_r(q) -> J_r`` (3x4).
+    Rigid-body dynamics (MODEL.md section 2):
+        ``mass_matrix(q) -> M``, ``bias(q, dq) -> c + g``, ``gravity(q) -> g``,
+        ``structure_matrix(q) -> H`` (4x6), ``kinetic_energy(q, dq)``,
+        ``potential_energy(q)``, ``forward_dynamics(q, dq, tau) -> ddq``,
+        ``inverse_dynamics(q, dq, ddq) -> tau``.
+    Actuators (eq. 12-31):
+        ``tensions(q, dq, theta)`` (exact slack), ``tensions_smooth(q, dq, theta)``,
+        ``winch_angles(q, dq, T) -> theta`` (inverse cable law),
+        ``muscle_force(q, P)``, ``support_force(q, P)``, ``support_pressure(q, f_p)``,
+        ``valve_mass_flow(P, U)``, ``pressure_rate(q, dq, P, U)`` and ``*_smooth``
+        variants of the last four.
+    Plant:
+        ``ode(x, u) -> dx`` and ``ode_smooth(x, u) -> dx`` with x (9), u (6).
+
+    Parameters
+    ----------
+    params : Params, optional
+        Model parameters; the defaults of MODEL.md section 4 if omitted.
+    """
+
+    n_q = 4
+    n_x = 9
+    n_u = 6
+    n_cables = 5
+    actuator_names = ("cable 1", "cable 2", "cable 3", "cable 4", "cable 5", "support")
+    coordinate_names = ("alpha", "beta", "gamma", "h1")
+    coordinate_units = ("rad", "rad", "rad", "m")
+    # units of the generalized forces (rows of H f)
+    wrench_names = ("yaw", "pitch", "roll", "support axis")
+    wrench_units = ("N m", "N m", "N m", "N")
+
+    def __init__(self, params: Params | None = None):
+        if params is None:
+            params = Params()
+        if not isinstance(params, Params):
+            raise TypeError(f"params must be a cpppms_ocp.Params, got {type(params).__name__}")
+        self.params = params
+        self._check = _Checks(params)
+        self._build()
+
+    # ------------------------------------------------------------------ build
+    def _build(self) -> None:
+        p = self.params
+        SX = ca.SX
+        q = SX.sym("q", 4)
+        dq = SX.sym("dq", 4)
+        ddq = SX.sym("ddq", 4)
+        tau = SX.sym("tau", 4)
+        theta = SX.sym("theta", 5)
+        T_in = SX.sym("T", 5)
+        P = SX.sym("P")
+        U = SX.sym("U")
+        f_p_in = SX.sym("f_p")
+        alpha, beta, gamma, h1 = q[0], q[1], q[2], q[3]
+
+        # --- kinematics (eq. 1-7)
+        R = rotation_zyx(alpha, beta, gamma)
+        r_OC = ca.vertcat(0, 0, h1)
+        A = np.array([[p.Ra * math.cos(f), p.Ra * math.sin(f), 0.0] for f in p.phi]).T
+        B = np.array([[p.Rb * math.cos(f), p.Rb * math.sin(f), 0.0] for f in p.psi]).T
+        r_OB = ca.repmat(r_OC, 1, 5) + R @ B  # 3x5
+        r_AB = r_OB - A
+        S = ca.sqrt(ca.sum1(r_AB * r_AB)).T  # 5x1
+        s = r_AB / ca.repmat(S.T, 3, 1)
+        r_OE = r_OC + R @ ca.DM([0.0, 0.0, p.h2])
+        J_t = ca.jacobian(r_OE, q)
+        # angular velocity: skew(omega) = dR/dt R^T  ->  column k = vee(dR/dq_k R^T)
+        cols = []
+        for k in range(4):
+            Wk = ca.reshape(ca.jacobian(ca.vec(R), q[k]), 3, 3) @ R.T
+            cols.append(ca.vertcat(Wk[2, 1], Wk[0, 2], Wk[1, 0]))
+        J_r = ca.horzcat(*cols)
+        J_S = ca.jacobian(S, q)
+        dS = J_S @ dq
+
+        # --- rigid-body dynamics (MODEL.md section 2), Lagrange
+        I_E = ca.diag(ca.DM(p.inertia))
+        I_world = R @ I_E @ R.T
+        M = p.m_u * J_t.T @ J_t + J_r.T @ I_world @ J_r
+        M = 0.5 * (M + M.T)
+        v_E = J_t @ dq
+        omega = J_r @ dq
+        T_kin = 0.5 * p.m_u * ca.dot(v_E, v_E) + 0.5 * ca.dot(omega, I_world @ omega)
+        V_pot = p.m_u * p.g0 * r_OE[2]
+        c = ca.jacobian(M @ dq, q) @ dq - ca.gradient(T_kin, q)
+        g = ca.gradient(V_pot, q)
+        bias = c + g
+        # generalized forces by virtual work: cable i pulls B_i toward A_i
+        H_cols = []
+        for i in range(5):
+            J_Bi = ca.jacobian(r_OB[:, i], q)
+            H_cols.append(-J_Bi.T @ s[:, i])
+        J_C = ca.jacobian(r_OC, q)
+        H_cols.append(J_C.T @ ca.DM([0.0, 0.0, 1.0]))
+        H = ca.horzcat(*H_cols)
+
+        # --- cables (eq. 27-31); see Params.cable_law for the two sign conventions
+        EA = p.E * p.A_a
+        k_a = EA / S
+        if p.cable_law == "physical":
+            # R_p theta is the free length; the cable stretches as S grows
+            delta = S - p.R_p * theta
+            T_exact = (delta > 0) * ca.fmax(k_a * delta + p.mu * dS, 0)
+            T_raw_s = k_a * smooth_pos(delta, p.slack_eps) + p.mu * dS * smooth_step(
+                delta, p.slack_eps
+            )
+            # a cable cannot push, even while its damper shortens: smooth clamp at 0
+            T_smooth = smooth_pos(T_raw_s, k_a * p.slack_eps)
+            theta_inv = (S - (T_in - p.mu * dS) / k_a) / p.R_p
+        else:  # "paper": eq. 27-31 as printed (MODEL.md section 3)
+            delta = p.R_p * theta - S
+            T_exact = k_a * ca.fmax(delta, 0) - p.mu * dS * (delta > 0)
+            T_smooth = k_a * smooth_pos(delta, p.slack_eps) - p.mu * dS * smooth_step(
+                delta, p.slack_eps
+            )
+            theta_inv = (S + (T_in + p.mu * dS) / k_a) / p.R_p
+
+        # --- muscle and support (eq. 12-26)
+        dVdS = 3 * p.a * h1**2 + p.b
+        V = p.a * h1**3 + p.b * h1
+        F_m = ca.fmax(-dVdS, 0) * (P - p.P0)
+        F_m_s = smooth_pos(-dVdS, p.muscle_eps) * (P - p.P0)
+        spring = p.k_s * (p.h10 - h1)
+        f_p = spring - F_m
+        f_p_s = spring - F_m_s
+        # inverse of the support law (valid range: dV/dS < 0)
+        P_of_fp = p.P0 + (f_p_in - spring) / dVdS
+
+        # --- valve (eq. 24-25), an orifice between two absolute pressures
+        lam = p.lam
+        r_c = (2.0 / (lam + 1.0)) ** (lam / (lam - 1.0))
+        psi_choked = lam * (2.0 / (lam + 1.0)) ** ((lam + 1.0) / (lam - 1.0))
+        gas = 1.0 / math.sqrt(p.Rg * p.Tg)
+
+        def orifice(Pa, Pb, smooth):
+            """Mass flow (kg/s) from a to b through the fully open valve."""
+            P_up = ca.fmax(Pa, Pb)
+            P_dn = ca.fmin(Pa, Pb)
+            r = P_dn / P_up
+            z_sub = 2 * lam / (lam - 1) * (r ** (2 / lam) - r ** ((lam + 1) / lam))
+            z = ca.if_else(r < r_c, psi_choked, ca.fmax(z_sub, 0))
+            if smooth:
+                e = p.flow_eps * math.sqrt(psi_choked)
+                root = ca.sqrt(z + e * e) - e
+                # the sign blends continuously: the flow vanishes at Pa = Pb
+                return ca.sign(Pa - Pb) * p.A_e * P_up * gas * root
+            return ca.sign(Pa - Pb) * p.A_e * P_up * gas * ca.sqrt(z)
+
+        U_sat = ca.fmin(ca.fmax(U, -p.U_max), p.U_max)
+
+        def mass_flow(smooth):
+            fill = orifice(p.P_s, P, smooth)
+            exhaust = orifice(P, p.P0, smooth)
+            return U_sat / p.U_max * ca.if_else(U_sat >= 0, fill, exhaust)
+
+        mdot = mass_flow(False)
+        mdot_s = mass_flow(True)
+        dh1 = dq[3]
+
+        def p_rate(mdot_):
+            return lam * p.Rg * p.Tg / V * mdot_ - lam * P * dVdS * dh1 / V
+
+        dP = p_rate(mdot)
+        dP_s = p_rate(mdot_s)
+
+        # --- plant ODE
+        x = SX.sym("x", 9)
+        u = SX.sym("u", 6)
+
+        def ode_expr(T_expr, fp_expr, dP_expr):
+            f_all = ca.vertcat(T_expr, fp_expr)
+            acc = ca.solve(M, H @ f_all - bias)
+            rhs = ca.vertcat(dq, acc, dP_expr)
+            args = ca.vertcat(q, dq, P, theta, U)
+            return ca.substitute(rhs, args, ca.vertcat(x, u))
+
+        dx = ode_expr(T_exact, f_p, dP)
+        dx_s = ode_expr(T_smooth, f_p_s, dP_s)
+
+        # --- wrap as validated Functions
+        chk = self._check
+        vq, vdq = chk.q, chk.vector(4)
+        v5, v1 = chk.vector(5), chk.vector(1)
+        vP = chk.pressure
+
+        def fn(name, ins, outs, names_in, names_out, checks):
+            f = ca.Function(name, ins, outs, names_in, names_out)
+            return ModelFunction(f, checks)
+
+        self.rotation = fn("rotation", [q], [R], ["q"], ["R"], [vq])
+        self.end_effector = fn("end_effector", [q], [r_OE], ["q"], ["r_OE"], [vq])
+        self.cable_attachments = fn("cable_attachments", [q], [r_OB], ["q"], ["r_OB"], [vq])
+        self.cable_lengths = fn("cable_lengths", [q], [S], ["q"], ["S"], [vq])
+        self.cable_directions = fn("cable_directions", [q], [s], ["q"], ["s"], [vq])
+        self.cable_jacobian = fn("cable_jacobian", [q], [J_S], ["q"], ["J_S"], [vq])
+        self.cable_length_rates = fn(
+            "cable_length_rates", [q, dq], [dS], ["q", "dq"], ["dS"], [vq, vdq]
+        )
+        self.jacobian_t = fn("jacobian_t", [q], [J_t], ["q"], ["J_t"], [vq])
+        self.jacobian_r = fn("jacobian_r", [q], [J_r], ["q"], ["J_r"], [vq])
+        self.mass_matrix = fn("mass_matrix", [q], [M], ["q"], ["M"], [vq])
+        self.bias = fn("bias", [q, dq], [bias], ["q", "dq"], ["bias"], [vq, vdq])
+        self.gravity = fn("gravity", [q], [g], ["q"], ["g"], [vq])
+        self.structure_matrix = fn("structure_matrix", [q], [H], ["q"], ["H"], [vq])
+        self.kinetic_energy = fn(
+            "kinetic_energy", [q, dq], [T_kin], ["q", "dq"], ["E_kin"], [vq, vdq]
+        )
+        self.potential_energy = fn("potential_energy", [q], [V_pot], ["q"], ["E_pot"], [vq])
+        self.forward_dynamics = fn(
+            "forward_dynamics",
+            [q, dq, tau],
+            [ca.solve(M, tau - bias)],
+            ["q", "dq", "tau"],
+            ["ddq"],
+            [vq, vdq, chk.vector(4)],
+        )
+        self.inverse_dynamics = fn(
+            "inverse_dynamics",
+            [q, dq, ddq],
+            [M @ ddq + bias],
+            ["q", "dq", "ddq"],
+            ["tau"],
+            [vq, vdq, chk.vector(4)],
+        )
+        self.tensions = fn(
+            "tensions", [q, dq, theta], [T_exact], ["q", "dq", "theta"], ["T"], [vq, vdq, v5]
+        )
+        self.tensions_smooth = fn(
+            "tensions_smooth",
+            [q, dq, theta],
+            [T_smooth],
+            ["q", "dq", "theta"],
+            ["T"],
+            [vq, vdq, v5],
+        )
+        self.winch_angles = fn(
+            "winch_angles", [q, dq, T_in], [theta_inv], ["q", "dq", "T"], ["theta"], [vq, vdq, v5]
+        )
+        self.muscle_force = fn("muscle_force", [q, P], [F_m], ["q", "P"], ["F_m"], [vq, vP])
+        self.muscle_force_smooth = fn(
+            "muscle_force_smooth", [q, P], [F_m_s], ["q", "P"], ["F_m"], [vq, vP]
+        )
+        self.support_force = fn("support_force", [q, P], [f_p], ["q", "P"], ["f_p"], [vq, vP])
+        self.support_force_smooth = fn(
+            "support_force_smooth", [q, P], [f_p_s], ["q", "P"], ["f_p"], [vq, vP]
+        )
+        self.support_pressure = fn(
+            "support_pressure", [q, f_p_in], [P_of_fp], ["q", "f_p"], ["P"], [vq, v1]
+        )
+        self.muscle_volume = fn("muscle_volume", [q], [V], ["q"], ["V"], [vq])
+        self.valve_mass_flow = fn("valve_mass_flow", [P, U], [mdot], ["P", "U"], ["mdot"], [vP, v1])
+        self.valve_mass_flow_smooth = fn(
+            "valve_mass_flow_smooth", [P, U], [mdot_s], ["P", "U"], ["mdot"], [vP, v1]
+        )
+        self.pressure_rate = fn(
+            "pressure_rate", [q, dq, P, U], [dP], ["q", "dq", "P", "U"], ["dP"], [vq, vdq, vP, v1]
+        )
+        self.pressure_rate_smooth = fn(
+            "pressure_rate_smooth",
+            [q, dq, P, U],
+            [dP_s],
+            ["q", "dq", "P", "U"],
+            ["dP"],
+            [vq, vdq, vP, v1],
+        )
+        vx, vu = chk.x, chk.vector(6)
+        self.ode = fn("ode", [x, u], [dx], ["x", "u"], ["dx"], [vx, vu])
+        self.ode_smooth = fn("ode_smooth", [x, u], [dx_s], ["x", "u"], ["dx"], [vx, vu])
+
+        # symbols and expressions kept for other parts of the toolkit (allocation,
+        # controllers, NMPC) so they build on the same graph
+        self.sym = {
+            "q": q,
+            "dq": dq,
+            "theta": theta,
+            "P": P,
+            "U": U,
+            "x": x,
+            "u": u,
+        }
+        self.support_affine = fn(
+            "support_affine",
+            [q],
+            [spring - dVdS * p.P0, dVdS],
+            ["q"],
+            ["f0", "df_dP"],
+            [vq],
+        )
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def home(self) -> np.ndarray:
+        """Home pose ``q = [0, 0, 0, h1_nominal]``."""
+        return np.array([0.0, 0.0, 0.0, self.params.h1_nominal])
+
+    def check_q(self, q, name: str = "q") -> np.ndarray:
+        """Validate a pose and return it as a float array of shape (4,)."""
+        try:
+            v = np.asarray(q, dtype=float)
+        except (TypeError, ValueError):
+            v = None
+        if v is not None and v.shape in ((4,), (4, 1)):
+            v = v.reshape(4)
+            _, beta, _, h1 = v.tolist()
+            if (
+                abs(beta) < 0.5 * math.pi - 1e-9
+                and self._check.h1_lo < h1 < self._check.h1_hi
+                and math.isfinite(v.sum())
+            ):
+                return v
+        self._check.q(name, q)  # raises with the precise reason
+        raise ModelInputError(f"{name} must have shape (4,), got {np.shape(q)}")
+
+    def check_dq(self, dq, name: str = "dq") -> np.ndarray:
+        """Validate a velocity and return it as a float array of shape (4,)."""
+        try:
+            v = np.asarray(dq, dtype=float)
+        except (TypeError, ValueError):
+            v = None
+        if v is not None and v.shape in ((4,), (4, 1)) and math.isfinite(v.sum()):
+            return v.reshape(4)
+        return _as_columns(name, dq, 4).reshape(4)
+
+    def check_x(self, x, name: str = "x") -> np.ndarray:
+        """Validate a plant state and return it as a float array of shape (9,)."""
+        self._check.x(name, x)
+        return np.asarray(x, dtype=float).reshape(9)
+
+    def summary(self) -> str:
+        """Human-readable summary of the model and its parameters."""
+        p = self.params
+        lo, hi = p.h1_range
+        lines = [
+            "CPPPMS model (cpppms-ocp)",
+            f"  coordinates q = [alpha, beta, gamma, h1]; state x = [q, dq, P] ({self.n_x})",
+            f"  inputs u = [theta_1..5 (rad), U_p (V)] ({self.n_u})",
+            f"  m_u = {p.m_u} kg, I_E = diag{p.inertia} kg m^2, h2 = {p.h2} m",
+            f"  Ra = {p.Ra} m, Rb = {p.Rb} m, nu1 = {p.nu1} rad, nu2 = {p.nu2} rad",
+            f"  cables: E A_a = {p.E * p.A_a:g} N, mu = {p.mu} N s/m, R_p = {p.R_p} m, "
+            f"T in [{p.f_min}, {p.f_max}] N",
+            f"  support: k_s = {p.k_s:g} N/m, h10 = {p.h10} m, valid h1 in "
+            f"({lo:.4f}, {hi:.4f}) m, P in [{p.P_min:g}, {p.P_max:g}] Pa",
+        ]
+        return "\n".join(lines)

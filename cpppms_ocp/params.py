@@ -1,0 +1,400 @@
+"""Physical and control parameters of the CPPPMS.
+
+The defaults are the values of ``MODEL.md`` section 4: the paper's Table II,
+Sections 3.2, 5.1 and 6, completed where the paper is silent (each completed value
+is marked *completed* below and listed in ``docs/model.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+from .errors import ParameterError
+from .io import atomic_write_text
+
+__all__ = ["Params", "muscle_length_range"]
+
+_DEG = math.pi / 180.0
+
+
+def muscle_length_range(a: float, b: float) -> tuple[float, float]:
+    """Open interval of support lengths where the muscle model is valid (m).
+
+    The Chou-Hannaford volume ``V = a S^3 + b S`` (eq. 15) must be positive and the
+    muscle must contract when pressurised, ``dV/dS = 3 a S^2 + b < 0`` (eq. 16).
+    With ``a < 0 < b`` this gives ``sqrt(-b / (3 a)) < S < sqrt(-b / a)``.
+
+    Parameters
+    ----------
+    a : float
+        Volume coefficient ``a`` of eq. 15 (m^3 / m^3 = dimensionless).
+    b : float
+        Volume coefficient ``b`` of eq. 15 (m^2).
+
+    Returns
+    -------
+    (S_min, S_max) : tuple of float
+        Bounds of the valid support length (m).
+    """
+    if not (a < 0.0 < b):
+        raise ParameterError(f"muscle coefficients need a < 0 < b, got a = {a}, b = {b} m^2")
+    return math.sqrt(-b / (3.0 * a)), math.sqrt(-b / a)
+
+
+def _vec(n: int, default: tuple[float, ...]):
+    return field(default=default, metadata={"length": n})
+
+
+@dataclass(frozen=True)
+class Params:
+    """Parameters of the CPPPMS, all in SI units.
+
+    Construct with keywords (``Params(E=2e9)``), load from TOML
+    (:meth:`from_toml`), and override with :meth:`replace`. Every field is validated
+    on construction; a bad value raises :class:`~cpppms_ocp.errors.ParameterError`
+    (a ``ValueError``) naming the field, its value and its valid range.
+
+    Attributes
+    ----------
+    m_u : float
+        Mass of the Up-platform (kg). Table II.
+    h2 : float
+        Distance from the support tip C to the centre of mass E along the platform
+        axis (m). Table II, eq. 32.
+    Ra : float
+        Radius of the circle of cable exits A_i on the Bottom-platform (m). Eq. 1.
+    Rb : float
+        Radius of the circle of cable attachments B_i on the Up-platform (m). Eq. 2.
+    phi : tuple of 5 float
+        Angular positions of the cable exits A_i (rad). Eq. 1:
+        (72, -72, 144, -144, 0) deg.
+    nu1, nu2 : float
+        Design angles of the attachments B_i, ``psi = (nu1, -nu1, nu2, -nu2, 0)``
+        (rad). Sec. 3.2 picks nu1 = nu2 = 1.9. Requires ``nu1 <= nu2``.
+    E : float
+        Effective Young's modulus of the cables (Pa). Table II.
+    A_a : float
+        Cross-section area of a cable (m^2). Table II.
+    mu : float
+        Cable damping coefficient (N s/m). Table II, eq. 29.
+    R_p : float
+        Winch pulley radius (m). *Completed* (0.02 m).
+    a : float
+        Muscle volume coefficient of eq. 15 (dimensionless). Table II.
+    b : float
+        Muscle volume coefficient of eq. 15 (m^2). Table II.
+    k_s : float
+        Stiffness of the support spring (N/m). Table II (10 N/mm).
+    h10 : float
+        Free length of the support spring (m). *Completed*: 0.466 m balances the
+        home pose at mean tensions and mean pressure.
+    h1_nominal : float
+        Nominal support length (m), eq. 54 and Sec. 3.2 (0.4 m).
+    inertia : tuple of 3 float
+        Principal moments of inertia of the Up-platform about E in K_E,
+        (I_xx, I_yy, I_zz) (kg m^2). *Completed*: uniform disc of mass m_u and
+        radius Rb.
+    g0 : float
+        Gravitational acceleration (m/s^2), acting along -z of K_O. *Completed*.
+    f_min, f_max, f_mean : float
+        Cable tension bounds and the mean tension the allocation aims at (N).
+        *Completed* (10, 200, 105 N). Sec. 5.1 conditions 1-2.
+    P_min, P_max, P_mean : float
+        Absolute muscle pressure bounds and target (Pa). Sec. 5.1 conditions 3-4.
+    P0 : float
+        Ambient (atmospheric) absolute pressure (Pa). Eq. 12.
+    P_s : float
+        Supply absolute pressure of the valve (Pa). *Completed* (6e5 Pa).
+    lam : float
+        Ratio of specific heats of air (dimensionless). *Completed* (1.4).
+    Rg : float
+        Specific gas constant of air (J/(kg K)). *Completed* (287).
+    Tg : float
+        Air temperature in the muscle (K). *Completed* (293.15).
+    A_e : float
+        Effective orifice area of the fully open valve (m^2). *Completed* (5e-6).
+    U_max : float
+        Valve command saturation (V). *Completed* (10 V).
+    cable_law : {"physical", "paper"}
+        Sign convention of the elastic cable law. ``"physical"`` (default): ``R_p theta``
+        is the free (unstretched) cable length set by the winch, elongation
+        ``delta = S - R_p theta``, tension ``max(E A_a / S * delta + mu dS, 0)`` while
+        taut: a stable, dissipative spring, consistent with the stiffness analysis of
+        Sec. 3. ``"paper"``: eq. 27-31 and MODEL.md literally, ``delta = R_p theta - S``,
+        ``T = E A_a / S * delta - mu dS``; tension then falls as the cable lengthens
+        (negative stiffness) and the damping term injects energy. See docs/model.md.
+    slack_eps : float
+        Width of the smoothed cable slack switch, in cable elongation (m). Used by
+        the ``*_smooth`` model functions only.
+    muscle_eps : float
+        Width of the smoothed muscle switch, in ``-dV/dS`` (m^2). ``*_smooth`` only.
+    flow_eps : float
+        Regularisation of the orifice flow near equal pressures (dimensionless, on
+        the squared flow function). ``*_smooth`` only; the exact model is
+        unregularised.
+    smc_p : float
+        Fractional power p of the sliding surface, eq. 43 (25/23).
+    smc_C1 : tuple of 4 float
+        Diagonal of the sliding-surface gain C1, eq. 43 (1.2 each).
+    smc_nb : tuple of 3 float
+        Uncertainty bound constants (n_b0, n_b1, n_b2) of eq. 42 (150, 1, 1).
+    k1, k2 : float
+        Pressure P-loop gains of eq. 52 for ``P_r - P <= 0`` and ``P_r - P > 0``
+        (V/Pa).
+    pd_Kp, pd_Kd : float
+        PD gains of eq. 53 (20 each; units of the force level: N m/rad and
+        N m s/rad for the angles, N/m and N s/m for h1).
+    t_final : float
+        Duration of the paper's simulation (s).
+    dt_log : float
+        The paper's simulation step, used as the logging step (s).
+    """
+
+    # Up-platform and geometry
+    m_u: float = 2.0
+    h2: float = 0.1
+    Ra: float = 0.2
+    Rb: float = 0.2
+    phi: tuple[float, ...] = _vec(5, (72 * _DEG, -72 * _DEG, 144 * _DEG, -144 * _DEG, 0.0))
+    nu1: float = 1.9
+    nu2: float = 1.9
+    inertia: tuple[float, ...] = _vec(3, (0.02, 0.02, 0.04))
+    g0: float = 9.81
+    # cables and winches
+    E: float = 1e9
+    A_a: float = 1e-5
+    mu: float = 0.1
+    R_p: float = 0.02
+    cable_law: str = field(default="physical", metadata={"choices": ("physical", "paper")})
+    f_min: float = 10.0
+    f_max: float = 200.0
+    f_mean: float = 105.0
+    # pneumatic muscle active support
+    a: float = -0.003
+    b: float = 0.00075
+    k_s: float = 1e4
+    h10: float = 0.466
+    h1_nominal: float = 0.4
+    P_min: float = 1e5
+    P_max: float = 5e5
+    P_mean: float = 3e5
+    P0: float = 1e5
+    # air and valve
+    P_s: float = 6e5
+    lam: float = 1.4
+    Rg: float = 287.0
+    Tg: float = 293.15
+    A_e: float = 5e-6
+    U_max: float = 10.0
+    # smoothing widths (for *_smooth functions)
+    slack_eps: float = 1e-5
+    muscle_eps: float = 1e-6
+    flow_eps: float = 1e-4
+    # controllers from the paper (Table II, Sec. 5.3)
+    smc_p: float = 25.0 / 23.0
+    smc_C1: tuple[float, ...] = _vec(4, (1.2, 1.2, 1.2, 1.2))
+    smc_nb: tuple[float, ...] = _vec(3, (150.0, 1.0, 1.0))
+    k1: float = 2e-4
+    k2: float = 1.5e-4
+    pd_Kp: float = 20.0
+    pd_Kd: float = 20.0
+    # simulation (Sec. 6)
+    t_final: float = 10.0
+    dt_log: float = 0.01
+
+    # ------------------------------------------------------------------ checks
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            n = f.metadata.get("length")
+            choices = f.metadata.get("choices")
+            if choices is not None:
+                if value not in choices:
+                    raise ParameterError(
+                        f"{f.name} = {value!r} is not valid; valid values: "
+                        f"{', '.join(map(repr, choices))}"
+                    )
+                continue
+            if n is not None:
+                try:
+                    value = tuple(float(v) for v in value)
+                except TypeError as exc:
+                    raise ParameterError(
+                        f"{f.name} must be a sequence of {n} numbers, got {value!r}"
+                    ) from exc
+                if len(value) != n:
+                    raise ParameterError(
+                        f"{f.name} must have {n} entries, got {len(value)}: {value!r}"
+                    )
+                if not all(math.isfinite(v) for v in value):
+                    raise ParameterError(f"{f.name} must be finite, got {value!r}")
+            else:
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ParameterError(f"{f.name} must be a number, got {value!r}")
+                value = float(value)
+                if not math.isfinite(value):
+                    raise ParameterError(f"{f.name} must be finite, got {value!r}")
+            object.__setattr__(self, f.name, value)
+        self._validate()
+
+    def _validate(self) -> None:
+        positive = (
+            "m_u h2 Ra Rb E A_a R_p k_s h10 h1_nominal g0 f_max P0 P_s Rg Tg A_e U_max "
+            "slack_eps muscle_eps flow_eps smc_p k1 k2 pd_Kp pd_Kd t_final dt_log"
+        ).split()
+        for name in positive:
+            v = getattr(self, name)
+            if not v > 0.0:
+                raise ParameterError(f"{name} = {v} must be > 0")
+        for name in ("mu", "f_min"):
+            v = getattr(self, name)
+            if v < 0.0:
+                raise ParameterError(f"{name} = {v} must be >= 0")
+        for i, v in enumerate(self.inertia):
+            if not v > 0.0:
+                raise ParameterError(f"inertia[{i}] = {v} kg m^2 must be > 0")
+        Ixx, Iyy, Izz = self.inertia
+        if Ixx + Iyy < Izz or Ixx + Izz < Iyy or Iyy + Izz < Ixx:
+            raise ParameterError(
+                f"inertia = {self.inertia} kg m^2 violates the triangle inequality of "
+                "principal moments (I_i + I_j >= I_k)"
+            )
+        for i, v in enumerate(self.smc_C1):
+            if not v > 0.0:
+                raise ParameterError(f"smc_C1[{i}] = {v} must be > 0")
+        for i, v in enumerate(self.smc_nb):
+            if v < 0.0:
+                raise ParameterError(f"smc_nb[{i}] = {v} must be >= 0")
+        if not 1.0 < self.smc_p < 2.0:
+            raise ParameterError(
+                f"smc_p = {self.smc_p} must lie in (1, 2) for a nonsingular terminal "
+                "sliding mode (eq. 43)"
+            )
+        if not 0.0 <= self.nu1 <= self.nu2 <= math.pi:
+            raise ParameterError(
+                f"design angles need 0 <= nu1 <= nu2 <= pi rad, got nu1 = {self.nu1}, "
+                f"nu2 = {self.nu2} (Sec. 3.2: cables must not cross)"
+            )
+        if not self.f_min < self.f_mean < self.f_max:
+            raise ParameterError(
+                f"tension bounds need f_min < f_mean < f_max, got {self.f_min}, "
+                f"{self.f_mean}, {self.f_max} N"
+            )
+        if not 0.0 < self.P_min < self.P_mean < self.P_max:
+            raise ParameterError(
+                f"pressure bounds need 0 < P_min < P_mean < P_max, got {self.P_min}, "
+                f"{self.P_mean}, {self.P_max} Pa"
+            )
+        if self.P_min < self.P0:
+            raise ParameterError(
+                f"P_min = {self.P_min} Pa must be >= ambient P0 = {self.P0} Pa "
+                "(the valve cannot exhaust below ambient)"
+            )
+        if self.P_max > self.P_s:
+            raise ParameterError(
+                f"P_max = {self.P_max} Pa must be <= supply P_s = {self.P_s} Pa "
+                "(the valve cannot fill above supply)"
+            )
+        if not self.lam > 1.0:
+            raise ParameterError(f"lam = {self.lam} must be > 1 (ratio of specific heats)")
+        lo, hi = muscle_length_range(self.a, self.b)
+        if not lo < self.h1_nominal < hi:
+            raise ParameterError(
+                f"h1_nominal = {self.h1_nominal} m must lie in the muscle's valid range "
+                f"({lo:.4f}, {hi:.4f}) m"
+            )
+        if self.dt_log > self.t_final:
+            raise ParameterError(
+                f"dt_log = {self.dt_log} s must not exceed t_final = {self.t_final} s"
+            )
+
+    # ------------------------------------------------------------ properties
+    @property
+    def psi(self) -> tuple[float, ...]:
+        """Angular positions of the attachments B_i in K_C (rad), eq. 2."""
+        return (self.nu1, -self.nu1, self.nu2, -self.nu2, 0.0)
+
+    @property
+    def h1_range(self) -> tuple[float, float]:
+        """Open interval of valid support lengths (m), see :func:`muscle_length_range`."""
+        return muscle_length_range(self.a, self.b)
+
+    @property
+    def cable_axial_stiffness(self) -> float:
+        """Product E A_a (N): the cable stiffness is ``E A_a / S`` (eq. 27)."""
+        return self.E * self.A_a
+
+    # ------------------------------------------------------------ I/O
+    def replace(self, **changes: Any) -> Params:
+        """Return a copy with some fields changed (validated like the constructor)."""
+        unknown = sorted(set(changes) - set(self.field_names()))
+        if unknown:
+            raise ParameterError(
+                f"unknown parameter(s) {unknown}; valid names: {', '.join(self.field_names())}"
+            )
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """Names of all fields, in declaration order."""
+        return tuple(f.name for f in fields(cls))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dictionary of the fields (tuples become lists)."""
+        return {
+            k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Params:
+        """Build from a mapping of field names; unknown keys raise with the valid names."""
+        unknown = sorted(set(data) - set(cls.field_names()))
+        if unknown:
+            raise ParameterError(
+                f"unknown parameter(s) {unknown}; valid names: {', '.join(cls.field_names())}"
+            )
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike, table: str | None = None) -> Params:
+        """Load from a TOML file.
+
+        Parameters
+        ----------
+        path : path-like
+            The TOML file. Keys are field names; missing fields keep their defaults.
+        table : str, optional
+            Read the fields from this table (e.g. ``"params"``) instead of the top
+            level. A missing table gives the defaults.
+        """
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+        if table is not None:
+            data = data.get(table, {})
+            if not isinstance(data, dict):
+                raise ParameterError(f"[{table}] in {path} must be a table")
+        return cls.from_dict(data)
+
+    def to_toml(self, path: str | os.PathLike | None = None) -> str:
+        """Serialise to TOML text; if ``path`` is given, also write it atomically."""
+        lines = ["# cpppms-ocp parameters (SI units; see cpppms_ocp.Params)"]
+        for k, v in self.to_dict().items():
+            if isinstance(v, str):
+                lines.append(f'{k} = "{v}"')
+            elif isinstance(v, list):
+                lines.append(f"{k} = [{', '.join(repr(float(x)) for x in v)}]")
+            else:
+                lines.append(f"{k} = {float(v)!r}")
+        text = "\n".join(lines) + "\n"
+        if path is not None:
+            atomic_write_text(path, text)
+        return text
