@@ -44,7 +44,7 @@ from typing import Any, Literal, get_args
 import casadi as ca
 import numpy as np
 
-from .compiled import BufferedFunction, compile_function, have_compiler
+from .compiled import BufferedFunction, compile_function, have_compiler, quiet_stdout
 from .errors import ModelInputError, OptionError, SolverError
 from .model import CpppmsModel
 
@@ -254,7 +254,7 @@ _COMMON = {
 _OPTIONS: dict[str, dict[str, Any]] = {
     "nlp": {**_COMMON, "max_iter": 200, "ipopt_tol": 1e-12, "ipopt_options": None},
     "qp": {**_COMMON, "backend": "qpoases", "backend_options": None},
-    "realtime": {**_COMMON, "max_iter": 50, "compile": None},
+    "realtime": {**_COMMON, "max_iter": 100, "compile": None},
 }
 
 
@@ -437,8 +437,11 @@ class Allocator:
             compile_ = have_compiler()
         self.compiled = bool(compile_)
         self._rt = BufferedFunction(compile_function(self.function) if compile_ else self.function)
-        # least-violation fallback (rare): qrqp with a bounded iteration count
-        self._lv = least_violation_conic("qrqp", {"max_iter": int(self.options["max_iter"])})
+        # least-violation fallback (rare): DAQP, an exact dual active-set method with a
+        # bounded iteration count (qrqp reports success on wrong answers here)
+        self._lv = least_violation_conic(
+            "daqp", {"daqp": {"iter_limit": int(self.options["max_iter"])}}
+        )
 
     def _solve_realtime(self, q, dq, w):
         packed = self._rt(q, dq, w)[0]
@@ -465,12 +468,13 @@ class Allocator:
         prob = self.problem
         backend = self.options["backend"]
         user = dict(self.options["backend_options"] or {})
-        self._qp = ca.conic(
-            "alloc_qp",
-            backend,
-            {"h": ca.Sparsity.diag(6), "a": ca.Sparsity.dense(4, 6)},
-            {**_backend_defaults(backend), **user},
-        )
+        with quiet_stdout():  # qpOASES prints a licence banner on construction
+            self._qp = ca.conic(
+                "alloc_qp",
+                backend,
+                {"h": ca.Sparsity.diag(6), "a": ca.Sparsity.dense(4, 6)},
+                {**_backend_defaults(backend), **user},
+            )
         self._qp_fast = BufferedFunction(self._qp)
         self._qp_in = {n: i for i, n in enumerate(self._qp.name_in())}
         fixed = self._qp_fast.inputs
@@ -540,11 +544,13 @@ class Allocator:
         }
         nlp_opts = {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
         self._nlp = ca.nlpsol("alloc_nlp", "ipopt", {"x": z, "p": par, "f": f, "g": g}, nlp_opts)
-        f0, df_dP = model.support_affine(q)
-        packed = ca.vertcat(T, theta, P, f_p, H @ ca.vertcat(T, f_p) - w, y)
+        # report the exact inverse law for the optimal tensions (the smoothing is an
+        # optimiser device: these angles give the tensions on the exact plant)
+        theta_exact = model.winch_angles(q, dq, T)
+        packed = ca.vertcat(T, theta_exact, P, f_p, H @ ca.vertcat(T, f_p) - w, y)
         self._nlp_out = BufferedFunction(ca.Function("alloc_nlp_out", [z, par], [packed]))
         # least violation in the same variables
-        rho = 1e-8
+        rho = 1e-6
         r = H @ ca.vertcat(T, f_p) - w
         f_lv = 0.5 * ca.dot(r, r) + rho * f
         self._nlp_lv = ca.nlpsol(
@@ -660,27 +666,27 @@ def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9):
 def least_violation_conic(backend: str, options: dict | None = None) -> ca.Function:
     """A box-constrained QP solver (6 variables, no linear constraints) for the
     least-violation problem."""
-    opts = {**_backend_defaults(backend), **(options or {})}
-    return ca.conic(
-        f"alloc_lv_{backend}",
-        backend,
-        {"h": ca.Sparsity.dense(6, 6), "a": ca.Sparsity(0, 6)},
-        opts,
-    )
+    opts = {**_backend_defaults(backend, n_con=0), **(options or {})}
+    with quiet_stdout():
+        return ca.conic(
+            f"alloc_lv_{backend}",
+            backend,
+            {"h": ca.Sparsity.dense(6, 6), "a": ca.Sparsity(0, 6)},
+            opts,
+        )
 
 
-def solve_least_violation(solver: ca.Function, A, b, prob: AllocationProblem, rho: float = 1e-8):
+def solve_least_violation(solver: ca.Function, A, b, prob: AllocationProblem, rho: float = 1e-6):
     """``min 1/2 |A y - b|^2 + rho/2 |y - 1|_W^2`` over the box, with ``solver``."""
     W = ca.DM(np.diag(prob.weights))
     Hm = A.T @ A + rho * W
     g = -A.T @ b - rho * W @ ca.DM(prob.y_ref)
-    sol = solver(
-        h=Hm, g=g, lbx=prob.y_lo, ubx=prob.y_hi, x0=ca.DM(np.clip(prob.y_ref, prob.y_lo, prob.y_hi))
-    )
-    return sol["x"]
+    sol = solver(h=Hm, g=g, lbx=prob.y_lo, ubx=prob.y_hi, x0=ca.DM(prob.y_ref))
+    # the solver enforces the box; clipping removes its round-off only
+    return ca.DM(np.clip(np.array(sol["x"].full()).ravel(), prob.y_lo, prob.y_hi))
 
 
-def _backend_defaults(backend: str) -> dict[str, Any]:
+def _backend_defaults(backend: str, n_con: int = 4) -> dict[str, Any]:
     base: dict[str, Any] = {"error_on_fail": False}
     if backend == "qpoases":
         base.update({"printLevel": "none", "sparse": False})
@@ -699,17 +705,8 @@ def _backend_defaults(backend: str) -> dict[str, Any]:
     elif backend == "qrqp":
         base.update({"print_iter": False, "print_header": False, "print_info": False})
     elif backend == "hpipm":
-        base.update(
-            {
-                "hpipm": {
-                    "tol_stat": 1e-12,
-                    "tol_eq": 1e-12,
-                    "tol_ineq": 1e-12,
-                    "tol_comp": 1e-12,
-                    "iter_max": 100,
-                }
-            }
-        )
+        # a single-stage problem: no OCP structure to detect
+        base.update({"N": 0, "nx": [6], "nu": [0], "ng": [n_con]})
     elif backend == "daqp":
         base.update({})
     elif backend == "highs":

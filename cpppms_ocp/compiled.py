@@ -12,17 +12,38 @@ conversion (about 8-25 µs per call from Python) and leaves only the evaluation.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["BufferedFunction", "cache_dir", "compile_function", "have_compiler"]
+__all__ = ["BufferedFunction", "cache_dir", "compile_function", "have_compiler", "quiet_stdout"]
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence C-level writes to stdout (solver banners) inside the block."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # captured or replaced stdout
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
 
 
 def cache_dir() -> Path:
