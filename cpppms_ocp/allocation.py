@@ -720,7 +720,7 @@ def _iterations(stats: dict) -> int:
     for key in ("iter_count", "iter", "n_iter", "iterations"):
         if key in stats:
             try:
-                return int(stats[key])
+                return max(int(stats[key]), 0)  # some backends report -1: unknown
             except (TypeError, ValueError):
                 pass
     return 0

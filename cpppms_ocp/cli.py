@@ -39,12 +39,105 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0 if res.success else 1
 
 
+def _load_params(path):
+    from .params import Params
+
+    return Params.from_toml(path, table="params") if path else Params()
+
+
+def cmd_allocate(args: argparse.Namespace) -> int:
+    from .allocation import Allocator
+    from .model import CpppmsModel
+    from .references import make_reference
+
+    model = CpppmsModel(_load_params(args.config))
+    opts = {"backend": args.backend} if args.method == "qp" and args.backend else {}
+    alloc = Allocator(model, args.method, **opts)
+    if args.trajectory:
+        ref = make_reference(args.trajectory)
+        p = model.params
+        times = np.arange(0.0, p.t_final + 1e-12, p.dt_log)
+        qs, dqs, ddqs = ref.sample(times)
+        T_all, P_all, fails, res_max = [], [], 0, 0.0
+        for q, dq, ddq in zip(qs, dqs, ddqs):
+            w = np.array(model.inverse_dynamics(q, dq, ddq).full()).ravel()
+            r = alloc.solve(q, dq, w)
+            fails += not r.success
+            res_max = max(res_max, r.residual_norm)
+            T_all.append(r.tensions)
+            P_all.append(r.pressure)
+        T_all, P_all = np.array(T_all), np.array(P_all)
+        print(f"trajectory {ref.name}: {ref.description}")
+        print(f"  {len(times)} poses, {times[-1]:.2f} s at {p.dt_log} s, method {alloc.name}")
+        print(f"  allocation failures: {fails}; max residual |H f - w| = {res_max:.2e}")
+        print("  minimum margin to each bound:")
+        for i in range(5):
+            lo = T_all[:, i].min() - p.f_min
+            hi = p.f_max - T_all[:, i].max()
+            print(
+                f"    cable {i + 1}: T in [{T_all[:, i].min():7.2f}, {T_all[:, i].max():7.2f}] N, "
+                f"margin to f_min {lo:7.2f} N, to f_max {hi:7.2f} N"
+            )
+        print(
+            f"    support: P in [{P_all.min():.0f}, {P_all.max():.0f}] Pa, margin to P_min "
+            f"{P_all.min() - p.P_min:.0f} Pa, to P_max {p.P_max - P_all.max():.0f} Pa"
+        )
+        return 0 if fails == 0 else 1
+    q = np.array(args.pose, dtype=float)
+    dq = np.zeros(4)
+    w = (
+        np.array(args.wrench, dtype=float)
+        if args.wrench is not None
+        else np.array(model.gravity(q).full()).ravel()
+    )
+    r = alloc.solve(q, dq, w)
+    print(f"pose q = {_fmt(q)} (rad, rad, rad, m), demand w = {_fmt(w)} (N m, N m, N m, N)")
+    print(f"  method {r.method}: {r.message}")
+    print(f"  tensions T          = {_fmt(r.tensions, 3)} N")
+    print(f"  pulley angles theta = {_fmt(r.theta, 5)} rad")
+    print(f"  pressure P = {r.pressure:.1f} Pa, support force f_p = {r.support_force:.2f} N")
+    print(
+        f"  residual H f - w    = {_fmt(r.residual, 3)}; {r.iterations} iterations, "
+        f"{r.solve_time * 1e6:.0f} us"
+    )
+    return 0 if r.success else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("info", help="model summary and the home-pose equilibrium")
     p.add_argument("--config", help="TOML file with a [params] table")
     p.set_defaults(func=cmd_info)
+
+    from .allocation import METHODS, QP_BACKENDS
+    from .references import REFERENCES
+
+    p = sub.add_parser("allocate", help="allocate tensions and pressure for a demand")
+    p.add_argument(
+        "--pose",
+        nargs=4,
+        type=float,
+        metavar=("ALPHA", "BETA", "GAMMA", "H1"),
+        default=[0.0, 0.0, 0.0, 0.4],
+        help="pose (rad, rad, rad, m); default home",
+    )
+    p.add_argument(
+        "--wrench",
+        nargs=4,
+        type=float,
+        metavar=("W1", "W2", "W3", "W4"),
+        help="demanded generalized force (N m x3, N); default: hold the pose at rest",
+    )
+    p.add_argument("--method", choices=METHODS, default="realtime")
+    p.add_argument("--backend", choices=QP_BACKENDS, help="QP backend for --method qp")
+    p.add_argument(
+        "--trajectory",
+        choices=REFERENCES,
+        help="allocate the inverse dynamics along a reference and report margins",
+    )
+    p.add_argument("--config", help="TOML file with a [params] table")
+    p.set_defaults(func=cmd_allocate)
     return parser
 
 

@@ -1,0 +1,119 @@
+"""Reference trajectories ``q_r(t)`` with analytic ``dq_r`` and ``ddq_r``.
+
+Each reference is a CasADi expression in time, differentiated symbolically, so the
+rates are exact and the same :class:`casadi.Function` serves the controllers, the
+NMPC (which evaluates it inside its OCP) and the C export.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .errors import OptionError
+
+__all__ = ["REFERENCES", "Reference", "make_reference"]
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A reference trajectory.
+
+    Attributes
+    ----------
+    name : str
+    function : casadi.Function
+        ``reference(t) -> (q_r, dq_r, ddq_r)``, each (4,), t in s.
+    description : str
+    """
+
+    name: str
+    function: ca.Function
+    description: str
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q_r, dq_r, ddq_r)`` at time ``t`` (s) as numpy arrays."""
+        q, dq, ddq = self.function(float(t))
+        return (
+            np.array(q.full()).ravel(),
+            np.array(dq.full()).ravel(),
+            np.array(ddq.full()).ravel(),
+        )
+
+    def sample(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batch evaluation over ``times`` (n,): arrays of shape (n, 4)."""
+        times = np.asarray(times, dtype=float).reshape(1, -1)
+        f = self.function.map(times.shape[1])
+        q, dq, ddq = f(times)
+        return tuple(np.array(v.full()).T for v in (q, dq, ddq))
+
+
+def _smoothstep(x):
+    """Minimum-jerk transition 0 -> 1 for x in [0, 1] (quintic), clamped outside."""
+    xc = ca.fmin(ca.fmax(x, 0), 1)
+    return xc**3 * (10 - 15 * xc + 6 * xc**2)
+
+
+def make_reference(
+    name: str = "circle",
+    *,
+    h1: float = 0.4,
+    amplitude: float = math.pi / 6,
+    period: float = 10.0,
+    target=None,
+    t_step: float = 1.0,
+    duration: float = 0.5,
+) -> Reference:
+    """Build a reference trajectory.
+
+    Parameters
+    ----------
+    name : {"circle", "nod", "shake", "tilt", "step"}
+        ``"circle"``: eq. 54, the neck-exercise circle
+        ``alpha = 0, beta = A sin(2 pi t / period), gamma = A cos(2 pi t / period)``
+        with A = pi/6 and period 10 s by default (pi t / 5 in the paper).
+        ``"nod"``: pitch ``beta = A sin(2 pi t / period)``; ``"shake"``: yaw alpha;
+        ``"tilt"``: roll gamma. ``"step"``: from the home pose to ``target`` (4,)
+        with a minimum-jerk transition of ``duration`` s starting at ``t_step`` s.
+    h1 : float
+        Support length held by the periodic references (m).
+    amplitude : float
+        Angular amplitude of the periodic references (rad).
+    period : float
+        Period of the periodic references (s).
+    """
+    if name not in REFERENCES:
+        raise OptionError(
+            f"reference {name!r} is not valid; valid references: {', '.join(REFERENCES)}"
+        )
+    if not period > 0 or not duration > 0:
+        raise OptionError(f"period = {period} s and duration = {duration} s must be > 0")
+    t = ca.SX.sym("t")
+    w = 2 * math.pi / period
+    A = amplitude
+    zero = ca.SX(0)
+    if name == "circle":
+        q = ca.vertcat(zero, A * ca.sin(w * t), A * ca.cos(w * t), h1)
+        desc = f"eq. 54: beta = {A:.4g} sin({w:.4g} t), gamma = {A:.4g} cos({w:.4g} t), h1 = {h1}"
+    elif name in ("nod", "shake", "tilt"):
+        axis = {"shake": 0, "nod": 1, "tilt": 2}[name]
+        comps = [zero, zero, zero, ca.SX(h1)]
+        comps[axis] = A * ca.sin(w * t)
+        q = ca.vertcat(*comps)
+        desc = f"{name}: q[{axis}] = {A:.4g} sin({w:.4g} t), h1 = {h1}"
+    else:
+        home = np.array([0.0, 0.0, 0.0, h1])
+        goal = home if target is None else np.asarray(target, dtype=float).reshape(4)
+        s = _smoothstep((t - t_step) / duration)
+        q = ca.DM(home) + (ca.DM(goal) - ca.DM(home)) * s
+        desc = f"step: home -> {goal.tolist()} at t = {t_step} s over {duration} s"
+    dq = ca.jacobian(q, t)
+    ddq = ca.jacobian(dq, t)
+    fn = ca.Function(f"reference_{name}", [t], [q, dq, ddq], ["t"], ["q_r", "dq_r", "ddq_r"])
+    return Reference(name, fn, desc)
+
+
+REFERENCES: tuple[str, ...] = ("circle", "nod", "shake", "tilt", "step")

@@ -1,0 +1,44 @@
+"""The command line and the examples run as a user would run them."""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+from cpppms_ocp.cli import main
+
+EXAMPLES = sorted((pathlib.Path(__file__).parent.parent / "examples").glob("*.py"))
+
+
+def run_example(path: pathlib.Path):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main()
+
+
+def test_info(capsys):
+    assert main(["info"]) == 0
+    out = capsys.readouterr().out
+    assert "Home pose" in out and "optimal" in out
+
+
+def test_allocate(capsys):
+    assert main(["allocate", "--pose", "0.1", "0.2", "0.0", "0.4"]) == 0
+    assert "optimal" in capsys.readouterr().out
+    assert main(["allocate", "--wrench", "0", "60", "0", "0"]) == 1
+    assert "infeasible: cable 5 at f_max 200 N" in capsys.readouterr().out
+    assert main(["allocate", "--trajectory", "nod", "--method", "qp"]) == 0
+    assert "minimum margin" in capsys.readouterr().out
+
+
+def test_cli_bad_input_is_a_clear_error(capsys):
+    assert main(["allocate", "--pose", "0", "0", "0", "0.6"]) == 2
+    assert "h1 = 0.6 m is outside the muscle's valid range" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["allocate", "--method", "simplex"])
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_examples_run(path):
+    assert run_example(path) is not None
