@@ -414,6 +414,16 @@ class CpppmsModel:
         self.winch_angles = fn(
             "winch_angles", [q, dq, T_in], [theta_inv], ["q", "dq", "T"], ["theta"], [vq, vdq, v5]
         )
+        # rate of the inverse law along the motion with the tensions held (the
+        # feed-forward of MODEL.md section 6): d theta/dt = (d theta/d q) dq
+        self.winch_rates = fn(
+            "winch_rates",
+            [q, dq, T_in],
+            [ca.jacobian(theta_inv, q) @ dq],
+            ["q", "dq", "T"],
+            ["dtheta"],
+            [vq, vdq, v5],
+        )
         self.muscle_force = fn("muscle_force", [q, P], [F_m], ["q", "P"], ["F_m"], [vq, vP])
         self.muscle_force_smooth = fn(
             "muscle_force_smooth", [q, P], [F_m_s], ["q", "P"], ["F_m"], [vq, vP]

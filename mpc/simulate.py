@@ -1,0 +1,342 @@
+"""Closed-loop simulation of a controller on the flexible plant."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from cpppms_ocp.allocation import AllocationStatus
+from cpppms_ocp.errors import OptionError
+from cpppms_ocp.io import atomic_savez, atomic_write_json
+from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.references import Reference
+
+from .plant import HOLDS, Plant
+
+__all__ = ["SimulationResult", "simulate"]
+
+Uncertainty = Literal["per_step", "per_run", "none"]
+UNCERTAINTIES = ("per_step", "per_run", "none")
+_STATUS_CODE = {
+    AllocationStatus.OPTIMAL: 0,
+    AllocationStatus.INFEASIBLE: 1,
+    AllocationStatus.SOLVER_FAILED: 2,
+}
+
+
+@dataclass
+class SimulationResult:
+    """Logged closed-loop run (every ``dt_log`` seconds).
+
+    Attributes
+    ----------
+    t : ndarray (n,)
+        Log times (s).
+    x : ndarray (n, 9)
+        Plant states ``[q, dq, P]``.
+    q_r, dq_r : ndarray (n, 4)
+        References.
+    theta, dtheta : ndarray (n, 5)
+        Winch commands of the step in force at each log time (rad, rad/s).
+    U : ndarray (n,)
+        Valve voltage (V).
+    w : ndarray (n, 4)
+        Demanded generalized force.
+    tensions : ndarray (n, 5)
+        Cable tensions on the plant at the log times (N).
+    pressure_ref : ndarray (n,)
+        Allocated pressure (Pa).
+    alloc_status : ndarray (n,) of int
+        0 optimal, 1 infeasible, 2 solver failed (of the step in force).
+    step_time : ndarray (m,)
+        Wall time of every controller step (s).
+    diverged : bool
+    diverged_at : float or None
+        Time of divergence (s).
+    reason : str
+    alloc_failures : int
+        Control steps whose allocation was not optimal.
+    metadata : dict
+        Controller, gains, steps, hold, uncertainty, seed.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    q_r: np.ndarray
+    dq_r: np.ndarray
+    theta: np.ndarray
+    dtheta: np.ndarray
+    U: np.ndarray
+    w: np.ndarray
+    tensions: np.ndarray
+    pressure_ref: np.ndarray
+    alloc_status: np.ndarray
+    step_time: np.ndarray
+    diverged: bool = False
+    diverged_at: float | None = None
+    reason: str = ""
+    alloc_failures: int = 0
+    metadata: dict = field(default_factory=dict)
+
+    _arrays = "t x q_r dq_r theta dtheta U w tensions pressure_ref alloc_status step_time".split()
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.x[:, :4]
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.x[:, 4:8]
+
+    @property
+    def pressure(self) -> np.ndarray:
+        return self.x[:, 8]
+
+    def errors(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tracking errors ``(q - q_r, dq - dq_r)``."""
+        return self.q - self.q_r, self.dq - self.dq_r
+
+    def save(self, path: str | Path) -> None:
+        """Write ``path`` (.npz) and ``path`` with .json metadata, atomically."""
+        path = Path(path)
+        atomic_savez(path.with_suffix(".npz"), **{k: getattr(self, k) for k in self._arrays})
+        meta = {
+            "diverged": self.diverged,
+            "diverged_at": self.diverged_at,
+            "reason": self.reason,
+            "alloc_failures": self.alloc_failures,
+            "metadata": self.metadata,
+        }
+        atomic_write_json(path.with_suffix(".json"), meta)
+
+    @classmethod
+    def load(cls, path: str | Path) -> SimulationResult:
+        path = Path(path)
+        with np.load(path.with_suffix(".npz")) as data:
+            arrays = {k: data[k] for k in cls._arrays}
+        meta = json.loads(path.with_suffix(".json").read_text())
+        return cls(**arrays, **meta)
+
+
+def simulate(
+    plant_model: CpppmsModel,
+    controller,
+    reference: Reference,
+    t_final: float | None = None,
+    dt_control: float = 1e-3,
+    *,
+    dt_log: float | None = None,
+    hold: str = "feedforward",
+    uncertainty: str = "per_step",
+    seed: int = 0,
+    x0=None,
+    substep: float = 2.5e-4,
+    plant: Plant | None = None,
+    max_alloc_failures: int = 50,
+    progress: bool = False,
+    compile: bool | None = None,
+) -> SimulationResult:
+    """Run ``controller`` on the flexible plant along ``reference``.
+
+    Parameters
+    ----------
+    plant_model : CpppmsModel
+        The plant (its parameters may differ from the controller's model).
+    controller : Controller or NMPCController
+        Anything with ``step(t, x, reference) -> ControlCommand``. A controller with
+        an attribute ``dt`` is sampled every ``dt`` seconds (a multiple of
+        ``dt_control``) and held in between.
+    reference : Reference
+    t_final : float
+        Duration (s); default ``Params.t_final`` (10 s).
+    dt_control : float
+        Control step (s); default 1 ms (MODEL.md section 6).
+    dt_log : float
+        Logging step (s); default ``Params.dt_log`` (0.01 s).
+    hold : {"feedforward", "zoh"}
+        Winch command between control instants (MODEL.md section 6).
+    uncertainty : {"per_step", "per_run", "none"}
+        Eq. 55: the plant's M and bias are the controller's times ``(1 + 0.05 r)``,
+        with independent draws ``r_M, r_b`` uniform in (0, 1) from
+        ``numpy.random.default_rng(seed)``, drawn every control step or once.
+    x0 : array (9,), optional
+        Initial state; default the reference at t = 0 with the pressure the
+        controller allocates there.
+    substep : float
+        RK4 substep of the plant (s).
+    max_alloc_failures : int
+        Consecutive non-optimal allocations after which the run counts as diverged.
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    SimulationResult
+        A diverging run stops cleanly with ``diverged = True``, the time and reason.
+    """
+    p = plant_model.params
+    t_final = p.t_final if t_final is None else float(t_final)
+    dt_log = p.dt_log if dt_log is None else float(dt_log)
+    if not t_final > 0:
+        raise OptionError(f"t_final = {t_final} s must be > 0")
+    if not dt_control > 0:
+        raise OptionError(f"dt_control = {dt_control} s must be > 0")
+    if hold not in HOLDS:
+        raise OptionError(f"hold = {hold!r} is not valid; valid holds: {', '.join(HOLDS)}")
+    if uncertainty not in UNCERTAINTIES:
+        raise OptionError(
+            f"uncertainty = {uncertainty!r} is not valid; valid: {', '.join(UNCERTAINTIES)}"
+        )
+    if not (isinstance(max_alloc_failures, int) and max_alloc_failures >= 1):
+        raise OptionError(f"max_alloc_failures = {max_alloc_failures!r} must be an integer >= 1")
+    n_log_every = round(dt_log / dt_control)
+    if n_log_every < 1 or abs(n_log_every * dt_control - dt_log) > 1e-9:
+        raise OptionError(
+            f"dt_log = {dt_log} s must be a whole multiple of dt_control = {dt_control} s"
+        )
+    ctrl_dt = getattr(controller, "dt", None)
+    n_ctrl_every = 1
+    if ctrl_dt is not None:
+        n_ctrl_every = round(ctrl_dt / dt_control)
+        if n_ctrl_every < 1 or abs(n_ctrl_every * dt_control - ctrl_dt) > 1e-9:
+            raise OptionError(
+                f"the controller's dt = {ctrl_dt} s must be a whole multiple of "
+                f"dt_control = {dt_control} s"
+            )
+    plant = plant or Plant(plant_model, substep=substep, compile=compile)
+    stepper = plant.stepper(dt_control, hold)
+    tension_fn = plant_model.tensions
+    rng = np.random.default_rng(seed)
+    n_steps = round(t_final / dt_control)
+    n_log = n_steps // n_log_every + 1
+
+    q_r0, dq_r0, ddq_r0 = reference(0.0)
+    if x0 is None:
+        x = np.concatenate([q_r0, dq_r0, [p.P_mean]])
+        cmd = controller.step(0.0, x, reference)
+        x[8] = cmd.pressure_ref  # the static pressure the allocation asks for
+    else:
+        x = plant_model.check_x(x0).copy()
+    h1_lo, h1_hi = p.h1_range
+
+    log: dict[str, Any] = {
+        "t": np.full(n_log, np.nan),
+        "x": np.full((n_log, 9), np.nan),
+        "q_r": np.full((n_log, 4), np.nan),
+        "dq_r": np.full((n_log, 4), np.nan),
+        "theta": np.full((n_log, 5), np.nan),
+        "dtheta": np.full((n_log, 5), np.nan),
+        "U": np.full(n_log, np.nan),
+        "w": np.full((n_log, 4), np.nan),
+        "tensions": np.full((n_log, 5), np.nan),
+        "pressure_ref": np.full(n_log, np.nan),
+        "alloc_status": np.full(n_log, -1, dtype=int),
+    }
+    step_times = []
+    r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
+    diverged, diverged_at, reason = False, None, ""
+    fails_in_row, alloc_failures = 0, 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, desc=getattr(controller, "name", "run"), unit="step", leave=False)
+    cmd = None
+    k_log = 0
+    for k in range(n_steps + 1):
+        t = k * dt_control
+        if k % n_ctrl_every == 0 or cmd is None:
+            try:
+                t0 = time.perf_counter()
+                cmd = controller.step(t, x, reference)
+                step_times.append(time.perf_counter() - t0)
+            except (ValueError, FloatingPointError, ArithmeticError) as exc:
+                diverged, diverged_at, reason = True, t, f"controller failed: {exc}"
+                break
+            if cmd.status is not AllocationStatus.OPTIMAL:
+                fails_in_row += 1
+                alloc_failures += 1
+                if fails_in_row >= max_alloc_failures:
+                    diverged, diverged_at = True, t
+                    reason = (
+                        f"allocation not optimal for {fails_in_row} consecutive steps "
+                        f"({cmd.status.value})"
+                    )
+                    break
+            else:
+                fails_in_row = 0
+        if k % n_log_every == 0:
+            q_r, dq_r, _ = reference(t)
+            log["t"][k_log] = t
+            log["x"][k_log] = x
+            log["q_r"][k_log], log["dq_r"][k_log] = q_r, dq_r
+            log["theta"][k_log], log["dtheta"][k_log] = cmd.theta, cmd.dtheta
+            log["U"][k_log], log["w"][k_log] = cmd.U, cmd.w
+            log["pressure_ref"][k_log] = cmd.pressure_ref
+            log["alloc_status"][k_log] = _STATUS_CODE[cmd.status]
+            log["tensions"][k_log] = np.array(tension_fn(x[:4], x[4:8], cmd.theta).full()).ravel()
+            k_log += 1
+        if k == n_steps:
+            break
+        if uncertainty == "per_step":
+            r = rng.uniform(0.0, 1.0, 2)
+        # advance the held command by the time since the controller's own sample
+        since = (k % n_ctrl_every) * dt_control
+        theta = cmd.theta + (cmd.dtheta * since if hold == "feedforward" else 0.0)
+        x_next = stepper(x, theta, cmd.dtheta, cmd.U, r)[0]
+        why = _diverging(x_next, h1_lo, h1_hi, p)
+        if why:
+            diverged, diverged_at, reason = True, t + dt_control, why
+            break
+        x = x_next
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    n = k_log
+    arrays = {key: val[:n] for key, val in log.items()}
+    meta = {
+        "controller": controller.describe() if hasattr(controller, "describe") else {},
+        "reference": reference.name,
+        "t_final": t_final,
+        "dt_control": dt_control,
+        "dt_log": dt_log,
+        "hold": hold,
+        "uncertainty": uncertainty,
+        "seed": seed,
+        "substep": plant.substep,
+        "cable_law": p.cable_law,
+    }
+    return SimulationResult(
+        **arrays,
+        step_time=np.array(step_times),
+        diverged=diverged,
+        diverged_at=diverged_at,
+        reason=reason,
+        alloc_failures=alloc_failures,
+        metadata=meta,
+    )
+
+
+def _diverging(x: np.ndarray, h1_lo: float, h1_hi: float, p) -> str:
+    """A reason if the state left the physical range, else ''."""
+    if not np.all(np.isfinite(x)):
+        return "state is not finite"
+    beta, h1, P = x[1], x[3], x[8]
+    if abs(beta) > 0.45 * math.pi:
+        return f"beta = {beta:.3f} rad beyond +-0.45 pi"
+    if abs(x[0]) > math.pi or abs(x[2]) > 0.45 * math.pi:
+        return f"angles {x[:3].round(3).tolist()} rad out of range"
+    if not h1_lo < h1 < h1_hi:
+        return f"h1 = {h1:.4f} m left the support's valid range ({h1_lo:.4f}, {h1_hi:.4f}) m"
+    if not 0.2 * p.P0 < P < 2.0 * p.P_s:
+        return f"pressure P = {P:.4g} Pa out of range"
+    if np.max(np.abs(x[4:8])) > 100.0:
+        return f"rates {x[4:8].round(2).tolist()} beyond 100 rad/s (m/s)"
+    return ""
