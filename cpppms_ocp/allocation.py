@@ -595,7 +595,7 @@ class Allocator:
 # ----------------------------------------------------------------------------
 # solver building blocks (shared with the controllers and the C export)
 # ----------------------------------------------------------------------------
-def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9):
+def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9, fixed_last=None):
     """Exact solution of ``min 1/2 sum w_i (y_i - 1)^2, A y = b, lo <= y <= hi``.
 
     ``A`` is 4x6 (a 2-D null space). With the projected inverse Hessian
@@ -604,6 +604,10 @@ def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9):
     (beta_S - y0_S)``. The optimum of the convex QP lies on one such face (in two
     dimensions a vertex needs two active bounds), so the cheapest feasible candidate
     is optimal. 73 candidates, a fixed graph of CasADi operations.
+
+    ``fixed_last`` (symbolic or numeric) fixes ``y[5]`` to that value (the support
+    pressure measured rather than chosen): the candidates are then the faces that
+    contain ``y[5] = fixed_last``.
 
     Returns
     -------
@@ -635,8 +639,32 @@ def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9):
             ok = ok * (y[i] >= lo_dm[i] - tol) * (y[i] <= hi_dm[i] + tol)
         return ok
 
-    cands = [(y0, 1)]
     bounds = [(i, lo[i]) for i in range(n)] + [(i, hi[i]) for i in range(n)]
+    if fixed_last is not None:
+        lo_dm, hi_dm = ca.DM(lo), ca.DM(hi)
+        bounds = [(i, lo[i]) for i in range(n - 1)] + [(i, hi[i]) for i in range(n - 1)]
+        j = n - 1
+        gjj = G[j, j]
+        valid = gjj > 1e-12 * gscale
+        base = y0 + G[:, j] * (fixed_last - y0[j]) / ca.if_else(valid, gjj, 1.0)
+        # with y[5] fixed, the remaining freedom is a line: G restricted to it
+        Gf = G - G[:, j] @ G[j, :] / ca.if_else(valid, gjj, 1.0)
+        y0, G = base, Gf
+        cands = [(y0, valid)]
+        for k, beta in bounds:
+            gkk = G[k, k]
+            ok = valid * (gkk > 1e-12 * gscale)
+            cands.append(
+                (y0 + G[:, k] * (beta - y0[k]) / ca.if_else(gkk > 1e-12 * gscale, gkk, 1.0), ok)
+            )
+        best_y, best_c = y0, big
+        for y, ok in cands:
+            c = ca.if_else(ok * feasible(y), cost(y), big)
+            better = c < best_c
+            best_y = ca.if_else(better, y, best_y)
+            best_c = ca.if_else(better, c, best_c)
+        return best_y, best_c < big
+    cands = [(y0, 1)]
     for j, beta in bounds:
         gjj = G[j, j]
         valid = gjj > 1e-12 * gscale

@@ -103,6 +103,61 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     return 0 if r.success else 1
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from mpc.study import StudyConfig, run_compare, run_rates
+
+    cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    if args.controllers:
+        names = [n.strip() for n in args.controllers.split(",")]
+        unknown = sorted(set(names) - set(cfg.controllers))
+        if unknown:
+            raise ValueError(
+                f"unknown controller(s) {unknown}; configured: {', '.join(cfg.controllers)}"
+            )
+        cfg.controllers = {n: cfg.controllers[n] for n in names}
+    for key in ("dt_control", "hold", "uncertainty", "seed", "t_final"):
+        val = getattr(args, key)
+        if val is not None:
+            cfg.study[key] = val
+    cfg.validate()
+    if args.study == "rates":
+        res = run_rates(cfg, args.out, progress=not args.quiet)
+        print(res["markdown"])
+        if args.out:
+            print(f"\nwritten: {args.out}/rates.md, rates.json")
+        return 0
+    res = run_compare(cfg, args.out, progress=not args.quiet, figures=not args.no_figures)
+    s = cfg.study
+    print(
+        f"Comparison on the {s['reference']} reference, {s['t_final'] or cfg.params.t_final} s, "
+        f"control step {s['dt_control']} s ({s['hold']} hold), uncertainty {s['uncertainty']} "
+        f"(seed {s['seed']}), cable law {cfg.params.cable_law}\n"
+    )
+    print(res.markdown())
+    if args.out:
+        print(f"\nwritten {len(res.files)} files to {args.out}")
+    return 0
+
+
+def cmd_linearize(args: argparse.Namespace) -> int:
+    from mpc.linear import linearize_closed_loop
+    from mpc.study import StudyConfig, make_controller
+
+    from .model import CpppmsModel
+
+    cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    model = CpppmsModel(cfg.params)
+    for name, spec in cfg.controllers.items():
+        if spec.get("kind") == "nmpc":
+            continue
+        ctrl = make_controller(model, spec)
+        for dt in args.dt:
+            for hold in args.hold:
+                la = linearize_closed_loop(model, ctrl, dt, hold)
+                print(la.summary(f"{name}: "))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -138,6 +193,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", help="TOML file with a [params] table")
     p.set_defaults(func=cmd_allocate)
+
+    p = sub.add_parser("compare", help="the comparison study (Table III, Figs. 11-18)")
+    p.add_argument("--config", help="TOML file with [params], [study], [controllers.*]")
+    p.add_argument("--out", help="folder for the table, figures and runs")
+    p.add_argument(
+        "--study",
+        choices=["compare", "rates"],
+        default="compare",
+        help="'rates': control steps x holds x PD levels (MODEL.md section 6)",
+    )
+    p.add_argument("--controllers", help="comma-separated subset of the configured controllers")
+    p.add_argument("--dt-control", dest="dt_control", type=float)
+    p.add_argument("--hold", choices=["feedforward", "zoh"])
+    p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--t-final", dest="t_final", type=float)
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("linearize", help="poles of the sampled closed loops about home")
+    p.add_argument("--config")
+    p.add_argument("--dt", type=float, nargs="+", default=[1e-3, 1e-2])
+    p.add_argument(
+        "--hold", nargs="+", choices=["feedforward", "zoh"], default=["feedforward", "zoh"]
+    )
+    p.set_defaults(func=cmd_linearize)
     return parser
 
 

@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 Level = Literal["force", "acceleration"]
-Robust = Literal["printed", "unit"]
+Robust = Literal["printed", "unit", "boundary"]
 
 
 def sig(x, p):
@@ -131,7 +131,13 @@ class Controller:
         if not isinstance(model, CpppmsModel):
             raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
         p = model.params
-        common = {"k1": p.k1, "k2": p.k2, "compile": None, "allocation": None}
+        common = {
+            "k1": p.k1,
+            "k2": p.k2,
+            "compile": None,
+            "allocation": None,
+            "support_pressure": "reference",
+        }
         valid = {**common, **self._defaults(model)}
         unknown = sorted(set(options) - set(valid))
         if unknown:
@@ -143,6 +149,11 @@ class Controller:
         self.model = model
         self.k1 = float(_gains("k1", self.options["k1"], 1)[0])
         self.k2 = float(_gains("k2", self.options["k2"], 1)[0])
+        if self.options["support_pressure"] not in ("reference", "measured"):
+            raise OptionError(
+                f"support_pressure = {self.options['support_pressure']!r} is not valid; "
+                "valid: reference, measured"
+            )
         self._validate()
         self.allocator = Allocator(model, "realtime", **(self.options["allocation"] or {}))
         self._build()
@@ -317,7 +328,11 @@ class SlidingModeController(Controller):
       ``rho = n_b0 + n_b1 |q| + n_b2 |dq|^2`` (eq. 42):
       ``robust="printed"`` (default) as printed, ``u1 = -(1/p) v^T / |v| * |s| |v| rho``;
       ``robust="unit"`` the textbook unit-vector term ``u1 = -rho v^T / (|v| + delta)``
-      with a boundary layer ``delta``.
+      with a boundary layer ``delta``;
+      ``robust="boundary"`` a mass-normalised term with a boundary layer,
+      ``u1 = -M0 rho sat(s / delta)``: rho is then an acceleration bound (rad/s^2,
+      m/s^2) and inside the layer the error obeys
+      ``ddeps + (rho C1 / delta + 1/(p C1)) deps + (rho / delta) eps = 0`` (p ~ 1).
 
     Options: ``p`` (in (1, 2)), ``C1`` (4 or scalar, > 0), ``n_b`` (3, >= 0),
     ``robust``, ``delta`` (> 0), plus the common ``k1``, ``k2``, ``compile``,
@@ -338,7 +353,9 @@ class SlidingModeController(Controller):
         self.C1 = _gains("C1", o["C1"], 4)
         self.n_b = _gains("n_b", o["n_b"], 3, positive=False)
         if o["robust"] not in get_args(Robust):
-            raise OptionError(f"robust = {o['robust']!r} is not valid; valid: printed, unit")
+            raise OptionError(
+                f"robust = {o['robust']!r} is not valid; valid: {', '.join(get_args(Robust))}"
+            )
         self.delta = float(_gains("delta", o["delta"], 1)[0])
 
     def _law_gain_names(self):
@@ -361,8 +378,11 @@ class SlidingModeController(Controller):
         v = ca.solve(M0.T, C1 * ca.fabs(deps) ** (p - 1.0) * s)  # v^T = M0^-T diag(.) C1 s
         if self.options["robust"] == "printed":
             u1 = -(1.0 / p) * v * ca.norm_2(s) * rho  # the |v| cancels in eq. 47
-        else:
+        elif self.options["robust"] == "unit":
             u1 = -rho * v / (ca.norm_2(v) + g["delta"])
+        else:  # boundary: acceleration-level bound rho, boundary layer delta
+            sat = ca.fmin(ca.fmax(s / g["delta"], -1), 1)
+            u1 = -M0 @ (rho * sat)
         return tau0 + u0 + u1, {"s": s}
 
 

@@ -1,0 +1,127 @@
+"""Linear analysis of the sampled closed loop about a static pose (python-control).
+
+The plant ``dx = f(x, u)`` is linearised at rest at the pose (``A = df/dx``,
+``B = df/du``, u = [theta (5), U]) and discretised exactly over one control step
+``h`` with the winch command held (ZOH) or ramped by its feed-forward rate (FOH):
+
+    x_{k+1} = Phi x_k + G0 u_k + G1 du_k,
+    Phi = e^{A h},  G0 = int_0^h e^{A (h - s)} B ds,  G1 = int_0^h e^{A (h - s)} B s ds,
+
+(one matrix exponential of ``[[A, B, 0], [0, 0, I], [0, 0, 0]] h``). The controller
+is linearised as ``u_k = K_u x_k``, ``du_k = K_du x_k`` (Jacobians of its step
+Function at the static reference), so the closed loop is
+``x_{k+1} = (Phi + G0 K_u + G1 K_du) x_k`` -- a discrete ``control.StateSpace``.
+
+The sliding-mode law has fractional powers whose derivatives are unbounded at zero
+error rate; it is linearised at a small rate error ``rate_offset`` (default
+1e-4 rad/s), the equivalent gain at that error level.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import control
+import numpy as np
+import scipy.linalg
+
+from cpppms_ocp.model import CpppmsModel
+
+__all__ = ["LinearAnalysis", "linearize_closed_loop"]
+
+
+@dataclass
+class LinearAnalysis:
+    """Discrete closed loop about a pose.
+
+    Attributes
+    ----------
+    system : control.StateSpace
+        Discrete closed loop (dt = control step), state ``x = [q, dq, P]``, input: a
+        perturbation of the generalized force demand (4), output: q (4).
+    poles : ndarray of complex
+        Discrete poles (z-plane).
+    spectral_radius : float
+        ``max |z|``; below 1 the sampled loop is stable.
+    s_poles : ndarray of complex
+        Equivalent continuous poles ``ln(z) / dt`` (rad/s).
+    damping : ndarray
+        Damping ratios of ``s_poles``.
+    """
+
+    system: control.StateSpace
+    poles: np.ndarray
+    spectral_radius: float
+    s_poles: np.ndarray
+    damping: np.ndarray
+    dt: float
+    hold: str
+
+    @property
+    def stable(self) -> bool:
+        return bool(self.spectral_radius < 1.0)
+
+    def summary(self, label: str = "") -> str:
+        order = np.argsort(-np.abs(self.poles))
+        worst = order[:4]
+        parts = [
+            f"{label}dt = {self.dt:g} s, hold = {self.hold}: spectral radius "
+            f"{self.spectral_radius:.6f} ({'stable' if self.stable else 'UNSTABLE'})"
+        ]
+        for i in worst:
+            s = self.s_poles[i]
+            parts.append(
+                f"    |z| = {abs(self.poles[i]):.6f}, s = {s.real:9.3f} {s.imag:+9.2f}j rad/s, "
+                f"zeta = {self.damping[i]:.3f}"
+            )
+        return "\n".join(parts)
+
+
+def linearize_closed_loop(
+    model: CpppmsModel,
+    controller,
+    dt: float = 1e-3,
+    hold: str = "feedforward",
+    q0=None,
+    rate_offset: float = 1e-4,
+) -> LinearAnalysis:
+    """Linearise the sampled closed loop about ``q0`` (default home) at rest."""
+    q0 = model.home if q0 is None else model.check_q(q0)
+    zero = np.zeros(4)
+    ref = (q0, zero, zero)
+    x_lin = np.concatenate([q0, zero, [model.params.P_mean]])
+    x_lin[8] = controller.step(0.0, x_lin, ref).pressure_ref
+    cmd = controller.step(0.0, x_lin, ref)
+    u0 = cmd.u
+    xs, us = ca.SX.sym("x", 9), ca.SX.sym("u", 6)
+    f = ca.Function(model.ode)(xs, us)
+    AB = ca.Function("AB", [xs, us], [ca.jacobian(f, xs), ca.jacobian(f, us)])
+    A, B = (np.array(M.full()) for M in AB(x_lin, u0))
+    n, m = 9, 6
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n] = A
+    big[:n, n : n + m] = B
+    big[n : n + m, n + m :] = np.eye(m)
+    E = scipy.linalg.expm(big * dt)
+    Phi, G0, G1 = E[:n, :n], E[:n, n : n + m], E[:n, n + m :]
+    # controller Jacobians at the static reference (a small rate offset for the SMC)
+    xc = ca.SX.sym("x", 9)
+    gains = controller.gain_vector()
+    out = controller.step_function(xc, q0, zero, zero, gains)
+    K = ca.Function("K", [xc], [ca.jacobian(out, xc)])
+    x_eval = x_lin.copy()
+    x_eval[4:8] += rate_offset
+    J = np.array(K(x_eval).full())
+    K_theta, K_dtheta, K_U = J[0:5], J[5:10], J[10:11]
+    K_u = np.vstack([K_theta, K_U])
+    K_du = np.vstack([K_dtheta, np.zeros((1, 9))]) if hold == "feedforward" else np.zeros((6, 9))
+    A_cl = Phi + G0 @ K_u + G1 @ K_du
+    # input: a generalized-force perturbation through the allocation (d theta / d w)
+    C = np.hstack([np.eye(4), np.zeros((4, 5))])
+    sys = control.StateSpace(A_cl, np.zeros((9, 4)), C, np.zeros((4, 4)), dt)
+    z = np.linalg.eigvals(A_cl)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.log(z.astype(complex)) / dt
+        zeta = np.where(np.abs(s) > 0, -s.real / np.abs(s), 1.0)
+    return LinearAnalysis(sys, z, float(np.max(np.abs(z))), s, zeta, dt, hold)

@@ -1,0 +1,406 @@
+"""The comparison study (paper Sections 5-6, Table III, Figs. 11-18).
+
+``run_compare`` runs each configured controller on the eq. 54 circle on the flexible
+plant with model uncertainty, and writes the Table III rows (CSV and Markdown), the
+figures and every run (NPZ + JSON). ``run_rates`` repeats the comparison over control
+steps, holds and PD gain levels (MODEL.md section 6).
+
+Configuration: a TOML file with optional tables
+
+    [params]       overrides of cpppms_ocp.Params (the plant and the controllers)
+    [study]        t_final, dt_control, dt_log, hold, uncertainty, seed, reference
+    [controllers.NAME]  kind = "smc" | "pd" | "nmpc" and that controller's options
+
+Without ``[controllers]`` the defaults are the paper's SMC and PD plus, because the
+paper's gains diverge or track poorly on this plant (docs/study.md), a tuned SMC and
+a tuned PD.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib
+
+from cpppms_ocp.errors import OptionError
+from cpppms_ocp.io import atomic_write_json, atomic_write_text
+from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.params import Params
+from cpppms_ocp.references import make_reference
+
+from .controllers import PDController, SlidingModeController
+from .simulate import SimulationResult, simulate
+
+__all__ = [
+    "DEFAULT_CONTROLLERS",
+    "StudyConfig",
+    "StudyResult",
+    "make_controller",
+    "metrics",
+    "run_compare",
+    "run_rates",
+]
+
+#: The paper's controllers and the tuned configurations (see docs/study.md).
+DEFAULT_CONTROLLERS: dict[str, dict[str, Any]] = {
+    "smc (paper)": {"kind": "smc"},
+    "pd (paper)": {"kind": "pd"},
+    # boundary-layer NTSM: inside the layer eps'' + 63 eps' + 900 eps = 0 (30 rad/s, zeta 1.05)
+    "smc (tuned)": {
+        "kind": "smc",
+        "robust": "boundary",
+        "C1": 0.05,
+        "n_b": [9.0, 0.0, 0.0],
+        "delta": 0.01,
+    },
+    # computed torque with the same natural frequency, critically damped
+    "pd (tuned)": {"kind": "pd", "level": "acceleration", "Kp": 900.0, "Kd": 60.0},
+}
+
+_STUDY_KEYS = {
+    "t_final": None,
+    "dt_control": 1e-3,
+    "dt_log": None,
+    "hold": "feedforward",
+    "uncertainty": "per_step",
+    "seed": 0,
+    "reference": "circle",
+    "substep": 2.5e-4,
+}
+_KINDS = ("smc", "pd", "nmpc")
+
+
+@dataclass
+class StudyConfig:
+    """Parameters, study options and controllers of a comparison."""
+
+    params: Params = field(default_factory=Params)
+    study: dict[str, Any] = field(default_factory=lambda: dict(_STUDY_KEYS))
+    controllers: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: copy.deepcopy(DEFAULT_CONTROLLERS)
+    )
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike) -> StudyConfig:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+        return cls.from_dict(data, source=str(path))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> StudyConfig:
+        unknown = sorted(set(data) - {"params", "study", "controllers"})
+        if unknown:
+            raise OptionError(
+                f"{source}: unknown table(s) {unknown}; valid: params, study, controllers"
+            )
+        params = Params.from_dict(data.get("params", {}))
+        study = dict(_STUDY_KEYS)
+        extra = sorted(set(data.get("study", {})) - set(_STUDY_KEYS))
+        if extra:
+            raise OptionError(
+                f"{source}: unknown [study] key(s) {extra}; valid: {', '.join(_STUDY_KEYS)}"
+            )
+        study.update(data.get("study", {}))
+        controllers = data.get("controllers") or copy.deepcopy(DEFAULT_CONTROLLERS)
+        for name, c in controllers.items():
+            if c.get("kind") not in _KINDS:
+                raise OptionError(
+                    f"{source}: controller {name!r} needs kind = one of {', '.join(_KINDS)}"
+                )
+        cfg = cls(params, study, controllers)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        s = self.study
+        if not float(s["dt_control"]) > 0:
+            raise OptionError(f"dt_control = {s['dt_control']} s must be > 0")
+        if s["t_final"] is not None and not float(s["t_final"]) > 0:
+            raise OptionError(f"t_final = {s['t_final']} s must be > 0")
+
+
+def make_controller(model: CpppmsModel, spec: dict[str, Any]):
+    """Build a controller from ``{"kind": ..., **options}``."""
+    spec = dict(spec)
+    kind = spec.pop("kind", None)
+    if kind == "smc":
+        return SlidingModeController(model, **spec)
+    if kind == "pd":
+        return PDController(model, **spec)
+    if kind == "nmpc":
+        from .nmpc import NMPCController
+
+        return NMPCController(model, **spec)
+    raise OptionError(f"kind = {kind!r} is not valid; valid kinds: {', '.join(_KINDS)}")
+
+
+# ----------------------------------------------------------------------------- metrics
+METRIC_ROWS = (
+    ("max angle error", "max_angle_error", "rad"),
+    ("max angle-rate error", "max_angle_rate_error", "rad/s"),
+    ("max length error", "max_length_error", "m"),
+    ("max length-rate error", "max_length_rate_error", "m/s"),
+    ("RMS angle error", "rms_angle_error", "rad"),
+    ("RMS length error", "rms_length_error", "m"),
+    ("min tension", "min_tension", "N"),
+    ("max tension", "max_tension", "N"),
+    ("min pressure", "min_pressure", "Pa"),
+    ("max pressure", "max_pressure", "Pa"),
+    ("tension bound violation", "tension_violation", "N"),
+    ("pressure bound violation", "pressure_violation", "Pa"),
+    ("allocation failures", "alloc_failures", "steps"),
+    ("step time median", "step_time_median", "µs"),
+    ("step time p99", "step_time_p99", "µs"),
+    ("step time max", "step_time_max", "µs"),
+)
+
+
+def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
+    """Table III metrics and more of one run."""
+    e, de = res.errors()
+    T, P = res.tensions, res.pressure
+    st = res.step_time * 1e6 if res.step_time.size else np.array([np.nan])
+    out = {
+        "max_angle_error": float(np.max(np.abs(e[:, :3]))),
+        "max_angle_rate_error": float(np.max(np.abs(de[:, :3]))),
+        "max_length_error": float(np.max(np.abs(e[:, 3]))),
+        "max_length_rate_error": float(np.max(np.abs(de[:, 3]))),
+        "rms_angle_error": float(np.sqrt(np.mean(e[:, :3] ** 2))),
+        "rms_length_error": float(np.sqrt(np.mean(e[:, 3] ** 2))),
+        "min_tension": float(np.min(T)),
+        "max_tension": float(np.max(T)),
+        "min_pressure": float(np.min(P)),
+        "max_pressure": float(np.max(P)),
+        "tension_violation": float(max(0.0, params.f_min - np.min(T), np.max(T) - params.f_max)),
+        "pressure_violation": float(max(0.0, params.P_min - np.min(P), np.max(P) - params.P_max)),
+        "alloc_failures": int(res.alloc_failures),
+        "step_time_median": float(np.median(st)),
+        "step_time_p99": float(np.percentile(st, 99)),
+        "step_time_max": float(np.max(st)),
+        "diverged": bool(res.diverged),
+        "diverged_at": res.diverged_at,
+        "reason": res.reason,
+    }
+    return out
+
+
+@dataclass
+class StudyResult:
+    """Runs and metrics of a comparison."""
+
+    runs: dict[str, SimulationResult]
+    metrics: dict[str, dict[str, Any]]
+    config: StudyConfig
+    files: list[str] = field(default_factory=list)
+
+    def table(self) -> tuple[list[str], list[list[str]]]:
+        """Header and rows of the Table III comparison (plus RMS, bounds, timing)."""
+        names = list(self.metrics)
+        header = ["metric", "unit", *names]
+        rows = []
+        for label, key, unit in METRIC_ROWS:
+            row = [label, unit]
+            for n in names:
+                m = self.metrics[n]
+                row.append(_cell(m, key))
+            rows.append(row)
+        # (e_s - e_p) / e_p between each SMC and PD of the same tag
+        for s_name, p_name in _pairs(names):
+            for label, key, _ in METRIC_ROWS[:4]:
+                ms, mp = self.metrics[s_name], self.metrics[p_name]
+                if ms["diverged"] or mp["diverged"]:
+                    val = "n/a (diverged)"
+                else:
+                    val = f"{(ms[key] - mp[key]) / mp[key]:+.2f}"
+                row = [f"({label}) (e_s - e_p)/e_p: {s_name} vs {p_name}", "-"]
+                row += [val if n == s_name else "" for n in names]
+                rows.append(row)
+        return header, rows
+
+    def markdown(self) -> str:
+        header, rows = self.table()
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        header, rows = self.table()
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(header)
+        w.writerows(rows)
+        return buf.getvalue()
+
+
+def _cell(m: dict[str, Any], key: str) -> str:
+    if m["diverged"] and key not in ("alloc_failures",):
+        if key == "max_angle_error":
+            return f"diverged at t = {m['diverged_at']:.3f} s"
+        if key == "max_angle_rate_error":
+            return m["reason"]
+        if key.startswith(("max_", "rms_")):
+            return "-"
+    v = m[key]
+    if isinstance(v, int):
+        return str(v)
+    if key.endswith("pressure") or key == "pressure_violation":
+        return f"{v:.0f}"
+    if key.startswith("step_time"):
+        return f"{v:.1f}"
+    if key.endswith("tension") or key == "tension_violation":
+        return f"{v:.2f}"
+    return f"{v:.3g}"
+
+
+def _pairs(names: list[str]) -> list[tuple[str, str]]:
+    out = []
+    for n in names:
+        if n.startswith("smc"):
+            tag = n[3:]
+            if f"pd{tag}" in names:
+                out.append((n, f"pd{tag}"))
+    return out
+
+
+# ----------------------------------------------------------------------------- runs
+def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
+    model = CpppmsModel(cfg.params)
+    s = {**cfg.study, **overrides}
+    ref = make_reference(s["reference"])
+    runs, mets = {}, {}
+    for name, spec in cfg.controllers.items():
+        ctrl = make_controller(model, spec)
+        res = simulate(
+            model,
+            ctrl,
+            ref,
+            s["t_final"],
+            float(s["dt_control"]),
+            dt_log=s["dt_log"],
+            hold=s["hold"],
+            uncertainty=s["uncertainty"],
+            seed=int(s["seed"]),
+            substep=float(s["substep"]),
+            progress=progress,
+        )
+        res.metadata["label"] = name
+        runs[name] = res
+        mets[name] = metrics(res, cfg.params)
+    return runs, mets
+
+
+def run_compare(
+    config: StudyConfig | None = None,
+    out: str | os.PathLike | None = None,
+    *,
+    progress: bool = False,
+    figures: bool = True,
+) -> StudyResult:
+    """Run the comparison; with ``out`` write table, figures and runs there."""
+    cfg = config or StudyConfig()
+    runs, mets = _run_all(cfg, {}, progress)
+    result = StudyResult(runs, mets, cfg)
+    if out is not None:
+        result.files = write_study(result, Path(out), figures=figures)
+    return result
+
+
+def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[str]:
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    atomic_write_text(out / "table.md", result.markdown() + "\n")
+    atomic_write_text(out / "table.csv", result.csv())
+    files += [str(out / "table.md"), str(out / "table.csv")]
+    runs_dir = out / "runs"
+    for name, res in result.runs.items():
+        stem = runs_dir / _slug(name)
+        res.save(stem)
+        files.append(str(stem.with_suffix(".npz")))
+    atomic_write_json(
+        out / "metrics.json",
+        {
+            "metrics": result.metrics,
+            "study": result.config.study,
+            "controllers": result.config.controllers,
+            "params": result.config.params.to_dict(),
+        },
+    )
+    files.append(str(out / "metrics.json"))
+    if figures:
+        from analysis.plots import study_figures
+
+        files += study_figures(result.runs, out)
+    return files
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_")
+
+
+RATE_CASES = (
+    (1e-3, "feedforward"),
+    (1e-3, "zoh"),
+    (1e-2, "feedforward"),
+    (1e-2, "zoh"),
+)
+
+
+def run_rates(
+    config: StudyConfig | None = None,
+    out: str | os.PathLike | None = None,
+    *,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Comparison at control steps 1 ms and 10 ms, each with ZOH and feed-forward,
+    with PD read at the force and at the acceleration level (MODEL.md section 6)."""
+    base = config or StudyConfig()
+    cfg = copy.deepcopy(base)
+    ctrls = {}
+    for name, spec in base.controllers.items():
+        ctrls[name] = spec
+        if spec.get("kind") == "pd" and name == "pd (paper)":
+            ctrls["pd (paper, acceleration level)"] = {**spec, "level": "acceleration"}
+    cfg.controllers = ctrls
+    rows = []
+    for dt, hold in RATE_CASES:
+        runs, mets = _run_all(cfg, {"dt_control": dt, "hold": hold}, progress)
+        for name, m in mets.items():
+            rows.append({"controller": name, "dt_control": dt, "hold": hold, **m})
+    header = [
+        "controller",
+        "dt_control (s)",
+        "hold",
+        "max angle error (rad)",
+        "max length error (m)",
+        "min/max tension (N)",
+        "outcome",
+    ]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        outcome = (
+            f"diverged at t = {r['diverged_at']:.3f} s: {r['reason']}"
+            if r["diverged"]
+            else "ran to the end"
+        )
+        lines.append(
+            f"| {r['controller']} | {r['dt_control']:g} | {r['hold']} | "
+            f"{r['max_angle_error']:.3g} | {r['max_length_error']:.3g} | "
+            f"{r['min_tension']:.1f} / {r['max_tension']:.1f} | {outcome} |"
+        )
+    table = "\n".join(lines)
+    if out is not None:
+        out = Path(out)
+        atomic_write_text(out / "rates.md", table + "\n")
+        atomic_write_json(out / "rates.json", {"rows": rows})
+    return {"rows": rows, "markdown": table}
