@@ -114,3 +114,75 @@ def study_figures(runs: dict, out: Path) -> list[str]:
     files += series(17, "muscle pressure", lambda r: r.pressure, ["P (Pa)"], "fig17_pressure")
     files += series(18, "valve voltage", lambda r: r.U, ["U_p (V)"], "fig18_valve_voltage")
     return files
+
+
+def design_figure(res, out: Path) -> list[str]:
+    """Fig. 4: k_r_bar over (nu1, nu2) with the line nu1 = nu2 and the optima."""
+    fig, ax = plt.subplots(figsize=(6, 5))
+    cs = ax.contourf(res.nu, res.nu, res.index.T, levels=24, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="k_r_bar (N m/rad)")
+    ax.plot(res.nu, res.nu, "r-", lw=1.5, label="nu1 = nu2")
+    ax.plot(*res.best_any[:2], "w*", ms=12, label=f"best overall ({res.best_any[2]:.0f})")
+    ax.plot(*res.best_ordered[:2], "ro", ms=8, label=f"best nu1 <= nu2 ({res.best_ordered[2]:.0f})")
+    if res.refined:
+        ax.plot(*res.refined[:2], "r+", ms=12, mew=2, label="refined (SLSQP)")
+    ax.plot(*res.paper_choice[:2], "ks", ms=7, label=f"paper 1.9 ({res.paper_choice[2]:.0f})")
+    ax.set_xlabel("nu1 (rad)")
+    ax.set_ylabel("nu2 (rad)")
+    ax.set_title("Fig. 4: global minimum torsional stiffness")
+    ax.legend(fontsize=7, loc="lower right")
+    return save_figure(fig, out / "fig4_design", ("png", "pdf"))
+
+
+def workspace_figures(res, out: Path) -> list[str]:
+    """Figs. 5-7 (k_r,min maps, 3-D real workspace) and the feasibility maps."""
+    files = []
+    deg = np.degrees
+    for tag, kr, feas, fig_id in (
+        ("alpha0", res.kr_alpha0, res.feas_alpha0, 5),
+        ("alpha90", res.kr_alpha90, res.feas_alpha90, 6),
+    ):
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+        pc = axes[0].pcolormesh(deg(res.gamma), deg(res.beta), kr, shading="auto", cmap="viridis")
+        axes[0].contour(deg(res.gamma), deg(res.beta), kr, levels=[res.threshold], colors="r")
+        fig.colorbar(pc, ax=axes[0], label="k_r,min (N m/rad)")
+        axes[0].set_title(
+            f"Fig. {fig_id}: k_r,min, {tag.replace('alpha', 'alpha = ')} deg "
+            f"(red: {res.threshold:g} N m/rad)"
+        )
+        axes[1].pcolormesh(
+            deg(res.gamma),
+            deg(res.beta),
+            feas.astype(float),
+            shading="auto",
+            cmap="RdYlGn",
+            vmin=0,
+            vmax=1,
+        )
+        axes[1].set_title("statically feasible (green): tensions and pressure in bounds")
+        for ax in axes:
+            ax.set_xlabel("gamma (deg)")
+            ax.set_ylabel("beta (deg)")
+        files += save_figure(fig, out / f"fig{fig_id}_{tag}", ("png", "pdf"))
+    fig = plt.figure(figsize=(11, 5))
+    for i, (mask, title) in enumerate(
+        (
+            (
+                res.kr3 > res.threshold,
+                f"Fig. 7: real workspace (k_r,min > {res.threshold:g} N m/rad)",
+            ),
+            (res.feas3 & (res.kr3 > res.threshold), "real and statically feasible"),
+        )
+    ):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        g = res.grid3[mask]
+        sc = ax.scatter(
+            deg(g[:, 0]), deg(g[:, 1]), deg(g[:, 2]), c=res.kr3[mask], s=3, cmap="viridis"
+        )
+        ax.set_xlabel("alpha (deg)")
+        ax.set_ylabel("beta (deg)")
+        ax.set_zlabel("gamma (deg)")
+        ax.set_title(title, fontsize=9)
+        fig.colorbar(sc, ax=ax, shrink=0.6, label="k_r,min (N m/rad)")
+    files += save_figure(fig, out / "fig7_workspace3d", ("png", "pdf"))
+    return files

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -158,6 +159,60 @@ def cmd_linearize(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_stiffness(args: argparse.Namespace) -> int:
+    from analysis.stiffness import eigen_stiffness, global_stiffness_index, stiffness_matrix
+
+    from .model import CpppmsModel
+
+    model = CpppmsModel(_load_params(args.config))
+    q = np.array(args.pose, dtype=float)
+    K = stiffness_matrix(model, q)
+    k_lin, k_tor = eigen_stiffness(model, q)
+    print(f"pose q = {_fmt(q)}: stiffness about C (eq. 8-10, Table I), k_c = 1e10 N/m")
+    print(_fmt(K, 4))
+    print(f"linear eigen-stiffness  (k_c -> inf): {_fmt(k_lin, 1)} N/m")
+    print(f"torsional eigen-stiffness:           {_fmt(k_tor, 2)} N m/rad")
+    n = tuple(args.grid)
+    print(
+        f"global index k_r_bar (eq. 11, grid {n}): "
+        f"{global_stiffness_index(model.params, n):.2f} N m/rad"
+    )
+    return 0
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    from analysis.design import design_sweep
+    from analysis.plots import design_figure
+
+    res = design_sweep(
+        _load_params(args.config), n_nu=args.n, ws=tuple(args.grid), progress=not args.quiet
+    )
+    print(res.summary())
+    if args.out:
+        out = Path(args.out)
+        files = res.save(out) + design_figure(res, out)
+        print(f"written: {', '.join(files)}")
+    return 0
+
+
+def cmd_workspace(args: argparse.Namespace) -> int:
+    from analysis.plots import workspace_figures
+    from analysis.workspace import workspace_analysis
+
+    from .model import CpppmsModel
+
+    model = CpppmsModel(_load_params(args.config))
+    res = workspace_analysis(
+        model, n_map=args.n, n3=tuple(args.grid), threshold=args.threshold, progress=not args.quiet
+    )
+    print(res.summary())
+    if args.out:
+        out = Path(args.out)
+        files = res.save(out) + workspace_figures(res, out)
+        print(f"written: {', '.join(files)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -220,6 +275,35 @@ def build_parser() -> argparse.ArgumentParser:
         "--hold", nargs="+", choices=["feedforward", "zoh"], default=["feedforward", "zoh"]
     )
     p.set_defaults(func=cmd_linearize)
+
+    p = sub.add_parser("stiffness", help="screw-theory stiffness at a pose (Sec. 3.1)")
+    p.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, 0.0, 0.4])
+    p.add_argument(
+        "--grid",
+        nargs=3,
+        type=int,
+        default=[13, 9, 9],
+        help="workspace grid of the global index (alpha, beta, gamma)",
+    )
+    p.add_argument("--config")
+    p.set_defaults(func=cmd_stiffness)
+
+    p = sub.add_parser("design", help="dimension optimisation over (nu1, nu2) (Fig. 4)")
+    p.add_argument("--out")
+    p.add_argument("--n", type=int, default=31, help="grid points per design angle")
+    p.add_argument("--grid", nargs=3, type=int, default=[13, 9, 9])
+    p.add_argument("--config")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_design)
+
+    p = sub.add_parser("workspace", help="real and feasible workspace maps (Figs. 5-7)")
+    p.add_argument("--out")
+    p.add_argument("--n", type=int, default=61, help="map resolution in beta and gamma")
+    p.add_argument("--grid", nargs=3, type=int, default=[25, 19, 19])
+    p.add_argument("--threshold", type=float, default=100.0, help="k_r,min threshold (N m/rad)")
+    p.add_argument("--config")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_workspace)
     return parser
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from .errors import ModelInputError
 from .params import Params
 
-__all__ = ["CpppmsModel", "ModelFunction", "rotation_zyx"]
+__all__ = ["CpppmsModel", "ModelFunction", "cable_geometry", "rotation_zyx"]
 
 # ----------------------------------------------------------------------------
 # numeric input validation
@@ -154,6 +154,37 @@ def rotation_zyx(alpha, beta, gamma):
     return Rz @ Ry @ Rx
 
 
+def cable_geometry(q, params: Params, psi=None) -> dict:
+    """Symbolic cable geometry at pose ``q`` (eq. 1-7).
+
+    Parameters
+    ----------
+    q : SX/MX (4,)
+    params : Params
+        Radii and exit angles.
+    psi : sequence of 5 (SX/MX or float), optional
+        Attachment angles on the Up-platform (rad); default ``params.psi``. The design
+        sweeps pass symbols here.
+
+    Returns
+    -------
+    dict with ``R`` (3x3), ``r_OC`` (3), ``r_CB`` (3x5, in K_O), ``r_OB`` (3x5),
+    ``r_AB`` (3x5), ``S`` (5), ``s`` (3x5 unit vectors from A_i to B_i).
+    """
+    p = params
+    psi = p.psi if psi is None else psi
+    R = rotation_zyx(q[0], q[1], q[2])
+    r_OC = ca.vertcat(0, 0, q[3])
+    A = np.array([[p.Ra * math.cos(f), p.Ra * math.sin(f), 0.0] for f in p.phi]).T
+    B = ca.horzcat(*[ca.vertcat(p.Rb * ca.cos(f), p.Rb * ca.sin(f), 0) for f in psi])
+    r_CB = R @ B
+    r_OB = ca.repmat(r_OC, 1, 5) + r_CB
+    r_AB = r_OB - A
+    S = ca.sqrt(ca.sum1(r_AB * r_AB)).T
+    s = r_AB / ca.repmat(S.T, 3, 1)
+    return {"R": R, "r_OC": r_OC, "r_CB": r_CB, "r_OB": r_OB, "r_AB": r_AB, "S": S, "s": s}
+
+
 def smooth_pos(x, eps):
     """Smoothed ``max(x, 0)``: ``(x + sqrt(x^2 + eps^2)) / 2``; exact as eps -> 0."""
     return 0.5 * (x + ca.sqrt(x * x + eps * eps))
@@ -229,17 +260,11 @@ class CpppmsModel:
         P = SX.sym("P")
         U = SX.sym("U")
         f_p_in = SX.sym("f_p")
-        alpha, beta, gamma, h1 = q[0], q[1], q[2], q[3]
+        h1 = q[3]
 
         # --- kinematics (eq. 1-7)
-        R = rotation_zyx(alpha, beta, gamma)
-        r_OC = ca.vertcat(0, 0, h1)
-        A = np.array([[p.Ra * math.cos(f), p.Ra * math.sin(f), 0.0] for f in p.phi]).T
-        B = np.array([[p.Rb * math.cos(f), p.Rb * math.sin(f), 0.0] for f in p.psi]).T
-        r_OB = ca.repmat(r_OC, 1, 5) + R @ B  # 3x5
-        r_AB = r_OB - A
-        S = ca.sqrt(ca.sum1(r_AB * r_AB)).T  # 5x1
-        s = r_AB / ca.repmat(S.T, 3, 1)
+        geo = cable_geometry(q, p)
+        R, r_OC, r_OB, S, s = geo["R"], geo["r_OC"], geo["r_OB"], geo["S"], geo["s"]
         r_OE = r_OC + R @ ca.DM([0.0, 0.0, p.h2])
         J_t = ca.jacobian(r_OE, q)
         # angular velocity: skew(omega) = dR/dt R^T  ->  column k = vee(dR/dq_k R^T)

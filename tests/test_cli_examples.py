@@ -39,6 +39,22 @@ def test_cli_bad_input_is_a_clear_error(capsys):
         main(["allocate", "--method", "simplex"])
 
 
+def test_analysis_commands(capsys, tmp_path):
+    assert main(["stiffness", "--grid", "5", "4", "4"]) == 0
+    assert "torsional eigen-stiffness" in capsys.readouterr().out
+    assert (
+        main(["design", "--n", "5", "--grid", "5", "4", "4", "--out", str(tmp_path), "--quiet"])
+        == 0
+    )
+    assert (tmp_path / "fig4_design.png").exists() and (tmp_path / "design.npz").exists()
+    assert (
+        main(["workspace", "--n", "9", "--grid", "5", "5", "5", "--out", str(tmp_path), "--quiet"])
+        == 0
+    )
+    assert (tmp_path / "fig7_workspace3d.pdf").exists()
+    assert "statically feasible" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_run(path):
     assert run_example(path) is not None
