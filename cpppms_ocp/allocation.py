@@ -428,7 +428,7 @@ class Allocator:
         rec = prob._recovery(q, dq, w, y)
         d = y - 1.0
         cost = 0.5 * ca.sum1(ca.DM(prob.weights) * d * d)
-        packed = ca.vertcat(rec, y, found, cost, ca.norm_2(rec[12:16]))
+        packed = ca.cse(ca.vertcat(rec, y, found, cost, ca.norm_2(rec[12:16])))
         self.function = ca.Function(
             "allocate_realtime", [q, dq, w], [packed], ["q", "dq", "w"], ["out"]
         )
@@ -664,30 +664,47 @@ def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9, fixed_last=None):
             best_y = ca.if_else(better, y, best_y)
             best_c = ca.if_else(better, c, best_c)
         return best_y, best_c < big
-    cands = [(y0, 1)]
-    for j, beta in bounds:
-        gjj = G[j, j]
-        valid = gjj > 1e-12 * gscale
-        step = (beta - y0[j]) / ca.if_else(valid, gjj, 1.0)
-        cands.append((y0 + G[:, j] * step, valid))
-    for (j, bj), (k, bk) in itertools.combinations(bounds, 2):
-        if j == k:
-            continue
-        gjj, gkk, gjk = G[j, j], G[k, k], G[j, k]
-        det = gjj * gkk - gjk * gjk
-        valid = det > 1e-12 * gscale * gscale
-        safe = ca.if_else(valid, det, 1.0)
-        rj, rk = bj - y0[j], bk - y0[k]
-        # inverse of the 2x2 block [[gjj, gjk], [gjk, gkk]]
-        cj = (gkk * rj - gjk * rk) / safe
-        ck = (gjj * rk - gjk * rj) / safe
-        cands.append((y0 + G[:, j] * cj + G[:, k] * ck, valid))
-    best_y, best_c = y0, big
-    for y, valid in cands:
-        c = ca.if_else(valid * feasible(y), cost(y), big)
+    # cost(y0 + G alpha) = cost(y0) + 1/2 alpha^T G alpha: G D G = G and D (y0 - 1) is
+    # orthogonal to the range of G (A G = 0), so no candidate needs its full cost.
+    cost0 = cost(y0)
+
+    def feasible_except(y, skip):
+        ok = 1
+        for i in range(n):
+            if i not in skip:
+                ok = ok * (y[i] >= lo_dm[i] - tol) * (y[i] <= hi_dm[i] + tol)
+        return ok
+
+    best_y, best_c = y0, ca.if_else(feasible(y0), cost0, big)
+
+    def consider(y, c, ok):
+        nonlocal best_y, best_c
+        c = ca.if_else(ok, c, big)
         better = c < best_c
         best_y = ca.if_else(better, y, best_y)
         best_c = ca.if_else(better, c, best_c)
+
+    for j, beta in bounds:
+        gjj = G[j, j]
+        valid = gjj > 1e-12 * gscale
+        r = beta - y0[j]
+        step = r / ca.if_else(valid, gjj, 1.0)
+        y = y0 + G[:, j] * step
+        consider(y, cost0 + 0.5 * r * step, valid * feasible_except(y, (j,)))
+    for j, k in itertools.combinations(range(n), 2):
+        gjj, gkk, gjk = G[j, j], G[k, k], G[j, k]
+        det = gjj * gkk - gjk * gjk
+        valid = det > 1e-12 * gscale * gscale
+        inv = 1.0 / ca.if_else(valid, det, 1.0)
+        a11, a12, a22 = gkk * inv, -gjk * inv, gjj * inv  # inverse of [[gjj, gjk], [gjk, gkk]]
+        for bj in (lo[j], hi[j]):
+            rj = bj - y0[j]
+            for bk in (lo[k], hi[k]):
+                rk = bk - y0[k]
+                cj = a11 * rj + a12 * rk
+                ck = a12 * rj + a22 * rk
+                y = y0 + G[:, j] * cj + G[:, k] * ck
+                consider(y, cost0 + 0.5 * (rj * cj + rk * ck), valid * feasible_except(y, (j, k)))
     return best_y, best_c < big
 
 
@@ -784,3 +801,40 @@ def _check_vector(name: str, value, n: int) -> np.ndarray:
 def static_demand(model: CpppmsModel, q) -> np.ndarray:
     """Generalized force that holds pose ``q`` at rest: ``g(q)`` (N m, N)."""
     return np.array(model.gravity(q).full()).ravel()
+
+
+def least_violation_pdas(A, b, prob: AllocationProblem, rho: float = 1e-6, iterations: int = 15):
+    """Least-violation allocation in CasADi operations (code-generable).
+
+    ``min 1/2 |A y - b|^2 + rho/2 |y - 1|_W^2`` over the box, by a fixed number of
+    primal-dual active-set iterations (Hintermueller, Ito and Kunisch): each iteration
+    guesses the active bounds from a projected gradient step and solves the reduced
+    6x6 system. Returns ``(y, converged)`` where ``converged`` checks the KKT
+    conditions (bounds and multiplier signs) at the last iterate.
+    """
+    W = ca.DM(np.diag(prob.weights))
+    Q = A.T @ A + rho * W
+    c = -A.T @ b - rho * W @ ca.DM(prob.y_ref)
+    lo, hi = ca.DM(prob.y_lo), ca.DM(prob.y_hi)
+    y = ca.DM(np.clip(prob.y_ref, prob.y_lo, prob.y_hi))
+    scale = ca.mmax(ca.fabs(ca.diag(Q)))
+    for _ in range(iterations):
+        mu = Q @ y + c
+        trial = y - mu / scale
+        m_lo = trial < lo
+        m_hi = trial > hi
+        fixed = m_lo + m_hi
+        free = 1 - fixed
+        y_fix = m_lo * lo + m_hi * hi
+        Df = ca.diag(free)
+        M = Df @ Q @ Df + ca.diag(fixed)
+        y = ca.solve(M, free * (-(c + Q @ y_fix)) + y_fix)
+    mu = Q @ y + c
+    tol = 1e-7 * scale
+    inside = ca.mmin(y - lo) >= -1e-9
+    inside = inside * (ca.mmax(y - hi) <= 1e-9)
+    at_lo = y <= lo + 1e-9
+    at_hi = y >= hi - 1e-9
+    free_ok = ca.mmax(ca.fabs(mu * (1 - at_lo) * (1 - at_hi))) <= tol
+    sign_ok = (ca.mmin(mu * at_lo) >= -tol) * (ca.mmax(mu * at_hi) <= tol)
+    return ca.fmin(ca.fmax(y, lo), hi), inside * free_ok * sign_ok

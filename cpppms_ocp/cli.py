@@ -213,6 +213,18 @@ def cmd_workspace(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_codegen(args: argparse.Namespace) -> int:
+    from .codegen import export_controller
+    from .model import CpppmsModel
+
+    model = CpppmsModel(_load_params(args.config))
+    files = export_controller(
+        args.controller, args.out, model=model, prefix=args.prefix, dt=args.dt
+    )
+    print(f"wrote {len(files)} files to {args.out}; build with: make -C {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -304,6 +316,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_workspace)
+
+    p = sub.add_parser("codegen", help="export a controller as a C99 package")
+    p.add_argument("--controller", choices=["smc", "pd", "nmpc"], default="smc")
+    p.add_argument("--out", required=True)
+    p.add_argument("--prefix", help="C symbol prefix (default cpppms_<controller>)")
+    p.add_argument("--dt", type=float, default=1e-3, help="control step of the demo (s)")
+    p.add_argument("--config")
+    p.set_defaults(func=cmd_codegen)
     return parser
 
 

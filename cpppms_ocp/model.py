@@ -285,7 +285,8 @@ class CpppmsModel:
         omega = J_r @ dq
         T_kin = 0.5 * p.m_u * ca.dot(v_E, v_E) + 0.5 * ca.dot(omega, I_world @ omega)
         V_pot = p.m_u * p.g0 * r_OE[2]
-        c = ca.jacobian(M @ dq, q) @ dq - ca.gradient(T_kin, q)
+        # Lagrange: c = d/dt(M) dq - dT/dq, the time derivative as a directional one
+        c = ca.jtimes(M @ dq, q, dq) - ca.gradient(T_kin, q)
         g = ca.gradient(V_pot, q)
         bias = c + g
         # generalized forces by virtual work: cable i pulls B_i toward A_i
@@ -310,6 +311,7 @@ class CpppmsModel:
             # a cable cannot push, even while its damper shortens: smooth clamp at 0
             T_smooth = smooth_pos(T_raw_s, k_a * p.slack_eps)
             theta_inv = (S - (T_in - p.mu * dS) / k_a) / p.R_p
+            theta_rate = (1 - (T_in - p.mu * dS) / EA) * dS / p.R_p
         else:  # "paper": eq. 27-31 as printed (MODEL.md section 3)
             delta = p.R_p * theta - S
             T_exact = k_a * ca.fmax(delta, 0) - p.mu * dS * (delta > 0)
@@ -317,6 +319,7 @@ class CpppmsModel:
                 delta, p.slack_eps
             )
             theta_inv = (S + (T_in + p.mu * dS) / k_a) / p.R_p
+            theta_rate = (1 + (T_in + p.mu * dS) / EA) * dS / p.R_p
 
         # --- muscle and support (eq. 12-26)
         dVdS = 3 * p.a * h1**2 + p.b
@@ -439,12 +442,12 @@ class CpppmsModel:
         self.winch_angles = fn(
             "winch_angles", [q, dq, T_in], [theta_inv], ["q", "dq", "T"], ["theta"], [vq, vdq, v5]
         )
-        # rate of the inverse law along the motion with the tensions held (the
-        # feed-forward of MODEL.md section 6): d theta/dt = (d theta/d q) dq
+        # feed-forward rate of the inverse law (MODEL.md section 6), from dS/dt with the
+        # tensions and the damping term held: d theta/dt = (d theta/d S) dS
         self.winch_rates = fn(
             "winch_rates",
             [q, dq, T_in],
-            [ca.jacobian(theta_inv, q) @ dq],
+            [theta_rate],
             ["q", "dq", "T"],
             ["dtheta"],
             [vq, vdq, v5],

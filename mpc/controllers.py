@@ -204,7 +204,7 @@ class Controller:
         T = y[:5] * p.f_mean
         P_r = y[5] * p.P_mean
         theta, dtheta, U = self._actuation(q, dq, P, T, P_r, gains)
-        packed = ca.vertcat(theta, dtheta, U, w, P_r, T, found, diag_vec)
+        packed = ca.cse(ca.vertcat(theta, dtheta, U, w, P_r, T, found, diag_vec))
         self.step_function = ca.Function(
             f"{self.name}_step",
             [x, q_r, dq_r, ddq_r, g],

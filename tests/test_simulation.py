@@ -145,13 +145,14 @@ def test_step_is_one_function_with_allocation(model, controllers):
     res = ctrl.allocator.solve(x[:4], x[4:8], cmd.w)
     np.testing.assert_allclose(cmd.tensions, res.tensions, rtol=1e-9)
     np.testing.assert_allclose(cmd.theta, res.theta, rtol=1e-12)
-    # the feed-forward rate is the derivative of the inverse law along the motion
+    # the feed-forward rate is the derivative of the inverse law along the motion with
+    # the tensions held; the damping term's own rate (mu / (E A_a) ~ 1e-5) is left out
     x[4:8] = [0.1, -0.2, 0.3, 0.01]
     cmd = ctrl.step(0.0, x, ref)
     h = 1e-6
     th = lambda qq: np.array(model.winch_angles(qq, x[4:8], cmd.tensions).full()).ravel()  # noqa: E731
     fd = (th(x[:4] + h * x[4:8]) - th(x[:4] - h * x[4:8])) / (2 * h)
-    np.testing.assert_allclose(cmd.dtheta, fd, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(cmd.dtheta, fd, rtol=1e-4, atol=1e-6)
 
 
 # ------------------------------------------------------------------ closed loop

@@ -1,0 +1,578 @@
+"""C code export of the controllers for the real-time loop.
+
+:func:`export_controller` writes a self-contained C99 package into one folder:
+
+``<prefix>_casadi.c/.h``
+    CasADi-generated functions (``casadi.CodeGenerator``) with deterministic names
+    ``<prefix>_<role>``: ``controller_step``, ``allocate`` (realtime allocator),
+    ``forward_dynamics``, ``structure_matrix``, ``cable_lengths``, ``plant_step``
+    (the flexible plant, RK4 with the rate feed-forward, for the closed-loop demo).
+``<prefix>.h``, ``<prefix>.c``
+    The API: plain functions with documented arguments and units, static work
+    memory sized at generation time (no malloc anywhere), default gains.
+``main.c``
+    Harness: reads recorded states and references from CSV, runs the step,
+    writes the commands as CSV.
+``demo.c``
+    Closed-loop demo: the controller step on the generated plant step.
+``bench.c``
+    Times the step and the allocator in C over many calls.
+``Makefile``
+    ``make`` builds everything with ``gcc -std=c99 -O2 -Wall -Wextra -Werror``.
+
+The controller step is the same ``casadi.Function`` graph the Python controller
+runs (:attr:`mpc.controllers.Controller.step_function`), wrapped with the fallbacks:
+when the closed-form allocation finds no admissible solution, a code-generable
+least-violation solve (:func:`~cpppms_ocp.allocation.least_violation_pdas`); when that
+does not converge, the previous command is held. Status: 0 optimal, 1 infeasible
+(least violation), 2 failed (previous command held).
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .allocation import closed_form_qp, least_violation_pdas
+from .errors import OptionError
+from .io import atomic_write_text
+from .model import CpppmsModel
+
+__all__ = ["CONTROLLERS", "export_controller", "patch_generated_c"]
+
+CONTROLLERS = ("smc", "pd", "nmpc")
+CFLAGS = "-std=c99 -O2 -Wall -Wextra -Werror"
+
+_SIG = re.compile(
+    r"(static int \w+\(const casadi_real\*\* arg, casadi_real\*\* res, casadi_int\* iw, "
+    r"casadi_real\* w, int mem\) \{)"
+)
+_REL = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_(?:release|decref|incref)\(int mem\) \{)")
+
+
+def patch_generated_c(source: str) -> str:
+    """Mark the unused parameters of CasADi's generated functions with ``(void)`` so
+    the code compiles with ``-Wall -Wextra -Werror`` (no warning is suppressed)."""
+    source = _SIG.sub(
+        lambda m: m.group(1) + "\n  (void)arg; (void)res; (void)iw; (void)w; (void)mem;", source
+    )
+    source = _REL.sub(lambda m: m.group(1) + "\n  (void)mem;", source)
+    return source.replace("(void)mem;\n  (void)mem;", "(void)mem;")
+
+
+def _step_with_fallback(model: CpppmsModel, controller, name: str) -> ca.Function:
+    """``controller_step(x, q_r, dq_r, ddq_r, gains, prev) -> (cmd, status, w, P_r)``."""
+    p = model.params
+    prob = controller.allocator.problem
+    ng = len(controller.gain_names)
+    # SX pieces
+    xs, ws, gs = ca.SX.sym("x", 9), ca.SX.sym("w", 4), ca.SX.sym("g", ng)
+    A, b = prob.linear_constraints(xs[:4], ws)
+    y_lv, ok_lv = least_violation_pdas(A, b, prob, rho=1e-3, iterations=20)
+    gains = {n: gs[i] for i, n in enumerate(controller.gain_names)}
+    th, dth, U = controller._actuation(
+        xs[:4], xs[4:8], xs[8], y_lv[:5] * p.f_mean, y_lv[5] * p.P_mean, gains
+    )
+    lv = ca.Function(
+        f"{name}_least_violation", [xs, ws, gs], [ca.vertcat(th, dth, U), y_lv[5] * p.P_mean, ok_lv]
+    )
+    # the fallback as its own Function, selected by a Switch: evaluated only when the
+    # closed form finds no admissible allocation
+    outs, prevs, xs2, gs2 = (
+        ca.SX.sym("out", 22),
+        ca.SX.sym("prev", 11),
+        ca.SX.sym("x", 9),
+        ca.SX.sym("g", ng),
+    )
+    ok_branch = ca.Function(
+        f"{name}_ok", [outs, prevs, xs2, gs2], [ca.vertcat(outs[0:11], outs[15], 0)]
+    )
+    cmd_lv, P_lv, conv = lv(xs2, outs[11:15], gs2)
+    fb_branch = ca.Function(
+        f"{name}_fallback",
+        [outs, prevs, xs2, gs2],
+        [ca.if_else(conv > 0.5, ca.vertcat(cmd_lv, P_lv, 1), ca.vertcat(prevs, outs[15], 2))],
+    )
+    select = ca.Function.if_else(f"{name}_select", ok_branch, fb_branch)
+    x, q_r, dq_r, ddq_r = (
+        ca.MX.sym(n, k) for n, k in (("x", 9), ("q_r", 4), ("dq_r", 4), ("ddq_r", 4))
+    )
+    g, prev = ca.MX.sym("gains", ng), ca.MX.sym("prev", 11)
+    out = controller.step_function(x, q_r, dq_r, ddq_r, g)
+    res = select(out[21] > 0.5, out[:22], prev, x, g)
+    return ca.Function(
+        f"{name}_controller_step",
+        [x, q_r, dq_r, ddq_r, g, prev],
+        [res[0:11], res[12], out[11:15], res[11]],
+        ["x", "q_r", "dq_r", "ddq_r", "gains", "prev"],
+        ["cmd", "status", "w", "P_r"],
+    )
+
+
+def _dense(f: ca.Function) -> ca.Function:
+    ins = f.sx_in()
+    return ca.Function(
+        f.name(), ins, [ca.densify(o) for o in f.call(ins)], f.name_in(), f.name_out()
+    )
+
+
+def _allocate_fn(model: CpppmsModel, controller, name: str) -> ca.Function:
+    prob = controller.allocator.problem
+    q, dq, w = ca.SX.sym("q", 4), ca.SX.sym("dq", 4), ca.SX.sym("w", 4)
+    A, b = prob.linear_constraints(q, w)
+    y, found = closed_form_qp(
+        A, b, prob.weights, prob.y_lo, prob.y_hi, controller.allocator.options["tol"]
+    )
+    rec = ca.cse(ca.vertcat(prob._recovery(q, dq, w, y), found))
+    return ca.Function(
+        f"{name}_allocator",
+        [q, dq, w],
+        [rec[0:5], rec[5:10], rec[10], rec[16]],
+        ["q", "dq", "w"],
+        ["T", "theta", "P", "found"],
+    )
+
+
+def export_controller(
+    controller: str = "smc",
+    out: str | Path = "build/smc",
+    *,
+    model: CpppmsModel | None = None,
+    options: dict | None = None,
+    prefix: str | None = None,
+    dt: float = 1e-3,
+) -> list[str]:
+    """Write the C package for ``controller`` into ``out``.
+
+    Parameters
+    ----------
+    controller : {"smc", "pd", "nmpc"}
+    out : path
+        Output folder (created; previous generated files are replaced).
+    model : CpppmsModel, optional
+        Default: the default parameters.
+    options : dict, optional
+        Controller options (as for ``mpc.SlidingModeController`` etc.).
+    prefix : str, optional
+        Name prefix of every C symbol; default ``cpppms_<controller>``.
+    dt : float
+        Control step of the demo and of the generated plant step (s).
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
+    if controller not in CONTROLLERS:
+        raise OptionError(
+            f"controller = {controller!r} is not valid; valid: {', '.join(CONTROLLERS)}"
+        )
+    if controller == "nmpc":
+        from mpc.nmpc import export_nmpc
+
+        return export_nmpc(out, model=model, options=options, prefix=prefix)
+    from mpc.controllers import PDController, SlidingModeController
+    from mpc.plant import Plant
+
+    model = model or CpppmsModel()
+    cls = SlidingModeController if controller == "smc" else PDController
+    ctrl = cls(model, **{**(options or {}), "compile": False})
+    name = prefix or f"cpppms_{controller}"
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+        raise OptionError(f"prefix = {name!r} must be a C identifier")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    step = _step_with_fallback(model, ctrl, name)
+    plant = Plant(model, substep=2.5e-4, compile=False)
+    n_sub = plant.substeps(dt)
+    plant_step = plant.step_function(n_sub, "feedforward")
+    functions = {
+        "controller_step": step,  # generated as <prefix>_controller_step
+        "allocator": _allocate_fn(model, ctrl, name),
+        "forward_dynamics": model.forward_dynamics,
+        "structure_matrix": _dense(model.structure_matrix),
+        "cable_lengths": model.cable_lengths,
+        "plant_step": plant_step,
+    }
+    renamed = {
+        role: ca.Function(
+            f"{name}_{role}",
+            f.mx_in() if f.is_a("MXFunction") else f.sx_in(),
+            f.call(f.mx_in() if f.is_a("MXFunction") else f.sx_in()),
+            f.name_in(),
+            f.name_out(),
+        )
+        for role, f in functions.items()
+    }
+    cg = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True, "casadi_int": "long long int"})
+    for f in renamed.values():
+        cg.add(f)
+    tmp = out / ".gen"
+    tmp.mkdir(exist_ok=True)
+    cg.generate(str(tmp) + "/")
+    files = []
+    src = patch_generated_c((tmp / f"{name}_casadi.c").read_text())
+    atomic_write_text(out / f"{name}_casadi.c", src)
+    atomic_write_text(out / f"{name}_casadi.h", (tmp / f"{name}_casadi.h").read_text())
+    shutil.rmtree(tmp)
+    files += [str(out / f"{name}_casadi.c"), str(out / f"{name}_casadi.h")]
+
+    sizes = {role: (f.sz_arg(), f.sz_res(), f.sz_iw(), f.sz_w()) for role, f in renamed.items()}
+    gains = ctrl.gain_vector()
+    texts = {
+        f"{name}.h": _api_header(name, controller, ctrl, dt),
+        f"{name}.c": _api_source(name, sizes, gains, ctrl),
+        "main.c": _harness(name),
+        "demo.c": _demo(name, dt),
+        "bench.c": _bench(name),
+        "Makefile": _makefile(name),
+        "README.md": _readme(name, controller, ctrl, dt),
+    }
+    for fname, text in texts.items():
+        atomic_write_text(out / fname, text)
+        files.append(str(out / fname))
+    return files
+
+
+# ----------------------------------------------------------------------------- C text
+def _api_header(name: str, controller: str, ctrl, dt: float) -> str:
+    gain_doc = "\n".join(f" *   gains[{i}] = {n}" for i, n in enumerate(ctrl.gain_names))
+    N = name.upper()
+    return f"""/* {name}.h: real-time {controller.upper()} controller of the CPPPMS (generated by
+ * cpppms-ocp; do not edit). C99, static memory, no malloc. All arrays are double.
+ *
+ * State x[9] = [alpha, beta, gamma (rad), h1 (m), dalpha, dbeta, dgamma (rad/s),
+ *               dh1 (m/s), P (Pa, absolute muscle pressure)].
+ * Command cmd[11] = [theta_1..5 (rad, pulley angles), dtheta_1..5 (rad/s, their
+ *               feed-forward rates: apply theta + dtheta * (t - t_k) between steps),
+ *               U_p (V, valve voltage, saturated at +-U_max)].
+ */
+#ifndef {N}_H
+#define {N}_H
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+#define {N}_N_GAINS {len(ctrl.gain_names)}
+#define {N}_DT {dt!r}
+
+enum {N.lower()}_status {{
+  {N}_OPTIMAL = 0,     /* allocation met the demand within all bounds */
+  {N}_INFEASIBLE = 1,  /* demand beyond the actuators: least-violation command */
+  {N}_HELD = 2         /* least violation did not converge: previous command held */
+}};
+
+/* One control step.
+ *   x[9]      measured state (see above)
+ *   q_r[4]    reference pose (rad, rad, rad, m)
+ *   dq_r[4]   reference rates (rad/s, m/s)
+ *   ddq_r[4]  reference accelerations (rad/s^2, m/s^2)
+ *   prev[11]  previous command (held if the allocation fails)
+ *   cmd[11]   output command (see above)
+ *   w[4]      output: demanded generalized force (N m, N m, N m, N), may be NULL
+ *   P_r       output: allocated pressure reference (Pa), may be NULL
+ * Returns the status (enum above), or -1 if the generated code reported an error. */
+int {name}_step(const double x[9], const double q_r[4], const double dq_r[4],
+                const double ddq_r[4], const double prev[11], double cmd[11],
+                double w[4], double *P_r);
+
+/* Realtime allocator (exact closed form): tensions T[5] (N), pulley angles theta[5]
+ * (rad) and pressure *P (Pa) for the demand w[4] at pose q[4], rate dq[4].
+ * Returns 1 if an admissible allocation exists, 0 if not. */
+int {name}_allocate(const double q[4], const double dq[4], const double w[4],
+                    double T[5], double theta[5], double *P);
+
+/* Flexible plant over one control step {dt!r} s (RK4, rate feed-forward of theta):
+ * x[9] -> x_next[9] under cmd[11]; r[2] are the eq. 55 uncertainty draws in (0, 1). */
+int {name}_plant(const double x[9], const double cmd[11], const double r[2], double x_next[9]);
+
+/* Model functions (the same CasADi graph as the Python model).
+ *   forward dynamics: ddq[4] (rad/s^2, m/s^2) from q[4], dq[4] and the generalized
+ *     force tau[4] (N m, N m, N m, N): M(q) ddq + c(q, dq) + g(q) = tau
+ *   structure matrix: H[24], the 4x6 matrix H(q) column-major (columns: cables 1-5,
+ *     support), so that H f = generalized force for f = [T_1..T_5, f_p] (N)
+ *   cable lengths: S[5] (m) at pose q[4]
+ * Each returns 0 on success. */
+int {name}_forward_dynamics_eval(const double q[4], const double dq[4], const double tau[4],
+                                 double ddq[4]);
+int {name}_structure_matrix_eval(const double q[4], double H[24]);
+int {name}_cable_lengths_eval(const double q[4], double S[5]);
+
+/* Gains of the step (defaults: the Python controller's):
+{gain_doc}
+ */
+void {name}_set_gains(const double gains[{N}_N_GAINS]);
+void {name}_get_gains(double gains[{N}_N_GAINS]);
+
+#ifdef __cplusplus
+}}
+#endif
+#endif
+"""
+
+
+def _api_source(name: str, sizes, gains: np.ndarray, ctrl) -> str:
+    N = name.upper()
+    parts = [
+        f"/* {name}.c: API over the generated functions (generated; do not edit). */\n"
+        f'#include "{name}.h"\n#include "{name}_casadi.h"\n#include <stddef.h>\n\n'
+        f"static double gains_[{N}_N_GAINS] = {{{', '.join(repr(float(v)) for v in gains)}}};\n\n"
+        f"void {name}_set_gains(const double gains[{N}_N_GAINS]) {{\n"
+        f"  for (int i = 0; i < {N}_N_GAINS; ++i) gains_[i] = gains[i];\n}}\n\n"
+        f"void {name}_get_gains(double gains[{N}_N_GAINS]) {{\n"
+        f"  for (int i = 0; i < {N}_N_GAINS; ++i) gains[i] = gains_[i];\n}}\n\n"
+    ]
+    for role, (na, nr, niw, nw) in sizes.items():
+        parts.append(
+            f"static const casadi_real* arg_{role}[{max(na, 1)}];\n"
+            f"static casadi_real* res_{role}[{max(nr, 1)}];\n"
+            f"static casadi_int iw_{role}[{max(niw, 1)}];\n"
+            f"static casadi_real w_{role}[{max(nw, 1)}];\n\n"
+        )
+    parts.append(f"""int {name}_step(const double x[9], const double q_r[4], const double dq_r[4],
+                const double ddq_r[4], const double prev[11], double cmd[11],
+                double w[4], double *P_r) {{
+  double status = 2.0, w_buf[4], p_buf;
+  arg_controller_step[0] = x; arg_controller_step[1] = q_r; arg_controller_step[2] = dq_r;
+  arg_controller_step[3] = ddq_r; arg_controller_step[4] = gains_; arg_controller_step[5] = prev;
+  res_controller_step[0] = cmd; res_controller_step[1] = &status;
+  res_controller_step[2] = w ? w : w_buf; res_controller_step[3] = P_r ? P_r : &p_buf;
+  if ({name}_controller_step(arg_controller_step, res_controller_step, iw_controller_step,
+                             w_controller_step, 0)) return -1;
+  return (int)(status + 0.5);
+}}
+
+int {name}_allocate(const double q[4], const double dq[4], const double w[4],
+                    double T[5], double theta[5], double *P) {{
+  double found = 0.0;
+  arg_allocator[0] = q; arg_allocator[1] = dq; arg_allocator[2] = w;
+  res_allocator[0] = T; res_allocator[1] = theta; res_allocator[2] = P; res_allocator[3] = &found;
+  if ({name}_allocator(arg_allocator, res_allocator, iw_allocator, w_allocator, 0)) return -1;
+  return found > 0.5;
+}}
+
+int {name}_forward_dynamics_eval(const double q[4], const double dq[4], const double tau[4],
+                                 double ddq[4]) {{
+  arg_forward_dynamics[0] = q; arg_forward_dynamics[1] = dq; arg_forward_dynamics[2] = tau;
+  res_forward_dynamics[0] = ddq;
+  return {name}_forward_dynamics(arg_forward_dynamics, res_forward_dynamics,
+                                 iw_forward_dynamics, w_forward_dynamics, 0);
+}}
+
+int {name}_structure_matrix_eval(const double q[4], double H[24]) {{
+  arg_structure_matrix[0] = q;
+  res_structure_matrix[0] = H;
+  return {name}_structure_matrix(arg_structure_matrix, res_structure_matrix,
+                                 iw_structure_matrix, w_structure_matrix, 0);
+}}
+
+int {name}_cable_lengths_eval(const double q[4], double S[5]) {{
+  arg_cable_lengths[0] = q;
+  res_cable_lengths[0] = S;
+  return {name}_cable_lengths(arg_cable_lengths, res_cable_lengths, iw_cable_lengths,
+                              w_cable_lengths, 0);
+}}
+
+int {name}_plant(const double x[9], const double cmd[11], const double r[2], double x_next[9]) {{
+  arg_plant_step[0] = x; arg_plant_step[1] = cmd; arg_plant_step[2] = cmd + 5;
+  arg_plant_step[3] = cmd + 10; arg_plant_step[4] = r;
+  res_plant_step[0] = x_next;
+  return {name}_plant_step(arg_plant_step, res_plant_step, iw_plant_step, w_plant_step, 0);
+}}
+""")
+    return "".join(parts)
+
+
+def _harness(name: str) -> str:
+    return f"""/* main.c: CSV harness (generated by cpppms-ocp).
+ * usage: harness in.csv out.csv
+ * in.csv:  header line, then rows t, x[9], q_r[4], dq_r[4], ddq_r[4]   (22 columns)
+ * out.csv: t, theta[5], dtheta[5], U, status, w[4], P_r                (18 columns) */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "{name}.h"
+
+int main(int argc, char **argv) {{
+  if (argc != 3) {{ fprintf(stderr, "usage: %s in.csv out.csv\\n", argv[0]); return 2; }}
+  FILE *in = fopen(argv[1], "r");
+  if (!in) {{ perror(argv[1]); return 2; }}
+  FILE *out = fopen(argv[2], "w");
+  if (!out) {{ perror(argv[2]); fclose(in); return 2; }}
+  char line[8192];
+  if (!fgets(line, sizeof line, in)) {{ fclose(in); fclose(out); return 2; }}
+  fprintf(out, "t,theta1,theta2,theta3,theta4,theta5,dtheta1,dtheta2,dtheta3,dtheta4,dtheta5,"
+               "U,status,w1,w2,w3,w4,P_r\\n");
+  double prev[11] = {{0}};
+  long rows = 0;
+  while (fgets(line, sizeof line, in)) {{
+    double v[22];
+    int n = 0;
+    char *p = line, *end;
+    while (n < 22) {{
+      v[n] = strtod(p, &end);
+      if (end == p) break;
+      ++n;
+      p = end;
+      while (*p == ',' || *p == ' ') ++p;
+    }}
+    if (n != 22) {{
+      fprintf(stderr, "row %ld: expected 22 numbers, got %d\\n", rows + 1, n);
+      return 1;
+    }}
+    double cmd[11], w[4], P_r;
+    int status = {name}_step(v + 1, v + 10, v + 14, v + 18, prev, cmd, w, &P_r);
+    if (status < 0) {{ fprintf(stderr, "row %ld: evaluation error\\n", rows + 1); return 1; }}
+    fprintf(out, "%.17g", v[0]);
+    for (int i = 0; i < 11; ++i) fprintf(out, ",%.17g", cmd[i]);
+    fprintf(out, ",%d", status);
+    for (int i = 0; i < 4; ++i) fprintf(out, ",%.17g", w[i]);
+    fprintf(out, ",%.17g\\n", P_r);
+    memcpy(prev, cmd, sizeof prev);
+    ++rows;
+  }}
+  fclose(in);
+  fclose(out);
+  printf("%ld rows\\n", rows);
+  return 0;
+}}
+"""
+
+
+def _demo(name: str, dt: float) -> str:
+    return f"""/* demo.c: closed loop in C (generated by cpppms-ocp): the controller step on the
+ * generated flexible plant, tracking the eq. 54 circle for 10 s without uncertainty. */
+#include <math.h>
+#include <stdio.h>
+#include "{name}.h"
+
+static void circle(double t, double q[4], double dq[4], double ddq[4]) {{
+  const double pi = 3.14159265358979323846;
+  const double A = pi / 6.0, w = pi / 5.0;
+  q[0] = 0.0; q[1] = A * sin(w * t); q[2] = A * cos(w * t); q[3] = 0.4;
+  dq[0] = 0.0; dq[1] = A * w * cos(w * t); dq[2] = -A * w * sin(w * t); dq[3] = 0.0;
+  ddq[0] = 0.0; ddq[1] = -A * w * w * sin(w * t); ddq[2] = -A * w * w * cos(w * t); ddq[3] = 0.0;
+}}
+
+int main(void) {{
+  const double dt = {dt!r};
+  const long steps = (long)(10.0 / dt + 0.5);
+  double q_r[4], dq_r[4], ddq_r[4], x[9], x_next[9], cmd[11] = {{0}}, prev[11] = {{0}}, P_r;
+  const double r[2] = {{0.0, 0.0}};
+  circle(0.0, q_r, dq_r, ddq_r);
+  for (int i = 0; i < 4; ++i) {{ x[i] = q_r[i]; x[4 + i] = dq_r[i]; }}
+  x[8] = 3e5;
+  {name}_step(x, q_r, dq_r, ddq_r, prev, cmd, NULL, &P_r);
+  x[8] = P_r;
+  double e_ang = 0.0, e_len = 0.0;
+  int failures = 0;
+  for (long k = 0; k < steps; ++k) {{
+    circle(k * dt, q_r, dq_r, ddq_r);
+    int status = {name}_step(x, q_r, dq_r, ddq_r, prev, cmd, NULL, NULL);
+    if (status != 0) ++failures;
+    for (int i = 0; i < 11; ++i) prev[i] = cmd[i];
+    if ({name}_plant(x, cmd, r, x_next)) {{ fprintf(stderr, "plant error\\n"); return 1; }}
+    for (int i = 0; i < 9; ++i) x[i] = x_next[i];
+    for (int i = 0; i < 3; ++i) if (fabs(x[i] - q_r[i]) > e_ang) e_ang = fabs(x[i] - q_r[i]);
+    if (fabs(x[3] - q_r[3]) > e_len) e_len = fabs(x[3] - q_r[3]);
+    if (!(fabs(x[1]) < 1.5)) {{ printf("diverged at t = %.3f s\\n", k * dt); return 1; }}
+  }}
+  printf("closed loop in C, %ld steps of %g s: max angle error %.3e rad, max length error "
+         "%.3e m, non-optimal allocations %d\\n", steps, dt, e_ang, e_len, failures);
+  return 0;
+}}
+"""
+
+
+def _bench(name: str) -> str:
+    return f"""/* bench.c: time the step and the allocator in C (generated by cpppms-ocp). */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "{name}.h"
+
+static double now(void) {{
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}}
+
+int main(int argc, char **argv) {{
+  long n = argc > 1 ? atol(argv[1]) : 200000;
+  /* a tracking state: 1 mrad and 1 mrad/s off the reference */
+  double x[9] = {{0.001, 0.211, -0.109, 0.4005, 0.001, 0.051, 0.011, 0.0, 3.0e5}};
+  double q_r[4] = {{0.0, 0.21, -0.11, 0.4}}, dq_r[4] = {{0.0, 0.05, 0.01, 0.0}};
+  double ddq_r[4] = {{0.0, -0.1, 0.2, 0.0}}, prev[11] = {{0}}, cmd[11];
+  double T[5], theta[5], P, w[4] = {{0.1, -0.3, 0.2, 19.62}}, sink = 0.0;
+  int status = {name}_step(x, q_r, dq_r, ddq_r, prev, cmd, NULL, NULL);
+  double t0 = now();
+  for (long i = 0; i < n; ++i) {{
+    x[0] = 0.001 + 1e-9 * (i & 7);
+    {name}_step(x, q_r, dq_r, ddq_r, prev, cmd, NULL, NULL);
+    sink += cmd[0];
+  }}
+  double t_step = (now() - t0) / n;
+  t0 = now();
+  for (long i = 0; i < n; ++i) {{
+    w[0] = 1e-9 * (i & 7);
+    {name}_allocate(x, x + 4, w, T, theta, &P);
+    sink += T[0];
+  }}
+  double t_alloc = (now() - t0) / n;
+  printf("step_us %.4f\\nallocate_us %.4f\\ncalls %ld\\nstep_status %d\\nsink %g\\n",
+         1e6 * t_step, 1e6 * t_alloc, n, status, sink);
+  return 0;
+}}
+"""
+
+
+def _makefile(name: str) -> str:
+    return f"""# Generated by cpppms-ocp. `make` builds the harness, the closed-loop demo and the
+# benchmark with warnings as errors.
+CC ?= gcc
+CFLAGS ?= {CFLAGS}
+OBJ = {name}.o {name}_casadi.o
+
+all: harness demo bench
+
+%.o: %.c {name}.h {name}_casadi.h
+\t$(CC) $(CFLAGS) -c $< -o $@
+
+harness: main.o $(OBJ)
+\t$(CC) $(CFLAGS) $^ -o $@ -lm
+
+demo: demo.o $(OBJ)
+\t$(CC) $(CFLAGS) $^ -o $@ -lm
+
+bench: bench.o $(OBJ)
+\t$(CC) $(CFLAGS) $^ -o $@ -lm
+
+clean:
+\trm -f *.o harness demo bench
+
+.PHONY: all clean
+"""
+
+
+def _readme(name: str, controller: str, ctrl, dt: float) -> str:
+    return f"""# {name}: generated C controller
+
+Generated by `cpppms codegen --controller {controller}`. Build with `make` (C99,
+`{CFLAGS}`), then:
+
+- `./harness in.csv out.csv`: run the step on recorded states and references.
+- `./demo`: closed loop on the generated flexible plant (eq. 54 circle, 10 s).
+- `./bench [calls]`: time the step and the allocator.
+
+To put it in a loop, add `{name}.c` and `{name}_casadi.c` to your build and call
+`{name}_step` every {dt} s. Between steps, apply `theta + dtheta * (t - t_k)` to the
+winches and hold `U_p`. The header `{name}.h` documents every argument and its unit.
+Gains: `{name}_set_gains` ({", ".join(ctrl.gain_names)}).
+"""

@@ -1,0 +1,90 @@
+"""Generated C: compiles with -Wall -Wextra -Werror, reproduces Python (issue 7)."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from cpppms_ocp import CpppmsModel, OptionError
+from cpppms_ocp.codegen import export_controller
+from cpppms_ocp.references import make_reference
+from mpc import PDController, SlidingModeController, simulate
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make"
+    ),
+]
+
+
+def build(path):
+    proc = subprocess.run(["make", "-C", str(path)], capture_output=True, text=True)
+    if proc.returncode != 0:
+        pytest.fail(f"generated C failed to compile:\n{proc.stdout}\n{proc.stderr}")
+    assert "warning" not in proc.stderr.lower(), proc.stderr
+
+
+def recorded_inputs(model, ctrl, ref, t_final=0.6):
+    """States and references from a closed-loop run, as the harness reads them."""
+    res = simulate(model, ctrl, ref, t_final, 1e-3, seed=1)
+    rows = []
+    for t, x in zip(res.t, res.x):
+        q_r, dq_r, ddq_r = ref(t)
+        rows.append(np.concatenate([[t], x, q_r, dq_r, ddq_r]))
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("kind", ["smc", "pd"])
+def test_generated_step_matches_python(tmp_path, kind):
+    model = CpppmsModel()
+    cls = SlidingModeController if kind == "smc" else PDController
+    out = tmp_path / kind
+    files = export_controller(kind, out)
+    assert (out / "Makefile").exists() and (out / f"cpppms_{kind}.h").exists()
+    assert all(str(out) in f for f in files)
+    src = (out / f"cpppms_{kind}_casadi.c").read_text() + (out / f"cpppms_{kind}.c").read_text()
+    assert "malloc" not in src
+    build(out)
+    ref = make_reference("circle")
+    py = cls(model, compile=False)  # the interpreted graph: independent of the C build
+    data = recorded_inputs(model, cls(model), ref)
+    header = "t," + ",".join(f"c{i}" for i in range(21))
+    np.savetxt(out / "in.csv", data, delimiter=",", header=header, comments="", fmt="%.17g")
+    proc = subprocess.run(
+        [str(out / "harness"), str(out / "in.csv"), str(out / "out.csv")],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    c_out = np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert len(c_out) == len(data) > 10
+    for row, c in zip(data, c_out):
+        t, x, q_r, dq_r, ddq_r = row[0], row[1:10], row[10:14], row[14:18], row[18:22]
+        cmd = py.step(t, x, (q_r, dq_r, ddq_r))
+        expected = np.concatenate([cmd.theta, cmd.dtheta, [cmd.U]])
+        np.testing.assert_allclose(c[1:12], expected, rtol=1e-10, atol=1e-10)
+        assert int(c[12]) == 0
+        np.testing.assert_allclose(c[13:17], cmd.w, rtol=1e-10, atol=1e-10)
+    # the closed-loop demo runs on the generated plant
+    demo = subprocess.run([str(out / "demo")], capture_output=True, text=True, timeout=120)
+    assert demo.returncode == 0, demo.stdout + demo.stderr
+    assert "closed loop in C" in demo.stdout and "non-optimal allocations 0" in demo.stdout
+    bench = subprocess.run([str(out / "bench"), "2000"], capture_output=True, text=True)
+    assert bench.returncode == 0 and "step_status 0" in bench.stdout
+
+
+def test_codegen_cli_and_bad_options(tmp_path, capsys):
+    from cpppms_ocp.cli import main
+
+    with pytest.raises(OptionError, match=r"controller = 'lqr' is not valid"):
+        export_controller("lqr", tmp_path)
+    with pytest.raises(OptionError, match=r"prefix = '9x' must be a C identifier"):
+        export_controller("pd", tmp_path, prefix="9x")
+    assert (
+        main(["codegen", "--controller", "pd", "--out", str(tmp_path / "pd"), "--prefix", "rig"])
+        == 0
+    )
+    assert (tmp_path / "pd" / "rig.h").exists()
+    assert "make -C" in capsys.readouterr().out
