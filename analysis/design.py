@@ -74,6 +74,30 @@ class DesignResult:
         return [str(out / "design.npz"), str(out / "design.json")]
 
 
+def _index_chunk(task: dict) -> list[float]:
+    """Worker: k_r_bar of a chunk of designs (plain data in, plain data out)."""
+    p = Params.from_dict(task["params"])
+    return _index_many(p, np.array(task["designs"]), tuple(task["ws"])).tolist()
+
+
+def _index_parallel(params: Params, designs: np.ndarray, ws, executor, chunk: int = 32):
+    tasks = [
+        {
+            "i": i,
+            "params": params.to_dict(),
+            "designs": designs[i : i + chunk].tolist(),
+            "ws": list(ws),
+        }
+        for i in range(0, len(designs), chunk)
+    ]
+    out = np.empty(len(designs))
+    for i, value, err in executor.map(_index_chunk, tasks, key=lambda t: t["i"]):
+        if err is not None:
+            raise RuntimeError(f"design chunk at {i} failed: {err}")
+        out[i : i + len(value)] = value
+    return out
+
+
 def _index_many(params: Params, designs: np.ndarray, ws, progress=False) -> np.ndarray:
     qs, _ = workspace_grid(ws, h1=0.4)
     w = np.cos(qs[:, 1])
@@ -92,6 +116,7 @@ def design_sweep(
     ws=(13, 9, 9),
     refine: bool = True,
     progress: bool = False,
+    executor=None,
 ) -> DesignResult:
     """Sweep k_r_bar over a grid of (nu1, nu2), find the optima, refine.
 
@@ -105,6 +130,8 @@ def design_sweep(
         Workspace grid of eq. 11 for each design.
     refine : bool
         Refine the best ordered grid point with SLSQP under ``nu1 <= nu2``.
+    executor : cpppms_ocp.executor.Executor, optional
+        Spread the designs over a local pool or a Dask cluster (chunks of 32).
     """
     p = params or Params()
     if not (isinstance(n_nu, int) and n_nu >= 3):
@@ -116,7 +143,10 @@ def design_sweep(
     nu = np.linspace(lo, hi, n_nu)
     N1, N2 = np.meshgrid(nu, nu, indexing="ij")
     designs = np.column_stack([N1.ravel(), N2.ravel()])
-    index = _index_many(p, designs, ws, progress).reshape(n_nu, n_nu)
+    if executor is None:
+        index = _index_many(p, designs, ws, progress).reshape(n_nu, n_nu)
+    else:
+        index = _index_parallel(p, designs, ws, executor).reshape(n_nu, n_nu)
     i, j = np.unravel_index(np.argmax(index), index.shape)
     best_any = (float(nu[i]), float(nu[j]), float(index[i, j]))
     masked = np.where(N1 <= N2 + 1e-12, index, -np.inf)

@@ -151,12 +151,35 @@ class WorkspaceResult:
         return [str(out / "workspace.npz"), str(out / "workspace.json")]
 
 
+def _kr_chunk(task: dict) -> list[float]:
+    """Worker: k_r,min of a chunk of poses (plain data in, plain data out)."""
+    from cpppms_ocp.params import Params
+
+    p = Params.from_dict(task["params"])
+    return torsional_stiffness_batch(p, np.array(task["qs"]))[:, 0].tolist()
+
+
+def kr_min_parallel(params, qs: np.ndarray, executor, chunk: int = 5000) -> np.ndarray:
+    """k_r,min over ``qs`` through an executor (chunks of poses)."""
+    tasks = [
+        {"i": i, "params": params.to_dict(), "qs": qs[i : i + chunk].tolist()}
+        for i in range(0, len(qs), chunk)
+    ]
+    out = np.empty(len(qs))
+    for i, value, err in executor.map(_kr_chunk, tasks, key=lambda t: t["i"]):
+        if err is not None:
+            raise RuntimeError(f"pose chunk at {i} failed: {err}")
+        out[i : i + len(value)] = value
+    return out
+
+
 def workspace_analysis(
     model: CpppmsModel,
     n_map: int = 61,
     n3=(25, 19, 19),
     threshold: float = 100.0,
     progress: bool = False,
+    executor=None,
 ) -> WorkspaceResult:
     """Maps of k_r,min and static feasibility over (beta, gamma) at alpha = 0 and 90 deg,
     the same over a 3-D grid, and dynamic feasibility along eq. 54."""
@@ -174,7 +197,10 @@ def workspace_analysis(
         maps["kr" + name] = torsional_stiffness_batch(p, qs)[:, 0].reshape(B.shape)
         maps["f" + name] = static_feasibility_batch(model, qs).reshape(B.shape)
     grid3, _ = workspace_grid(n3, h1=0.4)
-    kr3 = torsional_stiffness_batch(p, grid3, progress=progress)[:, 0]
+    if executor is None:
+        kr3 = torsional_stiffness_batch(p, grid3, progress=progress)[:, 0]
+    else:
+        kr3 = kr_min_parallel(p, grid3, executor)
     feas3 = static_feasibility_batch(model, grid3, progress=progress)
     dyn = dynamic_feasibility(model)
     return WorkspaceResult(

@@ -225,6 +225,63 @@ def cmd_codegen(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_montecarlo(args: argparse.Namespace) -> int:
+    from mpc.montecarlo import ALIASES, load_perturb, run_montecarlo
+    from mpc.study import DEFAULT_CONTROLLERS, StudyConfig
+
+    from .executor import make_executor
+
+    cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    specs = {**DEFAULT_CONTROLLERS, **cfg.controllers}
+    chosen = {}
+    for name in (n.strip() for n in args.controllers.split(",")):
+        full = ALIASES.get(name, name)
+        if full == "nmpc" and "nmpc" not in specs:
+            specs["nmpc"] = {"kind": "nmpc"}
+        if full not in specs:
+            raise ValueError(
+                f"unknown controller {name!r}; valid: {', '.join(ALIASES)} or a configured name"
+            )
+        chosen[full] = specs[full]
+    study = {
+        k: v
+        for k, v in cfg.study.items()
+        if k in ("dt_control", "hold", "uncertainty", "reference") and v is not None
+    }
+    if args.t_final is not None:
+        study["t_final"] = args.t_final
+    with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
+        res = run_montecarlo(
+            chosen,
+            args.runs,
+            args.out,
+            nominal=cfg.params,
+            perturb=load_perturb(args.perturb),
+            executor=ex,
+            study=study,
+            base_seed=args.seed,
+            progress=not args.quiet,
+        )
+    print(
+        f"Monte-Carlo: {args.runs} runs per controller on {res.executor}, "
+        f"{res.seconds:.1f} s ({res.skipped} already done)\n"
+    )
+    print(res.markdown())
+    print(f"\nwritten: {', '.join(res.files)} and {args.out}/runs/*.json")
+    return 0
+
+
+def _executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, help="local worker processes (0: in-process)")
+    p.add_argument("--scheduler", help="Dask scheduler address, tcp://host:port")
+    p.add_argument(
+        "--dask-local",
+        dest="dask_local",
+        type=int,
+        help="start a local Dask cluster with N workers",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -306,6 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", nargs=3, type=int, default=[13, 9, 9])
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
+    _executor_args(p)
     p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("workspace", help="real and feasible workspace maps (Figs. 5-7)")
@@ -315,6 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=100.0, help="k_r,min threshold (N m/rad)")
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
+    _executor_args(p)
     p.set_defaults(func=cmd_workspace)
 
     p = sub.add_parser("codegen", help="export a controller as a C99 package")
@@ -324,6 +383,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=1e-3, help="control step of the demo (s)")
     p.add_argument("--config")
     p.set_defaults(func=cmd_codegen)
+
+    p = sub.add_parser("montecarlo", help="robustness over uncertainty seeds and parameters")
+    p.add_argument(
+        "--controllers",
+        default="smc,pd",
+        help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc",
+    )
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--out", required=True)
+    p.add_argument(
+        "--perturb",
+        help="TOML of fractions, e.g. E = 0.1 (default: +-10 %% on E, k_s, m_u, a, b, A_e)",
+    )
+    p.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    p.add_argument("--scheduler", help="Dask scheduler address, tcp://host:port")
+    p.add_argument(
+        "--dask-local",
+        dest="dask_local",
+        type=int,
+        help="start a local Dask cluster with N workers",
+    )
+    p.add_argument("--seed", type=int, default=0, help="first uncertainty seed")
+    p.add_argument("--t-final", dest="t_final", type=float)
+    p.add_argument("--config")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_montecarlo)
     return parser
 
 

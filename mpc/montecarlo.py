@@ -1,0 +1,358 @@
+"""Monte-Carlo robustness study: many closed-loop runs under independent uncertainty
+seeds and perturbed plant parameters, on a local pool or a Dask cluster.
+
+Each run is one task: the controller is built from the *nominal* parameters, the
+plant from parameters perturbed uniformly by +-fraction (seeded), and the eq. 54 study
+runs with the run's own uncertainty seed. Every finished run is written at once as
+``runs/<controller>_seed<seed>_<hash>.json`` (atomically); a sweep started again
+with the same command skips what exists. A run that raises, or whose worker dies, is
+written with ``status = "failed"`` and its error.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib
+
+from cpppms_ocp.errors import OptionError
+from cpppms_ocp.executor import Executor, SerialExecutor
+from cpppms_ocp.io import atomic_write_json, atomic_write_text
+from cpppms_ocp.params import Params
+
+__all__ = [
+    "ALIASES",
+    "DEFAULT_PERTURB",
+    "MonteCarloResult",
+    "perturbed_params",
+    "run_montecarlo",
+    "run_task",
+]
+
+#: +-10 % on the cable stiffness E A_a (through E), k_s, m_u (with the inertia), the
+#: muscle's a and b, and the valve area.
+DEFAULT_PERTURB: dict[str, float] = {
+    "E": 0.10,
+    "k_s": 0.10,
+    "m_u": 0.10,
+    "a": 0.10,
+    "b": 0.10,
+    "A_e": 0.10,
+}
+
+#: command-line names of the study's controllers
+ALIASES = {
+    "smc": "smc (paper)",
+    "pd": "pd (paper)",
+    "smc-tuned": "smc (tuned)",
+    "pd-tuned": "pd (tuned)",
+    "nmpc": "nmpc",
+}
+TABLE_METRICS = (
+    ("max_angle_error", "rad"),
+    ("max_angle_rate_error", "rad/s"),
+    ("max_length_error", "m"),
+    ("max_length_rate_error", "m/s"),
+    ("tension_violation", "N"),
+    ("pressure_violation", "Pa"),
+)
+
+
+def perturbed_params(nominal: Params, perturb: dict[str, float], seed: int) -> tuple[Params, dict]:
+    """Plant parameters with each named field scaled by ``1 + U(-f, f)`` (seeded).
+
+    A perturbed ``m_u`` scales the inertia by the same factor.
+    """
+    rng = np.random.default_rng([seed, 7919])
+    fixed = ("phi", "inertia", "smc_C1", "smc_nb", "cable_law")
+    scalars = [n for n in Params.field_names() if n not in fixed]
+    factors = {}
+    changes: dict[str, Any] = {}
+    for name in sorted(perturb):
+        f = float(perturb[name])
+        if name not in scalars:
+            raise OptionError(
+                f"cannot perturb {name!r}; perturbable scalar parameters: {', '.join(scalars)}"
+            )
+        if not 0.0 <= f < 1.0:
+            raise OptionError(f"perturbation of {name} = {f} must lie in [0, 1)")
+        factors[name] = float(1.0 + rng.uniform(-f, f))
+        changes[name] = getattr(nominal, name) * factors[name]
+    if "m_u" in factors:
+        changes["inertia"] = tuple(v * factors["m_u"] for v in nominal.inertia)
+    return nominal.replace(**changes), factors
+
+
+def _key(controller: str, seed: int, params: Params) -> str:
+    h = hashlib.sha256(json.dumps(params.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
+    slug = "".join(c if c.isalnum() else "_" for c in controller).strip("_")
+    return f"{slug}_seed{seed:05d}_{h}"
+
+
+# ----------------------------------------------------------------------------- worker
+_CACHE: dict[str, Any] = {}
+
+
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """Run one closed-loop simulation (in a worker) and return its metrics."""
+    from cpppms_ocp.model import CpppmsModel
+    from cpppms_ocp.references import make_reference
+
+    from .simulate import simulate
+    from .study import make_controller, metrics
+
+    if task.get("fail"):  # test hook: a task that raises
+        raise RuntimeError(task["fail"])
+    if task.get("die"):  # test hook: the worker process dies
+        os._exit(3)
+    t0 = time.perf_counter()
+    nominal = Params.from_dict(task["nominal"])
+    plant = Params.from_dict(task["params"])
+    ck = json.dumps([task["nominal"], task["spec"]], sort_keys=True)
+    if ck not in _CACHE:
+        _CACHE[ck] = make_controller(CpppmsModel(nominal), task["spec"])
+    controller = _CACHE[ck]
+    if hasattr(controller, "reset"):
+        controller.reset()
+    pk = json.dumps(task["params"], sort_keys=True)
+    if pk not in _CACHE:
+        _CACHE[pk] = CpppmsModel(plant)
+    s = task["study"]
+    res = simulate(
+        _CACHE[pk],
+        controller,
+        make_reference(s["reference"]),
+        s["t_final"],
+        float(s["dt_control"]),
+        hold=s["hold"],
+        uncertainty=s["uncertainty"],
+        seed=int(task["seed"]),
+    )
+    out = metrics(res, plant)
+    out["wall_time"] = time.perf_counter() - t0
+    out["worker_pid"] = os.getpid()
+    return out
+
+
+# ----------------------------------------------------------------------------- driver
+@dataclass
+class MonteCarloResult:
+    """All runs of a sweep and their distribution per controller."""
+
+    records: list[dict[str, Any]]
+    controllers: list[str]
+    out: Path
+    executor: str
+    seconds: float
+    skipped: int
+    files: list[str] = field(default_factory=list)
+
+    def summary_rows(self) -> list[list[str]]:
+        rows = []
+        for c in self.controllers:
+            recs = [r for r in self.records if r["controller"] == c]
+            ok = [r for r in recs if r["status"] == "ok"]
+            div = [r for r in ok if r["metrics"]["diverged"]]
+            alloc = [r for r in ok if r["metrics"]["alloc_failures"] > 0]
+            ran = [r for r in ok if not r["metrics"]["diverged"]]
+            row = [
+                c,
+                str(len(recs)),
+                str(len(recs) - len(ok)),
+                f"{100 * len(div) / max(len(ok), 1):.0f} %",
+                f"{100 * len(alloc) / max(len(ok), 1):.0f} %",
+            ]
+            for key, _unit in TABLE_METRICS:
+                vals = np.array([r["metrics"][key] for r in ran], dtype=float)
+                if vals.size:
+                    row.append(
+                        f"{np.median(vals):.3g} / {np.percentile(vals, 95):.3g} / "
+                        f"{np.max(vals):.3g}"
+                    )
+                else:
+                    row.append("no run ran to the end")
+            rows.append(row)
+        return rows
+
+    def markdown(self) -> str:
+        header = ["controller", "runs", "failed", "diverged", "alloc. failures"] + [
+            f"{k.replace('_', ' ')} ({u}) median / p95 / max" for k, u in TABLE_METRICS
+        ]
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(r) + " |" for r in self.summary_rows()]
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        buf = io.StringIO()
+        keys = [
+            "max_angle_error",
+            "max_angle_rate_error",
+            "max_length_error",
+            "max_length_rate_error",
+            "rms_angle_error",
+            "rms_length_error",
+            "min_tension",
+            "max_tension",
+            "min_pressure",
+            "max_pressure",
+            "tension_violation",
+            "pressure_violation",
+            "alloc_failures",
+            "diverged",
+            "diverged_at",
+        ]
+        w = csv.writer(buf)
+        pnames = sorted({k for r in self.records for k in r.get("perturbation", {})})
+        w.writerow(["key", "controller", "seed", "status", *pnames, *keys, "error"])
+        for r in sorted(self.records, key=lambda r: r["key"]):
+            m = r.get("metrics") or {}
+            w.writerow(
+                [
+                    r["key"],
+                    r["controller"],
+                    r["seed"],
+                    r["status"],
+                    *[r["perturbation"].get(n, "") for n in pnames],
+                    *[m.get(k, "") for k in keys],
+                    (r.get("error") or "").splitlines()[0:1],
+                ]
+            )
+        return buf.getvalue()
+
+
+def load_perturb(path: str | os.PathLike | None) -> dict[str, float]:
+    """Perturbation fractions from a TOML file (``name = fraction``) or the default."""
+    if path is None:
+        return dict(DEFAULT_PERTURB)
+    with open(path, "rb") as fh:
+        data = tomllib.load(fh)
+    data = data.get("perturb", data)
+    return {k: float(v) for k, v in data.items()}
+
+
+def run_montecarlo(
+    controllers: dict[str, dict[str, Any]],
+    runs: int,
+    out: str | os.PathLike,
+    *,
+    nominal: Params | None = None,
+    perturb: dict[str, float] | None = None,
+    executor: Executor | None = None,
+    study: dict[str, Any] | None = None,
+    base_seed: int = 0,
+    progress: bool = False,
+    extra_tasks: list[dict[str, Any]] | None = None,
+) -> MonteCarloResult:
+    """Run ``runs`` seeds for every controller; resume from ``out`` if it has results."""
+    if not (isinstance(runs, int) and runs >= 1):
+        raise OptionError(f"runs = {runs!r} must be an integer >= 1")
+    nominal = nominal or Params()
+    perturb = DEFAULT_PERTURB if perturb is None else perturb
+    s = {
+        "t_final": nominal.t_final,
+        "dt_control": 1e-3,
+        "hold": "feedforward",
+        "uncertainty": "per_step",
+        "reference": "circle",
+        **(study or {}),
+    }
+    out = Path(out)
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    tasks = []
+    for name, spec in controllers.items():
+        for i in range(runs):
+            seed = base_seed + i
+            plant, factors = perturbed_params(nominal, perturb, seed)
+            tasks.append(
+                {
+                    "key": _key(name, seed, plant),
+                    "controller": name,
+                    "spec": spec,
+                    "seed": seed,
+                    "params": plant.to_dict(),
+                    "nominal": nominal.to_dict(),
+                    "study": s,
+                    "perturbation": factors,
+                }
+            )
+    tasks += extra_tasks or []
+    todo = [t for t in tasks if not (runs_dir / f"{t['key']}.json").exists()]
+    executor = executor or SerialExecutor()
+    t0 = time.perf_counter()
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="runs", unit="run", leave=False)
+    by_key = {t["key"]: t for t in todo}
+    for key, value, err in executor.map(run_task, todo, key=lambda t: t["key"]):
+        t = by_key[key]
+        record = {
+            "key": key,
+            "controller": t["controller"],
+            "seed": t["seed"],
+            "perturbation": t.get("perturbation", {}),
+            "status": "ok" if err is None else "failed",
+            "metrics": value,
+            "error": err,
+        }
+        atomic_write_json(runs_dir / f"{key}.json", record)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    records = [json.loads((runs_dir / f"{t['key']}.json").read_text()) for t in tasks]
+    names = list(controllers) + sorted(
+        {t["controller"] for t in (extra_tasks or [])} - set(controllers)
+    )
+    res = MonteCarloResult(
+        records, names, out, executor.describe(), time.perf_counter() - t0, len(tasks) - len(todo)
+    )
+    atomic_write_text(out / "summary.md", res.markdown() + "\n")
+    atomic_write_text(out / "runs.csv", res.csv())
+    res.files = [str(out / "summary.md"), str(out / "runs.csv")]
+    res.files += _box_plots(res, out)
+    return res
+
+
+def _box_plots(res: MonteCarloResult, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from analysis.plots import save_figure
+
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.8))
+    for ax, (key, unit) in zip(axes, TABLE_METRICS[:4]):
+        data, labels = [], []
+        for c in res.controllers:
+            vals = [
+                r["metrics"][key]
+                for r in res.records
+                if r["controller"] == c and r["status"] == "ok" and not r["metrics"]["diverged"]
+            ]
+            if vals:
+                data.append(vals)
+                labels.append(c)
+        if data:
+            ax.boxplot(data, tick_labels=labels)
+            ax.set_yscale("log")
+        ax.set_title(f"{key.replace('_', ' ')} ({unit})", fontsize=9)
+        ax.tick_params(axis="x", labelrotation=30, labelsize=7)
+    fig.suptitle("Monte-Carlo: runs that ran to the end")
+    return save_figure(fig, out / "montecarlo_box")
