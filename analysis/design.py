@@ -90,12 +90,7 @@ def _index_parallel(params: Params, designs: np.ndarray, ws, executor, chunk: in
         }
         for i in range(0, len(designs), chunk)
     ]
-    out = np.empty(len(designs))
-    for i, value, err in executor.map(_index_chunk, tasks, key=lambda t: t["i"]):
-        if err is not None:
-            raise RuntimeError(f"design chunk at {i} failed: {err}")
-        out[i : i + len(value)] = value
-    return out
+    return np.concatenate(executor.gather(_index_chunk, tasks, "design chunk"))
 
 
 def _index_many(params: Params, designs: np.ndarray, ws, progress=False) -> np.ndarray:

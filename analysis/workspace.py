@@ -165,12 +165,7 @@ def kr_min_parallel(params, qs: np.ndarray, executor, chunk: int = 5000) -> np.n
         {"i": i, "params": params.to_dict(), "qs": qs[i : i + chunk].tolist()}
         for i in range(0, len(qs), chunk)
     ]
-    out = np.empty(len(qs))
-    for i, value, err in executor.map(_kr_chunk, tasks, key=lambda t: t["i"]):
-        if err is not None:
-            raise RuntimeError(f"pose chunk at {i} failed: {err}")
-        out[i : i + len(value)] = value
-    return out
+    return np.concatenate(executor.gather(_kr_chunk, tasks, "pose chunk"))
 
 
 def workspace_analysis(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -184,9 +185,14 @@ def cmd_design(args: argparse.Namespace) -> int:
     from analysis.design import design_sweep
     from analysis.plots import design_figure
 
-    res = design_sweep(
-        _load_params(args.config), n_nu=args.n, ws=tuple(args.grid), progress=not args.quiet
-    )
+    with _optional_executor(args) as ex:
+        res = design_sweep(
+            _load_params(args.config),
+            n_nu=args.n,
+            ws=tuple(args.grid),
+            progress=not args.quiet,
+            executor=ex,
+        )
     print(res.summary())
     if args.out:
         out = Path(args.out)
@@ -202,9 +208,15 @@ def cmd_workspace(args: argparse.Namespace) -> int:
     from .model import CpppmsModel
 
     model = CpppmsModel(_load_params(args.config))
-    res = workspace_analysis(
-        model, n_map=args.n, n3=tuple(args.grid), threshold=args.threshold, progress=not args.quiet
-    )
+    with _optional_executor(args) as ex:
+        res = workspace_analysis(
+            model,
+            n_map=args.n,
+            n3=tuple(args.grid),
+            threshold=args.threshold,
+            progress=not args.quiet,
+            executor=ex,
+        )
     print(res.summary())
     if args.out:
         out = Path(args.out)
@@ -269,6 +281,18 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     print(res.markdown())
     print(f"\nwritten: {', '.join(res.files)} and {args.out}/runs/*.json")
     return 0
+
+
+@contextlib.contextmanager
+def _optional_executor(args: argparse.Namespace):
+    """The executor the options ask for, or None (in-process batched code)."""
+    from .executor import make_executor
+
+    if args.workers is None and not args.scheduler and not args.dask_local:
+        yield None
+        return
+    with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
+        yield ex
 
 
 def _executor_args(p: argparse.ArgumentParser) -> None:

@@ -43,6 +43,16 @@ class Executor:
     def close(self) -> None:
         pass
 
+    def gather(self, fn, tasks: list[dict], what: str = "chunk") -> list[Any]:
+        """Run ``fn`` on every task (dicts with an ``"i"`` key) and return the values in
+        task order; a failed task raises with its error."""
+        values = {}
+        for i, value, err in self.map(fn, tasks, key=lambda t: t["i"]):
+            if err is not None:
+                raise RuntimeError(f"{what} {i} failed: {err}")
+            values[i] = value
+        return [values[t["i"]] for t in tasks]
+
     def __enter__(self):
         return self
 

@@ -150,8 +150,8 @@ def simulate(
         The plant (its parameters may differ from the controller's model).
     controller : Controller or NMPCController
         Anything with ``step(t, x, reference) -> ControlCommand``. A controller with
-        an attribute ``dt`` is sampled every ``dt`` seconds (a multiple of
-        ``dt_control``) and held in between.
+        an attribute ``sample_time`` (not None) is sampled every ``sample_time``
+        seconds (a multiple of ``dt_control``) and held in between.
     reference : Reference
     t_final : float
         Duration (s); default ``Params.t_final`` (10 s).
@@ -200,7 +200,7 @@ def simulate(
         raise OptionError(
             f"dt_log = {dt_log} s must be a whole multiple of dt_control = {dt_control} s"
         )
-    ctrl_dt = getattr(controller, "dt", None)
+    ctrl_dt = getattr(controller, "sample_time", None)
     n_ctrl_every = 1
     if ctrl_dt is not None:
         n_ctrl_every = round(ctrl_dt / dt_control)
@@ -221,6 +221,8 @@ def simulate(
         x = np.concatenate([q_r0, dq_r0, [p.P_mean]])
         cmd = controller.step(0.0, x, reference)
         x[8] = cmd.pressure_ref  # the static pressure the allocation asks for
+        if hasattr(controller, "reset"):
+            controller.reset()  # a stateful controller must not keep that trial step
     else:
         x = plant_model.check_x(x0).copy()
     h1_lo, h1_hi = p.h1_range
@@ -301,8 +303,10 @@ def simulate(
         bar.close()
     n = k_log
     arrays = {key: val[:n] for key, val in log.items()}
+    solve_times = [st.solve_time for st in getattr(controller, "stats", [])]
     meta = {
         "controller": controller.describe() if hasattr(controller, "describe") else {},
+        "solve_times": solve_times,
         "reference": reference.name,
         "t_final": t_final,
         "dt_control": dt_control,

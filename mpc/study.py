@@ -66,6 +66,8 @@ DEFAULT_CONTROLLERS: dict[str, dict[str, Any]] = {
     },
     # computed torque with the same natural frequency, critically damped
     "pd (tuned)": {"kind": "pd", "level": "acceleration", "Kp": 900.0, "Kd": 60.0},
+    # real-time iteration NMPC (10 ms, N = 20) with the 1 ms tension cascade (docs/nmpc.md)
+    "nmpc (rti)": {"kind": "nmpc", "mode": "rti", "horizon": 20, "dt": 0.01},
 }
 
 _STUDY_KEYS = {
@@ -160,9 +162,9 @@ METRIC_ROWS = (
     ("tension bound violation", "tension_violation", "N"),
     ("pressure bound violation", "pressure_violation", "Pa"),
     ("allocation failures", "alloc_failures", "steps"),
-    ("step time median", "step_time_median", "µs"),
-    ("step time p99", "step_time_p99", "µs"),
-    ("step time max", "step_time_max", "µs"),
+    ("step (or solve) time median", "step_time_median", "µs"),
+    ("step (or solve) time p99", "step_time_p99", "µs"),
+    ("step (or solve) time max", "step_time_max", "µs"),
 )
 
 
@@ -170,7 +172,10 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
     """Table III metrics and more of one run."""
     e, de = res.errors()
     T, P = res.tensions, res.pressure
-    st = res.step_time * 1e6 if res.step_time.size else np.array([np.nan])
+    # an optimising controller reports its solves; others the wall time of each step
+    solves = np.asarray(res.metadata.get("solve_times") or [], dtype=float)
+    st = solves * 1e6 if solves.size else res.step_time * 1e6
+    st = st if st.size else np.array([np.nan])
     out = {
         "max_angle_error": float(np.max(np.abs(e[:, :3]))),
         "max_angle_rate_error": float(np.max(np.abs(de[:, :3]))),

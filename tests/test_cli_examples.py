@@ -47,6 +47,11 @@ def test_analysis_commands(capsys, tmp_path):
         == 0
     )
     assert (tmp_path / "fig4_design.png").exists() and (tmp_path / "design.npz").exists()
+    serial = capsys.readouterr().out
+    # the same sweep through a local pool of 2 workers prints the same optimum
+    assert main(["design", "--n", "5", "--grid", "5", "4", "4", "--workers", "2", "--quiet"]) == 0
+    pooled = capsys.readouterr().out
+    assert serial.splitlines()[1] == pooled.splitlines()[1]
     assert (
         main(["workspace", "--n", "9", "--grid", "5", "5", "5", "--out", str(tmp_path), "--quiet"])
         == 0

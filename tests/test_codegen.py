@@ -80,6 +80,8 @@ def test_codegen_cli_and_bad_options(tmp_path, capsys):
 
     with pytest.raises(OptionError, match=r"controller = 'lqr' is not valid"):
         export_controller("lqr", tmp_path)
+    with pytest.raises(OptionError, match=r"NMPC C export is not available"):
+        export_controller("nmpc", tmp_path)
     with pytest.raises(OptionError, match=r"prefix = '9x' must be a C identifier"):
         export_controller("pd", tmp_path, prefix="9x")
     assert (

@@ -1,0 +1,94 @@
+"""NMPC with tension and pressure bounds (issue 6)."""
+
+import numpy as np
+import pytest
+
+from cpppms_ocp import OptionError
+from cpppms_ocp.references import make_reference
+from mpc import PDController, simulate
+from mpc.nmpc import NMPCController
+
+pytestmark = pytest.mark.slow
+NOD = make_reference("nod", amplitude=0.2, period=4.0)
+
+
+@pytest.fixture(scope="module")
+def nmpc(model):
+    return NMPCController(model)
+
+
+def test_tracks_the_nod_on_the_nominal_plant(model, nmpc):
+    res = simulate(model, nmpc, NOD, 2.0, 1e-3, uncertainty="none")
+    e, _ = res.errors()
+    assert not res.diverged, res.reason
+    assert np.max(np.abs(e[:, :3])) < 3e-3  # rad
+    assert np.max(np.abs(e[:, 3])) < 1e-3  # m
+    assert all(s.status == "optimal" for s in nmpc.stats)
+
+
+def test_keeps_bounds_on_the_circle_with_uncertainty(model, nmpc):
+    """eq. 54 with the eq. 55 uncertainty: no tension or pressure bound violated on
+    the plant, and every plan within the bounds."""
+    p = model.params
+    res = simulate(model, nmpc, make_reference("circle"), 3.0, 1e-3, seed=2)
+    assert not res.diverged, res.reason
+    assert p.f_min <= np.min(res.tensions) and np.max(res.tensions) <= p.f_max
+    assert p.P_min <= np.min(res.pressure) and np.max(res.pressure) <= p.P_max
+    assert max(s.violation for s in nmpc.stats) == 0.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open (issue 6): one Gauss-Newton QP per sample does "
+    "not keep the soft bounds on a reference beyond the actuators",
+)
+def test_keeps_tensions_in_bounds_where_pd_cannot(model, nmpc):
+    """A step to beta = gamma = 0.95 rad, outside the statically feasible workspace:
+    PD's allocation fails; the NMPC should keep the plant's tensions in the bounds."""
+    p = model.params
+    ref = make_reference("step", target=[0.0, 0.95, 0.95, 0.4], t_step=0.1, duration=0.4)
+    pd = simulate(
+        model,
+        PDController(model, level="acceleration", Kp=900, Kd=60),
+        ref,
+        1.0,
+        1e-3,
+        uncertainty="none",
+        max_alloc_failures=10**6,
+    )
+    assert pd.alloc_failures > 0
+    res = simulate(model, nmpc, ref, 1.0, 1e-3, uncertainty="none")
+    tol = 2.0  # N: the 1 ms inverse-law loop's own error
+    assert np.min(res.tensions) >= p.f_min - tol
+    assert np.max(res.tensions) <= p.f_max + tol
+
+
+def test_rti_and_ipopt_agree_on_an_easy_reference(model):
+    """Same OCP (N = 5), the first sample from the reference: RTI's Gauss-Newton step
+    and IPOPT's converged solution give nearly the same first command."""
+    rti = NMPCController(model, horizon=5, inner="none")
+    ipopt = NMPCController(model, horizon=5, inner="none", mode="ipopt", max_iter=100)
+    q_r, dq_r, _ = NOD(0.0)
+    x = np.concatenate([q_r, dq_r, [299561.5]])
+    for _ in range(3):  # RTI: a few iterations at the same sample converge to the NLP
+        a = rti.step(0.0, x, NOD)
+        rti._theta = None
+    b = ipopt.step(0.0, x, NOD)
+    np.testing.assert_allclose(a.theta, b.theta, atol=1e-6)
+    np.testing.assert_allclose(a.dtheta, b.dtheta, atol=2e-2 * max(1.0, np.abs(b.dtheta).max()))
+    np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-2)
+
+
+def test_bad_options_raise(model):
+    with pytest.raises(OptionError, match=r"unknown option\(s\) \['horizn'\] for NMPCController"):
+        NMPCController(model, horizn=10)
+    with pytest.raises(OptionError, match=r"mode = 'sqp' is not valid; valid modes: rti, ipopt"):
+        NMPCController(model, mode="sqp")
+    with pytest.raises(OptionError, match=r"horizon = 1 must be an integer >= 2"):
+        NMPCController(model, horizon=1)
+    with pytest.raises(OptionError, match=r"qp_solver = 'gurobi' is not valid"):
+        NMPCController(model, qp_solver="gurobi")
+    with pytest.raises(OptionError, match=r"w_tension = -1 must be > 0"):
+        NMPCController(model, w_tension=-1)
+    with pytest.raises(OptionError, match=r"inner = 'pid' is not valid"):
+        NMPCController(model, inner="pid")
