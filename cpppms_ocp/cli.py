@@ -193,12 +193,7 @@ def cmd_design(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             executor=ex,
         )
-    print(res.summary())
-    if args.out:
-        out = Path(args.out)
-        files = res.save(out) + design_figure(res, out)
-        print(f"written: {', '.join(files)}")
-    return 0
+    return _report(res, args.out, design_figure)
 
 
 def cmd_workspace(args: argparse.Namespace) -> int:
@@ -217,12 +212,7 @@ def cmd_workspace(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             executor=ex,
         )
-    print(res.summary())
-    if args.out:
-        out = Path(args.out)
-        files = res.save(out) + workspace_figures(res, out)
-        print(f"written: {', '.join(files)}")
-    return 0
+    return _report(res, args.out, workspace_figures)
 
 
 def cmd_codegen(args: argparse.Namespace) -> int:
@@ -280,6 +270,15 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     )
     print(res.markdown())
     print(f"\nwritten: {', '.join(res.files)} and {args.out}/runs/*.json")
+    return 0
+
+
+def _report(res, out, figures) -> int:
+    """Print a result's summary; with ``out``, save its data and figures there."""
+    print(res.summary())
+    if out:
+        files = res.save(Path(out)) + figures(res, Path(out))
+        print(f"written: {', '.join(files)}")
     return 0
 
 
