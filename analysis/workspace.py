@@ -26,6 +26,17 @@ __all__ = [
 ]
 
 
+_ALLOCATORS: dict[int, Allocator] = {}
+
+
+def _batch_allocator(model: CpppmsModel) -> Allocator:
+    """One interpreted realtime allocator per model (its Function is mapped in batch)."""
+    key = id(model)
+    if key not in _ALLOCATORS or _ALLOCATORS[key].model is not model:
+        _ALLOCATORS[key] = Allocator(model, "realtime", compile=False)
+    return _ALLOCATORS[key]
+
+
 def static_feasibility_batch(
     model: CpppmsModel, qs, dqs=None, ws=None, chunk: int = 5000, progress: bool = False
 ) -> np.ndarray:
@@ -37,8 +48,7 @@ def static_feasibility_batch(
     """
     qs = np.asarray(qs, dtype=float)
     n = len(qs)
-    alloc = Allocator(model, "realtime", compile=False)
-    fn = alloc.function
+    fn = _batch_allocator(model).function
     qsym = ca.SX.sym("q", 4)
     grav = ca.Function("g", [qsym], [model.gravity(qsym)])
     dqs = np.zeros((n, 4)) if dqs is None else np.asarray(dqs, dtype=float)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .compiled import BufferedFunction
 from .errors import OptionError
 
 __all__ = ["REFERENCES", "Reference", "make_reference"]
@@ -34,21 +35,30 @@ class Reference:
     function: ca.Function
     description: str
 
+    def __post_init__(self):
+        # evaluated in place on numpy buffers (no per-call argument conversion), with
+        # dense outputs: a constant coordinate is a structural zero of the expression
+        t = ca.SX.sym("t")
+        dense = ca.Function(
+            self.function.name() + "_dense", [t], [ca.densify(v) for v in self.function.call([t])]
+        )
+        object.__setattr__(self, "_dense", dense)
+        object.__setattr__(self, "_fast", BufferedFunction(dense))
+        object.__setattr__(self, "_maps", {})  # mapped Functions by batch size
+
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q_r, dq_r, ddq_r)`` at time ``t`` (s) as numpy arrays."""
-        q, dq, ddq = self.function(float(t))
-        return (
-            np.array(q.full()).ravel(),
-            np.array(dq.full()).ravel(),
-            np.array(ddq.full()).ravel(),
-        )
+        q, dq, ddq = self._fast(float(t))
+        return q, dq, ddq
 
     def sample(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Batch evaluation over ``times`` (n,): arrays of shape (n, 4)."""
-        times = np.asarray(times, dtype=float).reshape(1, -1)
-        f = self.function.map(times.shape[1])
-        q, dq, ddq = f(times)
-        return tuple(np.array(v.full()).T for v in (q, dq, ddq))
+        times = np.asarray(times, dtype=float).reshape(-1)
+        n = times.size
+        if n not in self._maps:  # built once per size, not per call
+            self._maps[n] = BufferedFunction(self._dense.map(n))
+        q, dq, ddq = (v.reshape(n, 4) for v in self._maps[n](times))
+        return q, dq, ddq
 
 
 def _smoothstep(x):

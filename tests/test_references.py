@@ -39,3 +39,17 @@ def test_bad_reference_raises():
         make_reference("spiral")
     with pytest.raises(OptionError, match="must be > 0"):
         make_reference("nod", period=0.0)
+
+
+@pytest.mark.parametrize("name", REFERENCES)
+def test_buffered_evaluation_equals_the_function(name):
+    """In-place evaluation (dense outputs) equals the Function, whose constant
+    coordinates are structural zeros."""
+    ref = make_reference(name, target=[0.1, 0.2, -0.1, 0.42])
+    times = [0.0, 0.7, 1.3, 2.9]
+    qs, dqs, ddqs = ref.sample(times)
+    for i, t in enumerate(times):
+        expected = [np.array(v.full()).ravel() for v in ref.function(t)]
+        for got, exp, batch in zip(ref(t), expected, (qs[i], dqs[i], ddqs[i])):
+            np.testing.assert_allclose(got, exp, atol=1e-15)
+            np.testing.assert_allclose(batch, exp, atol=1e-15)
