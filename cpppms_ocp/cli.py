@@ -295,7 +295,11 @@ def _optional_executor(args: argparse.Namespace):
 
 
 def _executor_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, help="local worker processes (0: in-process)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="local worker processes (0: in-process; montecarlo default: all cores)",
+    )
     p.add_argument("--scheduler", help="Dask scheduler address, tcp://host:port")
     p.add_argument(
         "--dask-local",
@@ -419,14 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--perturb",
         help="TOML of fractions, e.g. E = 0.1 (default: +-10 %% on E, k_s, m_u, a, b, A_e)",
     )
-    p.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
-    p.add_argument("--scheduler", help="Dask scheduler address, tcp://host:port")
-    p.add_argument(
-        "--dask-local",
-        dest="dask_local",
-        type=int,
-        help="start a local Dask cluster with N workers",
-    )
+    _executor_args(p)
     p.add_argument("--seed", type=int, default=0, help="first uncertainty seed")
     p.add_argument("--t-final", dest="t_final", type=float)
     p.add_argument("--config")
