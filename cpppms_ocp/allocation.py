@@ -475,7 +475,7 @@ class Allocator:
                 {"h": ca.Sparsity.diag(6), "a": ca.Sparsity.dense(4, 6)},
                 {**_backend_defaults(backend), **user},
             )
-        self._qp_fast = BufferedFunction(self._qp)
+        self._qp_fast = BufferedFunction(self._qp, via_call=backend == "hpipm")
         self._qp_in = {n: i for i, n in enumerate(self._qp.name_in())}
         fixed = self._qp_fast.inputs
         fixed[self._qp_in["h"]][:] = prob.weights

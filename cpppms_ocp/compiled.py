@@ -111,7 +111,13 @@ class BufferedFunction:
     Parameters
     ----------
     function : casadi.Function
-        Inputs and outputs must be dense column vectors (or scalars).
+        The arrays hold the nonzeros of each input and output (for dense column
+        vectors, the vectors themselves).
+    via_call : bool
+        Evaluate through an ordinary call instead of ``Function.buffer()``, with the
+        same arrays. Needed for CasADi's HPIPM interface (CasADi 3.8.2): evaluated
+        through a buffer, it returns the first call's solution on every later call
+        (``tests/test_allocation.py::test_each_qp_backend`` checks a sequence).
 
     Examples
     --------
@@ -119,10 +125,14 @@ class BufferedFunction:
     >>> out0, out1 = fast(q, w)             # numpy arrays, copies of the outputs
     """
 
-    def __init__(self, function: ca.Function):
+    def __init__(self, function: ca.Function, *, via_call: bool = False):
         self.function = function
         self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
         self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        if via_call:
+            self._buffer = None
+            self._eval = self._call
+            return
         self._buffer, self._eval = function.buffer()
         for i, a in enumerate(self.inputs):
             self._buffer.set_arg(i, memoryview(a))
@@ -135,6 +145,12 @@ class BufferedFunction:
         self._eval()
         return [r.copy() for r in self.outputs]
 
+    def _call(self) -> None:
+        f = self.function
+        args = [ca.DM(f.sparsity_in(i), a) for i, a in enumerate(self.inputs)]
+        for dst, res in zip(self.outputs, f.call(args)):
+            dst[:] = res.nonzeros()
+
     def stats(self) -> dict:
         """Statistics of the last evaluation (solvers: status, iterations, ...)."""
-        return self._buffer.stats()
+        return self.function.stats() if self._buffer is None else self._buffer.stats()

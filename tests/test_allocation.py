@@ -164,13 +164,15 @@ def test_infeasible_demand_least_violation(model, allocators):
 
 @pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_each_qp_backend(model, backend, allocators):
+    """A sequence of demands: each answer must be the new demand's (a solver that
+    kept returning its first solution would fail here)."""
     alloc = Allocator(model, "qp", backend=backend)
     q = np.array([0.1, -0.2, 0.3, 0.42])
-    w = np.array([0.5, -1.0, 2.0, 25.0])
-    res = alloc.solve(q, np.zeros(4), w)
-    ref = allocators["realtime"].solve(q, np.zeros(4), w)
-    assert res.success, res.message
-    np.testing.assert_allclose(res.tensions, ref.tensions, rtol=1e-5)
+    for w in ([0.5, -1.0, 2.0, 25.0], [-1.0, 0.5, -2.0, 30.0], [2.0, 1.0, 0.0, 20.0]):
+        res = alloc.solve(q, np.zeros(4), np.array(w))
+        ref = allocators["realtime"].solve(q, np.zeros(4), np.array(w))
+        assert res.success, res.message
+        np.testing.assert_allclose(res.tensions, ref.tensions, rtol=1e-5)
     assert res.method == f"qp/{backend}"
 
 
