@@ -214,6 +214,7 @@ class CpppmsModel:
         ``inverse_dynamics(q, dq, ddq) -> tau``.
     Actuators (eq. 12-31):
         ``tensions(q, dq, theta)`` (exact slack), ``tensions_smooth(q, dq, theta)``,
+        ``tensions_taut(q, dq, theta)`` (the elastic law without the slack clamp),
         ``winch_angles(q, dq, T) -> theta`` (inverse cable law),
         ``muscle_force(q, P)``, ``support_force(q, P)``, ``support_pressure(q, f_p)``,
         ``valve_mass_flow(P, U)``, ``pressure_rate(q, dq, P, U)`` and ``*_smooth``
@@ -310,6 +311,7 @@ class CpppmsModel:
             )
             # a cable cannot push, even while its damper shortens: smooth clamp at 0
             T_smooth = smooth_pos(T_raw_s, k_a * p.slack_eps)
+            T_taut = k_a * delta + p.mu * dS
             theta_inv = (S - (T_in - p.mu * dS) / k_a) / p.R_p
             theta_rate = (1 - (T_in - p.mu * dS) / EA) * dS / p.R_p
         else:  # "paper": eq. 27-31 as printed (MODEL.md section 3)
@@ -318,6 +320,7 @@ class CpppmsModel:
             T_smooth = k_a * smooth_pos(delta, p.slack_eps) - p.mu * dS * smooth_step(
                 delta, p.slack_eps
             )
+            T_taut = k_a * delta - p.mu * dS
             theta_inv = (S + (T_in + p.mu * dS) / k_a) / p.R_p
             theta_rate = (1 + (T_in + p.mu * dS) / EA) * dS / p.R_p
 
@@ -435,6 +438,16 @@ class CpppmsModel:
             "tensions_smooth",
             [q, dq, theta],
             [T_smooth],
+            ["q", "dq", "theta"],
+            ["T"],
+            [vq, vdq, v5],
+        )
+        # the taut-cable law without the slack clamp: affine in theta, equal to the
+        # tension wherever it is positive; its gradient never vanishes (NMPC bounds)
+        self.tensions_taut = fn(
+            "tensions_taut",
+            [q, dq, theta],
+            [T_taut],
             ["q", "dq", "theta"],
             ["T"],
             [vq, vdq, v5],

@@ -12,6 +12,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cpppms_ocp.allocation import AllocationStatus
+from cpppms_ocp.compiled import BufferedFunction
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.model import CpppmsModel
@@ -212,6 +213,10 @@ def simulate(
     plant = plant or Plant(plant_model, substep=substep, compile=compile)
     stepper = plant.stepper(dt_control, hold)
     tension_fn = plant_model.tensions
+    # the plant's tensions and pressure at both ends of every control interval, not
+    # only at the log times: the bound checks of the study use this envelope
+    tension_fast = BufferedFunction(plant_model.tensions)
+    T_lo, T_hi, P_lo, P_hi = np.inf, -np.inf, np.inf, -np.inf
     rng = np.random.default_rng(seed)
     n_steps = round(t_final / dt_control)
     n_log = n_steps // n_log_every + 1
@@ -292,6 +297,12 @@ def simulate(
         since = (k % n_ctrl_every) * dt_control
         theta = cmd.theta + (cmd.dtheta * since if hold == "feedforward" else 0.0)
         x_next = stepper(x, theta, cmd.dtheta, cmd.U, r)[0]
+        theta_end = theta + (cmd.dtheta * dt_control if hold == "feedforward" else 0.0)
+        T_start = tension_fast(x[:4], x[4:8], theta)[0]
+        T_end = tension_fast(x_next[:4], x_next[4:8], theta_end)[0]
+        T_lo = min(T_lo, T_start.min(), T_end.min())
+        T_hi = max(T_hi, T_start.max(), T_end.max())
+        P_lo, P_hi = min(P_lo, x[8], x_next[8]), max(P_hi, x[8], x_next[8])
         why = _diverging(x_next, h1_lo, h1_hi, p)
         if why:
             diverged, diverged_at, reason = True, t + dt_control, why
@@ -316,6 +327,9 @@ def simulate(
         "seed": seed,
         "substep": plant.substep,
         "cable_law": p.cable_law,
+        # extremes on the plant over every control interval (both ends), N and Pa
+        "tension_range": [float(T_lo), float(T_hi)] if np.isfinite(T_lo) else None,
+        "pressure_range": [float(P_lo), float(P_hi)] if np.isfinite(P_lo) else None,
     }
     return SimulationResult(
         **arrays,

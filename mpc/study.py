@@ -172,6 +172,9 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
     """Table III metrics and more of one run."""
     e, de = res.errors()
     T, P = res.tensions, res.pressure
+    # the plant's extremes over every control interval when the run recorded them
+    T_lo, T_hi = res.metadata.get("tension_range") or (np.min(T), np.max(T))
+    P_lo, P_hi = res.metadata.get("pressure_range") or (np.min(P), np.max(P))
     # an optimising controller reports its solves; others the wall time of each step
     solves = np.asarray(res.metadata.get("solve_times") or [], dtype=float)
     st = solves * 1e6 if solves.size else res.step_time * 1e6
@@ -183,12 +186,12 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
         "max_length_rate_error": float(np.max(np.abs(de[:, 3]))),
         "rms_angle_error": float(np.sqrt(np.mean(e[:, :3] ** 2))),
         "rms_length_error": float(np.sqrt(np.mean(e[:, 3] ** 2))),
-        "min_tension": float(np.min(T)),
-        "max_tension": float(np.max(T)),
-        "min_pressure": float(np.min(P)),
-        "max_pressure": float(np.max(P)),
-        "tension_violation": float(max(0.0, params.f_min - np.min(T), np.max(T) - params.f_max)),
-        "pressure_violation": float(max(0.0, params.P_min - np.min(P), np.max(P) - params.P_max)),
+        "min_tension": float(T_lo),
+        "max_tension": float(T_hi),
+        "min_pressure": float(P_lo),
+        "max_pressure": float(P_hi),
+        "tension_violation": float(max(0.0, params.f_min - T_lo, T_hi - params.f_max)),
+        "pressure_violation": float(max(0.0, params.P_min - P_lo, P_hi - params.P_max)),
         "alloc_failures": int(res.alloc_failures),
         "step_time_median": float(np.median(st)),
         "step_time_p99": float(np.percentile(st, 99)),

@@ -340,6 +340,15 @@ def test_cable_law_eq30_31(params, rng, law):
     theta_inv = arr(m.winch_angles(q, dq, T)).ravel()
     np.testing.assert_allclose(theta_inv[taut], theta[taut], rtol=1e-12)
     assert np.all(T >= 0.0)
+    # the taut law: the tension wherever that is positive, affine in theta everywhere
+    T_taut = arr(m.tensions_taut(q, dq, theta)).ravel()
+    pos = expected > 0
+    np.testing.assert_allclose(T_taut[pos], expected[pos], rtol=1e-12)
+    damping = p.mu * dS if law == "physical" else -p.mu * dS
+    np.testing.assert_allclose(T_taut, EA / S * stretch + damping, rtol=1e-9, atol=1e-12)
+    dT = arr(m.tensions_taut(q, dq, theta + 1e-3)).ravel() - T_taut
+    sign = -1.0 if law == "physical" else 1.0  # physical: R_p theta is the free length
+    np.testing.assert_allclose(dT, sign * EA / S * p.R_p * 1e-3, rtol=1e-6)
 
 
 def test_smoothed_slack_tends_to_exact(params, rng):
