@@ -1,29 +1,26 @@
-"""Nonlinear MPC with tension and pressure bounds (issue 6).
+"""Nonlinear MPC with tension and pressure bounds (issue 6; docs/nmpc.md).
 
-Formulation (docs/nmpc.md):
-
-- Augmented state ``xa = [q, dq, P, theta]`` (14): the winch angles are integrated
-  states with rate inputs, so the planned winch trajectory between samples is
-  ``theta(t) = theta_k + v_k (t - t_k)``, exactly the rate feed-forward hold the
-  simulator applies. Input ``u = [v (5, rad/s), U_p (V)]``.
+- Augmented state ``z = [q, dq, P / P_mean, theta]`` (14): the winch angles are
+  integrated states with rate inputs, ``u = [v (5, rad/s), U_p (V)]``.
 - Prediction: the smoothed plant model (``CpppmsModel.ode_smooth``) with the
-  implicit midpoint rule (one-stage Gauss-Legendre collocation), imposed as a
-  multiple-shooting equality per stage:
-  ``xa_{k+1} = xa_k + h F((xa_k + xa_{k+1}) / 2, u_k)``. The rule is A-stable: the
-  stiff cable modes (~286 rad/s, ``|lambda| h`` = 2.9 at h = 10 ms, beyond explicit
-  RK4's stability limit of 2.8) stay bounded at any step.
+  linearly implicit trapezoidal rule ``z+ = z + h (I - h/2 J)^-1 F(z, u)``, A-stable,
+  so the stiff cable modes (``|lambda| h`` = 2.9 at h = 10 ms, beyond explicit RK4's
+  limit of 2.8) stay bounded at any step.
 - Cost (least squares, Gauss-Newton): tracking of q and dq, tensions near the mean
-  force and the pressure near the mean pressure (the allocation's redundancy
-  resolution), effort (v, U_p) and smoothness (changes of u).
-- Constraints at every stage: ``f_min <= T_i <= f_max`` (smoothed law), ``P_min <= P
-  <= P_max``, ``|U_p| <= U_max``, ``|v_i| <= v_max``. ``soft=True`` (default) relaxes
-  the tension and pressure bounds by slacks with a heavy quadratic penalty, so the
-  solver never reports infeasible in closed loop.
-
-Modes: ``"ipopt"`` solves the NLP to convergence each step, warm-started from the
-shifted solution. ``"rti"`` is a real-time iteration: one Gauss-Newton QP per step
-at the shifted solution, with the QP data from one compiled CasADi Function and a
-sparse QP backend (``qp_solver``, default OSQP), warm-started by shifting.
+  force and the pressure near the mean pressure (the redundancy resolution), effort,
+  the change of the first input, and the bound slacks (quadratic plus an exact L1
+  term).
+- Constraints on the state reached by every stage (stages 1..N):
+  ``f_min + m <= T_i <= f_max - m`` on the taut-cable law (``m`` =
+  ``tension_margin``), ``P_min <= P <= P_max``; ``|U_p| <= U_max``,
+  ``|v_i| <= v_max`` on every input. ``soft=True`` (default) relaxes the path rows by
+  one slack per stage, so the QP is always feasible.
+- Modes: ``"rti"``, one Gauss-Newton QP per sample (data from one compiled
+  Function of mapped per-stage SX Functions; HPIPM by default), warm-started by
+  shifting; ``"ipopt"``, the same NLP solved to convergence each sample.
+- ``inner="tension"`` (default): a 1 ms cascade applies the plan; the inverse cable
+  law sets the pulleys for the planned tensions, projected on the bounds, and the
+  valve follows the planned pressure under a rate guard that keeps ``P`` in bounds.
 """
 
 from __future__ import annotations
@@ -54,16 +51,18 @@ _DEFAULTS: dict[str, Any] = {
     "mode": "rti",
     "qp_solver": "hpipm",
     "soft": True,
-    "w_q": (100.0, 100.0, 100.0, 100.0),  # 1 / (10 mrad), 1 / (10 mm)
-    "w_dq": (5.0, 5.0, 5.0, 5.0),
+    "w_q": (1000.0, 1000.0, 1000.0, 1000.0),  # 1 / (1 mrad), 1 / (1 mm)
+    "w_dq": (10.0, 10.0, 10.0, 10.0),  # 1 / (0.1 rad/s), 1 / (0.1 m/s)
     "w_terminal": 3.0,  # multiplies the tracking weights at the last stage
     "w_tension": 0.3,  # on (T - f_mean) / f_mean
     "w_pressure": 0.3,  # on (P - P_mean) / P_mean
     "w_v": 0.02,  # on v (rad/s)
     "w_U": 0.05,  # on U_p / U_max
     "w_dv": 0.05,  # on changes of v between stages (rad/s)
-    "w_slack": 1e6,  # on the bound slacks (N / f_mean, Pa / P_mean): bounds win over tracking
+    "w_slack": 1e10,  # quadratic, on the bound slacks (N / f_mean, Pa / P_mean)
+    "w_slack_l1": 1e6,  # linear (exact penalty) on the same slacks: bounds win over tracking
     "v_max": 30.0,  # rad/s
+    "tension_margin": 1.0,  # N: plan and inner loop keep [f_min + m, f_max - m]
     "max_iter": 50,  # ipopt
     "compile": None,
     "inner": "tension",  # "tension": 1 ms inverse-law loop on the plan; "none": open loop
@@ -77,7 +76,8 @@ class NMPCStats:
     solve_time: float
     iterations: int
     status: str
-    violation: float  # largest bound violation of the predicted plan (N or Pa)
+    tension_violation: float  # largest tension bound violation of the predicted plan (N)
+    pressure_violation: float  # largest pressure bound violation of the predicted plan (Pa)
 
 
 class NMPCController:
@@ -91,17 +91,32 @@ class NMPCController:
     dt : float
         Sampling step and stage length (s).
     mode : {"rti", "ipopt"}
-    qp_solver : {"osqp", "qpoases", "hpipm", "qrqp"}
-        QP backend of the RTI mode.
+        One Gauss-Newton QP per sample, or IPOPT to convergence.
+    qp_solver : {"hpipm", "osqp", "qpoases", "qrqp"}
+        QP backend of the RTI mode (HPIPM: Riccati interior point on the stage
+        structure).
     soft : bool
-        Slack-penalised tension and pressure bounds.
-    w_* : weights of the cost terms (see ``_DEFAULTS`` in the source for units).
+        Slack-penalised tension and pressure bounds (one slack per stage).
+    w_q, w_dq : float or 4 floats
+        Tracking weights (1/rad or 1/m; 1/(rad/s) or 1/(m/s)).
+    w_terminal, w_tension, w_pressure, w_v, w_U, w_dv : float
+        Terminal factor, redundancy (on T / f_mean - 1 and P / P_mean - 1), effort
+        (on v in rad/s and U_p / U_max) and first-input change weights.
+    w_slack, w_slack_l1 : float
+        Quadratic and linear weights of the slacks (in units of f_mean and P_mean).
     v_max : float
         Winch rate limit (rad/s).
+    tension_margin : float
+        Margin inside [f_min, f_max] kept by the plan and the inner loop (N), for the
+        1 ms hold between inner-loop updates; in [0, (f_max - f_min) / 2).
     max_iter : int
         IPOPT iteration limit.
     compile : bool or None
-        Compile the RTI data Function with the system C compiler.
+        Compile the RTI data Function with the system C compiler (default: if one
+        is found).
+    inner : {"tension", "none"}
+        The 1 ms cascade on the plan (default), or the plan's winch rates and valve
+        voltage held open loop for ``dt`` (the simulator then samples every ``dt``).
     """
 
     name = "nmpc"
@@ -137,10 +152,16 @@ class NMPCController:
             "w_U",
             "w_dv",
             "w_slack",
+            "w_slack_l1",
             "v_max",
         ):
             if not (isinstance(o[key], (int, float)) and o[key] > 0):
                 raise OptionError(f"{key} = {o[key]!r} must be > 0")
+        p = model.params
+        half = 0.5 * (p.f_max - p.f_min)
+        m_t = o["tension_margin"]
+        if not (isinstance(m_t, (int, float)) and 0.0 <= m_t < half):
+            raise OptionError(f"tension_margin = {m_t!r} N must be in [0, {half:g}) N")
         for key in ("w_q", "w_dq"):
             arr = np.asarray(o[key], dtype=float).reshape(-1)
             if arr.size == 1:
@@ -161,158 +182,152 @@ class NMPCController:
         self.reset()
 
     # ------------------------------------------------------------------ build
-    def _build(self) -> None:
-        m, p, o, N, h = self.model, self.model.params, self.options, self.N, self.dt
-        nx, nu = 14, 6
-        ns = 6 if o["soft"] else 0  # slacks per stage: 5 tensions + pressure
+    def _stage_functions(self):
+        """SX Functions of one stage (built once): prediction, path rows, residuals."""
+        m, p, o, h = self.model, self.model.params, self.options, self.dt
+        nx, nu, ns = 14, 6, self._ns
         scale = np.ones(nx)
         scale[8] = p.P_mean  # scaled augmented state z = [q, dq, P / P_mean, theta]
         self._scale = scale
         Dz = ca.DM(scale)
         z, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+        s = ca.SX.sym("s", ns)
         xa = Dz * z
-        x, theta = xa[:9], xa[9:]
-        Fz = ca.vertcat(m.ode_smooth(x, ca.vertcat(theta, u[5])), u[:5]) / Dz
-        Jz = ca.jacobian(Fz, z)
-        Minv = ca.SX.sym("Minv", nx, nx)
-        # linearly implicit trapezoidal rule: z+ = z + h (I - h/2 J)^-1 F (A-stable)
-        phi_held = ca.Function("phi_held", [z, u, Minv], [z + h * Minv @ Fz])
-        minv = ca.Function("minv", [z, u], [ca.inv(ca.DM.eye(nx) - 0.5 * h * Jz)])
-        phi = ca.Function("phi", [z, u], [phi_held(z, u, minv(z, u))])
-        self.step_map = phi
-        T = m.tensions_smooth(xa[:4], xa[4:8], theta)
-        T_hat = T / p.f_mean
-        self._tension = ca.Function("T", [z], [T])
-        sk = ca.SX.sym("s", max(ns, 1))
-        sl = sk if ns else ca.DM.zeros(6)
-        path = ca.Function(
-            "path",
-            [z, sk],
-            [ca.vertcat(T_hat + sl[:5], T_hat - sl[:5], z[8] + sl[5], z[8] - sl[5])],
-        )
-        ref, wt = ca.SX.sym("ref", 8), ca.SX.sym("wt")
-        res = [
-            wt * ca.DM(o["w_q"]) * (z[:4] - ref[:4]),
-            wt * ca.DM(o["w_dq"]) * (z[4:8] - ref[4:8]),
-            o["w_tension"] * (T_hat - 1.0),
-            o["w_pressure"] * (z[8] - 1.0),
-        ]
-        if ns:
-            res.append(np.sqrt(o["w_slack"]) * sk)
-        stage_res = ca.Function("stage_res", [z, ref, wt, sk], [ca.vertcat(*res)])
-        term_res = ca.Function("term_res", [z, ref, wt], [ca.vertcat(*res[:4])])
-        up = ca.SX.sym("up", nu)
-        input_res = ca.Function(
-            "input_res", [u], [ca.vertcat(o["w_v"] * u[:5], o["w_U"] * u[5] / p.U_max)]
-        )
-        first_res = ca.Function("first_res", [u, up], [o["w_dv"] * (u[:5] - up[:5])])
+        Fz = ca.vertcat(m.ode_smooth(xa[:9], ca.vertcat(xa[9:], u[5])), u[:5]) / Dz
+        Jz, Ju = ca.jacobian(Fz, z), ca.jacobian(Fz, u)
+        Mz = ca.DM.eye(nx) - 0.5 * h * Jz
+        # linearly implicit trapezoidal rule: z+ = z + h M^-1 F, M = I - h/2 J (A-stable);
+        # one solve gives the step and the Cayley sensitivities with M held:
+        # A = M^-1 (I + h/2 J) = I + h M^-1 J, B = h M^-1 dF/du
+        sol = ca.solve(Mz, ca.horzcat(Fz, Jz, Ju))
+        z_next = z + h * sol[:, 0]
+        A = ca.DM.eye(nx) + h * sol[:, 1 : 1 + nx]
+        B = h * sol[:, 1 + nx :]
+        # exact step (for IPOPT, which differentiates through the solve)
+        z_next_exact = z + h * ca.solve(Mz, Fz)
 
-        # stage-wise variables: [z_0, u_0, s_0, z_1, u_1, s_1, ..., z_N]
+        # path rows on the state reached at the end of the stage, on the taut-cable law:
+        # affine in theta, equal to the tension wherever it is >= f_min > 0, and never
+        # with a vanishing gradient (the smoothed law is flat for a slack cable, from
+        # where a Gauss-Newton step cannot return)
+        zp = ca.SX.sym("zp", nx)
+        xp = Dz * zp
+        T_hat = m.tensions_taut(xp[:4], xp[4:8], xp[9:]) / p.f_mean
+        sl = s if ns else ca.DM.zeros(1)
+        path_expr = ca.vertcat(T_hat + sl, T_hat - sl, zp[8] + sl, zp[8] - sl)
+        path_rows = ca.Function("path_rows", [zp, s], [path_expr])
+        Gz = ca.jacobian(path_expr, zp)
+        Gs = ca.jacobian(path_expr, s)
+        # a margin inside the tension bounds for the inner loop's 1 ms hold
+        margin = o["tension_margin"]
+        fmin, fmax = (p.f_min + margin) / p.f_mean, (p.f_max - margin) / p.f_mean
+        Pmin, Pmax = p.P_min / p.P_mean, p.P_max / p.P_mean
+        self._path_lb = np.array([fmin] * 5 + [-np.inf] * 5 + [Pmin, -np.inf])
+        self._path_ub = np.array([np.inf] * 5 + [fmax] * 5 + [np.inf, Pmax])
+
+        # least-squares residuals (Gauss-Newton) and the exact L1 part of the slack cost
+        ref, up, c0 = ca.SX.sym("ref", 8), ca.SX.sym("u_prev", nu), ca.SX.sym("c0")
+        Tz = m.tensions_taut(xa[:4], xa[4:8], xa[9:]) / p.f_mean
+        track = [
+            ca.DM(o["w_q"]) * (z[:4] - ref[:4]),
+            ca.DM(o["w_dq"]) * (z[4:8] - ref[4:8]),
+        ]
+        redundancy = [o["w_tension"] * (Tz - 1.0), o["w_pressure"] * (z[8] - 1.0)]
+        effort = [
+            o["w_v"] * u[:5],
+            o["w_U"] * u[5] / p.U_max,
+            c0 * o["w_dv"] * (u[:5] - up[:5]),  # c0 = 1 at stage 0: change from the last u
+        ]
+        res = ca.vertcat(*track, *redundancy, *effort, np.sqrt(o["w_slack"]) * s)
+        y = ca.vertcat(z, u, s)
+        Jr = ca.jacobian(res, y)
+        lin = ca.vertcat(ca.DM.zeros(nx + nu), o["w_slack_l1"] * ca.DM.ones(ns))
+        stage_cost = 0.5 * ca.dot(res, res) + ca.dot(lin, y)
+        term = ca.vertcat(*[o["w_terminal"] * r for r in track], *redundancy)
+        Jt = ca.jacobian(term, z)
+        ins, names = [z, u, s, ref, up, c0], ["z", "u", "s", "ref", "u_prev", "c0"]
+        zs = ca.substitute(path_expr, zp, z_next)
+        stage_qp = ca.Function(
+            "nmpc_stage_qp",
+            ins,
+            [
+                z_next,
+                A,
+                B,
+                zs,
+                ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B)),
+                Gs,
+                Jr.T @ Jr,
+                Jr.T @ res + lin,
+            ],
+            names,
+            ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
+        )
+        stage_nlp = ca.Function(
+            "nmpc_stage_nlp",
+            ins,
+            [z_next_exact, path_rows(z_next_exact, s), stage_cost],
+            names,
+            ["z_next", "path", "cost"],
+        )
+        terminal = ca.Function(
+            "nmpc_terminal",
+            [z, ref],
+            [Jt.T @ Jt, Jt.T @ term, 0.5 * ca.dot(term, term)],
+            ["z", "ref"],
+            ["H", "g", "cost"],
+        )
+        T_plant = ca.Function("T_plant", [z], [m.tensions_smooth(xa[:4], xa[4:8], xa[9:])])
+        self._tension = ca.Function("T_taut", [z], [Tz * p.f_mean])
+        return stage_qp, stage_nlp, terminal, T_plant
+
+    def _build(self) -> None:
+        p, o, N = self.model.params, self.options, self.N
+        nx, nu = 14, 6
+        ns = self._ns = 1 if o["soft"] else 0  # one slack per stage: its largest violation
+        stage_qp, stage_nlp, terminal, T_plant = self._stage_functions()
+
+        # stage-wise variables [z_0, u_0, s_0, z_1, ..., z_N]; s_k relaxes the path rows
+        # of z_{k+1} (the state stage k reaches), so every stage 1..N is bounded
         nstage = nx + nu + ns
-        w = ca.MX.sym("w", N * nstage + nx)
+        nw = N * nstage + nx
+        w = ca.MX.sym("w", nw)
         stages = ca.reshape(w[: N * nstage], nstage, N)
         X = ca.horzcat(stages[:nx, :], w[N * nstage :])
         U = stages[nx : nx + nu, :]
-        S = stages[nx + nu :, :] if ns else None
+        S = stages[nx + nu :, :] if ns else ca.MX(0, N)
         x0 = ca.MX.sym("x0", nx)
         REF = ca.MX.sym("ref", 8, N + 1)
         u_prev = ca.MX.sym("u_prev", nu)
-        MINV = ca.MX.sym("Minv", nx, nx * N)
         par = ca.vertcat(x0, ca.vec(REF), u_prev)
+        C0 = ca.DM([[1.0] + [0.0] * (N - 1)])
+        stage_args = [X[:, :N], U, S, REF[:, :N], ca.repmat(u_prev, 1, N), C0]
 
-        def constraints(next_states):
-            Sarg = S if ns else ca.MX.zeros(1, N)
-            P = path.map(N)(X[:, :N], Sarg)
-            rows, lb, ub = [], [], []
-            fmin, fmax = p.f_min / p.f_mean, p.f_max / p.f_mean
-            Pmin, Pmax = p.P_min / p.P_mean, p.P_max / p.P_mean
-            for k in range(N):  # per stage: dynamics to k + 1, then the stage's path rows
-                rows.append(next_states[:, k] - X[:, k + 1])
-                lb += [0.0] * nx
-                ub += [0.0] * nx
-                if k > 0:  # x_0 is measured: no path constraint at stage 0
-                    rows.append(P[:, k])
-                    lb += [fmin] * 5 + [-np.inf] * 5 + [Pmin, -np.inf]
-                    ub += [np.inf] * 5 + [fmax] * 5 + [np.inf, Pmax]
-            return ca.vertcat(*rows), np.array(lb), np.array(ub)
-
-        wts = ca.DM.ones(1, N)
-        R = [
-            stage_res.map(N)(X[:, :N], REF[:, :N], wts, S if ns else ca.MX.zeros(1, N))[:, 1:],
-            input_res.map(N)(U),
-            first_res(U[:, 0], u_prev),
-            term_res(X[:, N], REF[:, N], o["w_terminal"]),
-        ]
-        R = ca.vertcat(*[ca.vec(r) for r in R])
-        lbw, ubw = -np.inf * np.ones(int(w.numel())), np.inf * np.ones(int(w.numel()))
+        lbw, ubw = -np.inf * np.ones(nw), np.inf * np.ones(nw)
         for k in range(N):
             i = k * nstage + nx
             lbw[i : i + 5], ubw[i : i + 5] = -o["v_max"], o["v_max"]
             lbw[i + 5], ubw[i + 5] = -p.U_max, p.U_max
-            if ns:
-                lbw[i + nu : i + nu + ns] = 0.0
+            lbw[i + nu : i + nu + ns] = 0.0
         self._lbw, self._ubw = lbw, ubw
-        self._nw = int(w.numel())
+        self._lbg = np.tile(np.concatenate([np.zeros(nx), self._path_lb]), N)
+        self._ubg = np.tile(np.concatenate([np.zeros(nx), self._path_ub]), N)
+        self._nw = nw
         self._unpack = (N, nx, nu, ns, nstage)
-        Tmap = self._tension.map(N)(X[:, 1:])
         self.violation_fn = ca.Function(
-            "nmpc_violation", [w], [ca.vertcat(Tmap, X[8, 1:] * p.P_mean)]
+            "nmpc_violation", [w], [ca.vertcat(T_plant.map(N)(X[:, 1:]), X[8, 1:] * p.P_mean)]
         )
         self._viol = BufferedFunction(self.violation_fn)
+        self._inner = BufferedFunction(self._inner_loop())
         compile_ = have_compiler() if o["compile"] is None else bool(o["compile"])
         self.compiled = compile_
         if self.mode == "rti":
-            G, self._lbg, self._ubg = constraints(phi_held.map(N)(X[:, :N], U, MINV))
-            J_g = ca.jacobian(G, w)
-            J_r = ca.jacobian(R, w)
-            H = J_r.T @ J_r
-            grad = J_r.T @ R
-            inner = ca.Function("inner", [w, par, MINV], [H, grad, J_g, G])
-            outs = inner(w, par, minv.map(N)(X[:, :N], U))
-            data = ca.Function("nmpc_rti_data", [w, par], outs, ["w", "p"], ["H", "g", "A", "G"])
-            self.rti_data = data
-            self._data = compile_function(data, flags=("-O1",)) if compile_ else data
-            self._H_sp, self._A_sp = H.sparsity(), J_g.sparsity()
-            backend = o["qp_solver"]
-            qp_opts: dict[str, Any] = {"error_on_fail": False}
-            if backend == "osqp":
-                qp_opts["osqp"] = {
-                    "verbose": False,
-                    "eps_abs": 1e-5,
-                    "eps_rel": 1e-5,
-                    "max_iter": 4000,
-                    "polish": False,
-                }
-                qp_opts.update({"warm_start_primal": True, "warm_start_dual": True})
-            elif backend == "qpoases":
-                qp_opts.update({"printLevel": "none", "sparse": True})
-            elif backend == "qrqp":
-                qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
-            elif backend == "hpipm":
-                # the OCP structure, stated: stage k holds [z_k, u_k, s_k]; its rows are the
-                # dynamics to k + 1, then the path constraints of stage k (none at k = 0)
-                qp_opts.update(
-                    {
-                        "N": N,
-                        "nx": [nx] * (N + 1),
-                        "nu": [nu + ns] * N + [0],
-                        "ng": [0] + [12] * (N - 1) + [0],
-                        # RTI needs a good step, not 1e-8 optimality of one linearisation
-                        "hpipm": {
-                            "iter_max": 30,
-                            "mode": "speed",
-                            "res_g_max": 1e-5,
-                            "res_b_max": 1e-7,
-                            "res_d_max": 1e-7,
-                            "res_m_max": 1e-6,
-                        },
-                    }
-                )
-            with quiet_stdout():
-                self._qp = ca.conic("nmpc_qp", backend, {"h": self._H_sp, "a": self._A_sp}, qp_opts)
+            self._build_rti(w, par, X, stage_qp, terminal, stage_args, REF, compile_)
         else:
-            G, self._lbg, self._ubg = constraints(phi.map(N)(X[:, :N], U))
-            nlp = {"x": w, "p": par, "f": 0.5 * ca.dot(R, R), "g": G}
+            zn, path, cost = stage_nlp.map(N)(*stage_args)
+            rows = ca.vertcat(zn - X[:, 1:], path)  # per stage: dynamics, then path rows
+            f = ca.sum2(cost) + terminal(X[:, N], REF[:, N])[2]
+            nlp = {"x": w, "p": par, "f": f, "g": ca.vec(rows)}
             ipopt = {
                 "print_level": 0,
                 "sb": "yes",
@@ -330,7 +345,116 @@ class NMPCController:
                 nlp,
                 {"ipopt": ipopt, "print_time": False, "error_on_fail": False},
             )
-        self._x0_index = np.arange(nx)
+
+    def _inner_loop(self) -> ca.Function:
+        """The 1 ms cascade: winch angles for the planned tensions, valve for the plan.
+
+        - Pulley angles and rates of the inverse cable law for the tensions ``T``
+          (already projected on [f_min, f_max]) at the measured state.
+        - Valve voltage: the plan's ``U_ff`` plus the eq. 52 loop on the planned
+          pressure ``P_plan``, then limited so that the exact pressure rate keeps
+          ``P`` inside [P_min, P_max]: ``rate <= alpha (P_max - P)`` and
+          ``rate >= alpha (P_min - P)`` with ``alpha = 500 1/s``. The rate is
+          piecewise linear in U (filling for U > 0, exhausting for U < 0).
+        """
+        m, p = self.model, self.model.params
+        x, T = ca.SX.sym("x", 9), ca.SX.sym("T", 5)
+        U_ff, P_plan = ca.SX.sym("U_ff"), ca.SX.sym("P_plan")
+        q, dq, P = x[:4], x[4:8], x[8]
+        theta = m.winch_angles(q, dq, T)
+        dtheta = m.winch_rates(q, dq, T)
+        e = P_plan - P
+        U = U_ff + ca.if_else(e <= 0, p.k1 * e, p.k2 * e)
+        r0 = m.pressure_rate(q, dq, P, 0.0)
+        fill = ca.fmax((m.pressure_rate(q, dq, P, p.U_max) - r0) / p.U_max, 1e-9)
+        exhaust = ca.fmax((r0 - m.pressure_rate(q, dq, P, -p.U_max)) / p.U_max, 1e-9)
+        alpha = 500.0
+
+        def voltage_for(rate):  # the U at which the pressure rate equals `rate`
+            return ca.if_else(rate >= r0, (rate - r0) / fill, (rate - r0) / exhaust)
+
+        U_hi = voltage_for(alpha * (p.P_max - P))
+        U_lo = voltage_for(alpha * (p.P_min - P))
+        U = ca.fmin(ca.fmax(U, U_lo), U_hi)
+        U = ca.fmin(ca.fmax(U, -p.U_max), p.U_max)
+        return ca.Function(
+            "nmpc_inner",
+            [x, T, U_ff, P_plan],
+            [theta, dtheta, U],
+            ["x", "T", "U_ff", "P_plan"],
+            ["theta", "dtheta", "U"],
+        )
+
+    def _build_rti(self, w, par, X, stage_qp, terminal, stage_args, REF, compile_) -> None:
+        """The QP of one real-time iteration, assembled in one Function, and its solver."""
+        o, N = self.options, self.N
+        N, nx, nu, ns, nstage = self._unpack
+        nv = nu + ns
+        out = stage_qp.map(N)(*stage_args)
+        zn, A, B, path, C_zu, C_s, Hs, gs = out
+        H_N, g_N, _ = terminal(X[:, N], REF[:, N])
+        hb = ca.horzsplit(Hs, nstage)
+        H = ca.diagcat(*hb, H_N)
+        grad = ca.vertcat(ca.vec(gs), g_N)
+        # rows of stage k: dynamics A dz_k + B du_k - dz_{k+1}, then its path rows
+        eye = ca.MX(ca.DM.eye(nx))
+        row_blocks = []
+        for k in range(N):
+            left = k * nstage
+            right = (N - k - 1) * nstage
+            Ak, Bk = A[:, k * nx : (k + 1) * nx], B[:, k * nu : (k + 1) * nu]
+            dyn = ca.horzcat(Ak, Bk, ca.MX(nx, ns)) if ns else ca.horzcat(Ak, Bk)
+            Czu = C_zu[:, k * (nx + nu) : (k + 1) * (nx + nu)]
+            pth = ca.horzcat(Czu, C_s[:, k * ns : (k + 1) * ns]) if ns else Czu
+            blocks_dyn = [ca.MX(nx, left), dyn, -eye, ca.MX(nx, right)]
+            blocks_pth = [ca.MX(12, left), pth, ca.MX(12, nx + right)]
+            row_blocks.append(ca.horzcat(*[b for b in blocks_dyn if b.size2() > 0]))
+            row_blocks.append(ca.horzcat(*[b for b in blocks_pth if b.size2() > 0]))
+        Aqp = ca.vertcat(*row_blocks)
+        G = ca.vec(ca.vertcat(zn - X[:, 1:], path))
+        data = ca.Function(
+            "nmpc_rti_data", [w, par], [H, grad, Aqp, G], ["w", "p"], ["H", "g", "A", "G"]
+        )
+        self.rti_data = data
+        self._data = compile_function(data, flags=("-O2",)) if compile_ else data
+        self._H_sp, self._A_sp = H.sparsity(), Aqp.sparsity()
+        backend = o["qp_solver"]
+        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        if backend == "osqp":
+            qp_opts["osqp"] = {
+                "verbose": False,
+                "eps_abs": 1e-5,
+                "eps_rel": 1e-5,
+                "max_iter": 4000,
+                "polish": False,
+            }
+            qp_opts.update({"warm_start_primal": True, "warm_start_dual": True})
+        elif backend == "qpoases":
+            qp_opts.update({"printLevel": "none", "sparse": True})
+        elif backend == "qrqp":
+            qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
+        elif backend == "hpipm":
+            # the OCP structure, stated: stage k holds [z_k, u_k, s_k]; its rows are the
+            # dynamics to k + 1, then the path rows of z_{k+1}
+            qp_opts.update(
+                {
+                    "N": N,
+                    "nx": [nx] * (N + 1),
+                    "nu": [nv] * N + [0],
+                    "ng": [12] * N + [0],
+                    # RTI needs a good step, not 1e-8 optimality of one linearisation
+                    "hpipm": {
+                        "iter_max": 30,
+                        "mode": "speed",
+                        "res_g_max": 1e-5,
+                        "res_b_max": 1e-7,
+                        "res_d_max": 1e-7,
+                        "res_m_max": 1e-6,
+                    },
+                }
+            )
+        with quiet_stdout():
+            self._qp = ca.conic("nmpc_qp", backend, {"h": self._H_sp, "a": self._A_sp}, qp_opts)
 
     # ------------------------------------------------------------------ run
     def reset(self) -> None:
@@ -339,7 +463,7 @@ class NMPCController:
         self._lam = None
         self._theta = None
         self._u_prev = np.zeros(6)
-        self._plan = None  # (t_k, T_0, T_1, U_0, P_1, status)
+        self._plan = None  # (t_k, T_0, T_1, U_0, P_0, P_1, status, solve time)
         self.stats: list[NMPCStats] = []
 
     def _initial_guess(self, t, x, reference) -> np.ndarray:
@@ -375,13 +499,26 @@ class NMPCController:
             cmd = self._solve_step(t, x, reference)
             N, nx, nu, ns, nst = self._unpack
             T0 = np.array(self._tension(self._w[:nx]).full()).ravel()
-            self._plan = (t, T0, cmd.tensions, cmd.U, cmd.pressure_ref, cmd.status, cmd.solve_time)
-        t_k, T0, T1, U, P1, status, solve_time = self._plan
+            self._plan = (
+                t,
+                T0,
+                cmd.tensions,
+                cmd.U,
+                float(x[8]),
+                cmd.pressure_ref,
+                cmd.status,
+                cmd.solve_time,
+            )
+        t_k, T0, T1, U0, P0, P1, status, solve_time = self._plan
         frac = min(max((t - t_k) / self.dt, 0.0), 1.0)
-        T_cmd = T0 + frac * (T1 - T0)
-        q, dq = x[:4], x[4:8]
-        theta = np.array(self.model.winch_angles(q, dq, T_cmd).full()).ravel()
-        dtheta = np.array(self.model.winch_rates(q, dq, T_cmd).full()).ravel()
+        # the plan's tensions, projected on the bounds: the plant's tensions stay within
+        # them up to the inner loop's own error even where a plan overshoots them
+        p = self.model.params
+        margin = self.options["tension_margin"]
+        T_cmd = np.clip(T0 + frac * (T1 - T0), p.f_min + margin, p.f_max - margin)
+        P_plan = float(np.clip(P0 + frac * (P1 - P0), p.P_min, p.P_max))
+        theta, dtheta, U = self._inner(x, T_cmd, U0, P_plan)
+        U = float(U[0])
         self._theta = theta  # the winch state the next solve starts from
         return ControlCommand(
             theta,
@@ -426,15 +563,11 @@ class NMPCController:
         self._u_prev = u0.copy()
         pred = self._viol(w_new)[0].reshape(N, 6)  # T (N), P (Pa) per stage
         p = self.model.params
-        viol = max(
-            0.0,
-            float(np.max(p.f_min - pred[:, :5])),
-            float(np.max(pred[:, :5] - p.f_max)),
-            float(np.max(p.P_min - pred[:, 5])),
-            float(np.max(pred[:, 5] - p.P_max)),
-        )
+        T_pred, P_pred = pred[:, :5], pred[:, 5]
+        viol_T = max(0.0, float(np.max(p.f_min - T_pred)), float(np.max(T_pred - p.f_max)))
+        viol_P = max(0.0, float(np.max(p.P_min - P_pred)), float(np.max(P_pred - p.P_max)))
         elapsed = time.perf_counter() - t0
-        self.stats.append(NMPCStats(elapsed, iters, status, viol))
+        self.stats.append(NMPCStats(elapsed, iters, status, viol_T, viol_P))
         # an RTI step is usable even when its QP stopped at the iteration limit (the
         # status is kept in self.stats); only a non-finite step counts as failed
         ok = bool(np.all(np.isfinite(w_new))) and status not in ("qp_failed",)
@@ -443,16 +576,23 @@ class NMPCController:
             dtheta,
             U,
             np.full(4, np.nan),
-            float(w_new[nst + 8] * self._scale[8]),
-            pred[0, :5],
+            float(np.clip(w_new[nst + 8] * self._scale[8], p.P_min, p.P_max)),
+            np.array(self._tension(w_new[nst : nst + nx]).full()).ravel(),
             AllocationStatus.OPTIMAL if ok else AllocationStatus.SOLVER_FAILED,
             elapsed,
-            {"iterations": np.array([iters]), "violation": np.array([viol])},
+            {
+                "iterations": np.array([iters]),
+                "tension_violation": np.array([viol_T]),
+                "pressure_violation": np.array([viol_P]),
+            },
         )
 
     def _rti(self, w_lin, par, lbw, ubw):
+        # H and A stay CasADi matrices from the data Function to the QP solver: building
+        # them from numpy would cost about 50 ns per nonzero
         H, grad, A, G = self._data(w_lin, par)
         Gv = np.array(G.full()).ravel()
+        lam_a, lam_x = self._lam if self._lam else (0.0, 0.0)
         sol = self._qp(
             h=H,
             g=grad,
@@ -462,8 +602,8 @@ class NMPCController:
             lbx=lbw - w_lin,
             ubx=ubw - w_lin,
             x0=0.0,
-            lam_a0=self._lam[0] if self._lam else 0.0,
-            lam_x0=self._lam[1] if self._lam else 0.0,
+            lam_a0=lam_a,
+            lam_x0=lam_x,
         )
         st = self._qp.stats()
         dw = np.array(sol["x"].full()).ravel()

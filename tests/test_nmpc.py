@@ -21,8 +21,8 @@ def test_tracks_the_nod_on_the_nominal_plant(model, nmpc):
     res = simulate(model, nmpc, NOD, 2.0, 1e-3, uncertainty="none")
     e, _ = res.errors()
     assert not res.diverged, res.reason
-    assert np.max(np.abs(e[:, :3])) < 3e-3  # rad
-    assert np.max(np.abs(e[:, 3])) < 1e-3  # m
+    assert np.max(np.abs(e[:, :3])) < 1e-3  # rad
+    assert np.max(np.abs(e[:, 3])) < 1e-4  # m
     assert all(s.status == "optimal" for s in nmpc.stats)
 
 
@@ -32,19 +32,18 @@ def test_keeps_bounds_on_the_circle_with_uncertainty(model, nmpc):
     p = model.params
     res = simulate(model, nmpc, make_reference("circle"), 3.0, 1e-3, seed=2)
     assert not res.diverged, res.reason
-    assert p.f_min <= np.min(res.tensions) and np.max(res.tensions) <= p.f_max
-    assert p.P_min <= np.min(res.pressure) and np.max(res.pressure) <= p.P_max
-    assert max(s.violation for s in nmpc.stats) == 0.0
+    T_lo, T_hi = res.metadata["tension_range"]  # both ends of every 1 ms interval
+    P_lo, P_hi = res.metadata["pressure_range"]
+    assert p.f_min <= T_lo <= np.min(res.tensions) and np.max(res.tensions) <= T_hi <= p.f_max
+    assert p.P_min <= P_lo and P_hi <= p.P_max + 1e-6
+    assert max(s.tension_violation for s in nmpc.stats) == 0.0
+    assert max(s.pressure_violation for s in nmpc.stats) == 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 6): one Gauss-Newton QP per sample does "
-    "not keep the soft bounds on a reference beyond the actuators",
-)
 def test_keeps_tensions_in_bounds_where_pd_cannot(model, nmpc):
     """A step to beta = gamma = 0.95 rad, outside the statically feasible workspace:
-    PD's allocation fails; the NMPC should keep the plant's tensions in the bounds."""
+    PD's allocation fails; the NMPC keeps the plant's tensions and pressure in their
+    bounds (up to the 1 ms inner loop's hold) and its plans within the soft bounds."""
     p = model.params
     ref = make_reference("step", target=[0.0, 0.95, 0.95, 0.4], t_step=0.1, duration=0.4)
     pd = simulate(
@@ -58,9 +57,15 @@ def test_keeps_tensions_in_bounds_where_pd_cannot(model, nmpc):
     )
     assert pd.alloc_failures > 0
     res = simulate(model, nmpc, ref, 1.0, 1e-3, uncertainty="none")
-    tol = 2.0  # N: the 1 ms inverse-law loop's own error
-    assert np.min(res.tensions) >= p.f_min - tol
-    assert np.max(res.tensions) <= p.f_max + tol
+    assert not res.diverged, res.reason
+    T_lo, T_hi = res.metadata["tension_range"]  # both ends of every 1 ms interval
+    P_lo, P_hi = res.metadata["pressure_range"]
+    assert p.f_min <= T_lo and T_hi <= p.f_max
+    assert p.P_min <= P_lo and P_hi <= p.P_max
+    # the plans leave the bounds by at most a few N or kPa (one Gauss-Newton step's
+    # linearisation error on this fast, infeasible step; the inner loop projects them)
+    assert max(s.tension_violation for s in nmpc.stats) < 5.0
+    assert max(s.pressure_violation for s in nmpc.stats) < 5e3
 
 
 def test_rti_and_ipopt_agree_on_an_easy_reference(model):
