@@ -11,7 +11,9 @@ change the project's CasADi (it pins its own requirements)::
 with a stripped copy.) The OCP is the same: do-mpc gets the NMPC's discrete
 prediction map (linearly implicit trapezoidal, 10 ms), the same stage and terminal
 costs, input bounds, and the tension and pressure bounds as soft nonlinear
-constraints; do-mpc's default IPOPT settings. Both solvers are timed on the same
+constraints on the taut-cable law with the same margin, penalised linearly with the
+NMPC's L1 weight (do-mpc's soft constraints have one slack per constraint and a linear
+penalty); do-mpc's default IPOPT settings. Both solvers are timed on the same
 states along the eq. 54 circle (the reference with the allocation's winch angles).
 """
 
@@ -58,13 +60,11 @@ def build_dompc(ctrl: NMPCController, ref):
     mpc.set_rterm(u=np.array([o["w_dv"] ** 2] * 5 + [0.0]))
     mpc.bounds["lower", "_u", "u"] = np.array([-o["v_max"]] * 5 + [-p.U_max])
     mpc.bounds["upper", "_u", "u"] = np.array([o["v_max"]] * 5 + [p.U_max])
-    pen = o["w_slack"]
-    mpc.set_nl_cons(
-        "T_low", p.f_min / p.f_mean - T_hat, ub=0, soft_constraint=True, penalty_term_cons=pen
-    )
-    mpc.set_nl_cons(
-        "T_high", T_hat - p.f_max / p.f_mean, ub=0, soft_constraint=True, penalty_term_cons=pen
-    )
+    pen = o["w_slack_l1"]
+    f_lo = (p.f_min + o["tension_margin"]) / p.f_mean
+    f_hi = (p.f_max - o["tension_margin"]) / p.f_mean
+    mpc.set_nl_cons("T_low", f_lo - T_hat, ub=0, soft_constraint=True, penalty_term_cons=pen)
+    mpc.set_nl_cons("T_high", T_hat - f_hi, ub=0, soft_constraint=True, penalty_term_cons=pen)
     mpc.set_nl_cons(
         "P_low", p.P_min / p.P_mean - z[8], ub=0, soft_constraint=True, penalty_term_cons=pen
     )

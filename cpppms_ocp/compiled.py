@@ -19,6 +19,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import casadi as ca
@@ -60,8 +61,14 @@ def have_compiler(cc: str | None = None) -> bool:
 
 
 def compile_function(
-    function: ca.Function, *, flags: tuple[str, ...] = ("-O2",), cc: str | None = None
-) -> ca.Function:
+    function: ca.Function,
+    *,
+    flags: tuple[str, ...] = ("-O2",),
+    cc: str | None = None,
+    patch: Callable[[str], str] | None = None,
+    link: tuple[str, ...] = (),
+    load: bool = True,
+) -> ca.Function | Path:
     """Compile ``function`` to a shared library (cached) and load it.
 
     Parameters
@@ -72,6 +79,12 @@ def compile_function(
         Compiler optimisation flags.
     cc : str, optional
         C compiler; ``$CC`` or ``gcc`` by default.
+    patch : callable, optional
+        Applied to the generated C source before compiling (part of the cache key).
+    link : tuple of str
+        Extra compiler arguments after the source: include folders and libraries.
+    load : bool
+        Return the loaded Function (default) or the path of the library.
 
     Returns
     -------
@@ -87,7 +100,9 @@ def compile_function(
         cg.add(function)
         src_path = Path(cg.generate(tmp + os.sep))
         source = src_path.read_bytes()
-    key = hashlib.sha256(source + " ".join((cc, *flags)).encode() + ca.__version__.encode())
+    if patch is not None:
+        source = patch(source.decode()).encode()
+    key = hashlib.sha256(source + " ".join((cc, *flags, *link)).encode() + ca.__version__.encode())
     lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
     if not lib.exists():
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
@@ -95,14 +110,14 @@ def compile_function(
             src.write_bytes(source)
             out = Path(tmp) / lib.name
             proc = subprocess.run(
-                [cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), "-lm"],
+                [cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), *link, "-lm"],
                 capture_output=True,
                 text=True,
             )
             if proc.returncode != 0:
                 raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
             os.replace(out, lib)  # atomic: concurrent processes never load a partial file
-    return ca.external(name, str(lib))
+    return ca.external(name, str(lib)) if load else lib
 
 
 class BufferedFunction:

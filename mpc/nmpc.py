@@ -25,6 +25,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import os
 import time
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
@@ -44,6 +46,7 @@ __all__ = ["NMPCController", "NMPCStats"]
 
 Mode = Literal["rti", "ipopt"]
 QPSolver = Literal["osqp", "qpoases", "hpipm", "qrqp"]
+Hessian = Literal["exact", "limited-memory"]
 
 _DEFAULTS: dict[str, Any] = {
     "horizon": 20,
@@ -64,6 +67,7 @@ _DEFAULTS: dict[str, Any] = {
     "v_max": 30.0,  # rad/s
     "tension_margin": 1.0,  # N: plan and inner loop keep [f_min + m, f_max - m]
     "max_iter": 50,  # ipopt
+    "hessian": "exact",  # ipopt: "exact" or "limited-memory"
     "compile": None,
     "inner": "tension",  # "tension": 1 ms inverse-law loop on the plan; "none": open loop
 }
@@ -111,6 +115,8 @@ class NMPCController:
         1 ms hold between inner-loop updates; in [0, (f_max - f_min) / 2).
     max_iter : int
         IPOPT iteration limit.
+    hessian : {"exact", "limited-memory"}
+        IPOPT's Hessian of the Lagrangian.
     compile : bool or None
         Compile the RTI data Function with the system C compiler (default: if one
         is found).
@@ -139,6 +145,12 @@ class NMPCController:
             raise OptionError(f"inner = {o['inner']!r} is not valid; valid: tension, none")
         if o["mode"] not in get_args(Mode):
             raise OptionError(f"mode = {o['mode']!r} is not valid; valid modes: rti, ipopt")
+        if not (isinstance(o["max_iter"], int) and o["max_iter"] >= 1):
+            raise OptionError(f"max_iter = {o['max_iter']!r} must be an integer >= 1")
+        if o["hessian"] not in get_args(Hessian):
+            raise OptionError(
+                f"hessian = {o['hessian']!r} is not valid; valid: {', '.join(get_args(Hessian))}"
+            )
         if o["qp_solver"] not in get_args(QPSolver):
             raise OptionError(
                 f"qp_solver = {o['qp_solver']!r} is not valid; "
@@ -277,6 +289,8 @@ class NMPCController:
             ["z", "ref"],
             ["H", "g", "cost"],
         )
+        # the prediction map, for users and for peers' formulations (benchmarks)
+        self.step_map = ca.Function("nmpc_step", [z, u], [z_next_exact], ["z", "u"], ["z_next"])
         T_plant = ca.Function("T_plant", [z], [m.tensions_smooth(xa[:4], xa[4:8], xa[9:])])
         self._tension = ca.Function("T_taut", [z], [Tz * p.f_mean])
         return stage_qp, stage_nlp, terminal, T_plant
@@ -333,7 +347,9 @@ class NMPCController:
                 "sb": "yes",
                 "max_iter": int(o["max_iter"]),
                 "tol": 1e-6,
-                "hessian_approximation": "limited-memory",
+                # exact Hessian of the expanded (SX) NLP: 5-8 iterations per sample;
+                # limited-memory needed 200 and more on the same samples
+                "hessian_approximation": o["hessian"],
                 "warm_start_init_point": "yes",
                 "mu_init": 1e-4,
                 "warm_start_bound_push": 1e-6,
@@ -343,7 +359,7 @@ class NMPCController:
                 "nmpc_nlp",
                 "ipopt",
                 nlp,
-                {"ipopt": ipopt, "print_time": False, "error_on_fail": False},
+                {"ipopt": ipopt, "expand": True, "print_time": False, "error_on_fail": False},
             )
 
     def _inner_loop(self) -> ca.Function:
@@ -416,9 +432,10 @@ class NMPCController:
             "nmpc_rti_data", [w, par], [H, grad, Aqp, G], ["w", "p"], ["H", "g", "A", "G"]
         )
         self.rti_data = data
-        self._data = compile_function(data, flags=("-O2",)) if compile_ else data
         self._H_sp, self._A_sp = H.sparsity(), Aqp.sparsity()
         backend = o["qp_solver"]
+        # with HPIPM, the whole step (data and QP) is generated C (below)
+        self._data = compile_function(data) if compile_ and backend != "hpipm" else data
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if backend == "osqp":
             qp_opts["osqp"] = {
@@ -455,6 +472,50 @@ class NMPCController:
             )
         with quiet_stdout():
             self._qp = ca.conic("nmpc_qp", backend, {"h": self._H_sp, "a": self._A_sp}, qp_opts)
+        self._step_fast = None
+        self.generated = False
+        if compile_ and backend == "hpipm":
+            self._build_generated_step(par.numel())
+
+    def _build_generated_step(self, n_par: int) -> None:
+        """One generated C function for the RTI step: QP data, then HPIPM.
+
+        ``nmpc_rti_step(w_lin, p, lbw, ubw, lam_a0, lam_x0) -> (w, lam_a, lam_x)``,
+        compiled against the HPIPM and BLASFEO that CasADi ships, with the fix of
+        :func:`hpipm_codegen_patch`. The QP's status and iteration count are read
+        from the library after each call.
+        """
+        nw, ng = self._nw, len(self._lbg)
+        w_lin, par = ca.MX.sym("w_lin", nw), ca.MX.sym("p", n_par)
+        lbw, ubw = ca.MX.sym("lbw", nw), ca.MX.sym("ubw", nw)
+        lam_a0, lam_x0 = ca.MX.sym("lam_a0", ng), ca.MX.sym("lam_x0", nw)
+        H, grad, A, G = self.rti_data(w_lin, par)
+        sol = self._qp(
+            h=H,
+            g=grad,
+            a=A,
+            lba=ca.DM(self._lbg) - G,
+            uba=ca.DM(self._ubg) - G,
+            lbx=lbw - w_lin,
+            ubx=ubw - w_lin,
+            x0=ca.MX.zeros(nw),
+            lam_a0=lam_a0,
+            lam_x0=lam_x0,
+        )
+        step = ca.Function(
+            "nmpc_rti_step",
+            [w_lin, par, lbw, ubw, lam_a0, lam_x0],
+            [w_lin + sol["x"], sol["lam_a"], sol["lam_x"]],
+            ["w_lin", "p", "lbw", "ubw", "lam_a0", "lam_x0"],
+            ["w", "lam_a", "lam_x"],
+        )
+        self.rti_step = step
+        lib = compile_function(step, patch=hpipm_codegen_patch, link=hpipm_link_args(), load=False)
+        self._step_fast = BufferedFunction(ca.external("nmpc_rti_step", str(lib)))
+        so = ctypes.CDLL(str(lib))  # the same handle CasADi opened: its status globals
+        self._qp_status = ctypes.c_int.in_dll(so, "cpppms_hpipm_status")
+        self._qp_iter = ctypes.c_int.in_dll(so, "cpppms_hpipm_iter")
+        self.generated = True
 
     # ------------------------------------------------------------------ run
     def reset(self) -> None:
@@ -588,6 +649,14 @@ class NMPCController:
         )
 
     def _rti(self, w_lin, par, lbw, ubw):
+        if self._step_fast is not None:  # generated C: data and HPIPM in one call
+            lam_a, lam_x = self._lam if self._lam else (0.0, 0.0)
+            w_new, lam_a, lam_x = self._step_fast(w_lin, par, lbw, ubw, lam_a, lam_x)
+            code, iters = self._qp_status.value, self._qp_iter.value
+            if not np.all(np.isfinite(w_new)):
+                return w_lin, max(iters, 0), "qp_failed"
+            self._lam = (lam_a, lam_x)
+            return w_new, max(iters, 1), _HPIPM_STATUS.get(code, f"hpipm status {code}")
         # H and A stay CasADi matrices from the data Function to the QP solver: building
         # them from numpy would cost about 50 ns per nonzero
         H, grad, A, G = self._data(w_lin, par)
@@ -611,9 +680,13 @@ class NMPCController:
             return w_lin, 0, "qp_failed"
         self._lam = (sol["lam_a"], sol["lam_x"])
         iters = int(st.get("iter_count", 0) or 0)
-        status = (
-            "optimal" if st.get("success", False) else str(st.get("return_status", "qp_failed"))
-        )
+        code = st.get("return_status", "qp_failed")
+        if st.get("success", False):
+            status = "optimal"
+        elif self.options["qp_solver"] == "hpipm":
+            status = _HPIPM_STATUS.get(code, f"hpipm status {code}")
+        else:
+            status = str(code)
         return w_lin + dw, max(iters, 1), status
 
     def _ipopt(self, w_lin, par, lbw, ubw):
@@ -642,6 +715,52 @@ def export_nmpc(out, *, model=None, options=None, prefix=None):
         "was not verified for CasADi code generation, and qrqp (which is) returned wrong "
         "answers on this project's QPs; export smc or pd instead"
     )
+
+
+# HPIPM's return codes (hpipm_common.h)
+_HPIPM_STATUS = {0: "optimal", 1: "max_iter", 2: "min_step", 3: "nan"}
+
+# the fields of struct d_ocp_qp_ipm_arg that CasADi's generated code sets
+_HPIPM_ARG_FIELDS = (
+    "mu0 alpha_min res_g_max res_b_max res_d_max res_m_max reg_prim lam_min t_min tau_min "
+    "iter_max stat_max pred_corr cond_pred_corr itref_pred_max itref_corr_max warm_start "
+    "square_root_alg lq_fact abs_form comp_dual_sol_eq comp_res_exit comp_res_pred "
+    "split_step var_init_scheme t_lam_min"
+).split()
+
+
+def hpipm_codegen_patch(source: str) -> str:
+    """Fix CasADi 3.8.2's generated HPIPM call, and expose its status.
+
+    The generated code copies a partly initialised options struct over HPIPM's
+    (``memcpy``): ``dual_gap_max``, ``lam0_min``, ``t0_min``, ``t0_init`` and
+    ``update_fact_exit`` are left undefined, and the IPM then runs to its iteration
+    limit (30 iterations, status 1, where the CasADi plugin needs 7 on the same QP).
+    The patch sets HPIPM's defaults for the mode first and copies only the fields
+    CasADi sets. It also stores the QP's status and iteration count in
+    ``cpppms_hpipm_status`` and ``cpppms_hpipm_iter`` instead of failing the call,
+    so an RTI step stopped at the iteration limit is still returned.
+    """
+    memcpy = "    memcpy(&myarg, &p->hpipm_options, sizeof(struct d_ocp_qp_ipm_arg));"
+    fail = "  if (d.return_status!=0) {\n    return -1;\n  }"
+    if source.count(memcpy) != 1 or source.count(fail) != 1:
+        raise RuntimeError(
+            "CasADi's generated HPIPM code is not the one this patch was written for "
+            f"(CasADi {ca.__version__}); use compile=False or another qp_solver"
+        )
+    fix = "    d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) p->hpipm_options.mode, &myarg);\n"
+    fix += "".join(f"    myarg.{f} = p->hpipm_options.{f};\n" for f in _HPIPM_ARG_FIELDS)
+    source = source.replace(memcpy, fix.rstrip("\n"))
+    source = source.replace(
+        fail, "  cpppms_hpipm_status = d.return_status;\n  cpppms_hpipm_iter = d.iter_count;"
+    )
+    return "int cpppms_hpipm_status = -1;\nint cpppms_hpipm_iter = 0;\n" + source
+
+
+def hpipm_link_args() -> tuple[str, ...]:
+    """Compiler arguments for the HPIPM and BLASFEO libraries shipped with CasADi."""
+    root = os.path.dirname(ca.__file__)
+    return (f"-I{root}/include", f"-L{root}", "-lhpipm", "-lblasfeo", f"-Wl,-rpath,{root}")
 
 
 def _sample(reference, times):

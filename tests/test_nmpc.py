@@ -84,6 +84,30 @@ def test_rti_and_ipopt_agree_on_an_easy_reference(model):
     np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-2)
 
 
+def test_generated_rti_step_matches_the_casadi_plugin(model):
+    """The RTI step as generated C (data and HPIPM, with the codegen patch) gives the
+    plugin's answer, on a sequence of samples (a stale result would fail)."""
+    gen = NMPCController(model, horizon=8, inner="none", compile=True)
+    plug = NMPCController(model, horizon=8, inner="none", compile=False)
+    assert gen.generated and not plug.generated
+    x = np.concatenate([*NOD(0.0)[:2], [299561.5]])
+    for k in range(4):
+        t = 0.01 * k
+        a, b = gen.step(t, x, NOD), plug.step(t, x, NOD)
+        np.testing.assert_allclose(a.dtheta, b.dtheta, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-8)
+        assert gen.stats[-1].iterations == plug.stats[-1].iterations
+        assert gen.stats[-1].status == plug.stats[-1].status == "optimal"
+        x = x + np.r_[x[4:8], np.zeros(5)] * 0.01  # a new state each sample
+
+
+def test_hpipm_patch_refuses_unknown_code():
+    from mpc.nmpc import hpipm_codegen_patch
+
+    with pytest.raises(RuntimeError, match="not the one this patch was written for"):
+        hpipm_codegen_patch("int main(void) { return 0; }")
+
+
 def test_bad_options_raise(model):
     with pytest.raises(OptionError, match=r"unknown option\(s\) \['horizn'\] for NMPCController"):
         NMPCController(model, horizn=10)
@@ -97,3 +121,9 @@ def test_bad_options_raise(model):
         NMPCController(model, w_tension=-1)
     with pytest.raises(OptionError, match=r"inner = 'pid' is not valid"):
         NMPCController(model, inner="pid")
+    with pytest.raises(OptionError, match=r"hessian = 'bfgs' is not valid; valid: exact"):
+        NMPCController(model, mode="ipopt", hessian="bfgs")
+    with pytest.raises(OptionError, match=r"tension_margin = 100 N must be in \[0, 95\) N"):
+        NMPCController(model, tension_margin=100)
+    with pytest.raises(OptionError, match=r"max_iter = 0 must be an integer >= 1"):
+        NMPCController(model, mode="ipopt", max_iter=0)
