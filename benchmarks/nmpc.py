@@ -1,12 +1,17 @@
-"""NMPC per-sample solve time: RTI vs IPOPT, horizons 10, 20, 40.
+"""NMPC per-sample solve time: RTI (generated C and CasADi plugin) and IPOPT, N = 10, 20, 40.
 
 Usage::
 
     python benchmarks/nmpc.py [--samples 200] [--ipopt-samples 3] [--out FILE]
 
-Closed loop on the nominal plant along the eq. 54 circle: each mode solves its
-samples in sequence (warm-started by shifting), and the table gives the median and
-p99 of the solve times measured in the same run, and the ratio IPOPT / RTI.
+Closed loop on the nominal plant along the eq. 54 circle: each variant solves its
+samples in sequence (warm-started by shifting). The table gives the median and p99
+of the solve times measured in the same run, and the ratios to the generated RTI:
+
+- ``RTI (generated)``: the whole RTI step (QP data and HPIPM) as one generated and
+  compiled C function (the default);
+- ``RTI (plugin)``: the QP data compiled, the QP through CasADi's HPIPM plugin;
+- ``IPOPT``: the same NLP solved to convergence each sample (exact Hessian).
 """
 
 from __future__ import annotations
@@ -22,11 +27,12 @@ from mpc import simulate
 from mpc.nmpc import NMPCController
 
 
-def solve_times(model, mode, N, samples):
-    ctrl = NMPCController(model, mode=mode, horizon=N)
+def solve_times(model, samples, **options):
+    ctrl = NMPCController(model, **options)
     simulate(model, ctrl, make_reference("circle"), samples * ctrl.dt, 1e-3, uncertainty="none")
     t = np.array([s.solve_time for s in ctrl.stats]) * 1e3
-    return np.median(t), np.percentile(t, 99), np.median([s.iterations for s in ctrl.stats])
+    iters = np.median([s.iterations for s in ctrl.stats])
+    return np.median(t), np.percentile(t, 99), iters
 
 
 def main(argv=None) -> int:
@@ -38,28 +44,38 @@ def main(argv=None) -> int:
     model = CpppmsModel()
     rows = []
     for N in (10, 20, 40):
-        r_med, r_p99, r_it = solve_times(model, "rti", N, args.samples)
-        if N <= 20:
-            i_med, i_p99, i_it = solve_times(model, "ipopt", N, args.ipopt_samples)
-            ipopt = [f"{i_med:.0f}", f"{i_p99:.0f}", f"{i_it:.0f}", f"{i_med / r_med:.0f}"]
-        else:
-            ipopt = ["not run", "", "", ""]
-        rows.append([N, f"{r_med:.2f}", f"{r_p99:.2f}", f"{r_it:.0f}", *ipopt])
+        g_med, g_p99, g_it = solve_times(model, args.samples, horizon=N)
+        p_med, p_p99, _ = solve_times(model, args.samples, horizon=N, generated_step=False)
+        i_med, i_p99, i_it = solve_times(model, args.ipopt_samples, horizon=N, mode="ipopt")
+        rows.append(
+            [
+                N,
+                f"{g_med:.2f}",
+                f"{g_p99:.2f}",
+                f"{g_it:.0f}",
+                f"{p_med:.2f}",
+                f"{p_med / g_med:.2f}",
+                f"{i_med:.0f}",
+                f"{i_it:.0f}",
+                f"{i_med / g_med:.0f}",
+            ]
+        )
     table = markdown_table(
         [
             "N",
-            "RTI median ms",
-            "RTI p99 ms",
+            "RTI generated median ms",
+            "p99 ms",
             "QP iterations",
+            "RTI plugin median ms",
+            "plugin / generated",
             "IPOPT median ms",
-            "IPOPT p99 ms",
             "IPOPT iterations",
-            "IPOPT / RTI",
+            "IPOPT / generated",
         ],
         rows,
     )
     emit(
-        f"NMPC solve time per sample (dt = 10 ms), RTI {args.samples} samples, IPOPT "
+        f"NMPC solve time per sample (dt = 10 ms): RTI {args.samples} samples, IPOPT "
         f"{args.ipopt_samples}\n{machine_line()}\n\n{table}",
         args.out,
     )

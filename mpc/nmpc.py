@@ -47,6 +47,7 @@ __all__ = ["NMPCController", "NMPCStats"]
 Mode = Literal["rti", "ipopt"]
 QPSolver = Literal["osqp", "qpoases", "hpipm", "qrqp"]
 Hessian = Literal["exact", "limited-memory"]
+Inner = Literal["plan", "tension", "none"]
 
 _DEFAULTS: dict[str, Any] = {
     "horizon": 20,
@@ -65,11 +66,13 @@ _DEFAULTS: dict[str, Any] = {
     "w_slack": 1e10,  # quadratic, on the bound slacks (N / f_mean, Pa / P_mean)
     "w_slack_l1": 1e6,  # linear (exact penalty) on the same slacks: bounds win over tracking
     "v_max": 30.0,  # rad/s
+    "substeps": 4,  # linearly implicit trapezoidal steps per stage (h = dt / substeps)
     "tension_margin": 1.0,  # N: plan and inner loop keep [f_min + m, f_max - m]
     "max_iter": 50,  # ipopt
     "hessian": "exact",  # ipopt: "exact" or "limited-memory"
     "compile": None,
-    "inner": "tension",  # "tension": 1 ms inverse-law loop on the plan; "none": open loop
+    "generated_step": True,  # with compile and HPIPM: the whole RTI step as generated C
+    "inner": "plan",  # the plan every control step, through a bounds safety filter
 }
 
 
@@ -120,9 +123,18 @@ class NMPCController:
     compile : bool or None
         Compile the RTI data Function with the system C compiler (default: if one
         is found).
-    inner : {"tension", "none"}
-        The 1 ms cascade on the plan (default), or the plan's winch rates and valve
-        voltage held open loop for ``dt`` (the simulator then samples every ``dt``).
+    generated_step : bool
+        With ``compile`` and HPIPM, generate and compile the whole RTI step (QP data
+        and HPIPM, :func:`hpipm_codegen_patch`); else the QP goes through CasADi's
+        HPIPM plugin.
+    inner : {"plan", "tension", "none"}
+        ``"plan"`` (default): every control step, the plan's winch trajectory and
+        valve voltage through a safety filter that keeps the plant's tensions and
+        pressure in their bounds. ``"tension"``: a 1 ms cascade on the planned
+        tensions (inverse cable law) and pressure (eq. 52 loop). ``"none"``: the plan
+        held open loop for ``dt`` (the simulator then samples every ``dt``).
+    substeps : int
+        Linearly implicit trapezoidal steps per stage in the prediction (>= 1).
     """
 
     name = "nmpc"
@@ -141,10 +153,14 @@ class NMPCController:
             raise OptionError(f"horizon = {o['horizon']!r} must be an integer >= 2")
         if not (isinstance(o["dt"], (int, float)) and o["dt"] > 0):
             raise OptionError(f"dt = {o['dt']!r} s must be > 0")
-        if o["inner"] not in ("tension", "none"):
-            raise OptionError(f"inner = {o['inner']!r} is not valid; valid: tension, none")
+        if o["inner"] not in get_args(Inner):
+            raise OptionError(
+                f"inner = {o['inner']!r} is not valid; valid: {', '.join(get_args(Inner))}"
+            )
         if o["mode"] not in get_args(Mode):
             raise OptionError(f"mode = {o['mode']!r} is not valid; valid modes: rti, ipopt")
+        if not (isinstance(o["substeps"], int) and o["substeps"] >= 1):
+            raise OptionError(f"substeps = {o['substeps']!r} must be an integer >= 1")
         if not (isinstance(o["max_iter"], int) and o["max_iter"] >= 1):
             raise OptionError(f"max_iter = {o['max_iter']!r} must be an integer >= 1")
         if o["hessian"] not in get_args(Hessian):
@@ -207,16 +223,30 @@ class NMPCController:
         xa = Dz * z
         Fz = ca.vertcat(m.ode_smooth(xa[:9], ca.vertcat(xa[9:], u[5])), u[:5]) / Dz
         Jz, Ju = ca.jacobian(Fz, z), ca.jacobian(Fz, u)
-        Mz = ca.DM.eye(nx) - 0.5 * h * Jz
-        # linearly implicit trapezoidal rule: z+ = z + h M^-1 F, M = I - h/2 J (A-stable);
-        # one solve gives the step and the Cayley sensitivities with M held:
-        # A = M^-1 (I + h/2 J) = I + h M^-1 J, B = h M^-1 dF/du
-        sol = ca.solve(Mz, ca.horzcat(Fz, Jz, Ju))
-        z_next = z + h * sol[:, 0]
-        A = ca.DM.eye(nx) + h * sol[:, 1 : 1 + nx]
-        B = h * sol[:, 1 + nx :]
-        # exact step (for IPOPT, which differentiates through the solve)
-        z_next_exact = z + h * ca.solve(Mz, Fz)
+        n_sub = o["substeps"]
+        hs = h / n_sub
+        Mz = ca.DM.eye(nx) - 0.5 * hs * Jz
+        # linearly implicit trapezoidal rule (a W-method: J frozen at the stage's
+        # start), n_sub steps of hs = h / n_sub:
+        #   z_{i+1} = z_i + hs M^-1 F(z_i),  M = I - hs/2 J.
+        # For linear dynamics each step is the Cayley map (I - hs/2 J)^-1 (I + hs/2 J),
+        # A-stable. One solve gives K = M^-1 J and K_u = M^-1 dF/du; since
+        # M^-1 = I + hs/2 K, the later steps need no further solve.
+        sol = ca.solve(Mz, ca.horzcat(Jz, Ju))
+        K, Ku = sol[:, :nx], sol[:, nx:]
+        F_of = ca.Function("F", [z, u], [Fz])
+        z_next = z
+        for _ in range(n_sub):
+            Fi = F_of(z_next, u)
+            z_next = z_next + hs * (Fi + 0.5 * hs * (K @ Fi))
+        # sensitivities with J held over the stage (an inexact-Jacobian RTI; the
+        # residual z_next is exact): A = Ad^n, B = (Ad^(n-1) + ... + I) hs K_u
+        Ad = ca.DM.eye(nx) + hs * K
+        Bd = hs * Ku
+        A, B = Ad, Bd
+        for _ in range(n_sub - 1):
+            A, B = Ad @ A, Ad @ B + Bd
+        z_next_exact = z_next  # IPOPT differentiates the same map exactly
 
         # path rows on the state reached at the end of the stage, on the taut-cable law:
         # affine in theta, equal to the tension wherever it is >= f_min > 0, and never
@@ -333,6 +363,7 @@ class NMPCController:
         )
         self._viol = BufferedFunction(self.violation_fn)
         self._inner = BufferedFunction(self._inner_loop())
+        self._filter = BufferedFunction(self._plan_filter())
         compile_ = have_compiler() if o["compile"] is None else bool(o["compile"])
         self.compiled = compile_
         if self.mode == "rti":
@@ -362,6 +393,60 @@ class NMPCController:
                 {"ipopt": ipopt, "expand": True, "print_time": False, "error_on_fail": False},
             )
 
+    def _pressure_guard(self, x, U):
+        """Limit the valve voltage so the exact pressure rate keeps ``P`` in bounds:
+        ``rate <= alpha (P_max - P)``, ``rate >= alpha (P_min - P)``, alpha = 500 1/s.
+        The rate is piecewise linear in U (filling for U > 0, exhausting for U < 0)."""
+        m, p = self.model, self.model.params
+        q, dq, P = x[:4], x[4:8], x[8]
+        r0 = m.pressure_rate(q, dq, P, 0.0)
+        fill = ca.fmax((m.pressure_rate(q, dq, P, p.U_max) - r0) / p.U_max, 1e-9)
+        exhaust = ca.fmax((r0 - m.pressure_rate(q, dq, P, -p.U_max)) / p.U_max, 1e-9)
+        alpha = 500.0
+
+        def voltage_for(rate):  # the U at which the pressure rate equals `rate`
+            return ca.if_else(rate >= r0, (rate - r0) / fill, (rate - r0) / exhaust)
+
+        U = ca.fmin(
+            ca.fmax(U, voltage_for(alpha * (p.P_min - P))), voltage_for(alpha * (p.P_max - P))
+        )
+        return ca.fmin(ca.fmax(U, -p.U_max), p.U_max)
+
+    def _plan_filter(self) -> ca.Function:
+        """The safety filter of ``inner="plan"``, every control step.
+
+        - Each pulley follows the plan, ``theta_plan`` at rate ``v``, unless the
+          taut-law tension it gives at the measured state leaves
+          [f_min + m, f_max - m]; then it gets the angle and rate of the inverse law
+          for the nearest bound.
+        - The valve gets the plan's voltage, limited by the pressure-rate guard.
+        """
+        m, p = self.model, self.model.params
+        margin = self.options["tension_margin"]
+        lo, hi = p.f_min + margin, p.f_max - margin
+        x, theta_plan = ca.SX.sym("x", 9), ca.SX.sym("theta_plan", 5)
+        v, U_ff, delta = ca.SX.sym("v", 5), ca.SX.sym("U_ff"), ca.SX.sym("delta")
+        q, dq = x[:4], x[4:8]
+        T_plan = m.tensions_taut(q, dq, theta_plan)
+        T = ca.fmin(ca.fmax(T_plan, lo), hi)
+        clipped = T != T_plan
+        theta = ca.if_else(clipped, m.winch_angles(q, dq, T), theta_plan)
+        rate = ca.if_else(clipped, m.winch_rates(q, dq, T), v)
+        # look ahead over the control interval delta (q moving at dq, the pulleys at
+        # their rate): correct each rate so the tension ends inside the bounds too
+        q_end = q + delta * dq
+        T_end = m.tensions_taut(q_end, dq, theta + delta * rate)
+        dT_dtheta = ca.diag(ca.jacobian(m.tensions_taut(q_end, dq, theta_plan), theta_plan))
+        T_end_ok = ca.fmin(ca.fmax(T_end, lo), hi)
+        fix = ca.if_else(delta > 0, (T_end_ok - T_end) / (dT_dtheta * ca.fmax(delta, 1e-9)), 0)
+        return ca.Function(
+            "nmpc_plan_filter",
+            [x, theta_plan, v, U_ff, delta],
+            [theta, rate + fix, self._pressure_guard(x, U_ff), T],
+            ["x", "theta_plan", "v", "U_ff", "delta"],
+            ["theta", "dtheta", "U", "T"],
+        )
+
     def _inner_loop(self) -> ca.Function:
         """The 1 ms cascade: winch angles for the planned tensions, valve for the plan.
 
@@ -381,18 +466,7 @@ class NMPCController:
         dtheta = m.winch_rates(q, dq, T)
         e = P_plan - P
         U = U_ff + ca.if_else(e <= 0, p.k1 * e, p.k2 * e)
-        r0 = m.pressure_rate(q, dq, P, 0.0)
-        fill = ca.fmax((m.pressure_rate(q, dq, P, p.U_max) - r0) / p.U_max, 1e-9)
-        exhaust = ca.fmax((r0 - m.pressure_rate(q, dq, P, -p.U_max)) / p.U_max, 1e-9)
-        alpha = 500.0
-
-        def voltage_for(rate):  # the U at which the pressure rate equals `rate`
-            return ca.if_else(rate >= r0, (rate - r0) / fill, (rate - r0) / exhaust)
-
-        U_hi = voltage_for(alpha * (p.P_max - P))
-        U_lo = voltage_for(alpha * (p.P_min - P))
-        U = ca.fmin(ca.fmax(U, U_lo), U_hi)
-        U = ca.fmin(ca.fmax(U, -p.U_max), p.U_max)
+        U = self._pressure_guard(x, U)
         return ca.Function(
             "nmpc_inner",
             [x, T, U_ff, P_plan],
@@ -435,7 +509,8 @@ class NMPCController:
         self._H_sp, self._A_sp = H.sparsity(), Aqp.sparsity()
         backend = o["qp_solver"]
         # with HPIPM, the whole step (data and QP) is generated C (below)
-        self._data = compile_function(data) if compile_ and backend != "hpipm" else data
+        generate = compile_ and backend == "hpipm" and bool(o["generated_step"])
+        self._data = compile_function(data) if compile_ and not generate else data
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if backend == "osqp":
             qp_opts["osqp"] = {
@@ -474,7 +549,7 @@ class NMPCController:
             self._qp = ca.conic("nmpc_qp", backend, {"h": self._H_sp, "a": self._A_sp}, qp_opts)
         self._step_fast = None
         self.generated = False
-        if compile_ and backend == "hpipm":
+        if generate:
             self._build_generated_step(par.numel())
 
     def _build_generated_step(self, n_par: int) -> None:
@@ -524,7 +599,8 @@ class NMPCController:
         self._lam = None
         self._theta = None
         self._u_prev = np.zeros(6)
-        self._plan = None  # (t_k, T_0, T_1, U_0, P_0, P_1, status, solve time)
+        self._plan = None  # the running plan (its layout depends on `inner`)
+        self._t_last = None
         self.stats: list[NMPCStats] = []
 
     def _initial_guess(self, t, x, reference) -> np.ndarray:
@@ -547,6 +623,9 @@ class NMPCController:
     def step(self, t: float, x, reference) -> ControlCommand:
         """Command at ``t`` from the measured plant state ``x`` (9,).
 
+        ``inner="plan"``: re-solve every ``dt``; at every call, the plan's winch
+        trajectory ``theta_k + v_k (t - t_k)`` and valve voltage, through the safety
+        filter of :meth:`_plan_filter`.
         ``inner="none"``: one NMPC sample (the simulator holds it with its rate).
         ``inner="tension"``: re-solve every ``dt``; at every call, the pulley angles
         that give the planned tension (interpolated between the plan's stages 0 and 1)
@@ -554,6 +633,8 @@ class NMPCController:
         """
         if self.options["inner"] == "none":
             return self._solve_step(t, x, reference)
+        if self.options["inner"] == "plan":
+            return self._step_plan(t, x, reference)
         x = self.model.check_x(x)
         t0 = time.perf_counter()
         if self._plan is None or t >= self._plan[0] + self.dt - 1e-9:
@@ -591,6 +672,34 @@ class NMPCController:
             status,
             solve_time if frac == 0.0 else time.perf_counter() - t0,
             {"solved": np.array([1.0 if frac == 0.0 else 0.0])},
+        )
+
+    def _step_plan(self, t: float, x, reference) -> ControlCommand:
+        x = self.model.check_x(x)
+        t0 = time.perf_counter()
+        if self._plan is None or t >= self._plan[0] + self.dt - 1e-9:
+            if self._plan is not None:  # the winch state now, from the running plan
+                t_k, theta_k, v_k, U_k = self._plan[:4]
+                self._theta = self._filter(x, theta_k + v_k * (t - t_k), v_k, U_k, 0.0)[0]
+            cmd = self._solve_step(t, x, reference)
+            self._plan = (t, cmd.theta, cmd.dtheta, cmd.U, cmd.pressure_ref, cmd.status)
+            self._plan_cmd = cmd
+        t_k, theta_k, v_k, U_k, P_ref, status = self._plan
+        # the control interval, from the calls (the first interval: none assumed)
+        delta = t - self._t_last if self._t_last is not None and t > self._t_last else 0.0
+        self._t_last = t
+        theta, dtheta, U, T = self._filter(x, theta_k + v_k * (t - t_k), v_k, U_k, delta)
+        solved = t == t_k
+        return ControlCommand(
+            theta,
+            dtheta,
+            float(U[0]),
+            np.full(4, np.nan),
+            P_ref,
+            T,
+            status,
+            self._plan_cmd.solve_time if solved else time.perf_counter() - t0,
+            {"solved": np.array([1.0 if solved else 0.0])},
         )
 
     def _solve_step(self, t: float, x, reference) -> ControlCommand:
