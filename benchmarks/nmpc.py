@@ -12,16 +12,21 @@ of the solve times measured in the same run, and the ratios to the generated RTI
   compiled C function (the default);
 - ``RTI (plugin)``: the QP data compiled, the QP through CasADi's HPIPM plugin;
 - ``IPOPT``: the same NLP solved to convergence each sample (exact Hessian).
+
+``of which QP data`` times the compiled QP-data Function alone (the rest of a
+generated step is HPIPM and Python's share).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 from common import emit, machine_line, markdown_table
 
 from cpppms_ocp import CpppmsModel
+from cpppms_ocp.compiled import BufferedFunction, compile_function
 from cpppms_ocp.references import make_reference
 from mpc import simulate
 from mpc.nmpc import NMPCController
@@ -32,7 +37,20 @@ def solve_times(model, samples, **options):
     simulate(model, ctrl, make_reference("circle"), samples * ctrl.dt, 1e-3, uncertainty="none")
     t = np.array([s.solve_time for s in ctrl.stats]) * 1e3
     iters = np.median([s.iterations for s in ctrl.stats])
-    return np.median(t), np.percentile(t, 99), iters
+    return np.median(t), np.percentile(t, 99), iters, ctrl
+
+
+def data_time(ctrl, repeats=200):
+    """Median time (ms) of the compiled QP-data Function alone, at the last plan."""
+    data = BufferedFunction(compile_function(ctrl.rti_data))
+    par = np.zeros(data.inputs[1].size)
+    par[:14] = ctrl._w[:14]
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        data(ctrl._w, par)
+        times.append(time.perf_counter() - t0)
+    return np.median(times) * 1e3
 
 
 def main(argv=None) -> int:
@@ -44,15 +62,16 @@ def main(argv=None) -> int:
     model = CpppmsModel()
     rows = []
     for N in (10, 20, 40):
-        g_med, g_p99, g_it = solve_times(model, args.samples, horizon=N)
-        p_med, p_p99, _ = solve_times(model, args.samples, horizon=N, generated_step=False)
-        i_med, i_p99, i_it = solve_times(model, args.ipopt_samples, horizon=N, mode="ipopt")
+        g_med, g_p99, g_it, gen = solve_times(model, args.samples, horizon=N)
+        p_med, p_p99, _, _ = solve_times(model, args.samples, horizon=N, generated_step=False)
+        i_med, i_p99, i_it, _ = solve_times(model, args.ipopt_samples, horizon=N, mode="ipopt")
         rows.append(
             [
                 N,
                 f"{g_med:.2f}",
                 f"{g_p99:.2f}",
                 f"{g_it:.0f}",
+                f"{data_time(gen):.2f}",
                 f"{p_med:.2f}",
                 f"{p_med / g_med:.2f}",
                 f"{i_med:.0f}",
@@ -66,6 +85,7 @@ def main(argv=None) -> int:
             "RTI generated median ms",
             "p99 ms",
             "QP iterations",
+            "of which QP data ms",
             "RTI plugin median ms",
             "plugin / generated",
             "IPOPT median ms",

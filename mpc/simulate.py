@@ -222,6 +222,8 @@ def simulate(
     n_log = n_steps // n_log_every + 1
 
     q_r0, dq_r0, ddq_r0 = reference(0.0)
+    if hasattr(controller, "reset"):
+        controller.reset()  # a stateful controller starts every run afresh
     if x0 is None:
         x = np.concatenate([q_r0, dq_r0, [p.P_mean]])
         cmd = controller.step(0.0, x, reference)

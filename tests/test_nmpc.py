@@ -6,7 +6,7 @@ import pytest
 from cpppms_ocp import OptionError
 from cpppms_ocp.references import make_reference
 from mpc import PDController, simulate
-from mpc.nmpc import NMPCController
+from mpc.nmpc import NMPCController, prediction_error
 
 pytestmark = pytest.mark.slow
 NOD = make_reference("nod", amplitude=0.2, period=4.0)
@@ -107,6 +107,25 @@ def test_hpipm_patch_refuses_unknown_code():
 
     with pytest.raises(RuntimeError, match="not the one this patch was written for"):
         hpipm_codegen_patch("int main(void) { return 0; }")
+
+
+def test_prediction_matches_an_accurate_integrator(model):
+    """One 10 ms stage of the prediction against CVODES: 4 W-method substeps are far
+    more accurate than 1 (whose phase error on the 45 Hz cable mode made the
+    open-loop plan diverge), and accurate enough to plan with."""
+    one, four = (prediction_error(model, n) for n in (1, 4))
+    assert four < 0.2 * one
+    assert four < 0.5  # N, over one 10 ms stage
+
+
+def test_a_run_does_not_depend_on_the_previous_one(model):
+    """simulate resets a stateful controller before its first (trial) step."""
+    ctrl = NMPCController(model, horizon=5)
+    circle = make_reference("circle")
+    first = simulate(model, ctrl, circle, 0.05, 1e-3, uncertainty="none")
+    simulate(model, ctrl, NOD, 0.05, 1e-3, uncertainty="none")
+    again = simulate(model, ctrl, circle, 0.05, 1e-3, uncertainty="none")
+    np.testing.assert_array_equal(first.x, again.x)
 
 
 def test_bad_options_raise(model):
