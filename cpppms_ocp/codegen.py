@@ -172,9 +172,9 @@ def export_controller(
             f"controller = {controller!r} is not valid; valid: {', '.join(CONTROLLERS)}"
         )
     if controller == "nmpc":
-        from mpc.nmpc import export_nmpc
+        from mpc.nmpc_export import export_nmpc
 
-        return export_nmpc(out, model=model, options=options, prefix=prefix)
+        return export_nmpc(out, model=model, options=options, prefix=prefix, dt=dt)
     from mpc.controllers import PDController, SlidingModeController
     from mpc.plant import Plant
 

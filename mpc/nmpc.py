@@ -72,6 +72,7 @@ _DEFAULTS: dict[str, Any] = {
     "hessian": "exact",  # ipopt: "exact" or "limited-memory"
     "compile": None,
     "generated_step": True,  # with compile and HPIPM: the whole RTI step as generated C
+    "initial_guess": "reference",  # first plan: "reference" (allocated) or "state" (held)
     "inner": "plan",  # the plan every control step, through a bounds safety filter
 }
 
@@ -135,6 +136,9 @@ class NMPCController:
         held open loop for ``dt`` (the simulator then samples every ``dt``).
     substeps : int
         Linearly implicit trapezoidal steps per stage in the prediction (>= 1).
+    initial_guess : {"reference", "state"}
+        The first plan: along the reference with the allocation's winch angles, or
+        the measured state held over the horizon (what the C export does).
     """
 
     name = "nmpc"
@@ -163,6 +167,10 @@ class NMPCController:
             raise OptionError(f"substeps = {o['substeps']!r} must be an integer >= 1")
         if not (isinstance(o["max_iter"], int) and o["max_iter"] >= 1):
             raise OptionError(f"max_iter = {o['max_iter']!r} must be an integer >= 1")
+        if o["initial_guess"] not in ("reference", "state"):
+            raise OptionError(
+                f"initial_guess = {o['initial_guess']!r} is not valid; valid: reference, state"
+            )
         if o["hessian"] not in get_args(Hessian):
             raise OptionError(
                 f"hessian = {o['hessian']!r} is not valid; valid: {', '.join(get_args(Hessian))}"
@@ -550,17 +558,20 @@ class NMPCController:
         self._step_fast = None
         self.generated = False
         if generate:
-            self._build_generated_step(par.numel())
+            self._build_generated_step()
 
-    def _build_generated_step(self, n_par: int) -> None:
-        """One generated C function for the RTI step: QP data, then HPIPM.
+    def rti_step_function(self, name: str = "nmpc_rti_step") -> ca.Function:
+        """The RTI step as one Function: QP data, then the QP solver.
 
-        ``nmpc_rti_step(w_lin, p, lbw, ubw, lam_a0, lam_x0) -> (w, lam_a, lam_x)``,
-        compiled against the HPIPM and BLASFEO that CasADi ships, with the fix of
-        :func:`hpipm_codegen_patch`. The QP's status and iteration count are read
-        from the library after each call.
+        ``name(w_lin, p, lbw, ubw, lam_a0, lam_x0) -> (w, lam_a, lam_x)``: from the
+        linearisation point ``w_lin`` (stage-wise plan), the parameters
+        ``p = [z_0, vec(ref), u_prev]``, the variable bounds and the multipliers of
+        the last QP, the new plan and multipliers. Code-generable with HPIPM.
         """
+        if self.mode != "rti":
+            raise OptionError("rti_step_function needs mode = 'rti'")
         nw, ng = self._nw, len(self._lbg)
+        n_par = self.rti_data.nnz_in(1)
         w_lin, par = ca.MX.sym("w_lin", nw), ca.MX.sym("p", n_par)
         lbw, ubw = ca.MX.sym("lbw", nw), ca.MX.sym("ubw", nw)
         lam_a0, lam_x0 = ca.MX.sym("lam_a0", ng), ca.MX.sym("lam_x0", nw)
@@ -577,14 +588,20 @@ class NMPCController:
             lam_a0=lam_a0,
             lam_x0=lam_x0,
         )
-        step = ca.Function(
-            "nmpc_rti_step",
+        return ca.Function(
+            name,
             [w_lin, par, lbw, ubw, lam_a0, lam_x0],
             [w_lin + sol["x"], sol["lam_a"], sol["lam_x"]],
             ["w_lin", "p", "lbw", "ubw", "lam_a0", "lam_x0"],
             ["w", "lam_a", "lam_x"],
         )
-        self.rti_step = step
+
+    def _build_generated_step(self) -> None:
+        """One generated C function for the RTI step (:meth:`rti_step_function`),
+        compiled against the HPIPM and BLASFEO that CasADi ships, with the fix of
+        :func:`hpipm_codegen_patch`. The QP's status and iteration count are read
+        from the library after each call."""
+        step = self.rti_step = self.rti_step_function()
         lib = compile_function(step, patch=hpipm_codegen_patch, link=hpipm_link_args(), load=False)
         self._step_fast = BufferedFunction(ca.external("nmpc_rti_step", str(lib)))
         so = ctypes.CDLL(str(lib))  # the same handle CasADi opened: its status globals
@@ -716,7 +733,14 @@ class NMPCController:
         qr, dqr, _ = _sample(reference, times)
         ref = np.vstack([qr.T, dqr.T])
         par = np.concatenate([z0, ref.ravel(order="F"), self._u_prev])
-        w_lin = self._initial_guess(t, x, reference) if self._w is None else _shift(self._w, N, nst)
+        if self._w is not None:
+            w_lin = _shift(self._w, N, nst)
+        elif self.options["initial_guess"] == "reference":
+            w_lin = self._initial_guess(t, x, reference)
+        else:  # "state": the measured state held over the horizon, zero inputs
+            w_lin = np.zeros(self._nw)
+            for k in range(N + 1):
+                w_lin[k * nst : k * nst + nx] = z0
         w_lin[:nx] = z0
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:nx] = ubw[:nx] = z0  # the initial state is fixed by its bounds
@@ -816,16 +840,6 @@ class NMPCController:
         return {"controller": "nmpc", **o}
 
 
-def export_nmpc(out, *, model=None, options=None, prefix=None):
-    """C export of the NMPC RTI step: not available (see docs/nmpc.md)."""
-    raise OptionError(
-        "the NMPC C export is not available: the RTI data Function is code-generable "
-        "(cpppms-ocp already compiles it), but its QP solver, HPIPM through casadi.conic, "
-        "was not verified for CasADi code generation, and qrqp (which is) returned wrong "
-        "answers on this project's QPs; export smc or pd instead"
-    )
-
-
 def prediction_error(
     model: CpppmsModel, substeps: int, *, samples: int = 5, seed: int = 3, dt: float = 0.01
 ) -> float:
@@ -873,7 +887,7 @@ _HPIPM_ARG_FIELDS = (
 ).split()
 
 
-def hpipm_codegen_patch(source: str) -> str:
+def hpipm_codegen_patch(source: str, symbol: str = "cpppms_hpipm") -> str:
     """Fix CasADi 3.8.2's generated HPIPM call, and expose its status.
 
     The generated code copies a partly initialised options struct over HPIPM's
@@ -881,9 +895,9 @@ def hpipm_codegen_patch(source: str) -> str:
     ``update_fact_exit`` are left undefined, and the IPM then runs to its iteration
     limit (30 iterations, status 1, where the CasADi plugin needs 7 on the same QP).
     The patch sets HPIPM's defaults for the mode first and copies only the fields
-    CasADi sets. It also stores the QP's status and iteration count in
-    ``cpppms_hpipm_status`` and ``cpppms_hpipm_iter`` instead of failing the call,
-    so an RTI step stopped at the iteration limit is still returned.
+    CasADi sets. It also stores the QP's status and iteration count in the globals
+    ``<symbol>_status`` and ``<symbol>_iter`` instead of failing the call, so an RTI
+    step stopped at the iteration limit is still returned.
     """
     memcpy = "    memcpy(&myarg, &p->hpipm_options, sizeof(struct d_ocp_qp_ipm_arg));"
     fail = "  if (d.return_status!=0) {\n    return -1;\n  }"
@@ -896,9 +910,9 @@ def hpipm_codegen_patch(source: str) -> str:
     fix += "".join(f"    myarg.{f} = p->hpipm_options.{f};\n" for f in _HPIPM_ARG_FIELDS)
     source = source.replace(memcpy, fix.rstrip("\n"))
     source = source.replace(
-        fail, "  cpppms_hpipm_status = d.return_status;\n  cpppms_hpipm_iter = d.iter_count;"
+        fail, f"  {symbol}_status = d.return_status;\n  {symbol}_iter = d.iter_count;"
     )
-    return "int cpppms_hpipm_status = -1;\nint cpppms_hpipm_iter = 0;\n" + source
+    return f"int {symbol}_status = -1;\nint {symbol}_iter = 0;\n" + source
 
 
 def hpipm_link_args() -> tuple[str, ...]:

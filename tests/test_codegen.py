@@ -75,13 +75,65 @@ def test_generated_step_matches_python(tmp_path, kind):
     assert bench.returncode == 0 and "step_status 0" in bench.stdout
 
 
+def test_generated_nmpc_matches_python(tmp_path):
+    """The exported NMPC (RTI step with HPIPM, C API with its own shift) reproduces the
+    Python controller sample by sample, and its closed-loop demo keeps the bounds."""
+    from mpc.nmpc import NMPCController, _sample
+    from mpc.plant import Plant
+
+    model = CpppmsModel()
+    p = model.params
+    out = tmp_path / "nmpc"
+    export_controller("nmpc", out, options={"horizon": 10})
+    src = (out / "cpppms_nmpc.c").read_text()
+    assert "malloc" not in src  # the API's memory is static (HPIPM's is its own)
+    build(out)
+    py = NMPCController(model, horizon=10, inner="none", initial_guess="state")
+    ref = make_reference("circle")
+    q, dq, _ = ref(0.0)
+    x = np.concatenate([q, dq, [p.P_mean]])
+    theta0 = np.array(model.winch_angles(q, dq, np.full(5, p.f_mean)).full()).ravel()
+    py._theta = theta0.copy()
+    step = Plant(model).stepper(1e-3, "feedforward")
+    rows, plans = [], []
+    for k in range(30):
+        t = k * py.dt
+        qr, dqr, _ = _sample(ref, t + py.dt * np.arange(py.N + 1))
+        rows.append(np.concatenate([theta0, x, np.column_stack([qr, dqr]).ravel()]))
+        cmd = py.step(t, x, ref)
+        plans.append(np.concatenate([cmd.theta, cmd.dtheta, [cmd.U]]))
+        for i in range(10):  # the plan held for 10 ms, pulleys ramped
+            x = step(x, cmd.theta + cmd.dtheta * i * 1e-3, cmd.dtheta, cmd.U, np.zeros(2))[0]
+    np.savetxt(out / "in.csv", np.array(rows), delimiter=",", header="row", comments="")
+    proc = subprocess.run(
+        [str(out / "harness"), str(out / "in.csv"), str(out / "out.csv")],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    c_out = np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert len(c_out) == len(plans)
+    for k, (c, plan, st) in enumerate(zip(c_out, plans, py.stats)):
+        assert int(c[0]) == 0 and st.status == "optimal", k
+        assert int(c[1]) == st.iterations, k
+        np.testing.assert_allclose(c[2:], plan, rtol=1e-7, atol=1e-8, err_msg=f"sample {k}")
+    demo = subprocess.run([str(out / "demo")], capture_output=True, text=True, timeout=300)
+    assert demo.returncode == 0, demo.stdout + demo.stderr
+    line = demo.stdout
+    assert "closed loop in C" in line and "QPs not optimal 0" in line
+    T_lo, T_hi = (float(v) for v in line.split("tensions ")[1].split(" N")[0].split("-"))
+    assert p.f_min <= T_lo and T_hi <= p.f_max
+    bench = subprocess.run([str(out / "bench"), "50"], capture_output=True, text=True)
+    assert bench.returncode == 0 and "sample_ms_median" in bench.stdout
+
+
 def test_codegen_cli_and_bad_options(tmp_path, capsys):
     from cpppms_ocp.cli import main
 
     with pytest.raises(OptionError, match=r"controller = 'lqr' is not valid"):
         export_controller("lqr", tmp_path)
-    with pytest.raises(OptionError, match=r"NMPC C export is not available"):
-        export_controller("nmpc", tmp_path)
+    with pytest.raises(OptionError, match=r"the NMPC C export needs qp_solver = 'hpipm'"):
+        export_controller("nmpc", tmp_path, options={"qp_solver": "osqp"})
     with pytest.raises(OptionError, match=r"prefix = '9x' must be a C identifier"):
         export_controller("pd", tmp_path, prefix="9x")
     assert (

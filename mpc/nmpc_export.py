@@ -1,0 +1,617 @@
+"""C export of the NMPC's real-time iteration (``cpppms codegen --controller nmpc``).
+
+:func:`export_nmpc` writes one folder:
+
+``<prefix>_casadi.c/.h``
+    CasADi-generated functions: ``<prefix>_rti_step`` (QP data, then HPIPM, with
+    :func:`mpc.nmpc.hpipm_codegen_patch`), ``<prefix>_plan_filter`` (the safety
+    filter of ``inner="plan"``), ``<prefix>_plant_step`` (the flexible plant over one
+    control step, for the demo) and ``<prefix>_tensions`` (exact cable law).
+``<prefix>.h``, ``<prefix>.c``
+    The API: ``<prefix>_reset``, ``<prefix>_sample`` (one 10 ms sample: shift the
+    plan, one RTI step), ``<prefix>_filter`` (every control step), the plant.
+``main.c``, ``demo.c``, ``bench.c``, ``Makefile``, ``README.md``
+    CSV harness, closed loop in C, timing; ``make`` builds them with
+    ``gcc -std=c99 -O2 -Wall -Wextra -Werror`` against HPIPM and BLASFEO (by default
+    the copies CasADi ships; ``make HPIPM_INC=... HPIPM_LIB=...`` for others).
+
+The API's memory is static. HPIPM allocates its workspace on every solve
+(``malloc`` in CasADi's generated call), which the README states.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from cpppms_ocp.codegen import CFLAGS, patch_generated_c
+from cpppms_ocp.errors import OptionError
+from cpppms_ocp.io import atomic_write_text
+from cpppms_ocp.model import CpppmsModel
+
+from .nmpc import NMPCController, hpipm_codegen_patch
+from .plant import Plant
+
+__all__ = ["export_nmpc", "void_unused_parameters"]
+
+# CasADi runtime functions of the HPIPM call whose parameters go unused
+_UNUSED = {
+    "casadi_qp_work": ("p",),
+    "casadi_hpipm_set_work": ("arg",),
+    "casadi_hpipm_solve": ("arg", "res", "iw", "w"),
+}
+
+
+def void_unused_parameters(source: str, unused: dict[str, tuple[str, ...]] = _UNUSED) -> str:
+    """Mark the unused parameters of CasADi's runtime functions with ``(void)``, so
+    the code compiles with ``-Wall -Wextra -Werror``. Each function's definition
+    must appear once."""
+    for fname, params in unused.items():
+        pattern = re.compile(rf"\n(?:void|int) (?:\w+_)?{fname}\([^{{;]*\)\s*\{{")
+        matches = list(pattern.finditer(source))
+        if len(matches) != 1:
+            raise RuntimeError(f"expected one definition of {fname} in the generated C")
+        end = matches[0].end()
+        casts = " ".join(f"(void){p};" for p in params)
+        source = source[:end] + f"\n  {casts}" + source[end:]
+    return source
+
+
+def _renamed(f: ca.Function, name: str) -> ca.Function:
+    ins = f.mx_in() if f.is_a("MXFunction") else f.sx_in()
+    return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out())
+
+
+def _c_array(values) -> str:
+    def one(v):
+        if np.isposinf(v):
+            return "INFINITY"
+        if np.isneginf(v):
+            return "-INFINITY"
+        return repr(float(v))
+
+    return "{" + ", ".join(one(v) for v in values) + "}"
+
+
+def export_nmpc(
+    out: str | Path = "build/nmpc",
+    *,
+    model: CpppmsModel | None = None,
+    options: dict | None = None,
+    prefix: str | None = None,
+    dt: float = 1e-3,
+) -> list[str]:
+    """Write the C package of the NMPC's RTI into ``out``.
+
+    Parameters
+    ----------
+    out : path
+        Output folder (created; previous generated files are replaced).
+    model : CpppmsModel, optional
+        Default: the default parameters.
+    options : dict, optional
+        :class:`~mpc.nmpc.NMPCController` options (horizon, dt, weights, ...). The
+        export fixes ``mode="rti"``, ``qp_solver="hpipm"`` and the state-held first
+        plan (``initial_guess="state"``).
+    prefix : str, optional
+        Name prefix of every C symbol; default ``cpppms_nmpc``.
+    dt : float
+        Control step of the safety filter and of the demo's plant step (s).
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
+    options = dict(options or {})
+    for key, fixed in (("mode", "rti"), ("qp_solver", "hpipm")):
+        if options.get(key, fixed) != fixed:
+            raise OptionError(f"the NMPC C export needs {key} = {fixed!r}, got {options[key]!r}")
+    model = model or CpppmsModel()
+    name = prefix or "cpppms_nmpc"
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+        raise OptionError(f"prefix = {name!r} must be a C identifier")
+    ctrl = NMPCController(
+        model, **{**options, "compile": False, "initial_guess": "state", "inner": "none"}
+    )
+    if abs(round(ctrl.dt / dt) * dt - ctrl.dt) > 1e-12:
+        raise OptionError(f"the NMPC's dt = {ctrl.dt} s must be a whole multiple of dt = {dt} s")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plant = Plant(model, substep=2.5e-4, compile=False)
+    functions = {
+        "rti_step": ctrl.rti_step_function(f"{name}_rti_step"),
+        "plan_filter": _renamed(ctrl._filter.function, f"{name}_plan_filter"),
+        "plant_step": _renamed(
+            plant.step_function(plant.substeps(dt), "feedforward"), f"{name}_plant_step"
+        ),
+        "tensions": _renamed(model.tensions, f"{name}_tensions_fn"),
+        "winch_angles": _renamed(model.winch_angles, f"{name}_winch_angles_fn"),
+    }
+    cg = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
+    for f in functions.values():
+        cg.add(f)
+    tmp = out / ".gen"
+    tmp.mkdir(exist_ok=True)
+    cg.generate(str(tmp) + "/")
+    src = (tmp / f"{name}_casadi.c").read_text()
+    src = patch_generated_c(void_unused_parameters(hpipm_codegen_patch(src, f"{name}_hpipm")))
+    files = []
+    atomic_write_text(out / f"{name}_casadi.c", src)
+    atomic_write_text(out / f"{name}_casadi.h", (tmp / f"{name}_casadi.h").read_text())
+    shutil.rmtree(tmp)
+    files += [str(out / f"{name}_casadi.c"), str(out / f"{name}_casadi.h")]
+
+    N, nx, nu, ns, nst = ctrl._unpack
+    dims = {
+        "N": N,
+        "NX": nx,
+        "NST": nst,
+        "NW": ctrl._nw,
+        "NG": len(ctrl._lbg),
+        "NPAR": ctrl.rti_data.nnz_in(1),
+        "NREF": 8 * (N + 1),
+    }
+    sizes = {role: (f.sz_arg(), f.sz_res(), f.sz_iw(), f.sz_w()) for role, f in functions.items()}
+    hpipm_inc = Path(ca.__file__).parent / "include"
+    hpipm_lib = Path(ca.__file__).parent
+    texts = {
+        f"{name}.h": _header(name, dims, ctrl, dt),
+        f"{name}.c": _source(name, dims, sizes, ctrl),
+        "main.c": _harness(name),
+        "demo.c": _demo(name, ctrl, dt),
+        "bench.c": _bench(name, model.params),
+        "Makefile": _makefile(name, hpipm_inc, hpipm_lib),
+        "README.md": _readme(name, ctrl, dt),
+    }
+    for fname, text in texts.items():
+        atomic_write_text(out / fname, text)
+        files.append(str(out / fname))
+    return files
+
+
+# ----------------------------------------------------------------------------- C text
+def _header(name: str, dims: dict, ctrl: NMPCController, dt: float) -> str:
+    N = name.upper()
+    defines = "\n".join(f"#define {N}_{k} {v}" for k, v in dims.items())
+    return f"""/* {name}.h: real-time iteration NMPC of the CPPPMS (generated by cpppms-ocp; do
+ * not edit). C99. The API's memory is static; HPIPM allocates its workspace per solve.
+ *
+ * State x[9] = [alpha, beta, gamma (rad), h1 (m), dalpha, dbeta, dgamma (rad/s),
+ *               dh1 (m/s), P (Pa, absolute muscle pressure)].
+ * Plan plan[11] = [theta_k[5] (rad, pulley angles at the sample), v_k[5] (rad/s, their
+ *               planned rates), U_k (V, valve voltage)].
+ * Command cmd[11] = [theta[5] (rad), dtheta[5] (rad/s), U_p (V)].
+ * Reference ref[{N}_NREF]: for stages k = 0..N (times t_k + k * {N}_DT_SAMPLE),
+ *               [q_r[4] (rad, rad, rad, m), dq_r[4] (rad/s, m/s)], stage after stage.
+ */
+#ifndef {N}_H
+#define {N}_H
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+{defines}
+#define {N}_DT_SAMPLE {ctrl.dt!r}
+#define {N}_DT_CONTROL {dt!r}
+
+/* QP status of a sample: HPIPM's return code */
+enum {N.lower()}_status {{
+  {N}_OPTIMAL = 0,   /* the QP converged */
+  {N}_MAX_ITER = 1,  /* the QP stopped at its iteration limit: the step is still used */
+  {N}_MIN_STEP = 2,  /* the QP's step length fell below its minimum: still used */
+  {N}_NAN = 3        /* the QP produced NaN: the plan is kept, the command held */
+}};
+
+/* Forget the plan; theta[5] are the winch angles now (rad). */
+void {name}_reset(const double theta[5]);
+
+/* Set the winch angles the next sample starts from (rad): the angles commanded at
+ * that instant (by {name}_filter), if they differ from the plan's. */
+void {name}_set_winch(const double theta[5]);
+
+/* One NMPC sample: shift the plan (or hold the state over the horizon for the first
+ * sample), one Gauss-Newton QP, the new plan. x[9] measured, ref as above.
+ * Writes plan[11]; *iterations (may be NULL) gets the QP's iteration count.
+ * Returns the status (enum above), or -1 if the generated code reported an error. */
+int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11],
+                  int *iterations);
+
+/* Every control step: the plan's winch trajectory theta_k + v_k * t_since and valve
+ * voltage through the safety filter (tensions kept in [f_min + m, f_max - m] at the
+ * measured state and at the end of the control interval delta (s); the pressure rate
+ * limited to keep P in [P_min, P_max]). Writes cmd[11] and T[5] (N, the taut-law
+ * tensions commanded; may be NULL). Returns 0, or -1 on an evaluation error. */
+int {name}_filter(const double x[9], const double plan[11], double t_since, double delta,
+                  double cmd[11], double T[5]);
+
+/* Flexible plant over one control step {dt!r} s (RK4, the rate feed-forward of theta):
+ * x[9] -> x_next[9] under cmd[11]; r[2] are the eq. 55 uncertainty draws in (0, 1). */
+int {name}_plant(const double x[9], const double cmd[11], const double r[2], double x_next[9]);
+
+/* Exact cable tensions T[5] (N) of the plant at x[9] with pulley angles theta[5]. */
+int {name}_tensions(const double x[9], const double theta[5], double T[5]);
+
+/* Inverse cable law: pulley angles theta[5] (rad) that give the tensions T[5] (N) at
+ * x[9] (a starting winch state). */
+int {name}_winch_angles(const double x[9], const double T[5], double theta[5]);
+
+#ifdef __cplusplus
+}}
+#endif
+#endif
+"""
+
+
+def _source(name: str, dims: dict, sizes: dict, ctrl: NMPCController) -> str:
+    N = name.upper()
+    nx, nst, nw = dims["NX"], dims["NST"], dims["NW"]
+    parts = [
+        f"/* {name}.c: API over the generated functions (generated; do not edit). */\n"
+        f'#include "{name}.h"\n#include "{name}_casadi.h"\n#include <math.h>\n#include <stddef.h>\n'
+        f"#include <string.h>\n\n"
+        f"extern int {name}_hpipm_status;\nextern int {name}_hpipm_iter;\n\n"
+        f"static const double scale_[{nx}] = {_c_array(ctrl._scale)};\n"
+        f"static const double lbw0_[{nw}] = {_c_array(ctrl._lbw)};\n"
+        f"static const double ubw0_[{nw}] = {_c_array(ctrl._ubw)};\n"
+        f"static double w_[{nw}], w_new_[{nw}], lbw_[{nw}], ubw_[{nw}];\n"
+        f"static double lam_a_[{N}_NG], lam_x_[{N}_NW], lam_a_new_[{N}_NG], lam_x_new_[{N}_NW];\n"
+        f"static double par_[{N}_NPAR], theta_[5], u_prev_[6];\n"
+        f"static int have_plan_ = 0;\n\n"
+    ]
+    for role, (na, nr, niw, nwk) in sizes.items():
+        parts.append(
+            f"static const casadi_real* arg_{role}[{max(na, 1)}];\n"
+            f"static casadi_real* res_{role}[{max(nr, 1)}];\n"
+            f"static casadi_int iw_{role}[{max(niw, 1)}];\n"
+            f"static casadi_real w_{role}[{max(nwk, 1)}];\n\n"
+        )
+    parts.append(f"""void {name}_reset(const double theta[5]) {{
+  have_plan_ = 0;
+  memcpy(theta_, theta, sizeof theta_);
+  memset(u_prev_, 0, sizeof u_prev_);
+  memset(lam_a_, 0, sizeof lam_a_);
+  memset(lam_x_, 0, sizeof lam_x_);
+}}
+
+void {name}_set_winch(const double theta[5]) {{ memcpy(theta_, theta, sizeof theta_); }}
+
+int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11],
+                  int *iterations) {{
+  double z0[{nx}];
+  for (int i = 0; i < 9; ++i) z0[i] = x[i] / scale_[i];
+  for (int i = 0; i < 5; ++i) z0[9 + i] = theta_[i] / scale_[9 + i];
+  memcpy(par_, z0, sizeof z0);
+  memcpy(par_ + {nx}, ref, {N}_NREF * sizeof(double));
+  memcpy(par_ + {nx} + {N}_NREF, u_prev_, sizeof u_prev_);
+  if (have_plan_) {{ /* shift by one stage; the last stage starts from the old z_N */
+    memmove(w_, w_ + {nst}, ({N}_N - 1) * {nst} * sizeof(double));
+    memcpy(w_ + ({N}_N - 1) * {nst}, w_ + {N}_N * {nst}, {nx} * sizeof(double));
+  }} else {{ /* the measured state held over the horizon, zero inputs and slacks */
+    memset(w_, 0, sizeof w_);
+    for (int k = 0; k <= {N}_N; ++k) memcpy(w_ + k * {nst}, z0, sizeof z0);
+  }}
+  memcpy(w_, z0, sizeof z0);
+  memcpy(lbw_, lbw0_, sizeof lbw_);
+  memcpy(ubw_, ubw0_, sizeof ubw_);
+  memcpy(lbw_, z0, sizeof z0);
+  memcpy(ubw_, z0, sizeof z0);
+  arg_rti_step[0] = w_; arg_rti_step[1] = par_; arg_rti_step[2] = lbw_;
+  arg_rti_step[3] = ubw_; arg_rti_step[4] = lam_a_; arg_rti_step[5] = lam_x_;
+  res_rti_step[0] = w_new_; res_rti_step[1] = lam_a_new_; res_rti_step[2] = lam_x_new_;
+  if ({name}_rti_step(arg_rti_step, res_rti_step, iw_rti_step, w_rti_step, 0)) return -1;
+  int status = {name}_hpipm_status;
+  if (iterations) *iterations = {name}_hpipm_iter;
+  for (int i = 0; i < {N}_NW; ++i) if (!isfinite(w_new_[i])) return {N}_NAN;
+  memcpy(w_, w_new_, sizeof w_);
+  memcpy(lam_a_, lam_a_new_, sizeof lam_a_);
+  memcpy(lam_x_, lam_x_new_, sizeof lam_x_);
+  for (int i = 0; i < 5; ++i) {{
+    plan[i] = theta_[i];
+    plan[5 + i] = w_[{nx} + i];
+    theta_[i] += {N}_DT_SAMPLE * w_[{nx} + i]; /* the winch state at the next sample */
+  }}
+  plan[10] = w_[{nx} + 5];
+  memcpy(u_prev_, w_ + {nx}, sizeof u_prev_);
+  have_plan_ = 1;
+  return status;
+}}
+
+int {name}_filter(const double x[9], const double plan[11], double t_since, double delta,
+                  double cmd[11], double T[5]) {{
+  double theta_plan[5], T_buf[5];
+  for (int i = 0; i < 5; ++i) theta_plan[i] = plan[i] + plan[5 + i] * t_since;
+  arg_plan_filter[0] = x; arg_plan_filter[1] = theta_plan; arg_plan_filter[2] = plan + 5;
+  arg_plan_filter[3] = plan + 10; arg_plan_filter[4] = &delta;
+  res_plan_filter[0] = cmd; res_plan_filter[1] = cmd + 5; res_plan_filter[2] = cmd + 10;
+  res_plan_filter[3] = T ? T : T_buf;
+  return {name}_plan_filter(arg_plan_filter, res_plan_filter, iw_plan_filter,
+                            w_plan_filter, 0) ? -1 : 0;
+}}
+
+int {name}_plant(const double x[9], const double cmd[11], const double r[2], double x_next[9]) {{
+  arg_plant_step[0] = x; arg_plant_step[1] = cmd; arg_plant_step[2] = cmd + 5;
+  arg_plant_step[3] = cmd + 10; arg_plant_step[4] = r;
+  res_plant_step[0] = x_next;
+  return {name}_plant_step(arg_plant_step, res_plant_step, iw_plant_step, w_plant_step, 0);
+}}
+
+int {name}_tensions(const double x[9], const double theta[5], double T[5]) {{
+  arg_tensions[0] = x; arg_tensions[1] = x + 4; arg_tensions[2] = theta;
+  res_tensions[0] = T;
+  return {name}_tensions_fn(arg_tensions, res_tensions, iw_tensions, w_tensions, 0);
+}}
+
+int {name}_winch_angles(const double x[9], const double T[5], double theta[5]) {{
+  arg_winch_angles[0] = x; arg_winch_angles[1] = x + 4; arg_winch_angles[2] = T;
+  res_winch_angles[0] = theta;
+  return {name}_winch_angles_fn(arg_winch_angles, res_winch_angles, iw_winch_angles,
+                                w_winch_angles, 0);
+}}
+""")
+    return "".join(parts)
+
+
+def _harness(name: str) -> str:
+    N = name.upper()
+    return f"""/* main.c: CSV harness (generated by cpppms-ocp).
+ * usage: harness in.csv out.csv
+ * in.csv:  header line, then one row per sample: theta0[5] (first row only used
+ *          for the reset), x[9], ref[{N}_NREF]
+ * out.csv: status, iterations, plan[11] */
+#include <stdio.h>
+#include <stdlib.h>
+#include "{name}.h"
+
+#define NCOL (5 + 9 + {N}_NREF)
+
+int main(int argc, char **argv) {{
+  if (argc != 3) {{ fprintf(stderr, "usage: %s in.csv out.csv\\n", argv[0]); return 2; }}
+  FILE *in = fopen(argv[1], "r");
+  if (!in) {{ perror(argv[1]); return 2; }}
+  FILE *out = fopen(argv[2], "w");
+  if (!out) {{ perror(argv[2]); fclose(in); return 2; }}
+  static char line[1 << 16];
+  if (!fgets(line, sizeof line, in)) {{ fclose(in); fclose(out); return 2; }}
+  fprintf(out, "status,iterations,theta1,theta2,theta3,theta4,theta5,v1,v2,v3,v4,v5,U\\n");
+  long rows = 0;
+  while (fgets(line, sizeof line, in)) {{
+    static double v[NCOL];
+    int n = 0;
+    char *p = line, *end;
+    while (n < NCOL) {{
+      v[n] = strtod(p, &end);
+      if (end == p) break;
+      ++n;
+      p = end;
+      while (*p == ',' || *p == ' ') ++p;
+    }}
+    if (n != NCOL) {{
+      fprintf(stderr, "row %ld: expected %d numbers, got %d\\n", rows + 1, NCOL, n);
+      return 1;
+    }}
+    if (rows == 0) {name}_reset(v);
+    double plan[11];
+    int iterations = 0;
+    int status = {name}_sample(v + 5, v + 14, plan, &iterations);
+    if (status < 0) {{ fprintf(stderr, "row %ld: evaluation error\\n", rows + 1); return 1; }}
+    fprintf(out, "%d,%d", status, iterations);
+    for (int i = 0; i < 11; ++i) fprintf(out, ",%.17g", plan[i]);
+    fprintf(out, "\\n");
+    ++rows;
+  }}
+  fclose(in);
+  fclose(out);
+  printf("%ld rows\\n", rows);
+  return 0;
+}}
+"""
+
+
+def _reference_c() -> str:
+    return """static void circle(double t, double q[4], double dq[4]) {
+  const double pi = 3.14159265358979323846;
+  const double A = pi / 6.0, w = pi / 5.0;
+  q[0] = 0.0; q[1] = A * sin(w * t); q[2] = A * cos(w * t); q[3] = 0.4;
+  dq[0] = 0.0; dq[1] = A * w * cos(w * t); dq[2] = -A * w * sin(w * t); dq[3] = 0.0;
+}
+"""
+
+
+def _loop_c(name: str, p) -> str:
+    """Start and horizon shared by demo.c and bench.c."""
+    N = name.upper()
+    P_MEAN, F_MEAN = repr(float(p.P_mean)), repr(float(p.f_mean))
+    return f"""
+/* initial state on the circle at the mean pressure, the pulleys at the mean tension */
+static void start(double x[9], double theta[5]) {{
+  double q[4], dq[4], T[5];
+  circle(0.0, q, dq);
+  for (int i = 0; i < 4; ++i) {{ x[i] = q[i]; x[4 + i] = dq[i]; }}
+  x[8] = {P_MEAN};
+  for (int i = 0; i < 5; ++i) T[i] = {F_MEAN};
+  {name}_winch_angles(x, T, theta);
+}}
+
+static void horizon(double t, double ref[{N}_NREF]) {{
+  for (int k = 0; k <= {N}_N; ++k) circle(t + k * {N}_DT_SAMPLE, ref + 8 * k, ref + 8 * k + 4);
+}}
+"""
+
+
+def _demo(name: str, ctrl: NMPCController, dt: float) -> str:
+    N = name.upper()
+    p = ctrl.model.params
+    return f"""/* demo.c: closed loop in C (generated by cpppms-ocp): the NMPC sample every
+ * {ctrl.dt} s, its safety filter every {dt} s, on the generated flexible plant, tracking
+ * the eq. 54 circle for 10 s without uncertainty. The first second settles the
+ * initial guess (the state held, winch angles from the inverse law); errors and
+ * tension extremes are reported after it. */
+#include <math.h>
+#include <stdio.h>
+#include "{name}.h"
+
+{_reference_c()}{_loop_c(name, p)}
+int main(void) {{
+  const long steps = (long)(10.0 / {N}_DT_CONTROL + 0.5);
+  const long every = (long)({N}_DT_SAMPLE / {N}_DT_CONTROL + 0.5);
+  double x[9], x_next[9], theta[5], ref[{N}_NREF], plan[11], cmd[11], T[5], q_r[4], dq_r[4];
+  const double r[2] = {{0.0, 0.0}};
+  start(x, theta);
+  {name}_reset(theta);
+  double e_ang = 0.0, e_len = 0.0, T_lo = 1e9, T_hi = -1e9;
+  int not_optimal = 0;
+  long k_plan = 0;
+  for (long k = 0; k < steps; ++k) {{
+    double t = k * {N}_DT_CONTROL;
+    if (k % every == 0) {{
+      if (k > 0) {{
+        {name}_filter(x, plan, (k - k_plan) * {N}_DT_CONTROL, 0.0, cmd, NULL);
+        {name}_set_winch(cmd);
+      }}
+      horizon(t, ref);
+      int status = {name}_sample(x, ref, plan, NULL);
+      if (status < 0 || status == {N}_NAN) {{ fprintf(stderr, "sample failed\\n"); return 1; }}
+      if (status != {N}_OPTIMAL && t >= 1.0) ++not_optimal;
+      k_plan = k;
+    }}
+    {name}_filter(x, plan, (k - k_plan) * {N}_DT_CONTROL, k ? {N}_DT_CONTROL : 0.0, cmd, NULL);
+    if ({name}_plant(x, cmd, r, x_next)) {{ fprintf(stderr, "plant error\\n"); return 1; }}
+    for (int i = 0; i < 9; ++i) x[i] = x_next[i];
+    double theta_end[5];
+    for (int i = 0; i < 5; ++i) theta_end[i] = cmd[i] + cmd[5 + i] * {N}_DT_CONTROL;
+    {name}_tensions(x, theta_end, T);
+    circle(t + {N}_DT_CONTROL, q_r, dq_r);
+    if (t + {N}_DT_CONTROL >= 1.0) {{
+      for (int i = 0; i < 3; ++i) if (fabs(x[i] - q_r[i]) > e_ang) e_ang = fabs(x[i] - q_r[i]);
+      if (fabs(x[3] - q_r[3]) > e_len) e_len = fabs(x[3] - q_r[3]);
+      for (int i = 0; i < 5; ++i) {{ if (T[i] < T_lo) T_lo = T[i]; if (T[i] > T_hi) T_hi = T[i]; }}
+    }}
+    if (!(fabs(x[1]) < 1.5)) {{ printf("diverged at t = %.3f s\\n", t); return 1; }}
+  }}
+  printf("closed loop in C, %ld steps of %g s: max angle error %.3e rad, max length error "
+         "%.3e m, tensions %.2f-%.2f N (bounds {p.f_min:g}-{p.f_max:g}), QPs not optimal %d\\n",
+         steps, {N}_DT_CONTROL, e_ang, e_len, T_lo, T_hi, not_optimal);
+  return 0;
+}}
+"""
+
+
+def _bench(name: str, p) -> str:
+    N = name.upper()
+    return f"""/* bench.c: time the NMPC sample in C along the closed loop (by cpppms-ocp).
+ * usage: bench [samples] */
+#define _POSIX_C_SOURCE 199309L
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "{name}.h"
+
+{_reference_c()}{_loop_c(name, p)}
+static double now(void) {{
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}}
+
+static int cmp(const void *a, const void *b) {{
+  double d = *(const double *)a - *(const double *)b;
+  return (d > 0) - (d < 0);
+}}
+
+int main(int argc, char **argv) {{
+  long n = argc > 1 ? atol(argv[1]) : 500;
+  const long every = (long)({N}_DT_SAMPLE / {N}_DT_CONTROL + 0.5);
+  double x[9], x_next[9], theta[5], ref[{N}_NREF], plan[11], cmd[11];
+  const double r[2] = {{0.0, 0.0}};
+  double *times = malloc(n * sizeof(double));
+  if (!times) return 2;
+  start(x, theta);
+  {name}_reset(theta);
+  int iterations = 0, status = 0;
+  for (long s = 0; s < n; ++s) {{
+    horizon(s * {N}_DT_SAMPLE, ref);
+    double t0 = now();
+    status = {name}_sample(x, ref, plan, &iterations);
+    times[s] = now() - t0;
+    if (status < 0 || status == {N}_NAN) {{ free(times); return 1; }}
+    for (long k = 0; k < every; ++k) {{
+      {name}_filter(x, plan, k * {N}_DT_CONTROL, k ? {N}_DT_CONTROL : 0.0, cmd, NULL);
+      if ({name}_plant(x, cmd, r, x_next)) {{ free(times); return 1; }}
+      for (int i = 0; i < 9; ++i) x[i] = x_next[i];
+    }}
+    {name}_filter(x, plan, every * {N}_DT_CONTROL, 0.0, cmd, NULL);
+    {name}_set_winch(cmd);
+  }}
+  qsort(times, n, sizeof(double), cmp);
+  printf("sample_ms_median %.4f\\nsample_ms_p99 %.4f\\nsamples %ld\\nlast_status %d\\n"
+         "last_iterations %d\\n", 1e3 * times[n / 2], 1e3 * times[(long)(0.99 * (n - 1))], n,
+         status, iterations);
+  free(times);
+  return 0;
+}}
+"""
+
+
+def _makefile(name: str, inc: Path, lib: Path) -> str:
+    return f"""# Generated by cpppms-ocp. `make` builds the harness, the closed-loop demo and the
+# benchmark with warnings as errors, against HPIPM and BLASFEO (default: the copies
+# CasADi ships; override with `make HPIPM_INC=... HPIPM_LIB=...`).
+CC ?= gcc
+CFLAGS ?= {CFLAGS}
+HPIPM_INC ?= {inc}
+HPIPM_LIB ?= {lib}
+LDLIBS = -L$(HPIPM_LIB) -lhpipm -lblasfeo -Wl,-rpath,$(HPIPM_LIB) -lm
+OBJ = {name}.o {name}_casadi.o
+
+all: harness demo bench
+
+{name}_casadi.o: {name}_casadi.c {name}_casadi.h
+\t$(CC) $(CFLAGS) -I$(HPIPM_INC) -c $< -o $@
+
+%.o: %.c {name}.h {name}_casadi.h
+\t$(CC) $(CFLAGS) -c $< -o $@
+
+harness: main.o $(OBJ)
+\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)
+
+demo: demo.o $(OBJ)
+\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)
+
+bench: bench.o $(OBJ)
+\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)
+
+clean:
+\trm -f *.o harness demo bench
+
+.PHONY: all clean
+"""
+
+
+def _readme(name: str, ctrl: NMPCController, dt: float) -> str:
+    return f"""# {name}: generated C NMPC (real-time iteration)
+
+Generated by `cpppms codegen --controller nmpc`. Build with `make` (C99,
+`{CFLAGS}`), linked to HPIPM and BLASFEO, then:
+
+- `./harness in.csv out.csv`: run the samples on recorded states and references.
+- `./demo`: closed loop on the generated flexible plant (eq. 54 circle, 10 s).
+- `./bench [samples]`: time `{name}_sample` in C along that closed loop.
+
+To put it in a loop:
+- every {ctrl.dt} s, call `{name}_sample` with the measured state and the reference
+  over the horizon (N = {ctrl.N});
+- every {dt} s, call `{name}_filter` and apply its command: the pulley angles
+  `theta + dtheta * (t - t_k)` and the valve voltage;
+- before each sample, pass the angles the filter commands at that instant to
+  `{name}_set_winch`.
+
+`{name}.h` documents every argument and its unit. The API's memory is static, but
+HPIPM allocates its workspace on every solve: CasADi's generated call does so.
+"""
