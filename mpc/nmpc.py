@@ -67,7 +67,7 @@ _DEFAULTS: dict[str, Any] = {
     "w_slack_l1": 1e6,  # linear (exact penalty) on the same slacks: bounds win over tracking
     "v_max": 30.0,  # rad/s
     "substeps": 4,  # linearly implicit trapezoidal steps per stage (h = dt / substeps)
-    "tension_margin": 1.0,  # N: plan and inner loop keep [f_min + m, f_max - m]
+    "tension_margin": 10.0,  # N: plan and filter keep [f_min + m, f_max - m]
     "max_iter": 50,  # ipopt
     "hessian": "exact",  # ipopt: "exact" or "limited-memory"
     "compile": None,
@@ -115,8 +115,10 @@ class NMPCController:
     v_max : float
         Winch rate limit (rad/s).
     tension_margin : float
-        Margin inside [f_min, f_max] kept by the plan and the inner loop (N), for the
-        1 ms hold between inner-loop updates; in [0, (f_max - f_min) / 2).
+        Margin inside [f_min, f_max] kept by the plan and the safety filter (N); in
+        [0, (f_max - f_min) / 2). The default 10 N covers the drift within a 1 ms
+        control interval (under 1 N) and a 10 % error in the cable stiffness
+        (``cpppms montecarlo``, docs/nmpc.md).
     max_iter : int
         IPOPT iteration limit.
     hessian : {"exact", "limited-memory"}
