@@ -68,6 +68,7 @@ _DEFAULTS: dict[str, Any] = {
     "v_max": 30.0,  # rad/s
     "substeps": 4,  # linearly implicit trapezoidal steps per stage (h = dt / substeps)
     "tension_margin": 10.0,  # N: plan and filter keep [f_min + m, f_max - m]
+    "pressure_margin": 1e3,  # Pa: plan and filter keep [P_min + m, P_max - m]
     "max_iter": 50,  # ipopt
     "hessian": "exact",  # ipopt: "exact" or "limited-memory"
     "compile": None,
@@ -119,6 +120,10 @@ class NMPCController:
         [0, (f_max - f_min) / 2). The default 10 N covers the drift within a 1 ms
         control interval (under 1 N) and a 10 % error in the cable stiffness
         (``cpppms montecarlo``, docs/nmpc.md).
+    pressure_margin : float
+        Margin inside [P_min, P_max] kept by the plan and the pressure guard (Pa); in
+        [0, (P_max - P_min) / 2). The default 1 kPa covers the drift within a control
+        interval.
     max_iter : int
         IPOPT iteration limit.
     hessian : {"exact", "limited-memory"}
@@ -200,6 +205,10 @@ class NMPCController:
         m_t = o["tension_margin"]
         if not (isinstance(m_t, (int, float)) and 0.0 <= m_t < half):
             raise OptionError(f"tension_margin = {m_t!r} N must be in [0, {half:g}) N")
+        half_P = 0.5 * (p.P_max - p.P_min)
+        m_P = o["pressure_margin"]
+        if not (isinstance(m_P, (int, float)) and 0.0 <= m_P < half_P):
+            raise OptionError(f"pressure_margin = {m_P!r} Pa must be in [0, {half_P:g}) Pa")
         for key in ("w_q", "w_dq"):
             arr = np.asarray(o[key], dtype=float).reshape(-1)
             if arr.size == 1:
@@ -273,7 +282,8 @@ class NMPCController:
         # a margin inside the tension bounds for the inner loop's 1 ms hold
         margin = o["tension_margin"]
         fmin, fmax = (p.f_min + margin) / p.f_mean, (p.f_max - margin) / p.f_mean
-        Pmin, Pmax = p.P_min / p.P_mean, p.P_max / p.P_mean
+        m_P = o["pressure_margin"]
+        Pmin, Pmax = (p.P_min + m_P) / p.P_mean, (p.P_max - m_P) / p.P_mean
         self._path_lb = np.array([fmin] * 5 + [-np.inf] * 5 + [Pmin, -np.inf])
         self._path_ub = np.array([np.inf] * 5 + [fmax] * 5 + [np.inf, Pmax])
 
@@ -417,9 +427,9 @@ class NMPCController:
         def voltage_for(rate):  # the U at which the pressure rate equals `rate`
             return ca.if_else(rate >= r0, (rate - r0) / fill, (rate - r0) / exhaust)
 
-        U = ca.fmin(
-            ca.fmax(U, voltage_for(alpha * (p.P_min - P))), voltage_for(alpha * (p.P_max - P))
-        )
+        m_P = self.options["pressure_margin"]
+        P_lo, P_hi = p.P_min + m_P, p.P_max - m_P
+        U = ca.fmin(ca.fmax(U, voltage_for(alpha * (P_lo - P))), voltage_for(alpha * (P_hi - P)))
         return ca.fmin(ca.fmax(U, -p.U_max), p.U_max)
 
     def _plan_filter(self) -> ca.Function:

@@ -84,11 +84,11 @@ def test_generated_nmpc_matches_python(tmp_path):
     model = CpppmsModel()
     p = model.params
     out = tmp_path / "nmpc"
-    export_controller("nmpc", out, options={"horizon": 10})
+    export_controller("nmpc", out)  # the defaults: N = 20, dt = 10 ms
     src = (out / "cpppms_nmpc.c").read_text()
     assert "malloc" not in src  # the API's memory is static (HPIPM's is its own)
     build(out)
-    py = NMPCController(model, horizon=10, inner="none", initial_guess="state")
+    py = NMPCController(model, inner="none", initial_guess="state")
     ref = make_reference("circle")
     q, dq, _ = ref(0.0)
     x = np.concatenate([q, dq, [p.P_mean]])
