@@ -28,7 +28,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from cpppms_ocp.codegen import CFLAGS, patch_generated_c
+from cpppms_ocp.codegen import CFLAGS, harness_open, patch_generated_c
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_text
 from cpppms_ocp.model import CpppmsModel
@@ -370,14 +370,7 @@ def _harness(name: str) -> str:
 
 #define NCOL (5 + 9 + {N}_NREF)
 
-int main(int argc, char **argv) {{
-  if (argc != 3) {{ fprintf(stderr, "usage: %s in.csv out.csv\\n", argv[0]); return 2; }}
-  FILE *in = fopen(argv[1], "r");
-  if (!in) {{ perror(argv[1]); return 2; }}
-  FILE *out = fopen(argv[2], "w");
-  if (!out) {{ perror(argv[2]); fclose(in); return 2; }}
-  static char line[1 << 16];
-  if (!fgets(line, sizeof line, in)) {{ fclose(in); fclose(out); return 2; }}
+{harness_open("static char line[1 << 16];")}
   fprintf(out, "status,iterations,theta1,theta2,theta3,theta4,theta5,v1,v2,v3,v4,v5,U\\n");
   long rows = 0;
   while (fgets(line, sizeof line, in)) {{

@@ -26,6 +26,19 @@ def build(path):
     assert "warning" not in proc.stderr.lower(), proc.stderr
 
 
+def run_harness(out, rows):
+    """Write ``rows`` as ``in.csv`` (with a header line), run the package's harness,
+    return ``out.csv`` without its header."""
+    np.savetxt(out / "in.csv", rows, delimiter=",", header="inputs", comments="", fmt="%.17g")
+    proc = subprocess.run(
+        [str(out / "harness"), str(out / "in.csv"), str(out / "out.csv")],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+
+
 def recorded_inputs(model, ctrl, ref, t_final=0.6):
     """States and references from a closed-loop run, as the harness reads them."""
     res = simulate(model, ctrl, ref, t_final, 1e-3, seed=1)
@@ -50,15 +63,7 @@ def test_generated_step_matches_python(tmp_path, kind):
     ref = make_reference("circle")
     py = cls(model, compile=False)  # the interpreted graph: independent of the C build
     data = recorded_inputs(model, cls(model), ref)
-    header = "t," + ",".join(f"c{i}" for i in range(21))
-    np.savetxt(out / "in.csv", data, delimiter=",", header=header, comments="", fmt="%.17g")
-    proc = subprocess.run(
-        [str(out / "harness"), str(out / "in.csv"), str(out / "out.csv")],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0, proc.stderr
-    c_out = np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+    c_out = run_harness(out, data)
     assert len(c_out) == len(data) > 10
     for row, c in zip(data, c_out):
         t, x, q_r, dq_r, ddq_r = row[0], row[1:10], row[10:14], row[14:18], row[18:22]
@@ -104,14 +109,7 @@ def test_generated_nmpc_matches_python(tmp_path):
         plans.append(np.concatenate([cmd.theta, cmd.dtheta, [cmd.U]]))
         for i in range(10):  # the plan held for 10 ms, pulleys ramped
             x = step(x, cmd.theta + cmd.dtheta * i * 1e-3, cmd.dtheta, cmd.U, np.zeros(2))[0]
-    np.savetxt(out / "in.csv", np.array(rows), delimiter=",", header="row", comments="")
-    proc = subprocess.run(
-        [str(out / "harness"), str(out / "in.csv"), str(out / "out.csv")],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0, proc.stderr
-    c_out = np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+    c_out = run_harness(out, np.array(rows))
     assert len(c_out) == len(plans)
     for k, (c, plan, st) in enumerate(zip(c_out, plans, py.stats)):
         assert int(c[0]) == 0 and st.status == "optimal", k
