@@ -42,7 +42,14 @@ from .errors import OptionError
 from .io import atomic_write_text
 from .model import CpppmsModel
 
-__all__ = ["CONTROLLERS", "export_controller", "harness_open", "patch_generated_c"]
+__all__ = [
+    "CONTROLLERS",
+    "check_prefix",
+    "export_controller",
+    "harness_open",
+    "patch_generated_c",
+    "renamed_function",
+]
 
 CONTROLLERS = ("smc", "pd", "nmpc")
 CFLAGS = "-std=c99 -O2 -Wall -Wextra -Werror"
@@ -113,6 +120,19 @@ def _step_with_fallback(model: CpppmsModel, controller, name: str) -> ca.Functio
     )
 
 
+def renamed_function(f: ca.Function, name: str) -> ca.Function:
+    """``f`` under a new name (the C symbol CasADi's code generator gives it)."""
+    ins = f.mx_in() if f.is_a("MXFunction") else f.sx_in()
+    return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out())
+
+
+def check_prefix(name: str) -> str:
+    """``name`` if it is a C identifier, else an OptionError."""
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+        raise OptionError(f"prefix = {name!r} must be a C identifier")
+    return name
+
+
 def _dense(f: ca.Function) -> ca.Function:
     ins = f.sx_in()
     return ca.Function(
@@ -181,9 +201,7 @@ def export_controller(
     model = model or CpppmsModel()
     cls = SlidingModeController if controller == "smc" else PDController
     ctrl = cls(model, **{**(options or {}), "compile": False})
-    name = prefix or f"cpppms_{controller}"
-    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
-        raise OptionError(f"prefix = {name!r} must be a C identifier")
+    name = check_prefix(prefix or f"cpppms_{controller}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -199,16 +217,7 @@ def export_controller(
         "cable_lengths": model.cable_lengths,
         "plant_step": plant_step,
     }
-    renamed = {
-        role: ca.Function(
-            f"{name}_{role}",
-            f.mx_in() if f.is_a("MXFunction") else f.sx_in(),
-            f.call(f.mx_in() if f.is_a("MXFunction") else f.sx_in()),
-            f.name_in(),
-            f.name_out(),
-        )
-        for role, f in functions.items()
-    }
+    renamed = {role: renamed_function(f, f"{name}_{role}") for role, f in functions.items()}
     cg = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True, "casadi_int": "long long int"})
     for f in renamed.values():
         cg.add(f)

@@ -28,7 +28,13 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from cpppms_ocp.codegen import CFLAGS, harness_open, patch_generated_c
+from cpppms_ocp.codegen import (
+    CFLAGS,
+    check_prefix,
+    harness_open,
+    patch_generated_c,
+    renamed_function,
+)
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_text
 from cpppms_ocp.model import CpppmsModel
@@ -59,11 +65,6 @@ def void_unused_parameters(source: str, unused: dict[str, tuple[str, ...]] = _UN
         casts = " ".join(f"(void){p};" for p in params)
         source = source[:end] + f"\n  {casts}" + source[end:]
     return source
-
-
-def _renamed(f: ca.Function, name: str) -> ca.Function:
-    ins = f.mx_in() if f.is_a("MXFunction") else f.sx_in()
-    return ca.Function(name, ins, f.call(ins), f.name_in(), f.name_out())
 
 
 def _c_array(values) -> str:
@@ -112,9 +113,7 @@ def export_nmpc(
         if options.get(key, fixed) != fixed:
             raise OptionError(f"the NMPC C export needs {key} = {fixed!r}, got {options[key]!r}")
     model = model or CpppmsModel()
-    name = prefix or "cpppms_nmpc"
-    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
-        raise OptionError(f"prefix = {name!r} must be a C identifier")
+    name = check_prefix(prefix or "cpppms_nmpc")
     ctrl = NMPCController(
         model, **{**options, "compile": False, "initial_guess": "state", "inner": "none"}
     )
@@ -125,12 +124,12 @@ def export_nmpc(
     plant = Plant(model, substep=2.5e-4, compile=False)
     functions = {
         "rti_step": ctrl.rti_step_function(f"{name}_rti_step"),
-        "plan_filter": _renamed(ctrl._filter.function, f"{name}_plan_filter"),
-        "plant_step": _renamed(
+        "plan_filter": renamed_function(ctrl._filter.function, f"{name}_plan_filter"),
+        "plant_step": renamed_function(
             plant.step_function(plant.substeps(dt), "feedforward"), f"{name}_plant_step"
         ),
-        "tensions": _renamed(model.tensions, f"{name}_tensions_fn"),
-        "winch_angles": _renamed(model.winch_angles, f"{name}_winch_angles_fn"),
+        "tensions": renamed_function(model.tensions, f"{name}_tensions_fn"),
+        "winch_angles": renamed_function(model.winch_angles, f"{name}_winch_angles_fn"),
     }
     cg = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
     for f in functions.values():
