@@ -12,17 +12,32 @@ import scipy.optimize
 from cpppms_ocp.errors import ParameterError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.params import Params
+from cpppms_ocp.results import Result, Status
 
 from .stiffness import torsional_stiffness_batch, workspace_grid
 
 __all__ = ["DesignResult", "design_sweep", "refine_design"]
 
 
-@dataclass
-class DesignResult:
+@dataclass(kw_only=True)
+class DesignResult(Result):
     """The Fig. 4 map and its optima.
 
-    ``index[i, j]`` is k_r_bar (N m/rad) at ``nu1 = nu[i]``, ``nu2 = nu[j]``.
+    Attributes
+    ----------
+    nu : ndarray
+        Grid of design angles (rad).
+    index : ndarray
+        ``index[i, j]`` is k_r_bar (N m/rad) at ``nu1 = nu[i]``, ``nu2 = nu[j]``.
+    best_any, best_ordered, refined, paper_choice : tuple (nu1, nu2, k_r_bar)
+        Grid optimum, optimum with ``nu1 <= nu2``, its local refinement (or None),
+        the paper's design.
+    ws_grid : tuple of int
+        Workspace grid of the index.
+    seconds : float
+        Wall time (s).
+    meta : dict
+        Parameters.
     """
 
     nu: np.ndarray
@@ -35,7 +50,13 @@ class DesignResult:
     seconds: float
     meta: dict = field(default_factory=dict)
 
+    @property
+    def status(self) -> Status:
+        """COMPLETED when the map is finite somewhere, else SOLVER_FAILED."""
+        return Status.COMPLETED if np.isfinite(self.index).any() else Status.SOLVER_FAILED
+
     def summary(self) -> str:
+        """The optima and the paper's design in physical units."""
         a, o, pc = self.best_any, self.best_ordered, self.paper_choice
         lines = [
             f"k_r_bar over nu1, nu2 in [{self.nu[0]:.3f}, {self.nu[-1]:.3f}] rad "
@@ -150,15 +171,15 @@ def design_sweep(
     refined = refine_design(p, best_ordered[:2], ws, (lo, hi)) if refine else None
     paper = (p.nu1, p.nu2, float(_index_many(p, np.array([[p.nu1, p.nu2]]), ws)[0]))
     return DesignResult(
-        nu,
-        index,
-        best_any,
-        best_ordered,
-        refined,
-        paper,
-        tuple(ws),
-        time.perf_counter() - t0,
-        {"params": p.to_dict()},
+        nu=nu,
+        index=index,
+        best_any=best_any,
+        best_ordered=best_ordered,
+        refined=refined,
+        paper_choice=paper,
+        ws_grid=tuple(ws),
+        seconds=time.perf_counter() - t0,
+        meta={"params": p.to_dict()},
     )
 
 

@@ -1,20 +1,40 @@
-"""Figures (matplotlib, Agg backend), written atomically."""
+"""Figures, written atomically. They are ``matplotlib.figure.Figure`` objects made
+without pyplot, so importing this module selects no backend and opens no window."""
 
 from __future__ import annotations
 
 import io
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from cpppms_ocp.io import atomic_write_bytes
+from cpppms_ocp.model import CpppmsModel
 
-from cpppms_ocp.io import atomic_write_bytes  # noqa: E402
-from cpppms_ocp.model import CpppmsModel  # noqa: E402
+__all__ = ["design_figure", "new_figure", "save_figure", "study_figures", "workspace_figures"]
 
-__all__ = ["save_figure", "study_figures"]
+
+def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots):
+    """A figure and its axes, without pyplot (no backend, no global state).
+
+    Parameters
+    ----------
+    nrows, ncols : int
+        Grid of axes (``nrows = 0``: no axes).
+    figsize : (float, float)
+        Size in inches.
+    **subplots
+        Passed to ``Figure.subplots`` (``sharex``, ``squeeze``, ...).
+
+    Returns
+    -------
+    (Figure, Axes or array of Axes)
+    """
+    fig = Figure(figsize=figsize)
+    if nrows == 0:
+        return fig, None
+    return fig, fig.subplots(nrows, ncols, **subplots)
 
 
 def save_figure(fig, path: Path, formats=("png",)) -> list[str]:
@@ -26,7 +46,6 @@ def save_figure(fig, path: Path, formats=("png",)) -> list[str]:
         target = Path(path).with_suffix("." + fmt)
         atomic_write_bytes(target, buf.getvalue())
         out.append(str(target))
-    plt.close(fig)
     return out
 
 
@@ -40,7 +59,7 @@ def study_figures(runs: dict, out: Path) -> list[str]:
     files: list[str] = []
     model = None
     # Fig. 11: end-effector path (x-y projection of r_OE), reference and actual
-    fig, ax = plt.subplots(figsize=(5.5, 5))
+    fig, ax = new_figure(figsize=(5.5, 5))
     first = True
     for name, res in runs.items():
         if model is None:
@@ -61,7 +80,7 @@ def study_figures(runs: dict, out: Path) -> list[str]:
 
     def series(fig_id, title, getter, ylabels, fname):
         n = len(ylabels)
-        fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
+        fig, axes = new_figure(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
         for name, res in runs.items():
             data = getter(res)
             for i in range(n):
@@ -118,7 +137,7 @@ def study_figures(runs: dict, out: Path) -> list[str]:
 
 def design_figure(res, out: Path) -> list[str]:
     """Fig. 4: k_r_bar over (nu1, nu2) with the line nu1 = nu2 and the optima."""
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = new_figure(figsize=(6, 5))
     cs = ax.contourf(res.nu, res.nu, res.index.T, levels=24, cmap="viridis")
     fig.colorbar(cs, ax=ax, label="k_r_bar (N m/rad)")
     ax.plot(res.nu, res.nu, "r-", lw=1.5, label="nu1 = nu2")
@@ -142,7 +161,7 @@ def workspace_figures(res, out: Path) -> list[str]:
         ("alpha0", res.kr_alpha0, res.feas_alpha0, 5),
         ("alpha90", res.kr_alpha90, res.feas_alpha90, 6),
     ):
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+        fig, axes = new_figure(1, 2, figsize=(11, 4.5))
         pc = axes[0].pcolormesh(deg(res.gamma), deg(res.beta), kr, shading="auto", cmap="viridis")
         axes[0].contour(deg(res.gamma), deg(res.beta), kr, levels=[res.threshold], colors="r")
         fig.colorbar(pc, ax=axes[0], label="k_r,min (N m/rad)")
@@ -164,7 +183,7 @@ def workspace_figures(res, out: Path) -> list[str]:
             ax.set_xlabel("gamma (deg)")
             ax.set_ylabel("beta (deg)")
         files += save_figure(fig, out / f"fig{fig_id}_{tag}", ("png", "pdf"))
-    fig = plt.figure(figsize=(11, 5))
+    fig, _ = new_figure(0, figsize=(11, 5))
     for i, (mask, title) in enumerate(
         (
             (

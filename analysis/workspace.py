@@ -4,6 +4,7 @@ tension-and-pressure-feasible workspace, static and along trajectories."""
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,10 +12,12 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.allocation import Allocator
+from cpppms_ocp.allocation.realtime import REALTIME
 from cpppms_ocp.errors import ParameterError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.references import make_reference
+from cpppms_ocp.results import Result, Status
 
 from .stiffness import torsional_stiffness_batch, workspace_grid
 
@@ -26,15 +29,15 @@ __all__ = [
 ]
 
 
-_ALLOCATORS: dict[int, Allocator] = {}
+# one interpreted realtime allocator per live model (its Function is mapped in batch);
+# an entry goes with its model
+_ALLOCATORS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _batch_allocator(model: CpppmsModel) -> Allocator:
-    """One interpreted realtime allocator per model (its Function is mapped in batch)."""
-    key = id(model)
-    if key not in _ALLOCATORS or _ALLOCATORS[key].model is not model:
-        _ALLOCATORS[key] = Allocator(model, "realtime", compile=False)
-    return _ALLOCATORS[key]
+    if model not in _ALLOCATORS:
+        _ALLOCATORS[model] = Allocator(model, "realtime", compile=False)
+    return _ALLOCATORS[model]
 
 
 def static_feasibility_batch(
@@ -67,7 +70,7 @@ def static_feasibility_batch(
         f_m, g_m = cache[m]
         w = np.array(g_m(qs[sl].T).full()) if ws is None else np.asarray(ws)[sl].T
         packed = np.array(f_m(qs[sl].T, dqs[sl].T, w).full())
-        out[sl] = packed[22] > 0.5
+        out[sl] = packed[REALTIME.found] > 0.5
     return out
 
 
@@ -88,9 +91,31 @@ def dynamic_feasibility(
     return out
 
 
-@dataclass
-class WorkspaceResult:
-    """Stiffness and feasibility maps."""
+@dataclass(kw_only=True)
+class WorkspaceResult(Result):
+    """Stiffness and feasibility maps (Figs. 5-7).
+
+    Attributes
+    ----------
+    beta, gamma : ndarray
+        Map axes (rad).
+    kr_alpha0, kr_alpha90 : ndarray
+        k_r,min maps at alpha = 0 and pi/2 (N m/rad).
+    feas_alpha0, feas_alpha90 : ndarray of bool
+        Static feasibility on the same maps.
+    grid3 : ndarray (N, 4)
+        Poses of the 3-D grid.
+    kr3, feas3 : ndarray (N,)
+        k_r,min and static feasibility on it.
+    threshold : float
+        k_r,min threshold of the real workspace (N m/rad).
+    dynamic : dict
+        Dynamic feasibility along the circle by period.
+    seconds : float
+        Wall time (s).
+    meta : dict
+        Parameters and grid sizes.
+    """
 
     beta: np.ndarray
     gamma: np.ndarray
@@ -106,7 +131,13 @@ class WorkspaceResult:
     seconds: float
     meta: dict = field(default_factory=dict)
 
+    @property
+    def status(self) -> Status:
+        """COMPLETED when the 3-D map is finite, else SOLVER_FAILED."""
+        return Status.COMPLETED if np.isfinite(self.kr3).all() else Status.SOLVER_FAILED
+
     def fractions(self) -> dict:
+        """Fractions of the 3-D grid that are real, feasible, both, stiff."""
         real = self.kr3 > self.threshold
         return {
             "real (k_r,min > threshold)": float(real.mean()),
@@ -209,17 +240,17 @@ def workspace_analysis(
     feas3 = static_feasibility_batch(model, grid3, progress=progress)
     dyn = dynamic_feasibility(model)
     return WorkspaceResult(
-        b,
-        b,
-        maps["kr0"],
-        maps["kr90"],
-        maps["f0"],
-        maps["f90"],
-        grid3,
-        kr3,
-        feas3,
-        float(threshold),
-        dyn,
-        time.perf_counter() - t0,
-        {"params": p.to_dict(), "n_map": n_map, "n3": list(n3)},
+        beta=b,
+        gamma=b,
+        kr_alpha0=maps["kr0"],
+        kr_alpha90=maps["kr90"],
+        feas_alpha0=maps["f0"],
+        feas_alpha90=maps["f90"],
+        grid3=grid3,
+        kr3=kr3,
+        feas3=feas3,
+        threshold=float(threshold),
+        dynamic=dyn,
+        seconds=time.perf_counter() - t0,
+        meta={"params": p.to_dict(), "n_map": n_map, "n3": list(n3)},
     )

@@ -47,7 +47,7 @@ def build_dompc(ctrl: NMPCController, ref):
     mpc.settings.t_step = dt
     mpc.settings.store_full_solution = False
     mpc.settings.supress_ipopt_output()
-    T_hat = ctrl._tension(z) / p.f_mean
+    T_hat = ctrl.ocp.tension(z) / p.f_mean
 
     def track(weight):
         e_q = weight * ca.DM(o["w_q"]) * (z[:4] - r[:4])
@@ -102,8 +102,8 @@ def main(argv=None) -> int:
         tau = np.array(model.inverse_dynamics(q, dq, ddq).full()).ravel()
         res = rti.allocator.solve(q, dq, tau)
         x = np.concatenate([q, dq, [res.pressure]])
-        z0 = np.concatenate([x, res.theta]) / rti._scale
-        rti._theta = res.theta
+        z0 = np.concatenate([x, res.theta]) / rti.ocp.scale
+        rti.set_winch_state(res.theta)
         rti.step(float(t), x, ref)
         t_rti.append(rti.stats[-1].solve_time)
         if t == times[0]:

@@ -117,11 +117,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 f"unknown controller(s) {unknown}; configured: {', '.join(cfg.controllers)}"
             )
         cfg.controllers = {n: cfg.controllers[n] for n in names}
-    for key in ("dt_control", "hold", "uncertainty", "seed", "t_final"):
-        val = getattr(args, key)
-        if val is not None:
-            cfg.study[key] = val
-    cfg.validate()
+    overrides = {
+        key: getattr(args, key)
+        for key in ("dt_control", "hold", "uncertainty", "seed", "t_final")
+        if getattr(args, key) is not None
+    }
+    cfg.study = cfg.study.replace(**overrides)
     if args.study == "rates":
         res = run_rates(cfg, args.out, progress=not args.quiet)
         print(res["markdown"])
@@ -131,9 +132,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     res = run_compare(cfg, args.out, progress=not args.quiet, figures=not args.no_figures)
     s = cfg.study
     print(
-        f"Comparison on the {s['reference']} reference, {s['t_final'] or cfg.params.t_final} s, "
-        f"control step {s['dt_control']} s ({s['hold']} hold), uncertainty {s['uncertainty']} "
-        f"(seed {s['seed']}), cable law {cfg.params.cable_law}\n"
+        f"Comparison on the {s.reference} reference, {s.t_final or cfg.params.t_final} s, "
+        f"control step {s.dt_control} s ({s.hold} hold), uncertainty {s.uncertainty} "
+        f"(seed {s.seed}), cable law {cfg.params.cable_law}\n"
     )
     print(res.markdown())
     if args.out:
@@ -216,7 +217,8 @@ def cmd_workspace(args: argparse.Namespace) -> int:
 
 
 def cmd_codegen(args: argparse.Namespace) -> int:
-    from .codegen import export_controller
+    from mpc.export import export_controller
+
     from .model import CpppmsModel
 
     model = CpppmsModel(_load_params(args.config))
@@ -245,13 +247,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
                 f"unknown controller {name!r}; valid: {', '.join(ALIASES)} or a configured name"
             )
         chosen[full] = specs[full]
-    study = {
-        k: v
-        for k, v in cfg.study.items()
-        if k in ("dt_control", "hold", "uncertainty", "reference") and v is not None
-    }
+    study = cfg.study
     if args.t_final is not None:
-        study["t_final"] = args.t_final
+        study = study.replace(t_final=args.t_final)
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
         res = run_montecarlo(
             chosen,
@@ -352,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--study",
         choices=["compare", "rates"],
         default="compare",
-        help="'rates': control steps x holds x PD levels (MODEL.md section 6)",
+        help="'rates': control steps x holds x PD levels (docs/spec.md section 6)",
     )
     p.add_argument("--controllers", help="comma-separated subset of the configured controllers")
     p.add_argument("--dt-control", dest="dt_control", type=float)

@@ -1,4 +1,4 @@
-"""Symbolic CasADi model of the CPPPMS (MODEL.md sections 1-3).
+"""Symbolic CasADi model of the CPPPMS (docs/spec.md sections 1-3).
 
 Everything is built once, in SX, when :class:`CpppmsModel` is constructed. Each
 model quantity is a :class:`ModelFunction`: a genuine ``casadi.Function`` (it can
@@ -207,7 +207,7 @@ class CpppmsModel:
         ``cable_jacobian(q) -> J_S = dS/dq`` (5x4),
         ``cable_length_rates(q, dq) -> dS``,
         ``jacobian_t(q) -> J_t`` (3x4), ``jacobian_r(q) -> J_r`` (3x4).
-    Rigid-body dynamics (MODEL.md section 2):
+    Rigid-body dynamics (docs/spec.md section 2):
         ``mass_matrix(q) -> M``, ``bias(q, dq) -> c + g``, ``gravity(q) -> g``,
         ``structure_matrix(q) -> H`` (4x6), ``kinetic_energy(q, dq)``,
         ``potential_energy(q)``, ``forward_dynamics(q, dq, tau) -> ddq``,
@@ -225,7 +225,7 @@ class CpppmsModel:
     Parameters
     ----------
     params : Params, optional
-        Model parameters; the defaults of MODEL.md section 4 if omitted.
+        Model parameters; the defaults of docs/spec.md section 4 if omitted.
     """
 
     n_q = 4
@@ -277,7 +277,7 @@ class CpppmsModel:
         J_S = ca.jacobian(S, q)
         dS = J_S @ dq
 
-        # --- rigid-body dynamics (MODEL.md section 2), Lagrange
+        # --- rigid-body dynamics (docs/spec.md section 2), Lagrange
         I_E = ca.diag(ca.DM(p.inertia))
         I_world = R @ I_E @ R.T
         M = p.m_u * J_t.T @ J_t + J_r.T @ I_world @ J_r
@@ -314,7 +314,7 @@ class CpppmsModel:
             T_taut = k_a * delta + p.mu * dS
             theta_inv = (S - (T_in - p.mu * dS) / k_a) / p.R_p
             theta_rate = (1 - (T_in - p.mu * dS) / EA) * dS / p.R_p
-        else:  # "paper": eq. 27-31 as printed (MODEL.md section 3)
+        else:  # "paper": eq. 27-31 as printed (docs/spec.md section 3)
             delta = p.R_p * theta - S
             T_exact = k_a * ca.fmax(delta, 0) - p.mu * dS * (delta > 0)
             T_smooth = k_a * smooth_pos(delta, p.slack_eps) - p.mu * dS * smooth_step(
@@ -455,7 +455,7 @@ class CpppmsModel:
         self.winch_angles = fn(
             "winch_angles", [q, dq, T_in], [theta_inv], ["q", "dq", "T"], ["theta"], [vq, vdq, v5]
         )
-        # feed-forward rate of the inverse law (MODEL.md section 6), from dS/dt with the
+        # feed-forward rate of the inverse law (docs/spec.md section 6), from dS/dt with the
         # tensions and the damping term held: d theta/dt = (d theta/d S) dS
         self.winch_rates = fn(
             "winch_rates",

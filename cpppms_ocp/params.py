@@ -1,6 +1,6 @@
 """Physical and control parameters of the CPPPMS.
 
-The defaults are the values of ``MODEL.md`` section 4: the paper's Table II,
+The defaults are the values of ``docs/spec.md`` section 4: the paper's Table II,
 Sections 3.2, 5.1 and 6, completed where the paper is silent (each completed value
 is marked *completed* below and listed in ``docs/model.md``).
 """
@@ -8,6 +8,7 @@ is marked *completed* below and listed in ``docs/model.md``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from dataclasses import dataclass, field, fields
@@ -20,6 +21,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 from .errors import ParameterError
 from .io import atomic_write_text
+from .options import reject_unknown_keywords
 
 __all__ = ["Params", "muscle_length_range"]
 
@@ -54,6 +56,7 @@ def _vec(n: int, default: tuple[float, ...]):
     return field(default=default, metadata={"length": n})
 
 
+@functools.partial(reject_unknown_keywords, error=ParameterError, what="parameter")
 @dataclass(frozen=True)
 class Params:
     """Parameters of the CPPPMS, all in SI units.
@@ -129,7 +132,7 @@ class Params:
         is the free (unstretched) cable length set by the winch, elongation
         ``delta = S - R_p theta``, tension ``max(E A_a / S * delta + mu dS, 0)`` while
         taut: a stable, dissipative spring, consistent with the stiffness analysis of
-        Sec. 3. ``"paper"``: eq. 27-31 and MODEL.md literally, ``delta = R_p theta - S``,
+        Sec. 3. ``"paper"``: eq. 27-31 and docs/spec.md literally, ``delta = R_p theta - S``,
         ``T = E A_a / S * delta - mu dS``; tension then falls as the cable lengthens
         (negative stiffness) and the damping term injects energy. See docs/model.md.
     slack_eps : float
@@ -327,11 +330,6 @@ class Params:
     def h1_range(self) -> tuple[float, float]:
         """Open interval of valid support lengths (m), see :func:`muscle_length_range`."""
         return muscle_length_range(self.a, self.b)
-
-    @property
-    def cable_axial_stiffness(self) -> float:
-        """Product E A_a (N): the cable stiffness is ``E A_a / S`` (eq. 27)."""
-        return self.E * self.A_a
 
     # ------------------------------------------------------------ I/O
     def replace(self, **changes: Any) -> Params:

@@ -24,32 +24,50 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from cpppms_ocp.allocation import AllocationStatus, Allocator, closed_form_qp
+from cpppms_ocp.allocation import Allocator, closed_form_qp
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
-from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import option, options_class, unknown_names_error
 from cpppms_ocp.references import Reference
+from cpppms_ocp.results import Layout, Status
 
 __all__ = [
+    "STEP",
     "ControlCommand",
     "Controller",
+    "ControllerOptions",
     "PDController",
+    "PDOptions",
+    "SMCOptions",
     "SlidingModeController",
     "pressure_loop",
     "sig",
 ]
 
-Level = Literal["force", "acceleration"]
-Robust = Literal["printed", "unit", "boundary"]
+#: Packed output of :attr:`Controller.step_function` (the controller's diagnostics
+#: follow it, see :attr:`Controller.layout`).
+STEP = Layout([("theta", 5), ("dtheta", 5), ("U", 1), ("w", 4), ("P_r", 1), ("T", 5), ("found", 1)])
 
 
 def sig(x, p):
-    """Sign-preserving power ``sign(x) |x|^p`` (MODEL.md section 5)."""
+    """Sign-preserving power ``sign(x) |x|^p`` (docs/spec.md section 5).
+
+    Parameters
+    ----------
+    x : SX/MX/DM
+        Argument.
+    p : float or SX
+        Exponent.
+
+    Returns
+    -------
+    SX/MX/DM
+    """
     return ca.sign(x) * ca.fabs(x) ** p
 
 
@@ -57,6 +75,20 @@ def pressure_loop(P_r, P, k1: float, k2: float, U_max: float):
     """Valve voltage of eq. 52, saturated at ``+-U_max`` (V).
 
     ``U = k1 (P_r - P)`` if ``P_r - P <= 0`` else ``k2 (P_r - P)``.
+
+    Parameters
+    ----------
+    P_r, P : SX/MX or float
+        Pressure reference and measured pressure (Pa).
+    k1, k2 : float or SX
+        Exhaust and fill gains (V/Pa).
+    U_max : float
+        Valve voltage limit (V).
+
+    Returns
+    -------
+    SX/MX or float
+        Valve voltage (V).
     """
     e = P_r - P
     U = ca.if_else(e <= 0, k1 * e, k2 * e)
@@ -79,7 +111,8 @@ class ControlCommand:
         Allocated pressure P_r (Pa).
     tensions : ndarray (5,)
         Allocated tensions (N).
-    status : AllocationStatus
+    status : Status
+        OPTIMAL, INFEASIBLE (least-violation allocation) or SOLVER_FAILED.
     solve_time : float
         Wall time of the step (s).
     diagnostics : dict
@@ -92,7 +125,7 @@ class ControlCommand:
     w: np.ndarray
     pressure_ref: float
     tensions: np.ndarray
-    status: AllocationStatus
+    status: Status
     solve_time: float
     diagnostics: dict = field(default_factory=dict)
 
@@ -102,80 +135,127 @@ class ControlCommand:
         return np.append(self.theta, self.U)
 
 
-def _gains(name: str, value, n: int, *, positive: bool = True) -> np.ndarray:
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.size == 1:
-        arr = np.full(n, float(arr[0]))
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-        raise OptionError(f"{name} must be a number or {n} finite numbers, got {value!r}")
-    if positive and np.any(arr <= 0):
-        raise OptionError(f"{name} = {arr.tolist()} must be > 0")
-    if not positive and np.any(arr < 0):
-        raise OptionError(f"{name} = {arr.tolist()} must be >= 0")
-    return arr
+@options_class
+class ControllerOptions:
+    """Options common to the SMC and the PD controller.
+
+    Attributes
+    ----------
+    k1, k2 : float or None
+        Pressure P-gains of eq. 52 (V/Pa), > 0; ``None``: the model's
+        ``Params.k1``, ``Params.k2``.
+    compile : bool or None
+        Compile the step Function with the system C compiler; ``None``: if one is
+        found.
+    allocation : dict or None
+        Options of the realtime :class:`~cpppms_ocp.allocation.Allocator` (its
+        least-violation fallback and tolerance).
+    """
+
+    k1: float | None = option(None, gt=0.0, unit="V/Pa", none_ok=True)
+    k2: float | None = option(None, gt=0.0, unit="V/Pa", none_ok=True)
+    compile: bool | None = option(None, kind="bool", none_ok=True)
+    allocation: dict | None = option(None, kind="mapping", none_ok=True)
+
+
+@options_class
+class SMCOptions(ControllerOptions):
+    """Options of :class:`SlidingModeController` (``None``: the paper's, from the
+    model's ``Params.smc_*``).
+
+    Attributes
+    ----------
+    p : float or None
+        Exponent of eq. 43, in (1, 2).
+    C1 : 4 floats or None
+        Sliding-surface gains (s^(p-1) per axis), > 0; a number is broadcast.
+    n_b : 3 floats or None
+        Bounds of eq. 42, >= 0.
+    robust : {"printed", "unit", "boundary"}
+        Form of the robust term u1 (see :class:`SlidingModeController`).
+    delta : float
+        Boundary-layer width (``"unit"``, ``"boundary"``), > 0.
+    """
+
+    p: float | None = option(None, gt=1.0, lt=2.0, none_ok=True)
+    C1: tuple[float, ...] | None = option(None, kind="vector", size=4, gt=0.0, none_ok=True)
+    n_b: tuple[float, ...] | None = option(None, kind="vector", size=3, ge=0.0, none_ok=True)
+    robust: str = option("printed", kind="choice", choices=("printed", "unit", "boundary"))
+    delta: float = option(1e-3, gt=0.0)
+
+
+@options_class
+class PDOptions(ControllerOptions):
+    """Options of :class:`PDController` (``None``: the paper's ``Params.pd_*``).
+
+    Attributes
+    ----------
+    Kp, Kd : 4 floats or None
+        Proportional and derivative gains, > 0 (a number is broadcast).
+    level : {"force", "acceleration"}
+        Eq. 53 as printed (force level) or computed torque.
+    """
+
+    Kp: tuple[float, ...] | None = option(None, kind="vector", size=4, gt=0.0, none_ok=True)
+    Kd: tuple[float, ...] | None = option(None, kind="vector", size=4, gt=0.0, none_ok=True)
+    level: str = option("force", kind="choice", choices=("force", "acceleration"))
 
 
 class Controller:
     """Base class: a law ``w(x, ref)`` + allocation + winch inverse + pressure loop.
 
-    Subclasses implement :meth:`law_expr`. Common options: ``k1``, ``k2`` (pressure
-    P-gains, V/Pa; default the paper's), ``compile`` (compile the step Function with
-    the system C compiler; default if available), ``allocation`` (dict of options of
-    the fallback :class:`~cpppms_ocp.allocation.Allocator`).
+    Subclasses set :attr:`Options` and implement :meth:`law_expr`,
+    :meth:`_defaults`, :meth:`_law_gain_names` and :meth:`_law_gains`.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The controller's model (the plant may differ).
+    **options
+        The subclass's options (:class:`SMCOptions`, :class:`PDOptions`); unknown
+        names raise :class:`~cpppms_ocp.errors.OptionError`.
     """
 
     name = "controller"
-    _own_options: dict[str, Any] = {}
+    Options: type = ControllerOptions
 
     def __init__(self, model: CpppmsModel, **options: Any):
         if not isinstance(model, CpppmsModel):
             raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
-        p = model.params
-        common = {
-            "k1": p.k1,
-            "k2": p.k2,
-            "compile": None,
-            "allocation": None,
-            "support_pressure": "reference",
-        }
-        valid = {**common, **self._defaults(model)}
-        unknown = sorted(set(options) - set(valid))
+        unknown = set(options) - set(self.Options.names())
         if unknown:
-            raise OptionError(
-                f"unknown option(s) {unknown} for {type(self).__name__}; valid options: "
-                f"{', '.join(sorted(valid))}"
-            )
-        self.options = {**valid, **options}
+            raise unknown_names_error(unknown, type(self).__name__, self.Options.names())
+        p = model.params
+        defaults = {"k1": p.k1, "k2": p.k2, **self._defaults(model)}
+        self.options = self.Options(**options).resolve(defaults)
         self.model = model
-        self.k1 = float(_gains("k1", self.options["k1"], 1)[0])
-        self.k2 = float(_gains("k2", self.options["k2"], 1)[0])
-        if self.options["support_pressure"] not in ("reference", "measured"):
-            raise OptionError(
-                f"support_pressure = {self.options['support_pressure']!r} is not valid; "
-                "valid: reference, measured"
-            )
-        self._validate()
-        self.allocator = Allocator(model, "realtime", **(self.options["allocation"] or {}))
+        self.k1, self.k2 = self.options.k1, self.options.k2
+        self.allocator = Allocator(model, "realtime", **(self.options.allocation or {}))
         self._build()
 
     # -- to override
     def _defaults(self, model: CpppmsModel) -> dict[str, Any]:
         return {}
 
-    def _validate(self) -> None:
-        pass
-
     def law_expr(self, q, dq, q_r, dq_r, ddq_r, gains) -> tuple[Any, dict[str, Any]]:
-        """Symbolic ``(w, diagnostics)`` of the control law; ``gains`` maps
-        :attr:`gain_names` to SX symbols."""
+        """Symbolic ``(w, diagnostics)`` of the control law.
+
+        Parameters
+        ----------
+        q, dq : SX (4,)
+            Measured pose and velocity.
+        q_r, dq_r, ddq_r : SX (4,)
+            Reference and its rates.
+        gains : dict
+            :attr:`gain_names` mapped to SX symbols.
+
+        Returns
+        -------
+        (SX (4,), dict)
+        """
         raise NotImplementedError
 
     # -- construction
-    @classmethod
-    def from_config(cls, model: CpppmsModel, config: dict[str, Any]) -> Controller:
-        """Build from a mapping of options (e.g. a TOML table)."""
-        return cls(model, **dict(config))
-
     def _build(self) -> None:
         model = self.model
         p = model.params
@@ -189,6 +269,7 @@ class Controller:
         self.diagnostic_names = tuple(diag)
         diag_vec = ca.vertcat(*diag.values()) if diag else ca.SX(0, 1)
         self.diagnostic_sizes = tuple(int(v.numel()) for v in diag.values())
+        self.layout = STEP.extend(zip(self.diagnostic_names, self.diagnostic_sizes))
         self.law = ca.Function(
             f"{self.name}_law",
             [x, q_r, dq_r, ddq_r, g],
@@ -199,11 +280,11 @@ class Controller:
         prob = self.allocator.problem
         A, b = prob.linear_constraints(q, w)
         y, found = closed_form_qp(
-            A, b, prob.weights, prob.y_lo, prob.y_hi, prob_tol(self.allocator)
+            A, b, prob.weights, prob.y_lo, prob.y_hi, self.allocator.options.tol
         )
         T = y[:5] * p.f_mean
         P_r = y[5] * p.P_mean
-        theta, dtheta, U = self._actuation(q, dq, P, T, P_r, gains)
+        theta, dtheta, U = self.actuation_expr(q, dq, P, T, P_r, gains)
         packed = ca.cse(ca.vertcat(theta, dtheta, U, w, P_r, T, found, diag_vec))
         self.step_function = ca.Function(
             f"{self.name}_step",
@@ -217,20 +298,41 @@ class Controller:
         self.actuation = ca.Function(
             f"{self.name}_actuation",
             [x, Ts, Ps, g],
-            [ca.vertcat(*self._actuation(q, dq, P, Ts, Ps, gains))],
+            [ca.vertcat(*self.actuation_expr(q, dq, P, Ts, Ps, gains))],
         )
-        compile_ = self.options["compile"]
-        compile_ = have_compiler() if compile_ is None else bool(compile_)
+        compile_ = self.options.compile
+        compile_ = have_compiler() if compile_ is None else compile_
         self.compiled = compile_
         fn = compile_function(self.step_function) if compile_ else self.step_function
         self._step = BufferedFunction(fn)
         self._actuation_fast = BufferedFunction(self.actuation)
         self._gains = self.gain_vector()
 
-    def _actuation(self, q, dq, P, T, P_r, gains):
+    def actuation_expr(self, q, dq, P, T, P_r, gains):
+        """Symbolic winch command and valve voltage for tensions and a pressure
+        reference: ``(theta, dtheta, U)``.
+
+        Parameters
+        ----------
+        q, dq : SX (4,)
+            Measured pose and velocity.
+        P : SX
+            Measured pressure (Pa).
+        T : SX (5,)
+            Tensions to produce (N).
+        P_r : SX
+            Pressure reference (Pa).
+        gains : dict
+            Gain symbols (``k1``, ``k2`` used here).
+
+        Returns
+        -------
+        (SX (5,), SX (5,), SX)
+            Pulley angles (rad) by the inverse cable law, their feed-forward rates
+            with the tensions held (rad/s, docs/spec.md section 6), valve voltage (V).
+        """
         model = self.model
         theta = model.winch_angles(q, dq, T)
-        # feed-forward rate with the tensions held, from dS/dt (MODEL.md section 6)
         dtheta = model.winch_rates(q, dq, T)
         U = pressure_loop(P_r, P, gains["k1"], gains["k2"], model.params.U_max)
         return theta, dtheta, U
@@ -252,10 +354,20 @@ class Controller:
 
     # -- run
     def step(self, t: float, x, reference) -> ControlCommand:
-        """One control step at time ``t`` (s) from the measured state ``x`` (9,).
+        """One control step at time ``t`` from the measured state ``x``.
 
-        ``reference`` is a :class:`~cpppms_ocp.references.Reference` or a tuple
-        ``(q_r, dq_r, ddq_r)``.
+        Parameters
+        ----------
+        t : float
+            Time (s).
+        x : array (9,)
+            Measured state ``[q, dq, P]``.
+        reference : Reference or tuple
+            A :class:`~cpppms_ocp.references.Reference` or ``(q_r, dq_r, ddq_r)``.
+
+        Returns
+        -------
+        ControlCommand
         """
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=float).reshape(9)
@@ -264,22 +376,20 @@ class Controller:
         return self._command(x, out, t0)
 
     def _command(self, x, out, t0) -> ControlCommand:
-        w = out[11:15]
-        diag, k = {}, 22
-        for name, n in zip(self.diagnostic_names, self.diagnostic_sizes):
-            diag[name] = out[k : k + n]
-            k += n
-        if out[21] > 0.5 and math.isfinite(out[:22].sum()):
+        L = self.layout
+        w = out[L.w]
+        diag = {name: out[getattr(L, name)] for name in self.diagnostic_names}
+        if out[L.found] > 0.5 and math.isfinite(out[: STEP.size].sum()):
             return ControlCommand(
-                out[0:5],
-                out[5:10],
-                float(out[10]),
-                w,
-                float(out[15]),
-                out[16:21],
-                AllocationStatus.OPTIMAL,
-                time.perf_counter() - t0,
-                diag,
+                theta=out[L.theta],
+                dtheta=out[L.dtheta],
+                U=float(out[L.U]),
+                w=w,
+                pressure_ref=float(out[L.P_r]),
+                tensions=out[L.T],
+                status=Status.OPTIMAL,
+                solve_time=time.perf_counter() - t0,
+                diagnostics=diag,
             )
         q, dq = x[:4], x[4:8]
         if not np.all(np.isfinite(w)):
@@ -287,24 +397,21 @@ class Controller:
         res = self.allocator.solve(q, dq, w)
         act = self._actuation_fast(x, res.tensions, res.pressure, self._gains)[0]
         return ControlCommand(
-            act[0:5],
-            act[5:10],
-            float(act[10]),
-            w,
-            res.pressure,
-            res.tensions,
-            res.status,
-            time.perf_counter() - t0,
-            diag,
+            theta=act[0:5],
+            dtheta=act[5:10],
+            U=float(act[10]),
+            w=w,
+            pressure_ref=res.pressure,
+            tensions=res.tensions,
+            status=res.status,
+            solve_time=time.perf_counter() - t0,
+            diagnostics=diag,
         )
 
     def describe(self) -> dict[str, Any]:
         """Gains and options (for logs and reports)."""
-        return {"controller": self.name, **{k: _plain(v) for k, v in self.options.items()}}
-
-
-def prob_tol(allocator: Allocator) -> float:
-    return float(allocator.options["tol"])
+        options = {k: _plain(v) for k, v in self.options.to_dict().items()}
+        return {"controller": self.name, **options}
 
 
 def _plain(v):
@@ -341,22 +448,31 @@ class SlidingModeController(Controller):
 
     name = "smc"
 
+    Options = SMCOptions
+
     def _defaults(self, model):
         p = model.params
-        return {"p": p.smc_p, "C1": p.smc_C1, "n_b": p.smc_nb, "robust": "printed", "delta": 1e-3}
+        return {"p": p.smc_p, "C1": p.smc_C1, "n_b": p.smc_nb}
 
-    def _validate(self):
-        o = self.options
-        self.p = float(o["p"])
-        if not 1.0 < self.p < 2.0:
-            raise OptionError(f"p = {self.p} must lie in (1, 2) (eq. 43)")
-        self.C1 = _gains("C1", o["C1"], 4)
-        self.n_b = _gains("n_b", o["n_b"], 3, positive=False)
-        if o["robust"] not in get_args(Robust):
-            raise OptionError(
-                f"robust = {o['robust']!r} is not valid; valid: {', '.join(get_args(Robust))}"
-            )
-        self.delta = float(_gains("delta", o["delta"], 1)[0])
+    @property
+    def p(self) -> float:
+        """Exponent of eq. 43."""
+        return self.options.p
+
+    @property
+    def C1(self) -> np.ndarray:
+        """Sliding-surface gains (4,)."""
+        return np.array(self.options.C1)
+
+    @property
+    def n_b(self) -> np.ndarray:
+        """Bounds of eq. 42 (3,)."""
+        return np.array(self.options.n_b)
+
+    @property
+    def delta(self) -> float:
+        """Boundary-layer width."""
+        return self.options.delta
 
     def _law_gain_names(self):
         return ("p", "C1_1", "C1_2", "C1_3", "C1_4", "n_b0", "n_b1", "n_b2", "delta")
@@ -376,9 +492,9 @@ class SlidingModeController(Controller):
         u0 = -(1.0 / p) * M0 @ (sig(deps, 2.0 - p) / C1)
         rho = n_b[0] + n_b[1] * ca.norm_2(q) + n_b[2] * ca.dot(dq, dq)
         v = ca.solve(M0.T, C1 * ca.fabs(deps) ** (p - 1.0) * s)  # v^T = M0^-T diag(.) C1 s
-        if self.options["robust"] == "printed":
+        if self.options.robust == "printed":
             u1 = -(1.0 / p) * v * ca.norm_2(s) * rho  # the |v| cancels in eq. 47
-        elif self.options["robust"] == "unit":
+        elif self.options.robust == "unit":
             u1 = -rho * v / (ca.norm_2(v) + g["delta"])
         else:  # boundary: acceleration-level bound rho, boundary layer delta
             sat = ca.fmin(ca.fmax(s / g["delta"], -1), 1)
@@ -401,16 +517,21 @@ class PDController(Controller):
 
     name = "pd"
 
+    Options = PDOptions
+
     def _defaults(self, model):
         p = model.params
-        return {"Kp": p.pd_Kp, "Kd": p.pd_Kd, "level": "force"}
+        return {"Kp": p.pd_Kp, "Kd": p.pd_Kd}
 
-    def _validate(self):
-        o = self.options
-        self.Kp = _gains("Kp", o["Kp"], 4)
-        self.Kd = _gains("Kd", o["Kd"], 4)
-        if o["level"] not in get_args(Level):
-            raise OptionError(f"level = {o['level']!r} is not valid; valid: force, acceleration")
+    @property
+    def Kp(self) -> np.ndarray:
+        """Proportional gains (4,)."""
+        return np.array(self.options.Kp)
+
+    @property
+    def Kd(self) -> np.ndarray:
+        """Derivative gains (4,)."""
+        return np.array(self.options.Kd)
 
     def _law_gain_names(self):
         return tuple(f"Kp_{i}" for i in range(1, 5)) + tuple(f"Kd_{i}" for i in range(1, 5))
@@ -426,7 +547,7 @@ class PDController(Controller):
         Kp = ca.vertcat(*(g[f"Kp_{i}"] for i in range(1, 5)))
         Kd = ca.vertcat(*(g[f"Kd_{i}"] for i in range(1, 5)))
         fb = Kp * eps + Kd * deps
-        if self.options["level"] == "force":
+        if self.options.level == "force":
             w = bias0 + M0 @ ddq_r - fb
         else:
             w = M0 @ (ddq_r - fb) + bias0

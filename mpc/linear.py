@@ -26,13 +26,15 @@ import control
 import numpy as np
 import scipy.linalg
 
+from cpppms_ocp.io import atomic_write_json
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.results import Result, Status, save_folder
 
 __all__ = ["LinearAnalysis", "linearize_closed_loop"]
 
 
-@dataclass
-class LinearAnalysis:
+@dataclass(kw_only=True)
+class LinearAnalysis(Result):
     """Discrete closed loop about a pose.
 
     Attributes
@@ -48,6 +50,10 @@ class LinearAnalysis:
         Equivalent continuous poles ``ln(z) / dt`` (rad/s).
     damping : ndarray
         Damping ratios of ``s_poles``.
+    dt : float
+        Control step (s).
+    hold : str
+        Winch hold between control instants.
     """
 
     system: control.StateSpace
@@ -60,9 +66,33 @@ class LinearAnalysis:
 
     @property
     def stable(self) -> bool:
+        """True if the sampled loop is stable (spectral radius < 1)."""
         return bool(self.spectral_radius < 1.0)
 
+    @property
+    def status(self) -> Status:
+        """COMPLETED if the poles are finite, else SOLVER_FAILED."""
+        return Status.COMPLETED if np.isfinite(self.spectral_radius) else Status.SOLVER_FAILED
+
+    def save(self, folder) -> list[str]:
+        """Write ``linear_<hold>_<dt>.json`` (poles, spectral radius) into ``folder``."""
+        path = save_folder(folder) / f"linear_{self.hold}_{self.dt:g}.json"
+        atomic_write_json(
+            path,
+            {
+                "dt": self.dt,
+                "hold": self.hold,
+                "spectral_radius": self.spectral_radius,
+                "stable": self.stable,
+                "poles": [[z.real, z.imag] for z in self.poles],
+                "s_poles": [[s.real, s.imag] for s in self.s_poles],
+                "damping": self.damping,
+            },
+        )
+        return [str(path)]
+
     def summary(self, label: str = "") -> str:
+        """Spectral radius and the four slowest poles; ``label`` prefixes the line."""
         order = np.argsort(-np.abs(self.poles))
         worst = order[:4]
         parts = [
@@ -124,4 +154,12 @@ def linearize_closed_loop(
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.log(z.astype(complex)) / dt
         zeta = np.where(np.abs(s) > 0, -s.real / np.abs(s), 1.0)
-    return LinearAnalysis(sys, z, float(np.max(np.abs(z))), s, zeta, dt, hold)
+    return LinearAnalysis(
+        system=sys,
+        poles=z,
+        spectral_radius=float(np.max(np.abs(z))),
+        s_poles=s,
+        damping=zeta,
+        dt=dt,
+        hold=hold,
+    )

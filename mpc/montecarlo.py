@@ -17,6 +17,7 @@ import io
 import json
 import os
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from cpppms_ocp.errors import OptionError
 from cpppms_ocp.executor import Executor, SerialExecutor
 from cpppms_ocp.io import atomic_write_json, atomic_write_text
 from cpppms_ocp.params import Params
+from cpppms_ocp.results import Result, Status, save_folder
 
 __all__ = [
     "ALIASES",
@@ -103,16 +105,27 @@ def _key(controller: str, seed: int, params: Params) -> str:
 
 
 # ----------------------------------------------------------------------------- worker
-_CACHE: dict[str, Any] = {}
+# models and controllers a worker reuses across its tasks (bounded: a long sweep over
+# many perturbed plants must not grow without limit)
+_CACHE: OrderedDict[str, Any] = OrderedDict()
+_CACHE_SIZE = 16
+
+
+def _cached(key: str, make):
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    value = _CACHE[key] = make()
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return value
 
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
     """Run one closed-loop simulation (in a worker) and return its metrics."""
     from cpppms_ocp.model import CpppmsModel
-    from cpppms_ocp.references import make_reference
 
-    from .simulate import simulate
-    from .study import make_controller, metrics
+    from .study import StudySettings, make_controller, metrics, simulate_settings
 
     if task.get("fail"):  # test hook: a task that raises
         raise RuntimeError(task["fail"])
@@ -122,25 +135,13 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     nominal = Params.from_dict(task["nominal"])
     plant = Params.from_dict(task["params"])
     ck = json.dumps([task["nominal"], task["spec"]], sort_keys=True)
-    if ck not in _CACHE:
-        _CACHE[ck] = make_controller(CpppmsModel(nominal), task["spec"])
-    controller = _CACHE[ck]
+    controller = _cached(ck, lambda: make_controller(CpppmsModel(nominal), task["spec"]))
     if hasattr(controller, "reset"):
         controller.reset()
     pk = json.dumps(task["params"], sort_keys=True)
-    if pk not in _CACHE:
-        _CACHE[pk] = CpppmsModel(plant)
-    s = task["study"]
-    res = simulate(
-        _CACHE[pk],
-        controller,
-        make_reference(s["reference"]),
-        s["t_final"],
-        float(s["dt_control"]),
-        hold=s["hold"],
-        uncertainty=s["uncertainty"],
-        seed=int(task["seed"]),
-    )
+    plant_model = _cached(pk, lambda: CpppmsModel(plant))
+    settings = StudySettings(**task["study"])
+    res = simulate_settings(plant_model, controller, settings, seed=int(task["seed"]))
     out = metrics(res, plant)
     out["wall_time"] = time.perf_counter() - t0
     out["worker_pid"] = os.getpid()
@@ -148,9 +149,35 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- driver
-@dataclass
-class MonteCarloResult:
-    """All runs of a sweep and their distribution per controller."""
+def _run_status(metrics: dict | None, err: str | None) -> Status:
+    if err is not None:
+        return Status.ERROR
+    return Status.DIVERGED if metrics["diverged"] else Status.COMPLETED
+
+
+@dataclass(kw_only=True)
+class MonteCarloResult(Result):
+    """All runs of a sweep and their distribution per controller.
+
+    Attributes
+    ----------
+    records : list of dict
+        One record a run: key, controller, seed, perturbation, status (a
+        :class:`~cpppms_ocp.results.Status` value: completed, diverged or error),
+        metrics, error.
+    controllers : list of str
+        Controller names in table order.
+    out : Path
+        The sweep's folder.
+    executor : str
+        Where the runs ran.
+    seconds : float
+        Wall time of this call (s).
+    skipped : int
+        Runs already done in ``out`` (resumed).
+    files : list of str
+        Files written.
+    """
 
     records: list[dict[str, Any]]
     controllers: list[str]
@@ -160,11 +187,29 @@ class MonteCarloResult:
     skipped: int
     files: list[str] = field(default_factory=list)
 
+    @property
+    def status(self) -> Status:
+        """ERROR if every run raised, else COMPLETED."""
+        if self.records and all(r["status"] == Status.ERROR.value for r in self.records):
+            return Status.ERROR
+        return Status.COMPLETED
+
+    def summary(self) -> str:
+        """The distribution table (Markdown)."""
+        return self.markdown()
+
+    def save(self, folder) -> list[str]:
+        """Write ``summary.md``, ``runs.csv`` and the box plots into ``folder``."""
+        out = save_folder(folder)
+        atomic_write_text(out / "summary.md", self.markdown() + "\n")
+        atomic_write_text(out / "runs.csv", self.csv())
+        return [str(out / "summary.md"), str(out / "runs.csv"), *_box_plots(self, out)]
+
     def summary_rows(self) -> list[list[str]]:
         rows = []
         for c in self.controllers:
             recs = [r for r in self.records if r["controller"] == c]
-            ok = [r for r in recs if r["status"] == "ok"]
+            ok = [r for r in recs if r["status"] != Status.ERROR.value]
             div = [r for r in ok if r["metrics"]["diverged"]]
             alloc = [r for r in ok if r["metrics"]["alloc_failures"] > 0]
             ran = [r for r in ok if not r["metrics"]["diverged"]]
@@ -251,7 +296,7 @@ def run_montecarlo(
     nominal: Params | None = None,
     perturb: dict[str, float] | None = None,
     executor: Executor | None = None,
-    study: dict[str, Any] | None = None,
+    study=None,
     base_seed: int = 0,
     progress: bool = False,
     extra_tasks: list[dict[str, Any]] | None = None,
@@ -261,14 +306,13 @@ def run_montecarlo(
         raise OptionError(f"runs = {runs!r} must be an integer >= 1")
     nominal = nominal or Params()
     perturb = DEFAULT_PERTURB if perturb is None else perturb
-    s = {
-        "t_final": nominal.t_final,
-        "dt_control": 1e-3,
-        "hold": "feedforward",
-        "uncertainty": "per_step",
-        "reference": "circle",
-        **(study or {}),
-    }
+    from .study import StudySettings
+
+    if study is None:
+        study = StudySettings()
+    elif not isinstance(study, StudySettings):
+        study = StudySettings.from_mapping(study, owner="run_montecarlo study")
+    s = study.to_dict()
     out = Path(out)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -306,7 +350,7 @@ def run_montecarlo(
             "controller": t["controller"],
             "seed": t["seed"],
             "perturbation": t.get("perturbation", {}),
-            "status": "ok" if err is None else "failed",
+            "status": _run_status(value, err).value,
             "metrics": value,
             "error": err,
         }
@@ -320,31 +364,30 @@ def run_montecarlo(
         {t["controller"] for t in (extra_tasks or [])} - set(controllers)
     )
     res = MonteCarloResult(
-        records, names, out, executor.describe(), time.perf_counter() - t0, len(tasks) - len(todo)
+        records=records,
+        controllers=names,
+        out=out,
+        executor=executor.describe(),
+        seconds=time.perf_counter() - t0,
+        skipped=len(tasks) - len(todo),
     )
-    atomic_write_text(out / "summary.md", res.markdown() + "\n")
-    atomic_write_text(out / "runs.csv", res.csv())
-    res.files = [str(out / "summary.md"), str(out / "runs.csv")]
-    res.files += _box_plots(res, out)
+    res.files = res.save(out)
     return res
 
 
 def _box_plots(res: MonteCarloResult, out: Path) -> list[str]:
-    import matplotlib
+    from analysis.plots import new_figure, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from analysis.plots import save_figure
-
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.8))
+    fig, axes = new_figure(1, 4, figsize=(14, 3.8))
     for ax, (key, unit) in zip(axes, TABLE_METRICS[:4]):
         data, labels = [], []
         for c in res.controllers:
             vals = [
                 r["metrics"][key]
                 for r in res.records
-                if r["controller"] == c and r["status"] == "ok" and not r["metrics"]["diverged"]
+                if r["controller"] == c
+                and r["status"] != Status.ERROR.value
+                and not r["metrics"]["diverged"]
             ]
             if vals:
                 data.append(vals)

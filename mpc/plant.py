@@ -1,11 +1,11 @@
 """The simulated plant: the full flexible CPPPMS, integrated between control instants.
 
 The plant is the exact model (exact cable slack, muscle switch, orifice flow), with
-the model uncertainty of eq. 55 / MODEL.md section 5 applied to its mass matrix and
+the model uncertainty of eq. 55 / docs/spec.md section 5 applied to its mass matrix and
 bias terms: ``M_plant = (1 + 0.05 r_M) M``, ``bias_plant = (1 + 0.05 r_b) bias``.
 
 Between control instants the winch command is applied either as a zero-order hold
-(``theta(t) = theta_k``) or with the rate feed-forward of MODEL.md section 6
+(``theta(t) = theta_k``) or with the rate feed-forward of docs/spec.md section 6
 (``theta(t) = theta_k + dtheta_k (t - t_k)``); the valve command is held. Integration
 is classical RK4 with a fixed substep (default 0.1 ms). :func:`rk4_stability_margin`
 and ``tests/test_simulation.py`` show the substep is inside RK4's stability region

@@ -11,12 +11,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from cpppms_ocp.allocation import AllocationStatus
 from cpppms_ocp.compiled import BufferedFunction
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.references import Reference
+from cpppms_ocp.results import Result, Status, save_folder
 
 from .plant import HOLDS, Plant
 
@@ -24,15 +24,10 @@ __all__ = ["SimulationResult", "simulate"]
 
 Uncertainty = Literal["per_step", "per_run", "none"]
 UNCERTAINTIES = ("per_step", "per_run", "none")
-_STATUS_CODE = {
-    AllocationStatus.OPTIMAL: 0,
-    AllocationStatus.INFEASIBLE: 1,
-    AllocationStatus.SOLVER_FAILED: 2,
-}
 
 
-@dataclass
-class SimulationResult:
+@dataclass(kw_only=True)
+class SimulationResult(Result):
     """Logged closed-loop run (every ``dt_log`` seconds).
 
     Attributes
@@ -53,8 +48,9 @@ class SimulationResult:
         Cable tensions on the plant at the log times (N).
     pressure_ref : ndarray (n,)
         Allocated pressure (Pa).
-    alloc_status : ndarray (n,) of int
-        0 optimal, 1 infeasible, 2 solver failed (of the step in force).
+    alloc_status : ndarray (n,) of str
+        :class:`~cpppms_ocp.results.Status` value of the step in force (optimal,
+        infeasible, solver_failed).
     step_time : ndarray (m,)
         Wall time of every controller step (s).
     diverged : bool
@@ -103,9 +99,31 @@ class SimulationResult:
         """Tracking errors ``(q - q_r, dq - dq_r)``."""
         return self.q - self.q_r, self.dq - self.dq_r
 
-    def save(self, path: str | Path) -> None:
-        """Write ``path`` (.npz) and ``path`` with .json metadata, atomically."""
-        path = Path(path)
+    @property
+    def status(self) -> Status:
+        """DIVERGED if the run was stopped, else COMPLETED."""
+        return Status.DIVERGED if self.diverged else Status.COMPLETED
+
+    def summary(self) -> str:
+        """Outcome and tracking errors in physical units."""
+        e, _ = self.errors()
+        name = self.metadata.get("controller", {}).get("controller", "run")
+        head = f"{name} on {self.metadata.get('reference', '?')}: {self.status.value}"
+        if self.diverged:
+            head += f" at t = {self.diverged_at:.3f} s ({self.reason})"
+        if not len(e):
+            return head
+        return (
+            f"{head}; {self.t[-1]:.2f} s logged, max angle error "
+            f"{np.max(np.abs(e[:, :3])):.3g} rad, "
+            f"max length error {np.max(np.abs(e[:, 3])):.3g} m, "
+            f"{self.alloc_failures} non-optimal allocations"
+        )
+
+    def save(self, folder: str | Path, name: str = "run") -> list[str]:
+        """Write ``folder/name.npz`` (arrays) and ``folder/name.json`` (metadata),
+        atomically; returns the two files (:meth:`load` reads them back)."""
+        path = save_folder(folder) / name
         atomic_savez(path.with_suffix(".npz"), **{k: getattr(self, k) for k in self._arrays})
         meta = {
             "diverged": self.diverged,
@@ -115,9 +133,11 @@ class SimulationResult:
             "metadata": self.metadata,
         }
         atomic_write_json(path.with_suffix(".json"), meta)
+        return [str(path.with_suffix(".npz")), str(path.with_suffix(".json"))]
 
     @classmethod
     def load(cls, path: str | Path) -> SimulationResult:
+        """Read a run written by :meth:`save` (``path``: the .npz, the .json or the stem)."""
         path = Path(path)
         with np.load(path.with_suffix(".npz")) as data:
             arrays = {k: data[k] for k in cls._arrays}
@@ -157,11 +177,11 @@ def simulate(
     t_final : float
         Duration (s); default ``Params.t_final`` (10 s).
     dt_control : float
-        Control step (s); default 1 ms (MODEL.md section 6).
+        Control step (s); default 1 ms (docs/spec.md section 6).
     dt_log : float
         Logging step (s); default ``Params.dt_log`` (0.01 s).
     hold : {"feedforward", "zoh"}
-        Winch command between control instants (MODEL.md section 6).
+        Winch command between control instants (docs/spec.md section 6).
     uncertainty : {"per_step", "per_run", "none"}
         Eq. 55: the plant's M and bias are the controller's times ``(1 + 0.05 r)``,
         with independent draws ``r_M, r_b`` uniform in (0, 1) from
@@ -245,7 +265,7 @@ def simulate(
         "w": np.full((n_log, 4), np.nan),
         "tensions": np.full((n_log, 5), np.nan),
         "pressure_ref": np.full(n_log, np.nan),
-        "alloc_status": np.full(n_log, -1, dtype=int),
+        "alloc_status": np.full(n_log, "", dtype="<U16"),
     }
     step_times = []
     r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
@@ -268,7 +288,7 @@ def simulate(
             except (ValueError, FloatingPointError, ArithmeticError) as exc:
                 diverged, diverged_at, reason = True, t, f"controller failed: {exc}"
                 break
-            if cmd.status is not AllocationStatus.OPTIMAL:
+            if cmd.status is not Status.OPTIMAL:
                 fails_in_row += 1
                 alloc_failures += 1
                 if fails_in_row >= max_alloc_failures:
@@ -288,7 +308,7 @@ def simulate(
             log["theta"][k_log], log["dtheta"][k_log] = cmd.theta, cmd.dtheta
             log["U"][k_log], log["w"][k_log] = cmd.U, cmd.w
             log["pressure_ref"][k_log] = cmd.pressure_ref
-            log["alloc_status"][k_log] = _STATUS_CODE[cmd.status]
+            log["alloc_status"][k_log] = Status(cmd.status).value
             log["tensions"][k_log] = np.array(tension_fn(x[:4], x[4:8], cmd.theta).full()).ravel()
             k_log += 1
         if k == n_steps:

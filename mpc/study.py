@@ -3,7 +3,7 @@
 ``run_compare`` runs each configured controller on the eq. 54 circle on the flexible
 plant with model uncertainty, and writes the Table III rows (CSV and Markdown), the
 figures and every run (NPZ + JSON). ``run_rates`` repeats the comparison over control
-steps, holds and PD gain levels (MODEL.md section 6).
+steps, holds and PD gain levels (docs/spec.md section 6).
 
 Configuration: a TOML file with optional tables
 
@@ -36,16 +36,21 @@ except ModuleNotFoundError:  # pragma: no cover
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_json, atomic_write_text
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import option, options_class
 from cpppms_ocp.params import Params
-from cpppms_ocp.references import make_reference
+from cpppms_ocp.references import REFERENCES, make_reference
+from cpppms_ocp.results import Result, Status, save_folder
 
 from .controllers import PDController, SlidingModeController
-from .simulate import SimulationResult, simulate
+from .plant import HOLDS
+from .simulate import UNCERTAINTIES, SimulationResult, simulate
 
 __all__ = [
     "DEFAULT_CONTROLLERS",
     "StudyConfig",
     "StudyResult",
+    "StudySettings",
+    "simulate_settings",
     "make_controller",
     "metrics",
     "run_compare",
@@ -70,66 +75,89 @@ DEFAULT_CONTROLLERS: dict[str, dict[str, Any]] = {
     "nmpc (rti)": {"kind": "nmpc", "mode": "rti", "horizon": 20, "dt": 0.01},
 }
 
-_STUDY_KEYS = {
-    "t_final": None,
-    "dt_control": 1e-3,
-    "dt_log": None,
-    "hold": "feedforward",
-    "uncertainty": "per_step",
-    "seed": 0,
-    "reference": "circle",
-    "substep": 2.5e-4,
-}
 _KINDS = ("smc", "pd", "nmpc")
+
+
+@options_class
+class StudySettings:
+    """Settings of a comparison run (the ``[study]`` table), shared by
+    :func:`run_compare`, :func:`run_rates` and :func:`mpc.montecarlo.run_montecarlo`.
+
+    Attributes
+    ----------
+    t_final : float or None
+        Duration (s), > 0; ``None``: ``Params.t_final``.
+    dt_control : float
+        Control step (s), > 0 (docs/spec.md section 6).
+    dt_log : float or None
+        Logging step (s); ``None``: ``Params.dt_log``.
+    hold : {"feedforward", "zoh"}
+        Winch command between control instants.
+    uncertainty : {"per_step", "per_run", "none"}
+        Eq. 55 draws every control step, once per run, or none.
+    seed : int
+        Seed of the uncertainty draws, >= 0.
+    reference : str
+        Reference name (:data:`cpppms_ocp.references.REFERENCES`).
+    substep : float
+        RK4 substep of the plant (s), > 0.
+    """
+
+    t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
+    dt_control: float = option(1e-3, gt=0.0, unit="s")
+    dt_log: float | None = option(None, gt=0.0, unit="s", none_ok=True)
+    hold: str = option("feedforward", kind="choice", choices=HOLDS)
+    uncertainty: str = option("per_step", kind="choice", choices=UNCERTAINTIES)
+    seed: int = option(0, kind="int", ge=0)
+    reference: str = option("circle", kind="choice", choices=REFERENCES)
+    substep: float = option(2.5e-4, gt=0.0, unit="s")
 
 
 @dataclass
 class StudyConfig:
-    """Parameters, study options and controllers of a comparison."""
+    """Parameters, study settings and controllers of a comparison.
+
+    Attributes
+    ----------
+    params : Params
+        The plant's and the controllers' parameters.
+    study : StudySettings
+        Duration, control step, hold, uncertainty, seed, reference.
+    controllers : dict
+        Name to ``{"kind": "smc" | "pd" | "nmpc", **options}``.
+    """
 
     params: Params = field(default_factory=Params)
-    study: dict[str, Any] = field(default_factory=lambda: dict(_STUDY_KEYS))
+    study: StudySettings = field(default_factory=StudySettings)
     controllers: dict[str, dict[str, Any]] = field(
         default_factory=lambda: copy.deepcopy(DEFAULT_CONTROLLERS)
     )
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> StudyConfig:
+        """Load ``[params]``, ``[study]`` and ``[controllers.NAME]`` from a TOML file."""
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
         return cls.from_dict(data, source=str(path))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> StudyConfig:
+        """Build from a mapping of the three tables; unknown tables and keys raise
+        :class:`~cpppms_ocp.errors.OptionError` naming ``source``."""
         unknown = sorted(set(data) - {"params", "study", "controllers"})
         if unknown:
             raise OptionError(
                 f"{source}: unknown table(s) {unknown}; valid: params, study, controllers"
             )
         params = Params.from_dict(data.get("params", {}))
-        study = dict(_STUDY_KEYS)
-        extra = sorted(set(data.get("study", {})) - set(_STUDY_KEYS))
-        if extra:
-            raise OptionError(
-                f"{source}: unknown [study] key(s) {extra}; valid: {', '.join(_STUDY_KEYS)}"
-            )
-        study.update(data.get("study", {}))
+        study = StudySettings.from_mapping(data.get("study", {}), owner=f"{source}: [study]")
         controllers = data.get("controllers") or copy.deepcopy(DEFAULT_CONTROLLERS)
         for name, c in controllers.items():
             if c.get("kind") not in _KINDS:
                 raise OptionError(
                     f"{source}: controller {name!r} needs kind = one of {', '.join(_KINDS)}"
                 )
-        cfg = cls(params, study, controllers)
-        cfg.validate()
-        return cfg
-
-    def validate(self) -> None:
-        s = self.study
-        if not float(s["dt_control"]) > 0:
-            raise OptionError(f"dt_control = {s['dt_control']} s must be > 0")
-        if s["t_final"] is not None and not float(s["t_final"]) > 0:
-            raise OptionError(f"t_final = {s['t_final']} s must be > 0")
+        return cls(params=params, study=study, controllers=controllers)
 
 
 def make_controller(model: CpppmsModel, spec: dict[str, Any]):
@@ -203,14 +231,39 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
     return out
 
 
-@dataclass
-class StudyResult:
-    """Runs and metrics of a comparison."""
+@dataclass(kw_only=True)
+class StudyResult(Result):
+    """Runs and metrics of a comparison.
+
+    Attributes
+    ----------
+    runs : dict
+        Controller name to :class:`~mpc.simulate.SimulationResult`.
+    metrics : dict
+        Controller name to its :func:`metrics`.
+    config : StudyConfig
+        What was run.
+    files : list of str
+        Files written by :meth:`save`.
+    """
 
     runs: dict[str, SimulationResult]
     metrics: dict[str, dict[str, Any]]
     config: StudyConfig
     files: list[str] = field(default_factory=list)
+
+    @property
+    def status(self) -> Status:
+        """COMPLETED: every run went to its end or was stopped as diverged."""
+        return Status.COMPLETED
+
+    def summary(self) -> str:
+        """Table III (Markdown)."""
+        return self.markdown()
+
+    def save(self, folder, figures: bool = True) -> list[str]:
+        """Write the table, metrics, runs and (optionally) figures into ``folder``."""
+        return write_study(self, save_folder(folder), figures=figures)
 
     def table(self) -> tuple[list[str], list[list[str]]]:
         """Header and rows of the Table III comparison (plus RMS, bounds, timing)."""
@@ -282,26 +335,49 @@ def _pairs(names: list[str]) -> list[tuple[str, str]]:
 
 
 # ----------------------------------------------------------------------------- runs
+def simulate_settings(model, controller, settings: StudySettings, *, seed=None, progress=False):
+    """:func:`~mpc.simulate.simulate` of ``controller`` on ``model`` with ``settings``.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The plant.
+    controller : Controller or NMPCController
+        The controller.
+    settings : StudySettings
+        Reference, duration, control step, hold, uncertainty, seed, substep.
+    seed : int, optional
+        Overrides ``settings.seed``.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    SimulationResult
+    """
+    s = settings
+    return simulate(
+        model,
+        controller,
+        make_reference(s.reference, h1=model.params.h1_nominal),
+        s.t_final,
+        s.dt_control,
+        dt_log=s.dt_log,
+        hold=s.hold,
+        uncertainty=s.uncertainty,
+        seed=s.seed if seed is None else seed,
+        substep=s.substep,
+        progress=progress,
+    )
+
+
 def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
     model = CpppmsModel(cfg.params)
-    s = {**cfg.study, **overrides}
-    ref = make_reference(s["reference"])
+    s = cfg.study.replace(**overrides)
     runs, mets = {}, {}
     for name, spec in cfg.controllers.items():
         ctrl = make_controller(model, spec)
-        res = simulate(
-            model,
-            ctrl,
-            ref,
-            s["t_final"],
-            float(s["dt_control"]),
-            dt_log=s["dt_log"],
-            hold=s["hold"],
-            uncertainty=s["uncertainty"],
-            seed=int(s["seed"]),
-            substep=float(s["substep"]),
-            progress=progress,
-        )
+        res = simulate_settings(model, ctrl, s, progress=progress)
         res.metadata["label"] = name
         runs[name] = res
         mets[name] = metrics(res, cfg.params)
@@ -318,9 +394,9 @@ def run_compare(
     """Run the comparison; with ``out`` write table, figures and runs there."""
     cfg = config or StudyConfig()
     runs, mets = _run_all(cfg, {}, progress)
-    result = StudyResult(runs, mets, cfg)
+    result = StudyResult(runs=runs, metrics=mets, config=cfg)
     if out is not None:
-        result.files = write_study(result, Path(out), figures=figures)
+        result.files = result.save(out, figures=figures)
     return result
 
 
@@ -332,14 +408,12 @@ def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[st
     files += [str(out / "table.md"), str(out / "table.csv")]
     runs_dir = out / "runs"
     for name, res in result.runs.items():
-        stem = runs_dir / _slug(name)
-        res.save(stem)
-        files.append(str(stem.with_suffix(".npz")))
+        files.append(res.save(runs_dir, _slug(name))[0])
     atomic_write_json(
         out / "metrics.json",
         {
             "metrics": result.metrics,
-            "study": result.config.study,
+            "study": result.config.study.to_dict(),
             "controllers": result.config.controllers,
             "params": result.config.params.to_dict(),
         },
@@ -371,7 +445,7 @@ def run_rates(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Comparison at control steps 1 ms and 10 ms, each with ZOH and feed-forward,
-    with PD read at the force and at the acceleration level (MODEL.md section 6)."""
+    with PD read at the force and at the acceleration level (docs/spec.md section 6)."""
     base = config or StudyConfig()
     cfg = copy.deepcopy(base)
     ctrls = {}

@@ -235,13 +235,11 @@ def test_unknown_and_bad_options_raise(model):
         OptionError, match=r"unknown option\(s\) \['backend'\] for method 'nlp'; valid"
     ):
         Allocator(model, "nlp", backend="osqp")
-    with pytest.raises(
-        OptionError, match=r"backend = 'gurobi' is not valid; valid backends: qpoases"
-    ):
+    with pytest.raises(OptionError, match=r"backend = 'gurobi' is not valid; valid: qpoases"):
         Allocator(model, "qp", backend="gurobi")
-    with pytest.raises(OptionError, match=r"weights must be 6 positive"):
+    with pytest.raises(OptionError, match=r"weights must be a number or 6 finite numbers"):
         Allocator(model, "realtime", weights=[1, 1, 1])
-    with pytest.raises(OptionError, match=r"tol = -1 must be a positive number"):
+    with pytest.raises(OptionError, match=r"tol = -1 must be > 0"):
         Allocator(model, "qp", tol=-1)
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from cpppms_ocp import CpppmsModel, OptionError
-from cpppms_ocp.codegen import export_controller
 from cpppms_ocp.references import make_reference
 from mpc import PDController, SlidingModeController, simulate
+from mpc.export import export_controller
 
 pytestmark = [
     pytest.mark.slow,
@@ -83,7 +83,8 @@ def test_generated_step_matches_python(tmp_path, kind):
 def test_generated_nmpc_matches_python(tmp_path):
     """The exported NMPC (RTI step with HPIPM, C API with its own shift) reproduces the
     Python controller sample by sample, and its closed-loop demo keeps the bounds."""
-    from mpc.nmpc import NMPCController, _sample
+    from mpc.nmpc import NMPCController
+    from mpc.nmpc import sample_reference as _sample
     from mpc.plant import Plant
 
     model = CpppmsModel()
@@ -98,7 +99,7 @@ def test_generated_nmpc_matches_python(tmp_path):
     q, dq, _ = ref(0.0)
     x = np.concatenate([q, dq, [p.P_mean]])
     theta0 = np.array(model.winch_angles(q, dq, np.full(5, p.f_mean)).full()).ravel()
-    py._theta = theta0.copy()
+    py.set_winch_state(theta0)
     step = Plant(model).stepper(1e-3, "feedforward")
     rows, plans = [], []
     for k in range(30):

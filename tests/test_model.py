@@ -1,4 +1,4 @@
-"""The symbolic model against independent references (MODEL.md sections 1-3)."""
+"""The symbolic model against independent references (docs/spec.md sections 1-3)."""
 
 import casadi as ca
 import numpy as np

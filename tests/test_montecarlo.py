@@ -41,7 +41,7 @@ def test_local_pool_and_dask_local_cluster_agree(tmp_path):
         a = run_montecarlo(CTRL, 3, tmp_path / "local", executor=ex, study=STUDY)
     with make_executor(dask_local=2) as ex:
         b = run_montecarlo(CTRL, 3, tmp_path / "dask", executor=ex, study=STUDY)
-    assert len(a.records) == 6 and all(r["status"] == "ok" for r in a.records)
+    assert len(a.records) == 6 and all(r["status"] in ("completed", "diverged") for r in a.records)
     assert metrics_of(a) == metrics_of(b)
     serial = run_montecarlo(CTRL, 3, tmp_path / "serial", study=STUDY)
     assert metrics_of(serial) == metrics_of(a)
@@ -112,10 +112,10 @@ def test_a_run_that_raises_or_a_dying_worker_is_recorded(tmp_path):
             extra_tasks=bad,
         )
     by_key = {r["key"]: r for r in res.records}
-    assert by_key["boom"]["status"] == "failed" and "injected failure" in by_key["boom"]["error"]
-    assert by_key["dead"]["status"] == "failed" and by_key["dead"]["error"]
+    assert by_key["boom"]["status"] == "error" and "injected failure" in by_key["boom"]["error"]
+    assert by_key["dead"]["status"] == "error" and by_key["dead"]["error"]
     ok = [r for r in res.records if r["controller"] == "pd (tuned)"]
-    assert len(ok) == 2 and all(r["status"] == "ok" for r in ok)
+    assert len(ok) == 2 and all(r["status"] in ("completed", "diverged") for r in ok)
     assert "broken" in res.markdown()
 
 

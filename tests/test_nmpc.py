@@ -103,7 +103,7 @@ def test_generated_rti_step_matches_the_casadi_plugin(model):
 
 
 def test_hpipm_patch_refuses_unknown_code():
-    from mpc.nmpc import hpipm_codegen_patch
+    from cpppms_ocp.codegen import hpipm_codegen_patch
 
     with pytest.raises(RuntimeError, match="not the one this patch was written for"):
         hpipm_codegen_patch("int main(void) { return 0; }")
@@ -131,7 +131,7 @@ def test_a_run_does_not_depend_on_the_previous_one(model):
 def test_bad_options_raise(model):
     with pytest.raises(OptionError, match=r"unknown option\(s\) \['horizn'\] for NMPCController"):
         NMPCController(model, horizn=10)
-    with pytest.raises(OptionError, match=r"mode = 'sqp' is not valid; valid modes: rti, ipopt"):
+    with pytest.raises(OptionError, match=r"mode = 'sqp' is not valid; valid: rti, ipopt"):
         NMPCController(model, mode="sqp")
     with pytest.raises(OptionError, match=r"horizon = 1 must be an integer >= 2"):
         NMPCController(model, horizon=1)
@@ -145,7 +145,7 @@ def test_bad_options_raise(model):
         NMPCController(model, mode="ipopt", hessian="bfgs")
     with pytest.raises(OptionError, match=r"tension_margin = 100 N must be in \[0, 95\) N"):
         NMPCController(model, tension_margin=100)
-    with pytest.raises(OptionError, match=r"pressure_margin = -1 Pa must be in \[0, 200000\) Pa"):
+    with pytest.raises(OptionError, match=r"pressure_margin = -1 Pa must be >= 0 Pa"):
         NMPCController(model, pressure_margin=-1)
     with pytest.raises(OptionError, match=r"max_iter = 0 must be an integer >= 1"):
         NMPCController(model, mode="ipopt", max_iter=0)

@@ -7,10 +7,10 @@ from analysis.stiffness import global_stiffness_index
 from analysis.workspace import workspace_analysis
 from cpppms_ocp import CpppmsModel, Params
 from cpppms_ocp.allocation import Allocator
-from cpppms_ocp.codegen import export_controller
 from cpppms_ocp.executor import make_executor
 from cpppms_ocp.references import make_reference
 from mpc import PDController, SlidingModeController, simulate
+from mpc.export import export_controller
 from mpc.montecarlo import run_montecarlo
 from mpc.nmpc import NMPCController
 from mpc.study import StudyConfig

@@ -199,7 +199,8 @@ def test_diverging_run_is_reported_not_raised(model, controllers):
 
 def test_simulation_round_trips_through_npz(model, controllers, tmp_path):
     res = simulate(model, controllers["pd (tuned)"], NOD, 0.5, 1e-3, seed=3)
-    res.save(tmp_path / "run")
+    files = res.save(tmp_path, "run")
+    assert files == [str(tmp_path / "run.npz"), str(tmp_path / "run.json")]
     back = SimulationResult.load(tmp_path / "run")
     for k in SimulationResult._arrays:
         np.testing.assert_array_equal(getattr(back, k), getattr(res, k))
@@ -237,7 +238,7 @@ def test_bad_configs_raise(model):
         PDController(model, gain=3)
     with pytest.raises(OptionError, match=r"Kp = \[-1.0, -1.0, -1.0, -1.0\] must be > 0"):
         PDController(model, Kp=-1)
-    with pytest.raises(OptionError, match=r"p = 2.5 must lie in \(1, 2\)"):
+    with pytest.raises(OptionError, match=r"p = 2.5 must be in \(1, 2\)"):
         SlidingModeController(model, p=2.5)
     with pytest.raises(OptionError, match=r"level = 'torque' is not valid"):
         PDController(model, level="torque")
@@ -246,7 +247,7 @@ def test_bad_configs_raise(model):
         simulate(model, pd, NOD, 1.0, 0.0)
     with pytest.raises(OptionError, match=r"hold = 'foh' is not valid; valid holds"):
         simulate(model, pd, NOD, 1.0, 1e-3, hold="foh")
-    with pytest.raises(OptionError, match=r"unknown \[study\] key\(s\) \['dt'\]"):
+    with pytest.raises(OptionError, match=r"unknown option\(s\) \['dt'\] for config: \[study\]"):
         StudyConfig.from_dict({"study": {"dt": 0.1}})
     with pytest.raises(OptionError, match=r"unknown table\(s\) \['smc'\]"):
         StudyConfig.from_dict({"smc": {}})

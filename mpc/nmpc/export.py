@@ -21,61 +21,29 @@ The API's memory is static. HPIPM allocates its workspace on every solve
 
 from __future__ import annotations
 
-import re
-import shutil
 from pathlib import Path
 
 import casadi as ca
-import numpy as np
 
 from cpppms_ocp.codegen import (
     CFLAGS,
-    check_prefix,
-    harness_open,
-    patch_generated_c,
-    renamed_function,
+    TIMING_C,
+    CPackage,
+    c_array,
+    dense_function,
+    harness_c,
+    hpipm_codegen_patch,
+    makefile,
+    void_unused_parameters,
 )
 from cpppms_ocp.errors import OptionError
-from cpppms_ocp.io import atomic_write_text
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.references import make_reference
 
-from .nmpc import NMPCController, hpipm_codegen_patch
-from .plant import Plant
+from ..plant import Plant
+from .controller import NMPCController
 
-__all__ = ["export_nmpc", "void_unused_parameters"]
-
-# CasADi runtime functions of the HPIPM call whose parameters go unused
-_UNUSED = {
-    "casadi_qp_work": ("p",),
-    "casadi_hpipm_set_work": ("arg",),
-    "casadi_hpipm_solve": ("arg", "res", "iw", "w"),
-}
-
-
-def void_unused_parameters(source: str, unused: dict[str, tuple[str, ...]] = _UNUSED) -> str:
-    """Mark the unused parameters of CasADi's runtime functions with ``(void)``, so
-    the code compiles with ``-Wall -Wextra -Werror``. Each function's definition
-    must appear once."""
-    for fname, params in unused.items():
-        pattern = re.compile(rf"\n(?:void|int) (?:\w+_)?{fname}\([^{{;]*\)\s*\{{")
-        matches = list(pattern.finditer(source))
-        if len(matches) != 1:
-            raise RuntimeError(f"expected one definition of {fname} in the generated C")
-        end = matches[0].end()
-        casts = " ".join(f"(void){p};" for p in params)
-        source = source[:end] + f"\n  {casts}" + source[end:]
-    return source
-
-
-def _c_array(values) -> str:
-    def one(v):
-        if np.isposinf(v):
-            return "INFINITY"
-        if np.isneginf(v):
-            return "-INFINITY"
-        return repr(float(v))
-
-    return "{" + ", ".join(one(v) for v in values) + "}"
+__all__ = ["export_nmpc"]
 
 
 def export_nmpc(
@@ -113,68 +81,52 @@ def export_nmpc(
         if options.get(key, fixed) != fixed:
             raise OptionError(f"the NMPC C export needs {key} = {fixed!r}, got {options[key]!r}")
     model = model or CpppmsModel()
-    name = check_prefix(prefix or "cpppms_nmpc")
+    name = prefix or "cpppms_nmpc"
     ctrl = NMPCController(
         model, **{**options, "compile": False, "initial_guess": "state", "inner": "none"}
     )
     if abs(round(ctrl.dt / dt) * dt - ctrl.dt) > 1e-12:
         raise OptionError(f"the NMPC's dt = {ctrl.dt} s must be a whole multiple of dt = {dt} s")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     plant = Plant(model, substep=2.5e-4, compile=False)
-    functions = {
-        "rti_step": ctrl.rti_step_function(f"{name}_rti_step"),
-        "plan_filter": renamed_function(ctrl._filter.function, f"{name}_plan_filter"),
-        "plant_step": renamed_function(
-            plant.step_function(plant.substeps(dt), "feedforward"), f"{name}_plant_step"
-        ),
-        "tensions": renamed_function(model.tensions, f"{name}_tensions_fn"),
-        "winch_angles": renamed_function(model.winch_angles, f"{name}_winch_angles_fn"),
-    }
-    cg = ca.CodeGenerator(f"{name}_casadi.c", {"with_header": True})
-    for f in functions.values():
-        cg.add(f)
-    tmp = out / ".gen"
-    tmp.mkdir(exist_ok=True)
-    cg.generate(str(tmp) + "/")
-    src = (tmp / f"{name}_casadi.c").read_text()
-    src = patch_generated_c(void_unused_parameters(hpipm_codegen_patch(src, f"{name}_hpipm")))
-    files = []
-    atomic_write_text(out / f"{name}_casadi.c", src)
-    atomic_write_text(out / f"{name}_casadi.h", (tmp / f"{name}_casadi.h").read_text())
-    shutil.rmtree(tmp)
-    files += [str(out / f"{name}_casadi.c"), str(out / f"{name}_casadi.h")]
-
-    N, nx, nu, ns, nst = ctrl._unpack
+    reference = make_reference("circle", h1=model.params.h1_nominal)
+    ocp = ctrl.ocp
+    pkg = CPackage(
+        name,
+        {
+            "rti_step": ctrl.rti_step_function(f"{name}_rti_step"),
+            "plan_filter": ctrl.plan_filter,
+            "plant_step": plant.step_function(plant.substeps(dt), "feedforward"),
+            "tensions_fn": model.tensions,
+            "winch_angles_fn": model.winch_angles,
+            "reference_fn": dense_function(reference.function),
+        },
+        patch=lambda src: void_unused_parameters(hpipm_codegen_patch(src, f"{name}_hpipm")),
+    )
     dims = {
-        "N": N,
-        "NX": nx,
-        "NST": nst,
-        "NW": ctrl._nw,
-        "NG": len(ctrl._lbg),
-        "NPAR": ctrl.rti_data.nnz_in(1),
-        "NREF": 8 * (N + 1),
+        "N": ocp.N,
+        "NX": ocp.nx,
+        "NST": ocp.nstage,
+        "NW": ocp.nw,
+        "NG": len(ocp.lbg),
+        "NPAR": ocp.n_par,
+        "NREF": 8 * (ocp.N + 1),
     }
-    sizes = {role: (f.sz_arg(), f.sz_res(), f.sz_iw(), f.sz_w()) for role, f in functions.items()}
-    hpipm_inc = Path(ca.__file__).parent / "include"
-    hpipm_lib = Path(ca.__file__).parent
+    hpipm = (Path(ca.__file__).parent / "include", Path(ca.__file__).parent)
     texts = {
-        f"{name}.h": _header(name, dims, ctrl, dt),
-        f"{name}.c": _source(name, dims, sizes, ctrl),
+        f"{name}.h": _header(pkg, dims, ctrl, dt, reference.description),
+        f"{name}.c": _source(pkg, dims, ctrl),
         "main.c": _harness(name),
         "demo.c": _demo(name, ctrl, dt),
         "bench.c": _bench(name, model.params),
-        "Makefile": _makefile(name, hpipm_inc, hpipm_lib),
+        "Makefile": makefile(name, hpipm=hpipm),
         "README.md": _readme(name, ctrl, dt),
     }
-    for fname, text in texts.items():
-        atomic_write_text(out / fname, text)
-        files.append(str(out / fname))
-    return files
+    return pkg.write(out, texts)
 
 
 # ----------------------------------------------------------------------------- C text
-def _header(name: str, dims: dict, ctrl: NMPCController, dt: float) -> str:
+def _header(pkg: CPackage, dims: dict, ctrl: NMPCController, dt: float, ref_doc: str) -> str:
+    name = pkg.name
     N = name.upper()
     defines = "\n".join(f"#define {N}_{k} {v}" for k, v in dims.items())
     return f"""/* {name}.h: real-time iteration NMPC of the CPPPMS (generated by cpppms-ocp; do
@@ -225,13 +177,12 @@ int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11]
  * voltage through the safety filter (tensions kept in [f_min + m, f_max - m] at the
  * measured state and at the end of the control interval delta (s); the pressure rate
  * limited to keep P in [P_min, P_max]). Writes cmd[11] and T[5] (N, the taut-law
- * tensions commanded; may be NULL). Returns 0, or -1 on an evaluation error. */
+ * tensions commanded; may be NULL). Returns 0, or non-zero on an evaluation error. */
 int {name}_filter(const double x[9], const double plan[11], double t_since, double delta,
                   double cmd[11], double T[5]);
 
-/* Flexible plant over one control step {dt!r} s (RK4, the rate feed-forward of theta):
- * x[9] -> x_next[9] under cmd[11]; r[2] are the eq. 55 uncertainty draws in (0, 1). */
-int {name}_plant(const double x[9], const double cmd[11], const double r[2], double x_next[9]);
+{pkg.plant_declaration(dt)}
+{pkg.reference_declaration(ref_doc)}
 
 /* Exact cable tensions T[5] (N) of the plant at x[9] with pulley angles theta[5]. */
 int {name}_tensions(const double x[9], const double theta[5], double T[5]);
@@ -247,7 +198,13 @@ int {name}_winch_angles(const double x[9], const double T[5], double theta[5]);
 """
 
 
-def _source(name: str, dims: dict, sizes: dict, ctrl: NMPCController) -> str:
+def _source(pkg: CPackage, dims: dict, ctrl: NMPCController) -> str:
+    filter_call = pkg.call(
+        "plan_filter",
+        ["x", "theta_plan", "plan + 5", "plan + 10", "&delta"],
+        ["cmd", "cmd + 5", "cmd + 10", "T ? T : T_buf"],
+    )
+    name, ocp = pkg.name, ctrl.ocp
     N = name.upper()
     nx, nst, nw = dims["NX"], dims["NST"], dims["NW"]
     parts = [
@@ -255,21 +212,15 @@ def _source(name: str, dims: dict, sizes: dict, ctrl: NMPCController) -> str:
         f'#include "{name}.h"\n#include "{name}_casadi.h"\n#include <math.h>\n#include <stddef.h>\n'
         f"#include <string.h>\n\n"
         f"extern int {name}_hpipm_status;\nextern int {name}_hpipm_iter;\n\n"
-        f"static const double scale_[{nx}] = {_c_array(ctrl._scale)};\n"
-        f"static const double lbw0_[{nw}] = {_c_array(ctrl._lbw)};\n"
-        f"static const double ubw0_[{nw}] = {_c_array(ctrl._ubw)};\n"
+        f"static const double scale_[{nx}] = {c_array(ocp.scale)};\n"
+        f"static const double lbw0_[{nw}] = {c_array(ocp.lbw)};\n"
+        f"static const double ubw0_[{nw}] = {c_array(ocp.ubw)};\n"
         f"static double w_[{nw}], w_new_[{nw}], lbw_[{nw}], ubw_[{nw}];\n"
         f"static double lam_a_[{N}_NG], lam_x_[{N}_NW], lam_a_new_[{N}_NG], lam_x_new_[{N}_NW];\n"
         f"static double par_[{N}_NPAR], theta_[5], u_prev_[6];\n"
         f"static int have_plan_ = 0;\n\n"
     ]
-    for role, (na, nr, niw, nwk) in sizes.items():
-        parts.append(
-            f"static const casadi_real* arg_{role}[{max(na, 1)}];\n"
-            f"static casadi_real* res_{role}[{max(nr, 1)}];\n"
-            f"static casadi_int iw_{role}[{max(niw, 1)}];\n"
-            f"static casadi_real w_{role}[{max(nwk, 1)}];\n\n"
-        )
+    parts.append(pkg.buffers())
     parts.append(f"""void {name}_reset(const double theta[5]) {{
   have_plan_ = 0;
   memcpy(theta_, theta, sizeof theta_);
@@ -325,94 +276,44 @@ int {name}_filter(const double x[9], const double plan[11], double t_since, doub
                   double cmd[11], double T[5]) {{
   double theta_plan[5], T_buf[5];
   for (int i = 0; i < 5; ++i) theta_plan[i] = plan[i] + plan[5 + i] * t_since;
-  arg_plan_filter[0] = x; arg_plan_filter[1] = theta_plan; arg_plan_filter[2] = plan + 5;
-  arg_plan_filter[3] = plan + 10; arg_plan_filter[4] = &delta;
-  res_plan_filter[0] = cmd; res_plan_filter[1] = cmd + 5; res_plan_filter[2] = cmd + 10;
-  res_plan_filter[3] = T ? T : T_buf;
-  return {name}_plan_filter(arg_plan_filter, res_plan_filter, iw_plan_filter,
-                            w_plan_filter, 0) ? -1 : 0;
-}}
-
-int {name}_plant(const double x[9], const double cmd[11], const double r[2], double x_next[9]) {{
-  arg_plant_step[0] = x; arg_plant_step[1] = cmd; arg_plant_step[2] = cmd + 5;
-  arg_plant_step[3] = cmd + 10; arg_plant_step[4] = r;
-  res_plant_step[0] = x_next;
-  return {name}_plant_step(arg_plant_step, res_plant_step, iw_plant_step, w_plant_step, 0);
+{filter_call}
 }}
 
 int {name}_tensions(const double x[9], const double theta[5], double T[5]) {{
-  arg_tensions[0] = x; arg_tensions[1] = x + 4; arg_tensions[2] = theta;
-  res_tensions[0] = T;
-  return {name}_tensions_fn(arg_tensions, res_tensions, iw_tensions, w_tensions, 0);
+{pkg.call("tensions_fn", ["x", "x + 4", "theta"], ["T"])}
 }}
 
 int {name}_winch_angles(const double x[9], const double T[5], double theta[5]) {{
-  arg_winch_angles[0] = x; arg_winch_angles[1] = x + 4; arg_winch_angles[2] = T;
-  res_winch_angles[0] = theta;
-  return {name}_winch_angles_fn(arg_winch_angles, res_winch_angles, iw_winch_angles,
-                                w_winch_angles, 0);
+{pkg.call("winch_angles_fn", ["x", "x + 4", "T"], ["theta"])}
 }}
-""")
+
+{pkg.plant_api()}
+{pkg.reference_api()}""")
     return "".join(parts)
 
 
 def _harness(name: str) -> str:
     N = name.upper()
-    return f"""/* main.c: CSV harness (generated by cpppms-ocp).
- * usage: harness in.csv out.csv
- * in.csv:  header line, then one row per sample: theta0[5] (first row only used
- *          for the reset), x[9], ref[{N}_NREF]
- * out.csv: status, iterations, plan[11] */
-#include <stdio.h>
-#include <stdlib.h>
-#include "{name}.h"
-
-#define NCOL (5 + 9 + {N}_NREF)
-
-{harness_open("static char line[1 << 16];")}
-  fprintf(out, "status,iterations,theta1,theta2,theta3,theta4,theta5,v1,v2,v3,v4,v5,U\\n");
-  long rows = 0;
-  while (fgets(line, sizeof line, in)) {{
-    static double v[NCOL];
-    int n = 0;
-    char *p = line, *end;
-    while (n < NCOL) {{
-      v[n] = strtod(p, &end);
-      if (end == p) break;
-      ++n;
-      p = end;
-      while (*p == ',' || *p == ' ') ++p;
-    }}
-    if (n != NCOL) {{
-      fprintf(stderr, "row %ld: expected %d numbers, got %d\\n", rows + 1, NCOL, n);
-      return 1;
-    }}
-    if (rows == 0) {name}_reset(v);
+    body = f"""    if (rows == 0) {name}_reset(v);
     double plan[11];
     int iterations = 0;
     int status = {name}_sample(v + 5, v + 14, plan, &iterations);
     if (status < 0) {{ fprintf(stderr, "row %ld: evaluation error\\n", rows + 1); return 1; }}
     fprintf(out, "%d,%d", status, iterations);
     for (int i = 0; i < 11; ++i) fprintf(out, ",%.17g", plan[i]);
-    fprintf(out, "\\n");
-    ++rows;
-  }}
-  fclose(in);
-  fclose(out);
-  printf("%ld rows\\n", rows);
-  return 0;
-}}
-"""
-
-
-def _reference_c() -> str:
-    return """static void circle(double t, double q[4], double dq[4]) {
-  const double pi = 3.14159265358979323846;
-  const double A = pi / 6.0, w = pi / 5.0;
-  q[0] = 0.0; q[1] = A * sin(w * t); q[2] = A * cos(w * t); q[3] = 0.4;
-  dq[0] = 0.0; dq[1] = A * w * cos(w * t); dq[2] = -A * w * sin(w * t); dq[3] = 0.0;
-}
-"""
+    fprintf(out, "\\n");"""
+    title = (
+        " * in.csv:  header line, then one row per sample: theta0[5] (first row only used\n"
+        f" *          for the reset), x[9], ref[{N}_NREF]\n"
+        " * out.csv: status, iterations, plan[11]"
+    )
+    return harness_c(
+        name,
+        title,
+        f"5 + 9 + {N}_NREF",
+        "status,iterations,theta1,theta2,theta3,theta4,theta5,v1,v2,v3,v4,v5,U",
+        body,
+    )
 
 
 def _loop_c(name: str, p) -> str:
@@ -423,7 +324,8 @@ def _loop_c(name: str, p) -> str:
 /* initial state on the circle at the mean pressure, the pulleys at the mean tension */
 static void start(double x[9], double theta[5]) {{
   double q[4], dq[4], T[5];
-  circle(0.0, q, dq);
+  double ddq[4];
+  {name}_reference(0.0, q, dq, ddq);
   for (int i = 0; i < 4; ++i) {{ x[i] = q[i]; x[4 + i] = dq[i]; }}
   x[8] = {P_MEAN};
   for (int i = 0; i < 5; ++i) T[i] = {F_MEAN};
@@ -431,7 +333,9 @@ static void start(double x[9], double theta[5]) {{
 }}
 
 static void horizon(double t, double ref[{N}_NREF]) {{
-  for (int k = 0; k <= {N}_N; ++k) circle(t + k * {N}_DT_SAMPLE, ref + 8 * k, ref + 8 * k + 4);
+  double ddq[4];
+  for (int k = 0; k <= {N}_N; ++k)
+    {name}_reference(t + k * {N}_DT_SAMPLE, ref + 8 * k, ref + 8 * k + 4, ddq);
 }}
 """
 
@@ -448,11 +352,12 @@ def _demo(name: str, ctrl: NMPCController, dt: float) -> str:
 #include <stdio.h>
 #include "{name}.h"
 
-{_reference_c()}{_loop_c(name, p)}
+{_loop_c(name, p)}
 int main(void) {{
   const long steps = (long)(10.0 / {N}_DT_CONTROL + 0.5);
   const long every = (long)({N}_DT_SAMPLE / {N}_DT_CONTROL + 0.5);
   double x[9], x_next[9], theta[5], ref[{N}_NREF], plan[11], cmd[11], T[5], q_r[4], dq_r[4];
+  double ddq_r[4];
   const double r[2] = {{0.0, 0.0}};
   start(x, theta);
   {name}_reset(theta);
@@ -478,7 +383,7 @@ int main(void) {{
     double theta_end[5];
     for (int i = 0; i < 5; ++i) theta_end[i] = cmd[i] + cmd[5 + i] * {N}_DT_CONTROL;
     {name}_tensions(x, theta_end, T);
-    circle(t + {N}_DT_CONTROL, q_r, dq_r);
+    {name}_reference(t + {N}_DT_CONTROL, q_r, dq_r, ddq_r);
     if (t + {N}_DT_CONTROL >= 1.0) {{
       for (int i = 0; i < 3; ++i) if (fabs(x[i] - q_r[i]) > e_ang) e_ang = fabs(x[i] - q_r[i]);
       if (fabs(x[3] - q_r[3]) > e_len) e_len = fabs(x[3] - q_r[3]);
@@ -505,13 +410,8 @@ def _bench(name: str, p) -> str:
 #include <time.h>
 #include "{name}.h"
 
-{_reference_c()}{_loop_c(name, p)}
-static double now(void) {{
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return ts.tv_sec + 1e-9 * ts.tv_nsec;
-}}
-
+{_loop_c(name, p)}
+{TIMING_C}
 static int cmp(const void *a, const void *b) {{
   double d = *(const double *)a - *(const double *)b;
   return (d > 0) - (d < 0);
@@ -548,41 +448,6 @@ int main(int argc, char **argv) {{
   free(times);
   return 0;
 }}
-"""
-
-
-def _makefile(name: str, inc: Path, lib: Path) -> str:
-    return f"""# Generated by cpppms-ocp. `make` builds the harness, the closed-loop demo and the
-# benchmark with warnings as errors, against HPIPM and BLASFEO (default: the copies
-# CasADi ships; override with `make HPIPM_INC=... HPIPM_LIB=...`).
-CC ?= gcc
-CFLAGS ?= {CFLAGS}
-HPIPM_INC ?= {inc}
-HPIPM_LIB ?= {lib}
-LDLIBS = -L$(HPIPM_LIB) -lhpipm -lblasfeo -Wl,-rpath,$(HPIPM_LIB) -lm
-OBJ = {name}.o {name}_casadi.o
-
-all: harness demo bench
-
-{name}_casadi.o: {name}_casadi.c {name}_casadi.h
-\t$(CC) $(CFLAGS) -I$(HPIPM_INC) -c $< -o $@
-
-%.o: %.c {name}.h {name}_casadi.h
-\t$(CC) $(CFLAGS) -c $< -o $@
-
-harness: main.o $(OBJ)
-\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)
-
-demo: demo.o $(OBJ)
-\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)
-
-bench: bench.o $(OBJ)
-\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)
-
-clean:
-\trm -f *.o harness demo bench
-
-.PHONY: all clean
 """
 
 

@@ -1,0 +1,193 @@
+"""The :class:`Allocator`: one interface over the allocation backends."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from ..errors import OptionError, SolverError
+from ..model import CpppmsModel
+from ..options import unknown_names_error
+from ..results import Status
+from .base import AllocationBackend, Attempt
+from .kernels import check_vector
+from .nlp import NLPBackend
+from .options import METHODS, OPTIONS, Method
+from .problem import RECOVERY, AllocationProblem
+from .qp import QPBackend
+from .realtime import REALTIME, RealtimeBackend
+from .result import AllocationResult
+
+__all__ = ["BACKENDS", "Allocator", "static_demand"]
+
+#: The backend class of each method.
+BACKENDS: dict[str, type[AllocationBackend]] = {
+    "realtime": RealtimeBackend,
+    "qp": QPBackend,
+    "nlp": NLPBackend,
+}
+
+
+class Allocator:
+    """Allocate tensions and pressure for a demanded generalized force.
+
+    Five cable tensions and the muscle pressure must produce the demand ``w`` (4,):
+    ``H(q) f = w`` with ``f = [T_1..T_5, f_p(P)]`` (eq. 44 and the index below it;
+    :class:`AllocationProblem`). Three interchangeable methods return the same
+    :class:`AllocationResult`: ``"realtime"`` (exact closed form, the default),
+    ``"qp"`` (``casadi.conic``) and ``"nlp"`` (IPOPT on the smoothed cable law).
+    Infeasible demands give status ``INFEASIBLE`` with the least-violation
+    allocation and a message naming what saturates; ``strict=True`` raises
+    :class:`~cpppms_ocp.errors.SolverError` instead.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    method : {"nlp", "qp", "realtime"}
+        Solver strategy. Default ``"realtime"``.
+    **options
+        The method's options: :class:`RealtimeOptions`, :class:`QPOptions` or
+        :class:`NLPOptions` (``strict``, ``weights``, ``tol``, ``warm_start`` for
+        all; ``backend``, ``backend_options`` for ``"qp"``; ``max_iter``,
+        ``ipopt_tol``, ``ipopt_options`` for ``"nlp"``; ``max_iter``, ``compile``
+        for ``"realtime"``). Unknown names raise :class:`OptionError`.
+    """
+
+    def __init__(self, model: CpppmsModel, method: Method = "realtime", **options: Any):
+        if method not in METHODS:
+            raise OptionError(
+                f"method = {method!r} is not valid; valid methods: {', '.join(METHODS)}"
+            )
+        cls = OPTIONS[method]
+        unknown = set(options) - set(cls.names())
+        if unknown:
+            raise unknown_names_error(unknown, f"method {method!r}", cls.names())
+        self.model = model
+        self.method = method
+        self.options = cls(**options)
+        self.problem = AllocationProblem(model, self.options.weights)
+        self.backend = BACKENDS[method](self.problem, self.options)
+
+    @property
+    def name(self) -> str:
+        """The method as reported in results (``"qp/<backend>"`` for QPs)."""
+        return self.backend.name
+
+    @property
+    def compiled(self) -> bool:
+        """True if the realtime Function runs compiled."""
+        return bool(getattr(self.backend, "compiled", False))
+
+    @property
+    def function(self):
+        """The realtime method's closed-form ``casadi.Function``."""
+        return self.backend.function
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self.backend.reset()
+
+    def solve(self, q, dq, w, strict: bool | None = None) -> AllocationResult:
+        """Allocate for pose ``q`` (4,), velocity ``dq`` (4,) and demand ``w`` (4,).
+
+        Parameters
+        ----------
+        q : array (4,)
+            Pose (rad, rad, rad, m); outside the model's valid range it raises
+            :class:`~cpppms_ocp.errors.ModelInputError`.
+        dq : array (4,)
+            Velocity (rad/s, m/s).
+        w : array (4,)
+            Demanded generalized force (N m for the three angles, N along the support).
+        strict : bool, optional
+            Override the ``strict`` option for this call.
+
+        Returns
+        -------
+        AllocationResult
+        """
+        q = self.model.check_q(q)
+        dq = self.model.check_dq(dq)
+        w = check_vector("w", w, 4)
+        t0 = time.perf_counter()
+        attempt = self.backend.solve(q, dq, w)
+        elapsed = time.perf_counter() - t0
+        result = self._finish(w, attempt, elapsed)
+        if (self.options.strict if strict is None else strict) and not result.success:
+            raise SolverError(f"allocation failed at q = {q.tolist()}: {result.message}", result)
+        return result
+
+    def _status(self, w, attempt: Attempt, residual) -> Status:
+        prob, tol = self.problem, self.options.tol
+        y, out = attempt.y, attempt.out
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(out))):
+            return Status.SOLVER_FAILED
+        in_bounds = bool(np.all(y >= prob.y_lo - 10 * tol) and np.all(y <= prob.y_hi + 10 * tol))
+        meets = float(np.linalg.norm(residual)) <= 1e3 * tol * max(1.0, float(np.linalg.norm(w)))
+        if in_bounds and meets:
+            return Status.OPTIMAL
+        if in_bounds and (attempt.solver_ok or attempt.detail == "infeasible"):
+            return Status.INFEASIBLE
+        return Status.SOLVER_FAILED
+
+    def _finish(self, w, attempt: Attempt, elapsed: float) -> AllocationResult:
+        prob, tol = self.problem, self.options.tol
+        out, y = attempt.out, attempt.y
+        residual = out[RECOVERY.residual]
+        values = dict(
+            tensions=out[RECOVERY.T],
+            theta=out[RECOVERY.theta],
+            pressure=float(out[RECOVERY.P]),
+            support_force=float(out[RECOVERY.f_p]),
+            residual=residual,
+            iterations=int(attempt.iterations),
+            solve_time=elapsed,
+            method=self.name,
+            w=w,
+        )
+        if attempt.detail == "optimal" and math.isfinite(out.sum()):
+            # closed form: bounds and equality hold by construction; packed cost, norm
+            active, message = prob.describe(y, residual, Status.OPTIMAL, 1e3 * tol)
+            return AllocationResult(
+                **values,
+                status=Status.OPTIMAL,
+                residual_norm=float(out[REALTIME.norm]),
+                active=active,
+                message=message,
+                cost=float(out[REALTIME.cost]),
+            )
+        status = self._status(w, attempt, residual)
+        active, message = prob.describe(y, residual, status, 1e3 * tol)
+        if status is Status.SOLVER_FAILED and attempt.detail:
+            message += f" ({attempt.detail})"
+        if status is not Status.OPTIMAL:
+            self.backend.reset()
+        return AllocationResult(
+            **values,
+            status=status,
+            residual_norm=math.sqrt(sum(r * r for r in residual.tolist())),
+            active=active,
+            message=message,
+            cost=prob.cost(y),
+        )
+
+
+def static_demand(model: CpppmsModel, q) -> np.ndarray:
+    """Generalized force that holds pose ``q`` at rest: ``g(q)`` (N m, N).
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    q : array (4,)
+        Pose (rad, rad, rad, m).
+
+    Returns
+    -------
+    ndarray (4,)
+    """
+    return np.array(model.gravity(q).full()).ravel()

@@ -1,0 +1,70 @@
+"""The interface every allocation backend implements (one backend per method)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .problem import AllocationProblem
+
+__all__ = ["AllocationBackend", "Attempt"]
+
+
+@dataclass
+class Attempt:
+    """What a backend returns before the allocator checks and reports it.
+
+    Attributes
+    ----------
+    out : ndarray
+        Packed :data:`~cpppms_ocp.allocation.problem.RECOVERY` values (16, or more
+        for backends that pack extra values behind them).
+    y : ndarray (6,)
+        Scaled tensions and pressure.
+    iterations : int
+        Solver iterations.
+    solver_ok : bool
+        The solver reported success (of the main or the least-violation solve).
+    detail : str
+        ``"optimal"`` when the closed form certifies optimality, ``"infeasible"``
+        after a successful least-violation solve, else the solver's own status.
+    """
+
+    out: np.ndarray
+    y: np.ndarray
+    iterations: int
+    solver_ok: bool
+    detail: str = ""
+
+
+class AllocationBackend:
+    """One allocation method: built once for a problem, then ``solve`` per demand.
+
+    Parameters
+    ----------
+    problem : AllocationProblem
+        The problem (model, weights, bounds).
+    options : RealtimeOptions, QPOptions or NLPOptions
+        The method's validated options.
+    """
+
+    method = "base"
+
+    def __init__(self, problem: AllocationProblem, options):
+        self.problem = problem
+        self.options = options
+        self._warm = None
+
+    @property
+    def name(self) -> str:
+        """The method's name in results (e.g. ``"qp/qpoases"``)."""
+        return self.method
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._warm = None
+
+    def solve(self, q: np.ndarray, dq: np.ndarray, w: np.ndarray) -> Attempt:
+        """Allocate for validated ``q``, ``dq``, ``w`` (each (4,))."""
+        raise NotImplementedError

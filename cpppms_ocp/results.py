@@ -1,0 +1,130 @@
+"""One status enum, one result protocol, and named layouts of packed outputs.
+
+Every solver family and every run of the toolkit reports a :class:`Status`, and
+every result type derives from :class:`Result`: it has a ``status``, a one-paragraph
+``summary()`` and ``save(folder) -> list[str]`` (atomic writes, the files written).
+Packed outputs of fast CasADi Functions are read through a :class:`Layout` (named
+slices), never through bare indices.
+"""
+
+from __future__ import annotations
+
+import enum
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Layout", "Result", "Status"]
+
+
+class Status(str, enum.Enum):
+    """Outcome of a solve, a control step or a run (one vocabulary for all)."""
+
+    OPTIMAL = "optimal"
+    """Converged: values finite, the demand met within tolerance, all bounds hold."""
+    INFEASIBLE = "infeasible"
+    """No admissible solution: the least-violation one is returned."""
+    ITERATION_LIMIT = "iteration_limit"
+    """The solver stopped at its iteration limit; its last iterate is returned."""
+    SOLVER_FAILED = "solver_failed"
+    """The solver stopped without a usable answer (see the message)."""
+    COMPLETED = "completed"
+    """A run or an analysis went to its end."""
+    DIVERGED = "diverged"
+    """A closed-loop run left the physical range and was stopped."""
+    ERROR = "error"
+    """A run raised an error (the message says which)."""
+
+    @property
+    def ok(self) -> bool:
+        """True for OPTIMAL and COMPLETED."""
+        return self in (Status.OPTIMAL, Status.COMPLETED)
+
+
+class Result:
+    """Protocol of every result type: ``status``, ``summary()``, ``save(folder)``.
+
+    Subclasses are dataclasses built with keywords; they implement
+    :meth:`summary` and :meth:`save`.
+    """
+
+    status: Status
+
+    def summary(self) -> str:
+        """Human-readable outcome in physical units."""
+        raise NotImplementedError
+
+    def save(self, folder: str | os.PathLike) -> list[str]:
+        """Write the result into ``folder`` (created), atomically.
+
+        Parameters
+        ----------
+        folder : path-like
+            Output folder.
+
+        Returns
+        -------
+        list of str
+            The files written.
+        """
+        raise NotImplementedError
+
+
+_RESERVED = frozenset({"parts", "size", "names", "unpack", "extend", "_slices"})
+
+
+class Layout:
+    """Named slices of a packed vector (the single output of a fast Function).
+
+    Parameters
+    ----------
+    parts : iterable of (str, int)
+        Names and sizes, in packing order.
+
+    Examples
+    --------
+    >>> L = Layout([("T", 5), ("P", 1)])
+    >>> L.size, L.T, L.P
+    (6, slice(0, 5, None), 5)
+    """
+
+    def __init__(self, parts: Iterable[tuple[str, int]]):
+        self.parts = tuple((str(n), int(k)) for n, k in parts)
+        self._slices: dict[str, Any] = {}
+        i = 0
+        for name, k in self.parts:
+            if name in _RESERVED or name in self._slices:
+                raise ValueError(f"layout part name {name!r} is reserved or repeated")
+            self._slices[name] = i if k == 1 else slice(i, i + k)
+            i += k
+        self.size = i
+        self.__dict__.update(self._slices)  # plain attributes: fast in hot loops
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._slices
+
+    def names(self) -> tuple[str, ...]:
+        """Names of the parts in packing order."""
+        return tuple(n for n, _ in self.parts)
+
+    def unpack(self, vector: np.ndarray) -> dict[str, Any]:
+        """``{name: value}`` of a packed numeric vector (floats for size-1 parts)."""
+        out = {}
+        for name, k in self.parts:
+            v = vector[self._slices[name]]
+            out[name] = float(v) if k == 1 else v
+        return out
+
+    def extend(self, parts: Iterable[tuple[str, int]]) -> Layout:
+        """This layout followed by ``parts``."""
+        return Layout(self.parts + tuple(parts))
+
+
+def save_folder(folder: str | os.PathLike) -> Path:
+    """``folder`` as a Path, created."""
+    path = Path(folder)
+    path.mkdir(parents=True, exist_ok=True)
+    return path

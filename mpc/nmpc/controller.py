@@ -1,0 +1,503 @@
+"""The NMPC controller: the solvers of :class:`~mpc.nmpc.ocp.NMPCOcp` and the
+runtime state (plan, multipliers, winch state) of one closed loop."""
+
+from __future__ import annotations
+
+import ctypes
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from cpppms_ocp.allocation import Allocator
+from cpppms_ocp.codegen import HPIPM_STATUS, hpipm_codegen_patch, hpipm_link_args
+from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler, quiet_stdout
+from cpppms_ocp.errors import OptionError
+from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import unknown_names_error
+from cpppms_ocp.references import Reference
+from cpppms_ocp.results import Status
+
+from ..controllers import ControlCommand
+from .ocp import NMPCOcp, shift_plan
+from .options import NMPCOptions
+from .safety import inner_loop, plan_filter
+
+__all__ = ["NMPCController", "NMPCStats", "sample_reference"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class NMPCStats:
+    """Per-sample solver report.
+
+    Attributes
+    ----------
+    solve_time : float
+        Wall time of the sample (s).
+    iterations : int
+        QP (RTI) or IPOPT iterations.
+    status : Status
+        OPTIMAL, ITERATION_LIMIT or SOLVER_FAILED (the solver's own word in
+        ``message``).
+    message : str
+        The solver's status (e.g. HPIPM's ``"max_iter"``, IPOPT's return status).
+    tension_violation : float
+        Largest tension bound violation of the predicted plan (N).
+    pressure_violation : float
+        Largest pressure bound violation of the predicted plan (Pa).
+    """
+
+    solve_time: float
+    iterations: int
+    status: Status
+    message: str
+    tension_violation: float
+    pressure_violation: float
+
+
+def _hpipm_status(code: int) -> tuple[Status, str]:
+    message = HPIPM_STATUS.get(code, f"hpipm status {code}")
+    if code == 0:
+        return Status.OPTIMAL, message
+    if code == 1:
+        return Status.ITERATION_LIMIT, message
+    return Status.SOLVER_FAILED, message
+
+
+def sample_reference(reference, times):
+    """``(q_r, dq_r, ddq_r)`` at ``times`` (n,), each (n, 4), from a
+    :class:`~cpppms_ocp.references.Reference` or a constant ``(q, dq, ddq)``."""
+    if isinstance(reference, Reference):
+        return reference.sample(times)
+    q, dq, ddq = (np.asarray(v, dtype=float) for v in reference)
+    n = len(times)
+    return np.tile(q, (n, 1)), np.tile(dq, (n, 1)), np.tile(ddq, (n, 1))
+
+
+class NMPCController:
+    """NMPC on the flexible CPPPMS model with tension and pressure bounds.
+
+    The OCP (prediction, cost, bounds, transcription) is :attr:`ocp`
+    (:class:`~mpc.nmpc.ocp.NMPCOcp`); this class holds its solvers (RTI: one
+    Gauss-Newton QP per sample, HPIPM by default, as generated C when compiled;
+    IPOPT: the same NLP to convergence), the inner loop of ``options.inner`` and
+    the runtime state. See docs/nmpc.md.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The prediction model.
+    **options
+        :class:`~mpc.nmpc.options.NMPCOptions`; unknown names raise
+        :class:`~cpppms_ocp.errors.OptionError`.
+    """
+
+    name = "nmpc"
+
+    def __init__(self, model: CpppmsModel, **options: Any):
+        if not isinstance(model, CpppmsModel):
+            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
+        unknown = set(options) - set(NMPCOptions.names())
+        if unknown:
+            raise unknown_names_error(unknown, "NMPCController", NMPCOptions.names())
+        o = NMPCOptions(**options)
+        p = model.params
+        half = 0.5 * (p.f_max - p.f_min)
+        if not o.tension_margin < half:
+            raise OptionError(f"tension_margin = {o.tension_margin:g} N must be in [0, {half:g}) N")
+        half_P = 0.5 * (p.P_max - p.P_min)
+        if not o.pressure_margin < half_P:
+            raise OptionError(
+                f"pressure_margin = {o.pressure_margin:g} Pa must be in [0, {half_P:g}) Pa"
+            )
+        self.model = model
+        self.options = o
+        self.N = o.horizon
+        self.dt = o.dt
+        self.mode = o.mode
+        self.allocator = Allocator(model, "realtime")
+        # the simulator samples a controller with a sample_time and holds it in between;
+        # the inner loops instead run every control step and re-solve every dt
+        self.sample_time = self.dt if o.inner == "none" else None
+        self.ocp = NMPCOcp(model, o)
+        self.step_map = self.ocp.step_map
+        self.violation_fn = self.ocp.violation_fn
+        self._viol = BufferedFunction(self.ocp.violation_fn)
+        self._tension_fast = self.ocp.tension
+        #: the safety filter of ``inner="plan"`` (:func:`~mpc.nmpc.safety.plan_filter`)
+        self.plan_filter = plan_filter(model, o)
+        self._filter = BufferedFunction(self.plan_filter)
+        self._inner = BufferedFunction(inner_loop(model, o))
+        self.compiled = have_compiler() if o.compile is None else o.compile
+        self._step_fast = None
+        self.generated = False
+        if self.mode == "rti":
+            self._build_rti()
+        else:
+            self._build_ipopt()
+        self.reset()
+
+    # ------------------------------------------------------------------ solvers
+    def _build_ipopt(self) -> None:
+        ipopt = {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": self.options.max_iter,
+            "tol": 1e-6,
+            # exact Hessian of the expanded (SX) NLP: 5-8 iterations per sample;
+            # limited-memory needed 200 and more on the same samples
+            "hessian_approximation": self.options.hessian,
+            "warm_start_init_point": "yes",
+            "mu_init": 1e-4,
+            "warm_start_bound_push": 1e-6,
+            "warm_start_mult_bound_push": 1e-6,
+        }
+        self._nlp = ca.nlpsol(
+            "nmpc_nlp",
+            "ipopt",
+            self.ocp.nlp(),
+            {"ipopt": ipopt, "expand": True, "print_time": False, "error_on_fail": False},
+        )
+
+    def _qp_options(self) -> dict[str, Any]:
+        backend = self.options.qp_solver
+        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        if backend == "osqp":
+            qp_opts["osqp"] = {
+                "verbose": False,
+                "eps_abs": 1e-5,
+                "eps_rel": 1e-5,
+                "max_iter": 4000,
+                "polish": False,
+            }
+            qp_opts.update({"warm_start_primal": True, "warm_start_dual": True})
+        elif backend == "qpoases":
+            qp_opts.update({"printLevel": "none", "sparse": True})
+        elif backend == "qrqp":
+            qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
+        elif backend == "hpipm":
+            qp_opts.update(self.ocp.hpipm_structure())
+            # RTI needs a good step, not 1e-8 optimality of one linearisation
+            qp_opts["hpipm"] = {
+                "iter_max": 30,
+                "mode": "speed",
+                "res_g_max": 1e-5,
+                "res_b_max": 1e-7,
+                "res_d_max": 1e-7,
+                "res_m_max": 1e-6,
+            }
+        return qp_opts
+
+    def _build_rti(self) -> None:
+        """The QP solver of the RTI; with HPIPM and a compiler, the whole step as
+        generated C (:meth:`rti_step_function`)."""
+        o, ocp = self.options, self.ocp
+        self.rti_data = ocp.rti_data
+        generate = self.compiled and o.qp_solver == "hpipm" and o.generated_step
+        compile_data = self.compiled and not generate
+        self._data = compile_function(ocp.rti_data) if compile_data else ocp.rti_data
+        with quiet_stdout():
+            self._qp = ca.conic(
+                "nmpc_qp",
+                o.qp_solver,
+                {"h": ocp.H_sparsity, "a": ocp.A_sparsity},
+                self._qp_options(),
+            )
+        if generate:
+            self._build_generated_step()
+
+    def rti_step_function(self, name: str = "nmpc_rti_step") -> ca.Function:
+        """The RTI step as one Function: QP data, then the QP solver.
+
+        ``name(w_lin, p, lbw, ubw, lam_a0, lam_x0) -> (w, lam_a, lam_x)``: from the
+        linearisation point ``w_lin`` (stage-wise plan), the parameters
+        ``p = [z_0, vec(ref), u_prev]``, the variable bounds and the multipliers of
+        the last QP, the new plan and multipliers. Code-generable with HPIPM.
+        """
+        if self.mode != "rti":
+            raise OptionError("rti_step_function needs mode = 'rti'")
+        nw, ng = self.ocp.nw, len(self.ocp.lbg)
+        n_par = self.rti_data.nnz_in(1)
+        w_lin, par = ca.MX.sym("w_lin", nw), ca.MX.sym("p", n_par)
+        lbw, ubw = ca.MX.sym("lbw", nw), ca.MX.sym("ubw", nw)
+        lam_a0, lam_x0 = ca.MX.sym("lam_a0", ng), ca.MX.sym("lam_x0", nw)
+        H, grad, A, G = self.rti_data(w_lin, par)
+        sol = self._qp(
+            h=H,
+            g=grad,
+            a=A,
+            lba=ca.DM(self.ocp.lbg) - G,
+            uba=ca.DM(self.ocp.ubg) - G,
+            lbx=lbw - w_lin,
+            ubx=ubw - w_lin,
+            x0=ca.MX.zeros(nw),
+            lam_a0=lam_a0,
+            lam_x0=lam_x0,
+        )
+        return ca.Function(
+            name,
+            [w_lin, par, lbw, ubw, lam_a0, lam_x0],
+            [w_lin + sol["x"], sol["lam_a"], sol["lam_x"]],
+            ["w_lin", "p", "lbw", "ubw", "lam_a0", "lam_x0"],
+            ["w", "lam_a", "lam_x"],
+        )
+
+    def _build_generated_step(self) -> None:
+        """One generated C function for the RTI step (:meth:`rti_step_function`),
+        compiled against the HPIPM and BLASFEO that CasADi ships, with the fix of
+        :func:`~cpppms_ocp.codegen.hpipm_codegen_patch`. The QP's status and
+        iteration count are read from the library after each call."""
+        step = self.rti_step = self.rti_step_function()
+        lib = compile_function(step, patch=hpipm_codegen_patch, link=hpipm_link_args(), load=False)
+        self._step_fast = BufferedFunction(ca.external("nmpc_rti_step", str(lib)))
+        so = ctypes.CDLL(str(lib))  # the same handle CasADi opened: its status globals
+        self._qp_status = ctypes.c_int.in_dll(so, "cpppms_hpipm_status")
+        self._qp_iter = ctypes.c_int.in_dll(so, "cpppms_hpipm_iter")
+        self.generated = True
+
+    # ------------------------------------------------------------------ run
+    def reset(self) -> None:
+        """Forget the previous solution and winch state."""
+        self._w = None
+        self._lam = None
+        self._theta = None
+        self._u_prev = np.zeros(6)
+        self._plan = None  # the running plan (its layout depends on `inner`)
+        self._t_last = None
+        self.stats: list[NMPCStats] = []
+
+    def set_winch_state(self, theta) -> None:
+        """Set the winch angles (5,) the next sample starts from (rad)."""
+        self._theta = np.asarray(theta, dtype=float).reshape(5).copy()
+
+    def _initial_guess(self, t, x, reference) -> np.ndarray:
+        """Plan along the reference with the allocation's winch angles."""
+        N, nx, nu, ns, nst = self.ocp.layout
+        times = t + self.dt * np.arange(N + 1)
+        qr, dqr, ddqr = sample_reference(reference, times)
+        w = np.zeros(self.ocp.nw)
+        thetas = []
+        for k in range(N + 1):
+            tau = np.array(self.model.inverse_dynamics(qr[k], dqr[k], ddqr[k]).full()).ravel()
+            res = self.allocator.solve(qr[k], dqr[k], tau)
+            thetas.append(res.theta)
+            zk = np.concatenate([qr[k], dqr[k], [res.pressure], res.theta]) / self.ocp.scale
+            w[k * nst : k * nst + nx] = zk
+        for k in range(N):
+            w[k * nst + nx : k * nst + nx + 5] = (thetas[k + 1] - thetas[k]) / self.dt
+        return w
+
+    def step(self, t: float, x, reference) -> ControlCommand:
+        """Command at ``t`` from the measured plant state ``x`` (9,).
+
+        ``inner="plan"``: re-solve every ``dt``; at every call, the plan's winch
+        trajectory ``theta_k + v_k (t - t_k)`` and valve voltage, through the safety
+        filter of :meth:`_plan_filter`.
+        ``inner="none"``: one NMPC sample (the simulator holds it with its rate).
+        ``inner="tension"``: re-solve every ``dt``; at every call, the pulley angles
+        that give the planned tension (interpolated between the plan's stages 0 and 1)
+        at the measured state, by the inverse cable law, and their rate.
+        """
+        if self.options.inner == "none":
+            return self._solve_step(t, x, reference)
+        if self.options.inner == "plan":
+            return self._step_plan(t, x, reference)
+        x = self.model.check_x(x)
+        t0 = time.perf_counter()
+        if self._plan is None or t >= self._plan[0] + self.dt - 1e-9:
+            cmd = self._solve_step(t, x, reference)
+            N, nx, nu, ns, nst = self.ocp.layout
+            T0 = np.array(self._tension_fast(self._w[:nx]).full()).ravel()
+            self._plan = (
+                t,
+                T0,
+                cmd.tensions,
+                cmd.U,
+                float(x[8]),
+                cmd.pressure_ref,
+                cmd.status,
+                cmd.solve_time,
+            )
+        t_k, T0, T1, U0, P0, P1, status, solve_time = self._plan
+        frac = min(max((t - t_k) / self.dt, 0.0), 1.0)
+        # the plan's tensions, projected on the bounds: the plant's tensions stay within
+        # them up to the inner loop's own error even where a plan overshoots them
+        p = self.model.params
+        margin = self.options.tension_margin
+        T_cmd = np.clip(T0 + frac * (T1 - T0), p.f_min + margin, p.f_max - margin)
+        P_plan = float(np.clip(P0 + frac * (P1 - P0), p.P_min, p.P_max))
+        theta, dtheta, U = self._inner(x, T_cmd, U0, P_plan)
+        U = float(U[0])
+        self._theta = theta  # the winch state the next solve starts from
+        return ControlCommand(
+            theta,
+            dtheta,
+            U,
+            np.full(4, np.nan),
+            P1,
+            T_cmd,
+            status,
+            solve_time if frac == 0.0 else time.perf_counter() - t0,
+            {"solved": np.array([1.0 if frac == 0.0 else 0.0])},
+        )
+
+    def _step_plan(self, t: float, x, reference) -> ControlCommand:
+        x = self.model.check_x(x)
+        t0 = time.perf_counter()
+        if self._plan is None or t >= self._plan[0] + self.dt - 1e-9:
+            if self._plan is not None:  # the winch state now, from the running plan
+                t_k, theta_k, v_k, U_k = self._plan[:4]
+                self._theta = self._filter(x, theta_k + v_k * (t - t_k), v_k, U_k, 0.0)[0]
+            cmd = self._solve_step(t, x, reference)
+            self._plan = (t, cmd.theta, cmd.dtheta, cmd.U, cmd.pressure_ref, cmd.status)
+            self._plan_cmd = cmd
+        t_k, theta_k, v_k, U_k, P_ref, status = self._plan
+        # the control interval, from the calls (the first interval: none assumed)
+        delta = t - self._t_last if self._t_last is not None and t > self._t_last else 0.0
+        self._t_last = t
+        theta, dtheta, U, T = self._filter(x, theta_k + v_k * (t - t_k), v_k, U_k, delta)
+        solved = t == t_k
+        return ControlCommand(
+            theta,
+            dtheta,
+            float(U[0]),
+            np.full(4, np.nan),
+            P_ref,
+            T,
+            status,
+            self._plan_cmd.solve_time if solved else time.perf_counter() - t0,
+            {"solved": np.array([1.0 if solved else 0.0])},
+        )
+
+    def _solve_step(self, t: float, x, reference) -> ControlCommand:
+        """One NMPC sample at ``t`` from the measured plant state ``x`` (9,)."""
+        t0 = time.perf_counter()
+        x = self.model.check_x(x)
+        N, nx, nu, ns, nst = self.ocp.layout
+        if self._theta is None:
+            _, _, ddq_r = sample_reference(reference, np.array([t]))
+            tau = np.array(self.model.inverse_dynamics(x[:4], x[4:8], ddq_r[0]).full()).ravel()
+            self._theta = self.allocator.solve(x[:4], x[4:8], tau).theta
+        z0 = np.concatenate([x, self._theta]) / self.ocp.scale
+        times = t + self.dt * np.arange(N + 1)
+        qr, dqr, _ = sample_reference(reference, times)
+        par = self.ocp.parameters(z0, np.vstack([qr.T, dqr.T]), self._u_prev)
+        if self._w is not None:
+            w_lin = shift_plan(self._w, N, nst)
+        elif self.options.initial_guess == "reference":
+            w_lin = self._initial_guess(t, x, reference)
+        else:  # "state": the measured state held over the horizon, zero inputs
+            w_lin = np.zeros(self.ocp.nw)
+            for k in range(N + 1):
+                w_lin[k * nst : k * nst + nx] = z0
+        w_lin[:nx] = z0
+        lbw, ubw = self.ocp.lbw.copy(), self.ocp.ubw.copy()
+        lbw[:nx] = ubw[:nx] = z0  # the initial state is fixed by its bounds
+        solve = self._rti if self.mode == "rti" else self._ipopt
+        w_new, iters, status, message, usable = solve(w_lin, par, lbw, ubw)
+        self._w = w_new
+        u0 = w_new[nx : nx + nu]
+        theta, dtheta, U = self._theta.copy(), u0[:5].copy(), float(u0[5])
+        self._theta = self._theta + dtheta * self.dt  # the winch state at the next sample
+        if self.options.inner == "tension":
+            self._theta = theta  # the cascade's inner loop sets the winch state
+        self._u_prev = u0.copy()
+        pred = self._viol(w_new)[0].reshape(N, 6)  # T (N), P (Pa) per stage
+        p = self.model.params
+        T_pred, P_pred = pred[:, :5], pred[:, 5]
+        viol_T = max(0.0, float(np.max(p.f_min - T_pred)), float(np.max(T_pred - p.f_max)))
+        viol_P = max(0.0, float(np.max(p.P_min - P_pred)), float(np.max(P_pred - p.P_max)))
+        elapsed = time.perf_counter() - t0
+        self.stats.append(
+            NMPCStats(
+                solve_time=elapsed,
+                iterations=iters,
+                status=status,
+                message=message,
+                tension_violation=viol_T,
+                pressure_violation=viol_P,
+            )
+        )
+        # an RTI step is usable even when its QP stopped at the iteration limit (the
+        # status is kept in self.stats); only a non-finite step counts as failed
+        ok = bool(np.all(np.isfinite(w_new))) and usable
+        return ControlCommand(
+            theta,
+            dtheta,
+            U,
+            np.full(4, np.nan),
+            float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max)),
+            np.array(self._tension_fast(w_new[nst : nst + nx]).full()).ravel(),
+            Status.OPTIMAL if ok else Status.SOLVER_FAILED,
+            elapsed,
+            {
+                "iterations": np.array([iters]),
+                "tension_violation": np.array([viol_T]),
+                "pressure_violation": np.array([viol_P]),
+            },
+        )
+
+    def _rti(self, w_lin, par, lbw, ubw):
+        if self._step_fast is not None:  # generated C: data and HPIPM in one call
+            lam_a, lam_x = self._lam if self._lam else (0.0, 0.0)
+            w_new, lam_a, lam_x = self._step_fast(w_lin, par, lbw, ubw, lam_a, lam_x)
+            code, iters = self._qp_status.value, self._qp_iter.value
+            if not np.all(np.isfinite(w_new)):
+                return w_lin, max(iters, 0), Status.SOLVER_FAILED, "qp_failed", False
+            self._lam = (lam_a, lam_x)
+            return (w_new, max(iters, 1), *_hpipm_status(code), True)
+        # H and A stay CasADi matrices from the data Function to the QP solver: building
+        # them from numpy would cost about 50 ns per nonzero
+        H, grad, A, G = self._data(w_lin, par)
+        Gv = np.array(G.full()).ravel()
+        lam_a, lam_x = self._lam if self._lam else (0.0, 0.0)
+        sol = self._qp(
+            h=H,
+            g=grad,
+            a=A,
+            lba=self.ocp.lbg - Gv,
+            uba=self.ocp.ubg - Gv,
+            lbx=lbw - w_lin,
+            ubx=ubw - w_lin,
+            x0=0.0,
+            lam_a0=lam_a,
+            lam_x0=lam_x,
+        )
+        st = self._qp.stats()
+        dw = np.array(sol["x"].full()).ravel()
+        if not np.all(np.isfinite(dw)):
+            return w_lin, 0, Status.SOLVER_FAILED, "qp_failed", False
+        self._lam = (sol["lam_a"], sol["lam_x"])
+        iters = int(st.get("iter_count", 0) or 0)
+        code = st.get("return_status", "qp_failed")
+        if st.get("success", False):
+            status, message = Status.OPTIMAL, "optimal"
+        elif self.options.qp_solver == "hpipm":
+            status, message = _hpipm_status(code)
+        else:
+            status, message = Status.SOLVER_FAILED, str(code)
+        return w_lin + dw, max(iters, 1), status, message, True
+
+    def _ipopt(self, w_lin, par, lbw, ubw):
+        args = dict(x0=w_lin, p=par, lbx=lbw, ubx=ubw, lbg=self.ocp.lbg, ubg=self.ocp.ubg)
+        if self._lam is not None:
+            args.update(lam_g0=self._lam[0], lam_x0=self._lam[1])
+        sol = self._nlp(**args)
+        st = self._nlp.stats()
+        self._lam = (sol["lam_g"], sol["lam_x"])
+        message = str(st.get("return_status", ""))
+        if st.get("success", False):
+            status = Status.OPTIMAL
+        elif message == "Maximum_Iterations_Exceeded":
+            status = Status.ITERATION_LIMIT
+        else:
+            status = Status.SOLVER_FAILED
+        iters = int(st.get("iter_count", 0))
+        return np.array(sol["x"].full()).ravel(), iters, status, message, True
+
+    def describe(self) -> dict[str, Any]:
+        """Options (for logs and reports)."""
+        o = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.options.to_dict().items()}
+        return {"controller": "nmpc", **o}

@@ -1,0 +1,330 @@
+"""The NMPC's optimal control problem, separate from any solver (docs/nmpc.md).
+
+- Augmented state ``z = [q, dq, P / P_mean, theta]`` (14): the winch angles are
+  integrated states with rate inputs, ``u = [v (5, rad/s), U_p (V)]``.
+- Prediction: the smoothed plant model (``CpppmsModel.ode_smooth``) with the
+  linearly implicit trapezoidal rule ``z+ = z + h (I - h/2 J)^-1 F(z, u)``, A-stable,
+  so the stiff cable modes (``|lambda| h`` = 2.9 at h = 10 ms, beyond explicit RK4's
+  limit of 2.8) stay bounded at any step; ``substeps`` such steps per stage.
+- Cost (least squares, Gauss-Newton): tracking of q and dq, tensions near the mean
+  force and the pressure near the mean pressure (the redundancy resolution), effort,
+  the change of the first input, and the bound slacks (quadratic plus an exact L1
+  term).
+- Constraints on the state reached by every stage (stages 1..N):
+  ``f_min + m <= T_i <= f_max - m`` on the taut-cable law (``m`` =
+  ``tension_margin``), ``P_min <= P <= P_max``; ``|U_p| <= U_max``,
+  ``|v_i| <= v_max`` on every input. ``soft=True`` relaxes the path rows by one
+  slack per stage, so the QP is always feasible.
+
+Transcription: stage-wise variables ``w = [z_0, u_0, s_0, z_1, ..., z_N]`` (``s_k``
+relaxes the path rows of ``z_{k+1}``), parameters ``p = [z_0, vec(ref), u_prev]``.
+Every attribute of :class:`NMPCOcp` is public: the controller, the C export and the
+benchmarks read the same description.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from cpppms_ocp.model import CpppmsModel
+
+from .options import NMPCOptions
+
+__all__ = ["NMPCOcp", "shift_plan"]
+
+
+class NMPCOcp:
+    """Stage functions, transcription, bounds and layout of the NMPC's OCP.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The prediction model.
+    options : NMPCOptions
+        Horizon, weights, margins and prediction substeps.
+
+    Attributes
+    ----------
+    N, nx, nu, ns, nstage, nw, n_par : int
+        Horizon, state, input and slack sizes, variables per stage, all variables,
+        parameters.
+    dt : float
+        Stage length (s).
+    scale : ndarray (14,)
+        ``x_augmented = scale * z`` (``P`` scaled by ``P_mean``).
+    lbw, ubw : ndarray (nw,)
+        Variable bounds (the initial state is fixed per sample by the controller).
+    lbg, ubg : ndarray
+        Bounds of the per-stage rows: dynamics (nx zeros), then the 12 path rows.
+    path_lb, path_ub : ndarray (12,)
+        Bounds of one stage's path rows (scaled tensions and pressure).
+    stage_qp, stage_nlp, terminal : casadi.Function
+        One stage's QP data (Gauss-Newton), NLP pieces, the terminal cost.
+    step_map : casadi.Function
+        ``(z, u) -> z_next``: the prediction over one stage.
+    tension : casadi.Function
+        ``z -> T`` (N): the taut-cable law at a scaled state.
+    violation_fn : casadi.Function
+        ``w -> [T (5 x N), P (N)]``: the plan's tensions (smoothed law) and pressures.
+    rti_data : casadi.Function
+        ``(w, p) -> (H, g, A, G)``: the Gauss-Newton QP of one RTI at ``w``.
+    """
+
+    def __init__(self, model: CpppmsModel, options: NMPCOptions):
+        self.model = model
+        self.options = options
+        self.N = int(options.horizon)
+        self.dt = float(options.dt)
+        self.nx, self.nu = 14, 6
+        self.ns = 1 if options.soft else 0  # one slack per stage: its largest violation
+        self.nstage = self.nx + self.nu + self.ns
+        self.nw = self.N * self.nstage + self.nx
+        p = model.params
+        self.scale = np.ones(self.nx)
+        self.scale[8] = p.P_mean  # scaled augmented state z = [q, dq, P / P_mean, theta]
+        self._stage_functions()
+        self._transcription()
+        self._rti_data()
+
+    @property
+    def layout(self) -> tuple[int, int, int, int, int]:
+        """``(N, nx, nu, ns, nstage)``."""
+        return self.N, self.nx, self.nu, self.ns, self.nstage
+
+    # ------------------------------------------------------------------ stages
+    def _prediction(self, z, u, Dz):
+        """The W-method over one stage: ``(z_next, A, B)``.
+
+        Linearly implicit trapezoidal rule (J frozen at the stage's start), n steps
+        of ``hs = dt / n``: ``z_{i+1} = z_i + hs M^-1 F(z_i)``, ``M = I - hs/2 J``. For
+        linear dynamics each step is the Cayley map, A-stable. One solve gives
+        ``K = M^-1 J`` and ``K_u = M^-1 dF/du``; since ``M^-1 = I + hs/2 K``, the later
+        steps need no further solve. Sensitivities with J held over the stage (an
+        inexact-Jacobian RTI; the residual z_next is exact):
+        ``A = Ad^n, B = (Ad^(n-1) + ... + I) hs K_u``.
+        """
+        m, nx = self.model, self.nx
+        xa = Dz * z
+        Fz = ca.vertcat(m.ode_smooth(xa[:9], ca.vertcat(xa[9:], u[5])), u[:5]) / Dz
+        Jz, Ju = ca.jacobian(Fz, z), ca.jacobian(Fz, u)
+        n_sub = self.options.substeps
+        hs = self.dt / n_sub
+        Mz = ca.DM.eye(nx) - 0.5 * hs * Jz
+        sol = ca.solve(Mz, ca.horzcat(Jz, Ju))
+        K, Ku = sol[:, :nx], sol[:, nx:]
+        F_of = ca.Function("F", [z, u], [Fz])
+        z_next = z
+        for _ in range(n_sub):
+            Fi = F_of(z_next, u)
+            z_next = z_next + hs * (Fi + 0.5 * hs * (K @ Fi))
+        Ad = ca.DM.eye(nx) + hs * K
+        Bd = hs * Ku
+        A, B = Ad, Bd
+        for _ in range(n_sub - 1):
+            A, B = Ad @ A, Ad @ B + Bd
+        return z_next, A, B
+
+    def _path(self, s, Dz):
+        """Path rows on the state reached at the end of a stage, on the taut-cable
+        law: affine in theta, equal to the tension wherever it is >= f_min > 0, and
+        never with a vanishing gradient (the smoothed law is flat for a slack cable,
+        from where a Gauss-Newton step cannot return)."""
+        m, p, o = self.model, self.model.params, self.options
+        zp = ca.SX.sym("zp", self.nx)
+        xp = Dz * zp
+        T_hat = m.tensions_taut(xp[:4], xp[4:8], xp[9:]) / p.f_mean
+        sl = s if self.ns else ca.DM.zeros(1)
+        path_expr = ca.vertcat(T_hat + sl, T_hat - sl, zp[8] + sl, zp[8] - sl)
+        fmin = (p.f_min + o.tension_margin) / p.f_mean
+        fmax = (p.f_max - o.tension_margin) / p.f_mean
+        Pmin = (p.P_min + o.pressure_margin) / p.P_mean
+        Pmax = (p.P_max - o.pressure_margin) / p.P_mean
+        self.path_lb = np.array([fmin] * 5 + [-np.inf] * 5 + [Pmin, -np.inf])
+        self.path_ub = np.array([np.inf] * 5 + [fmax] * 5 + [np.inf, Pmax])
+        return zp, path_expr
+
+    def _stage_functions(self) -> None:
+        """SX Functions of one stage (built once): prediction, path rows, residuals."""
+        m, p, o = self.model, self.model.params, self.options
+        nx, nu, ns = self.nx, self.nu, self.ns
+        Dz = ca.DM(self.scale)
+        z, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+        s = ca.SX.sym("s", ns)
+        xa = Dz * z
+        z_next, A, B = self._prediction(z, u, Dz)
+        zp, path_expr = self._path(s, Dz)
+        path_rows = ca.Function("path_rows", [zp, s], [path_expr])
+        Gz = ca.jacobian(path_expr, zp)
+        Gs = ca.jacobian(path_expr, s)
+
+        # least-squares residuals (Gauss-Newton) and the exact L1 part of the slack cost
+        ref, up, c0 = ca.SX.sym("ref", 8), ca.SX.sym("u_prev", nu), ca.SX.sym("c0")
+        Tz = m.tensions_taut(xa[:4], xa[4:8], xa[9:]) / p.f_mean
+        track = [ca.DM(o.w_q) * (z[:4] - ref[:4]), ca.DM(o.w_dq) * (z[4:8] - ref[4:8])]
+        redundancy = [o.w_tension * (Tz - 1.0), o.w_pressure * (z[8] - 1.0)]
+        effort = [
+            o.w_v * u[:5],
+            o.w_U * u[5] / p.U_max,
+            c0 * o.w_dv * (u[:5] - up[:5]),  # c0 = 1 at stage 0: change from the last u
+        ]
+        res = ca.vertcat(*track, *redundancy, *effort, np.sqrt(o.w_slack) * s)
+        y = ca.vertcat(z, u, s)
+        Jr = ca.jacobian(res, y)
+        lin = ca.vertcat(ca.DM.zeros(nx + nu), o.w_slack_l1 * ca.DM.ones(ns))
+        stage_cost = 0.5 * ca.dot(res, res) + ca.dot(lin, y)
+        term = ca.vertcat(*[o.w_terminal * r for r in track], *redundancy)
+        Jt = ca.jacobian(term, z)
+        ins, names = [z, u, s, ref, up, c0], ["z", "u", "s", "ref", "u_prev", "c0"]
+        zs = ca.substitute(path_expr, zp, z_next)
+        self.stage_qp = ca.Function(
+            "nmpc_stage_qp",
+            ins,
+            [
+                z_next,
+                A,
+                B,
+                zs,
+                ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B)),
+                Gs,
+                Jr.T @ Jr,
+                Jr.T @ res + lin,
+            ],
+            names,
+            ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
+        )
+        # IPOPT differentiates the same map exactly
+        self.stage_nlp = ca.Function(
+            "nmpc_stage_nlp",
+            ins,
+            [z_next, path_rows(z_next, s), stage_cost],
+            names,
+            ["z_next", "path", "cost"],
+        )
+        self.terminal = ca.Function(
+            "nmpc_terminal",
+            [z, ref],
+            [Jt.T @ Jt, Jt.T @ term, 0.5 * ca.dot(term, term)],
+            ["z", "ref"],
+            ["H", "g", "cost"],
+        )
+        # the prediction map, for users and for peers' formulations (benchmarks)
+        self.step_map = ca.Function("nmpc_step", [z, u], [z_next], ["z", "u"], ["z_next"])
+        self.tension_smooth = ca.Function(
+            "T_plant", [z], [m.tensions_smooth(xa[:4], xa[4:8], xa[9:])]
+        )
+        self.tension = ca.Function("T_taut", [z], [Tz * p.f_mean])
+
+    # ------------------------------------------------------------- transcription
+    def _transcription(self) -> None:
+        p, o, N = self.model.params, self.options, self.N
+        nx, nu, ns, nstage, nw = self.nx, self.nu, self.ns, self.nstage, self.nw
+        w = ca.MX.sym("w", nw)
+        stages = ca.reshape(w[: N * nstage], nstage, N)
+        X = ca.horzcat(stages[:nx, :], w[N * nstage :])
+        U = stages[nx : nx + nu, :]
+        S = stages[nx + nu :, :] if ns else ca.MX(0, N)
+        x0 = ca.MX.sym("x0", nx)
+        REF = ca.MX.sym("ref", 8, N + 1)
+        u_prev = ca.MX.sym("u_prev", nu)
+        self.w, self.X, self.U, self.S, self.REF = w, X, U, S, REF
+        self.par = ca.vertcat(x0, ca.vec(REF), u_prev)
+        self.n_par = int(self.par.numel())
+        C0 = ca.DM([[1.0] + [0.0] * (N - 1)])
+        self.stage_args = [X[:, :N], U, S, REF[:, :N], ca.repmat(u_prev, 1, N), C0]
+
+        lbw, ubw = -np.inf * np.ones(nw), np.inf * np.ones(nw)
+        for k in range(N):
+            i = k * nstage + nx
+            lbw[i : i + 5], ubw[i : i + 5] = -o.v_max, o.v_max
+            lbw[i + 5], ubw[i + 5] = -p.U_max, p.U_max
+            lbw[i + nu : i + nu + ns] = 0.0
+        self.lbw, self.ubw = lbw, ubw
+        self.lbg = np.tile(np.concatenate([np.zeros(nx), self.path_lb]), N)
+        self.ubg = np.tile(np.concatenate([np.zeros(nx), self.path_ub]), N)
+        self.violation_fn = ca.Function(
+            "nmpc_violation",
+            [w],
+            [ca.vertcat(self.tension_smooth.map(N)(X[:, 1:]), X[8, 1:] * p.P_mean)],
+        )
+
+    def nlp(self) -> dict:
+        """The NLP ``{"x", "p", "f", "g"}`` over ``w`` (rows: per stage, the dynamics,
+        then the path rows)."""
+        N, X, REF = self.N, self.X, self.REF
+        zn, path, cost = self.stage_nlp.map(N)(*self.stage_args)
+        rows = ca.vertcat(zn - X[:, 1:], path)
+        f = ca.sum2(cost) + self.terminal(X[:, N], REF[:, N])[2]
+        return {"x": self.w, "p": self.par, "f": f, "g": ca.vec(rows)}
+
+    def _rti_data(self) -> None:
+        """The QP of one real-time iteration, assembled in one Function."""
+        N, nx, nu, ns, nstage = self.layout
+        X, REF = self.X, self.REF
+        zn, A, B, path, C_zu, C_s, Hs, gs = self.stage_qp.map(N)(*self.stage_args)
+        H_N, g_N, _ = self.terminal(X[:, N], REF[:, N])
+        H = ca.diagcat(*ca.horzsplit(Hs, nstage), H_N)
+        grad = ca.vertcat(ca.vec(gs), g_N)
+        # rows of stage k: dynamics A dz_k + B du_k - dz_{k+1}, then its path rows
+        eye = ca.MX(ca.DM.eye(nx))
+        row_blocks = []
+        for k in range(N):
+            left = k * nstage
+            right = (N - k - 1) * nstage
+            Ak, Bk = A[:, k * nx : (k + 1) * nx], B[:, k * nu : (k + 1) * nu]
+            dyn = ca.horzcat(Ak, Bk, ca.MX(nx, ns)) if ns else ca.horzcat(Ak, Bk)
+            Czu = C_zu[:, k * (nx + nu) : (k + 1) * (nx + nu)]
+            pth = ca.horzcat(Czu, C_s[:, k * ns : (k + 1) * ns]) if ns else Czu
+            blocks_dyn = [ca.MX(nx, left), dyn, -eye, ca.MX(nx, right)]
+            blocks_pth = [ca.MX(12, left), pth, ca.MX(12, nx + right)]
+            row_blocks.append(ca.horzcat(*[b for b in blocks_dyn if b.size2() > 0]))
+            row_blocks.append(ca.horzcat(*[b for b in blocks_pth if b.size2() > 0]))
+        Aqp = ca.vertcat(*row_blocks)
+        G = ca.vec(ca.vertcat(zn - X[:, 1:], path))
+        self.rti_data = ca.Function(
+            "nmpc_rti_data", [self.w, self.par], [H, grad, Aqp, G], ["w", "p"], ["H", "g", "A", "G"]
+        )
+        self.H_sparsity, self.A_sparsity = H.sparsity(), Aqp.sparsity()
+
+    def hpipm_structure(self) -> dict:
+        """HPIPM's OCP dimensions of the QP: stage k holds ``[z_k, u_k, s_k]``; its
+        rows are the dynamics to k + 1, then the path rows of ``z_{k+1}``."""
+        N = self.N
+        return {
+            "N": N,
+            "nx": [self.nx] * (N + 1),
+            "nu": [self.nu + self.ns] * N + [0],
+            "ng": [12] * N + [0],
+        }
+
+    def parameters(self, z0, ref, u_prev) -> np.ndarray:
+        """``p = [z_0, vec(ref), u_prev]`` for scaled ``z0`` (14), ``ref`` (8, N + 1)
+        and the last input (6)."""
+        return np.concatenate([z0, np.asarray(ref).ravel(order="F"), u_prev])
+
+
+def shift_plan(w: np.ndarray, N: int, nstage: int) -> np.ndarray:
+    """Shift a stage-wise plan by one stage (the last stage repeated).
+
+    Parameters
+    ----------
+    w : ndarray (N nstage + nx,)
+        The plan ``[z_0, u_0, s_0, ..., z_N]``.
+    N : int
+        Horizon.
+    nstage : int
+        Variables per stage.
+
+    Returns
+    -------
+    ndarray
+        The shifted copy.
+    """
+    w = w.copy()
+    stages = w[: N * nstage].reshape(N, nstage)
+    nx = len(w) - N * nstage
+    last_z = w[N * nstage :].copy()
+    stages[:-1] = stages[1:].copy()
+    stages[-1, :nx] = last_z
+    w[: N * nstage] = stages.ravel()
+    return w

@@ -1,0 +1,102 @@
+"""Typed options of the NMPC (:class:`NMPCOptions`)."""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+from cpppms_ocp.options import option, options_class
+
+__all__ = ["HESSIANS", "INNER_LOOPS", "MODES", "QP_SOLVERS", "NMPCOptions"]
+
+Mode = Literal["rti", "ipopt"]
+QPSolver = Literal["osqp", "qpoases", "hpipm", "qrqp"]
+Hessian = Literal["exact", "limited-memory"]
+Inner = Literal["plan", "tension", "none"]
+MODES, QP_SOLVERS = get_args(Mode), get_args(QPSolver)
+HESSIANS, INNER_LOOPS = get_args(Hessian), get_args(Inner)
+
+
+@options_class
+class NMPCOptions:
+    """Options of :class:`~mpc.nmpc.NMPCController` (docs/nmpc.md).
+
+    Attributes
+    ----------
+    horizon : int
+        Number of stages N (>= 2).
+    dt : float
+        Sampling step and stage length (s), > 0.
+    mode : {"rti", "ipopt"}
+        One Gauss-Newton QP per sample, or IPOPT to convergence.
+    qp_solver : {"hpipm", "osqp", "qpoases", "qrqp"}
+        QP backend of the RTI mode (HPIPM: Riccati interior point on the stage
+        structure).
+    soft : bool
+        Slack-penalised tension and pressure bounds (one slack per stage).
+    w_q, w_dq : 4 floats
+        Tracking weights (1/rad or 1/m; 1/(rad/s) or 1/(m/s)), > 0.
+    w_terminal, w_tension, w_pressure, w_v, w_U, w_dv : float
+        Terminal factor, redundancy (on T / f_mean - 1 and P / P_mean - 1), effort
+        (on v in rad/s and U_p / U_max) and first-input change weights, > 0.
+    w_slack, w_slack_l1 : float
+        Quadratic and linear weights of the slacks (in units of f_mean and P_mean).
+    v_max : float
+        Winch rate limit (rad/s), > 0.
+    substeps : int
+        Linearly implicit trapezoidal steps per stage in the prediction (>= 1).
+    tension_margin : float
+        Margin inside [f_min, f_max] kept by the plan and the safety filter (N); in
+        [0, (f_max - f_min) / 2), checked against the model by the controller. The
+        default 10 N covers the drift within a 1 ms control interval (under 1 N) and
+        a 10 % error in the cable stiffness (``cpppms montecarlo``, docs/nmpc.md).
+    pressure_margin : float
+        Margin inside [P_min, P_max] kept by the plan and the pressure guard (Pa); in
+        [0, (P_max - P_min) / 2). The default 1 kPa covers the drift within a control
+        interval.
+    max_iter : int
+        IPOPT iteration limit (>= 1).
+    hessian : {"exact", "limited-memory"}
+        IPOPT's Hessian of the Lagrangian.
+    compile : bool or None
+        Compile the RTI data Function with the system C compiler (default: if one
+        is found).
+    generated_step : bool
+        With ``compile`` and HPIPM, generate and compile the whole RTI step (QP data
+        and HPIPM, :func:`cpppms_ocp.codegen.hpipm_codegen_patch`); else the QP goes
+        through CasADi's HPIPM plugin.
+    initial_guess : {"reference", "state"}
+        The first plan: along the reference with the allocation's winch angles, or
+        the measured state held over the horizon (what the C export does).
+    inner : {"plan", "tension", "none"}
+        ``"plan"`` (default): every control step, the plan's winch trajectory and
+        valve voltage through a safety filter that keeps the plant's tensions and
+        pressure in their bounds. ``"tension"``: a 1 ms cascade on the planned
+        tensions (inverse cable law) and pressure (eq. 52 loop). ``"none"``: the plan
+        held open loop for ``dt`` (the simulator then samples every ``dt``).
+    """
+
+    horizon: int = option(20, kind="int", ge=2)
+    dt: float = option(0.01, gt=0.0, unit="s")
+    mode: str = option("rti", kind="choice", choices=MODES)
+    qp_solver: str = option("hpipm", kind="choice", choices=QP_SOLVERS)
+    soft: bool = option(True, kind="bool")
+    w_q: tuple[float, ...] = option((1000.0,) * 4, kind="vector", size=4, gt=0.0)
+    w_dq: tuple[float, ...] = option((10.0,) * 4, kind="vector", size=4, gt=0.0)
+    w_terminal: float = option(3.0, gt=0.0)
+    w_tension: float = option(0.3, gt=0.0)
+    w_pressure: float = option(0.3, gt=0.0)
+    w_v: float = option(0.02, gt=0.0)
+    w_U: float = option(0.05, gt=0.0)
+    w_dv: float = option(0.05, gt=0.0)
+    w_slack: float = option(1e10, gt=0.0)
+    w_slack_l1: float = option(1e6, gt=0.0)
+    v_max: float = option(30.0, gt=0.0, unit="rad/s")
+    substeps: int = option(4, kind="int", ge=1)
+    tension_margin: float = option(10.0, ge=0.0, unit="N")
+    pressure_margin: float = option(1e3, ge=0.0, unit="Pa")
+    max_iter: int = option(50, kind="int", ge=1)
+    hessian: str = option("exact", kind="choice", choices=HESSIANS)
+    compile: bool | None = option(None, kind="bool", none_ok=True)
+    generated_step: bool = option(True, kind="bool")
+    initial_guess: str = option("reference", kind="choice", choices=("reference", "state"))
+    inner: str = option("plan", kind="choice", choices=INNER_LOOPS)

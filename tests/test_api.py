@@ -1,0 +1,124 @@
+"""Meta-tests in python-control's style, over the public API found by inspection
+(every name in the ``__all__`` of every module of the three packages):
+
+every public callable with options (keyword-only parameters or ``**options``)
+rejects an unknown keyword, naming it. New public API is covered without editing
+a list; a required parameter without a sample value fails the test.
+"""
+
+import importlib
+import inspect
+import pathlib
+
+import numpy as np
+import pytest
+
+from cpppms_ocp import CpppmsModel, Params, make_reference
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+MODEL = CpppmsModel()
+
+
+def public_callables():
+    seen = {}
+    for pkg in ("cpppms_ocp", "mpc", "analysis"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("")
+            parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+            name = ".".join(parts)
+            if name == "cpppms_ocp.cli" or name.split(".")[-1].startswith("_"):
+                continue
+            mod = importlib.import_module(name)
+            for attr in getattr(mod, "__all__", []):
+                obj = getattr(mod, attr)
+                if callable(obj) and getattr(obj, "__module__", "").startswith(
+                    ("cpppms_ocp", "mpc", "analysis")
+                ):
+                    seen.setdefault(f"{obj.__module__}.{obj.__qualname__}", obj)
+    return seen
+
+
+PUBLIC = public_callables()
+
+
+def _signature(obj):
+    target = obj.__init__ if inspect.isclass(obj) else obj
+    try:
+        return inspect.signature(target)
+    except (TypeError, ValueError):
+        return None
+
+
+def _params(obj):
+    sig = _signature(obj)
+    if sig is None:
+        return []
+    return [p for n, p in sig.parameters.items() if n not in ("self", "cls")]
+
+
+def has_options(obj) -> bool:
+    if inspect.isclass(obj) and (issubclass(obj, BaseException) or obj.__init__ is object.__init__):
+        return False
+    ps = _params(obj)
+    # ``**arrays`` of atomic_savez are data, not options
+    return any(
+        (p.kind is p.VAR_KEYWORD and p.name in ("options", "kwargs", "subplots"))
+        or p.kind is p.KEYWORD_ONLY
+        for p in ps
+    )
+
+
+#: sample values for required parameters, by name
+SAMPLES = {
+    "model": MODEL,
+    "plant_model": MODEL,
+    "params": Params(),
+    "controller": "pd",
+    "reference": make_reference("nod"),
+    "controllers": {},
+    "runs": 1,
+    "out": "/nonexistent/never-written",
+    "q": MODEL.home,
+    "qs": np.array([MODEL.home]),
+    "substeps": 1,
+    "options": None,
+    "name": "demo",
+    "functions": {},
+    "title": "",
+    "ncols": "1",
+    "header_out": "",
+    "body": "",
+    "problem": None,
+    "start": (1.0, 2.0),
+    "ctrl": None,
+    "dt": 1e-3,
+    "hold": "zoh",
+    "default": 0.0,
+    "function": MODEL.cable_lengths,
+    "path": "/nonexistent/never-written",
+    "settings": None,
+}
+
+
+def test_inspection_finds_the_api():
+    names = set(PUBLIC)
+    for expected in (
+        "cpppms_ocp.allocation.allocator.Allocator",
+        "mpc.nmpc.controller.NMPCController",
+        "mpc.simulate.simulate",
+        "analysis.workspace.workspace_analysis",
+        "cpppms_ocp.params.Params",
+    ):
+        assert expected in names
+
+
+@pytest.mark.parametrize("qualname", sorted(q for q, o in PUBLIC.items() if has_options(o)))
+def test_unknown_keyword_is_rejected_by_name(qualname):
+    obj = PUBLIC[qualname]
+    args = []
+    for p in _params(obj):
+        if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty:
+            assert p.name in SAMPLES, f"add a sample value for parameter {p.name!r}"
+            args.append(SAMPLES[p.name])
+    with pytest.raises((TypeError, ValueError), match="bogus_option"):
+        obj(*args, bogus_option=1)
