@@ -138,6 +138,8 @@ def design_sweep(
 
     Parameters
     ----------
+    params : Params, optional
+        The platform (default parameters); its nu1, nu2 are the paper's design.
     n_nu : int
         Grid points per design angle (>= 3).
     nu_range : (float, float)
@@ -146,6 +148,8 @@ def design_sweep(
         Workspace grid of eq. 11 for each design.
     refine : bool
         Refine the best ordered grid point with SLSQP under ``nu1 <= nu2``.
+    progress : bool
+        Show a tqdm progress bar.
     executor : cpppms_ocp.executor.Executor, optional
         Spread the designs over a local pool or a Dask cluster (chunks of 32).
     """
@@ -188,6 +192,22 @@ def refine_design(params: Params, start, ws=(13, 9, 9), bounds=(0.3, 3.0)):
 
     k_r,min is a minimum of eigenvalues, so the index is only piecewise smooth; SLSQP
     with finite differences refines within the smooth piece of the start point.
+
+    Parameters
+    ----------
+    params : Params
+        The platform.
+    start : (float, float)
+        Starting design (nu1, nu2) (rad).
+    ws : 3 ints
+        Workspace grid of eq. 11.
+    bounds : (float, float)
+        Bounds of both angles (rad).
+
+    Returns
+    -------
+    tuple (nu1, nu2, k_r_bar)
+        The refined design (rad, rad, N m/rad).
     """
 
     def f(x):

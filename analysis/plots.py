@@ -38,7 +38,22 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots
 
 
 def save_figure(fig, path: Path, formats=("png",)) -> list[str]:
-    """Save ``fig`` as ``path`` with each suffix in ``formats``, atomically."""
+    """Save ``fig`` as ``path`` with each suffix in ``formats``, atomically.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+    path : Path
+        Target path; its suffix is replaced by each format.
+    formats : tuple of str
+        File formats (``"png"``, ``"pdf"``, ...).
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
     out = []
     for fmt in formats:
         buf = io.BytesIO()
@@ -54,7 +69,20 @@ def _label(name, res):
 
 
 def study_figures(runs: dict, out: Path) -> list[str]:
-    """Figs. 11-18 of the paper for every run, overlaid."""
+    """Figs. 11-18 of the paper for every run, overlaid.
+
+    Parameters
+    ----------
+    runs : dict
+        Label to :class:`mpc.simulate.SimulationResult`.
+    out : Path
+        Output folder.
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
     out = Path(out)
     files: list[str] = []
     model = None
@@ -136,7 +164,20 @@ def study_figures(runs: dict, out: Path) -> list[str]:
 
 
 def design_figure(res, out: Path) -> list[str]:
-    """Fig. 4: k_r_bar over (nu1, nu2) with the line nu1 = nu2 and the optima."""
+    """Fig. 4: k_r_bar over (nu1, nu2) with the line nu1 = nu2 and the optima.
+
+    Parameters
+    ----------
+    res : DesignResult
+        The sweep.
+    out : Path
+        Output folder.
+
+    Returns
+    -------
+    list of str
+        The files written (PNG and PDF).
+    """
     fig, ax = new_figure(figsize=(6, 5))
     cs = ax.contourf(res.nu, res.nu, res.index.T, levels=24, cmap="viridis")
     fig.colorbar(cs, ax=ax, label="k_r_bar (N m/rad)")
@@ -154,7 +195,20 @@ def design_figure(res, out: Path) -> list[str]:
 
 
 def workspace_figures(res, out: Path) -> list[str]:
-    """Figs. 5-7 (k_r,min maps, 3-D real workspace) and the feasibility maps."""
+    """Figs. 5-7 (k_r,min maps, 3-D real workspace) and the feasibility maps.
+
+    Parameters
+    ----------
+    res : WorkspaceResult
+        The maps.
+    out : Path
+        Output folder.
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
     files = []
     deg = np.degrees
     for tag, kr, feas, fig_id in (

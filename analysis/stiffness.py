@@ -43,7 +43,17 @@ DEFAULT_K_C = 1e10  # N/m, "approaching infinity" against 2.5e4 N/m cables
 
 def wrench_function(params: Params) -> ca.Function:
     """``wrench(q, nu) -> (W_nc (6x6), k_nc (6))``: the cable and support wrenches
-    and their stiffnesses, with the design angles ``nu = [nu1, nu2]`` an input."""
+    and their stiffnesses, with the design angles ``nu = [nu1, nu2]`` an input.
+
+    Parameters
+    ----------
+    params : Params
+        The platform (everything but the design angles).
+
+    Returns
+    -------
+    casadi.Function
+    """
     q, nu = ca.SX.sym("q", 4), ca.SX.sym("nu", 2)
     psi = [nu[0], -nu[0], nu[1], -nu[1], 0]
     geo = cable_geometry(q, params, psi)
@@ -68,6 +78,19 @@ def stiffness_matrix(model: CpppmsModel, q, k_c: float = DEFAULT_K_C) -> np.ndar
     """``K = W diag(k) W^T`` (6x6, Table I line 1) at pose ``q``, about C in K_O.
 
     Units: N/m (force-translation block), N (coupling blocks), N m/rad (rotation).
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    q : array (4,)
+        Pose (rad, rad, rad, m).
+    k_c : float
+        Support constraint stiffness (N/m).
+
+    Returns
+    -------
+    ndarray (6, 6)
     """
     q = model.check_q(q)
     if not (k_c > 0 and np.isfinite(k_c)):
@@ -108,6 +131,15 @@ def _eigen_batch(W: np.ndarray, k: np.ndarray, k_c: float | None):
 def eigen_stiffness(model: CpppmsModel, q, k_c: float | None = None):
     """Linear and torsional eigen-stiffnesses at ``q`` (Table I).
 
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    q : array (4,)
+        Pose (rad, rad, rad, m).
+    k_c : float or None
+        Axial stiffness of the support's lateral constraint (N/m); ``None``: rigid.
+
     Returns
     -------
     k_linear : ndarray (3,)
@@ -125,7 +157,28 @@ def torsional_stiffness_batch(
     params: Params, qs, nu=None, k_c: float | None = None, chunk: int = 20000, progress=False
 ) -> np.ndarray:
     """k_r (N, 3) N m/rad at poses ``qs`` (N, 4) for design ``nu``, batched through
-    ``casadi.Function.map`` and numpy (no Python loop per pose)."""
+    ``casadi.Function.map`` and numpy (no Python loop per pose).
+
+    Parameters
+    ----------
+    params : Params
+        The platform.
+    qs : array (N, 4)
+        Poses.
+    nu : (float, float), optional
+        Design angles (rad); default the parameters'.
+    k_c : float or None
+        Support constraint stiffness (N/m); ``None``: rigid.
+    chunk : int
+        Poses per mapped evaluation.
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    ndarray (N, 3)
+        Ascending torsional eigen-stiffnesses (N m/rad).
+    """
     qs = np.asarray(qs, dtype=float)
     if qs.ndim != 2 or qs.shape[1] != 4 or not np.all(np.isfinite(qs)):
         raise ModelInputError(f"qs must be a finite (N, 4) array, got shape {qs.shape}")
@@ -165,7 +218,22 @@ def workspace_grid(
     beta=(-np.pi / 3, np.pi / 3),
     gamma=(-np.pi / 3, np.pi / 3),
 ):
-    """Cell-centre grid of the paper's workspace (eq. 11): returns (qs (N,4), axes)."""
+    """Cell-centre grid of the paper's workspace (eq. 11): returns (qs (N,4), axes).
+
+    Parameters
+    ----------
+    n : 3 ints
+        Cells per axis (alpha, beta, gamma).
+    h1 : float
+        Support length (m).
+    alpha, beta, gamma : (float, float)
+        Ranges (rad).
+
+    Returns
+    -------
+    (ndarray (N, 4), tuple of ndarray)
+        Poses and the cell centres per axis.
+    """
     try:
         na, nb, ng = (int(v) for v in n)
     except (TypeError, ValueError) as exc:
@@ -187,6 +255,22 @@ def global_stiffness_index(params: Params, n=(13, 9, 9), nu=None, k_c=None) -> f
     ``int k_r,min cos(beta) dW / int cos(beta) dW`` over alpha in [-pi/2, pi/2],
     beta, gamma in [-pi/3, pi/3], h1 = 0.4 m, by the midpoint rule on an
     ``n = (n_alpha, n_beta, n_gamma)`` grid.
+
+    Parameters
+    ----------
+    params : Params
+        The platform.
+    n : 3 ints
+        Grid ``(n_alpha, n_beta, n_gamma)``.
+    nu : (float, float), optional
+        Design angles (rad); default the parameters'.
+    k_c : float or None
+        Support constraint stiffness (N/m); ``None``: rigid.
+
+    Returns
+    -------
+    float
+        k_r_bar (N m/rad).
     """
     qs, _ = workspace_grid(n, h1=0.4)
     kr = torsional_stiffness_batch(params, qs, nu, k_c)[:, 0]

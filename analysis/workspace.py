@@ -48,6 +48,25 @@ def static_feasibility_batch(
     The demand is ``g(q)`` (static: hold the pose at rest) or, with ``dqs`` and
     ``ws``, the given generalized forces. The exact closed-form allocation is
     evaluated in batch through ``casadi.Function.map``.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    qs : array (N, 4)
+        Poses.
+    dqs : array (N, 4), optional
+        Velocities (default zero).
+    ws : array (N, 4), optional
+        Demands (default ``g(q)``).
+    chunk : int
+        Poses per mapped evaluation.
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    ndarray (N,) of bool
     """
     qs = np.asarray(qs, dtype=float)
     n = len(qs)
@@ -78,7 +97,22 @@ def dynamic_feasibility(
     model: CpppmsModel, periods=(10.0, 2.5, 1.0, 0.5, 0.3, 0.2, 0.15, 0.1), n: int = 400
 ):
     """Fraction of the eq. 54 circle, run with each period, whose inverse dynamics
-    (accelerations included) admissible tensions and pressure can produce."""
+    (accelerations included) admissible tensions and pressure can produce.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    periods : sequence of float
+        Periods of the circle (s).
+    n : int
+        Samples per period.
+
+    Returns
+    -------
+    dict
+        Period (s) to the feasible fraction.
+    """
     out = {}
     for T in periods:
         ref = make_reference("circle", period=float(T))
@@ -218,7 +252,27 @@ def workspace_analysis(
     executor=None,
 ) -> WorkspaceResult:
     """Maps of k_r,min and static feasibility over (beta, gamma) at alpha = 0 and 90 deg,
-    the same over a 3-D grid, and dynamic feasibility along eq. 54."""
+    the same over a 3-D grid, and dynamic feasibility along eq. 54.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    n_map : int
+        Map resolution in beta and gamma.
+    n3 : 3 ints
+        3-D grid (alpha, beta, gamma).
+    threshold : float
+        k_r,min threshold of the real workspace (N m/rad).
+    progress : bool
+        Show progress bars.
+    executor : cpppms_ocp.executor.Executor, optional
+        Spread the 3-D grid over workers.
+
+    Returns
+    -------
+    WorkspaceResult
+    """
     if not (isinstance(n_map, int) and n_map >= 3):
         raise ParameterError(f"n_map = {n_map!r} must be an integer >= 3")
     if not threshold >= 0:

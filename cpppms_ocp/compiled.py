@@ -56,7 +56,17 @@ def cache_dir() -> Path:
 
 
 def have_compiler(cc: str | None = None) -> bool:
-    """True if a C compiler (``$CC``, default ``gcc``) is on the PATH."""
+    """True if a C compiler (``$CC``, default ``gcc``) is on the PATH.
+
+    Parameters
+    ----------
+    cc : str, optional
+        Compiler command (default ``$CC`` or ``gcc``).
+
+    Returns
+    -------
+    bool
+    """
     return shutil.which(cc or os.environ.get("CC", "gcc")) is not None
 
 

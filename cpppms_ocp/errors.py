@@ -22,7 +22,15 @@ class OptionError(CpppmsError, ValueError):
 
 
 class SolverError(CpppmsError, RuntimeError):
-    """A solver did not return a usable solution and ``strict=True`` was asked."""
+    """A solver did not return a usable solution and ``strict=True`` was asked.
+
+    Parameters
+    ----------
+    message : str
+        What failed, in physical units.
+    result : object, optional
+        The non-optimal result (e.g. an AllocationResult).
+    """
 
     def __init__(self, message: str, result=None):
         super().__init__(message)

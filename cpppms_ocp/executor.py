@@ -75,7 +75,13 @@ class SerialExecutor(Executor):
 
 
 class LocalExecutor(Executor):
-    """A local process pool (``spawn`` start: workers import the package afresh)."""
+    """A local process pool (``spawn`` start: workers import the package afresh).
+
+    Parameters
+    ----------
+    workers : int, optional
+        Worker processes (default: the number of cores).
+    """
 
     name = "local pool"
 
@@ -124,7 +130,15 @@ class LocalExecutor(Executor):
 
 
 class DaskExecutor(Executor):
-    """Dask distributed: a scheduler address, or a local cluster of ``local`` workers."""
+    """Dask distributed: a scheduler address, or a local cluster of ``local`` workers.
+
+    Parameters
+    ----------
+    scheduler : str, optional
+        Address of a running scheduler, ``tcp://host:port``.
+    local : int, optional
+        Start a local cluster with this many workers instead.
+    """
 
     name = "dask"
 
@@ -176,7 +190,21 @@ class DaskExecutor(Executor):
 def make_executor(
     workers: int | None = None, scheduler: str | None = None, dask_local: int | None = None
 ) -> Executor:
-    """The executor the command-line options ask for (a local pool by default)."""
+    """The executor the command-line options ask for (a local pool by default).
+
+    Parameters
+    ----------
+    workers : int, optional
+        Local worker processes (0: in-process, serial).
+    scheduler : str, optional
+        Dask scheduler address.
+    dask_local : int, optional
+        Start a local Dask cluster with this many workers.
+
+    Returns
+    -------
+    Executor
+    """
     if scheduler is not None or dask_local is not None:
         if scheduler is not None and dask_local is not None:
             raise OptionError("give either --scheduler or --dask-local, not both")

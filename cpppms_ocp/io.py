@@ -15,12 +15,28 @@ __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atom
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and an atomic rename."""
+    """Write ``text`` to ``path`` through a temporary file and an atomic rename.
+
+    Parameters
+    ----------
+    path : path-like
+        Target file.
+    text : str
+        Content (UTF-8).
+    """
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and an atomic rename."""
+    """Write ``data`` to ``path`` through a temporary file and an atomic rename.
+
+    Parameters
+    ----------
+    path : path-like
+        Target file (its folder is created).
+    data : bytes
+        Content.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -37,14 +53,30 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
-    """Write ``data`` as indented JSON, atomically."""
+    """Write ``data`` as indented JSON, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        Target file.
+    data : object
+        JSON-serialisable data (numpy arrays and scalars allowed).
+    """
     atomic_write_text(
         path, json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
     )
 
 
 def atomic_savez(path: str | os.PathLike, **arrays: Any) -> None:
-    """``numpy.savez_compressed`` to ``path``, atomically."""
+    """``numpy.savez_compressed`` to ``path``, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        Target file.
+    **arrays
+        Named arrays.
+    """
     buf = _io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())

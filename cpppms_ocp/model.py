@@ -144,7 +144,17 @@ class ModelFunction(ca.Function):
 # symbolic helpers
 # ----------------------------------------------------------------------------
 def rotation_zyx(alpha, beta, gamma):
-    """Rotation matrix ``R = Rz(alpha) Ry(beta) Rx(gamma)`` of K_C in K_O (eq. 5)."""
+    """Rotation matrix ``R = Rz(alpha) Ry(beta) Rx(gamma)`` of K_C in K_O (eq. 5).
+
+    Parameters
+    ----------
+    alpha, beta, gamma : SX/MX/float
+        Yaw, pitch and roll (rad).
+
+    Returns
+    -------
+    SX/MX (3, 3)
+    """
     ca_, sa = ca.cos(alpha), ca.sin(alpha)
     cb, sb = ca.cos(beta), ca.sin(beta)
     cg, sg = ca.cos(gamma), ca.sin(gamma)

@@ -202,7 +202,25 @@ def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
 def unknown_names_error(
     unknown: Sequence[str], owner: str, valid: Sequence[str], error=OptionError, what="option"
 ) -> Exception:
-    """The error for unknown keywords: names them and lists the valid ones."""
+    """The error for unknown keywords: names them and lists the valid ones.
+
+    Parameters
+    ----------
+    unknown : sequence of str
+        The unknown names.
+    owner : str
+        What they were given to.
+    valid : sequence of str
+        The valid names.
+    error : type
+        Exception class.
+    what : str
+        Noun for the message.
+
+    Returns
+    -------
+    Exception
+    """
     return error(
         f"unknown {what}(s) {sorted(unknown)} for {owner}; valid {what}s: {', '.join(valid)}"
     )
@@ -210,7 +228,22 @@ def unknown_names_error(
 
 def reject_unknown_keywords(cls: type, error=OptionError, what: str = "option") -> type:
     """Wrap ``cls.__init__`` (a dataclass's) so that unknown keywords raise ``error``
-    naming them and listing the valid field names (not a bare ``TypeError``)."""
+    naming them and listing the valid field names (not a bare ``TypeError``).
+
+    Parameters
+    ----------
+    cls : type
+        A dataclass.
+    error : type
+        Exception raised for unknown keywords.
+    what : str
+        Noun for the message (``"option"``, ``"parameter"``).
+
+    Returns
+    -------
+    type
+        ``cls``, its ``__init__`` wrapped.
+    """
     init = cls.__init__
     valid = tuple(f.name for f in dataclasses.fields(cls))
 

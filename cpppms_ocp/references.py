@@ -94,6 +94,16 @@ def make_reference(
         Angular amplitude of the periodic references (rad).
     period : float
         Period of the periodic references (s).
+    target : array (4,), optional
+        Goal pose of ``"step"`` (rad, rad, rad, m); default home.
+    t_step : float
+        Start time of the step (s).
+    duration : float
+        Duration of the step's transition (s), > 0.
+
+    Returns
+    -------
+    Reference
     """
     if name not in REFERENCES:
         raise OptionError(

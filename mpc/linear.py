@@ -116,7 +116,28 @@ def linearize_closed_loop(
     q0=None,
     rate_offset: float = 1e-4,
 ) -> LinearAnalysis:
-    """Linearise the sampled closed loop about ``q0`` (default home) at rest."""
+    """Linearise the sampled closed loop about ``q0`` (default home) at rest.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The plant and the controller's model.
+    controller : Controller
+        SMC or PD (its step Function is differentiated).
+    dt : float
+        Control step (s).
+    hold : {"feedforward", "zoh"}
+        Winch command between control instants.
+    q0 : array (4,), optional
+        Pose of the linearisation (default home).
+    rate_offset : float
+        Rate error at which the loop is linearised (rad/s, m/s): ``sig`` is not
+        differentiable at a zero rate error (module docstring).
+
+    Returns
+    -------
+    LinearAnalysis
+    """
     q0 = model.home if q0 is None else model.check_q(q0)
     zero = np.zeros(4)
     ref = (q0, zero, zero)

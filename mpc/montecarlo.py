@@ -77,6 +77,20 @@ def perturbed_params(nominal: Params, perturb: dict[str, float], seed: int) -> t
     """Plant parameters with each named field scaled by ``1 + U(-f, f)`` (seeded).
 
     A perturbed ``m_u`` scales the inertia by the same factor.
+
+    Parameters
+    ----------
+    nominal : Params
+        The nominal parameters.
+    perturb : dict
+        Field name to fraction f (e.g. ``{"E": 0.1}``).
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+
+    Returns
+    -------
+    (Params, dict)
+        The perturbed parameters and the factor of each field.
     """
     rng = np.random.default_rng([seed, 7919])
     fixed = ("phi", "inertia", "smc_C1", "smc_nb", "cable_law")
@@ -122,7 +136,18 @@ def _cached(key: str, make):
 
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
-    """Run one closed-loop simulation (in a worker) and return its metrics."""
+    """Run one closed-loop simulation (in a worker) and return its metrics.
+
+    Parameters
+    ----------
+    task : dict
+        Key, controller spec, seed, plant and nominal parameters, study settings.
+
+    Returns
+    -------
+    dict
+        The run's :func:`~mpc.study.metrics`, wall time and worker PID.
+    """
     from cpppms_ocp.model import CpppmsModel
 
     from .study import StudySettings, make_controller, metrics, simulate_settings
@@ -301,7 +326,36 @@ def run_montecarlo(
     progress: bool = False,
     extra_tasks: list[dict[str, Any]] | None = None,
 ) -> MonteCarloResult:
-    """Run ``runs`` seeds for every controller; resume from ``out`` if it has results."""
+    """Run ``runs`` seeds for every controller; resume from ``out`` if it has results.
+
+    Parameters
+    ----------
+    controllers : dict
+        Name to ``{"kind": ..., **options}``.
+    runs : int
+        Seeds per controller (>= 1).
+    out : path
+        Output folder; its ``runs/*.json`` are resumed.
+    nominal : Params, optional
+        The controllers' parameters (default the defaults).
+    perturb : dict, optional
+        Fractions of the plant's parameter errors (default +-10 % on E, k_s, m_u, a,
+        b, A_e).
+    executor : Executor, optional
+        Where the runs run (default serial, in-process).
+    study : StudySettings or dict, optional
+        Reference, duration, control step, hold, uncertainty.
+    base_seed : int
+        First seed.
+    progress : bool
+        Show a tqdm progress bar.
+    extra_tasks : list of dict, optional
+        Further prepared tasks (tests inject failures through it).
+
+    Returns
+    -------
+    MonteCarloResult
+    """
     if not (isinstance(runs, int) and runs >= 1):
         raise OptionError(f"runs = {runs!r} must be an integer >= 1")
     nominal = nominal or Params()

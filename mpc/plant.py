@@ -123,6 +123,21 @@ def rk4_stability_margin(model: CpppmsModel, x, u, substep: float) -> float:
 
     2.78 is the extent of RK4's stability region along the imaginary axis (2.83) and
     the real axis (2.79); a value below 1 means the substep resolves the fastest mode.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The plant.
+    x : array (9,)
+        State.
+    u : array (6,)
+        Input ``[theta (5), U]``.
+    substep : float
+        RK4 step (s).
+
+    Returns
+    -------
+    float
     """
     xs, us = ca.SX.sym("x", 9), ca.SX.sym("u", 6)
     J = ca.Function("J", [xs, us], [ca.jacobian(ca.Function(model.ode)(xs, us), xs)])

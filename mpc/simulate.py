@@ -174,6 +174,7 @@ def simulate(
         an attribute ``sample_time`` (not None) is sampled every ``sample_time``
         seconds (a multiple of ``dt_control``) and held in between.
     reference : Reference
+        The reference trajectory.
     t_final : float
         Duration (s); default ``Params.t_final`` (10 s).
     dt_control : float
@@ -186,6 +187,12 @@ def simulate(
         Eq. 55: the plant's M and bias are the controller's times ``(1 + 0.05 r)``,
         with independent draws ``r_M, r_b`` uniform in (0, 1) from
         ``numpy.random.default_rng(seed)``, drawn every control step or once.
+    seed : int
+        Seed of those draws.
+    plant : Plant, optional
+        A prebuilt plant of ``plant_model`` (reused across runs).
+    compile : bool or None
+        Compile the plant's step Function (default: if a compiler is found).
     x0 : array (9,), optional
         Initial state; default the reference at t = 0 with the pressure the
         controller allocates there.

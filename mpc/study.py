@@ -161,7 +161,19 @@ class StudyConfig:
 
 
 def make_controller(model: CpppmsModel, spec: dict[str, Any]):
-    """Build a controller from ``{"kind": ..., **options}``."""
+    """Build a controller from ``{"kind": ..., **options}``.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The controller's model.
+    spec : dict
+        ``kind`` (``"smc"``, ``"pd"``, ``"nmpc"``) and that controller's options.
+
+    Returns
+    -------
+    Controller or NMPCController
+    """
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "smc":
@@ -197,7 +209,20 @@ METRIC_ROWS = (
 
 
 def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
-    """Table III metrics and more of one run."""
+    """Table III metrics and more of one run.
+
+    Parameters
+    ----------
+    res : SimulationResult
+        The run.
+    params : Params
+        Bounds of the violation rows.
+
+    Returns
+    -------
+    dict
+        Errors, extremes, violations, failures, timing, divergence.
+    """
     e, de = res.errors()
     T, P = res.tensions, res.pressure
     # the plant's extremes over every control interval when the run recorded them
@@ -391,7 +416,23 @@ def run_compare(
     progress: bool = False,
     figures: bool = True,
 ) -> StudyResult:
-    """Run the comparison; with ``out`` write table, figures and runs there."""
+    """Run the comparison; with ``out`` write table, figures and runs there.
+
+    Parameters
+    ----------
+    config : StudyConfig, optional
+        Parameters, settings and controllers (default: the paper's study).
+    out : path, optional
+        Folder for the table, figures and runs.
+    progress : bool
+        Show progress bars.
+    figures : bool
+        Write the figures.
+
+    Returns
+    -------
+    StudyResult
+    """
     cfg = config or StudyConfig()
     runs, mets = _run_all(cfg, {}, progress)
     result = StudyResult(runs=runs, metrics=mets, config=cfg)
@@ -445,7 +486,22 @@ def run_rates(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Comparison at control steps 1 ms and 10 ms, each with ZOH and feed-forward,
-    with PD read at the force and at the acceleration level (docs/spec.md section 6)."""
+    with PD read at the force and at the acceleration level (docs/spec.md section 6).
+
+    Parameters
+    ----------
+    config : StudyConfig, optional
+        Parameters, settings and controllers.
+    out : path, optional
+        Folder for ``rates.md`` and ``rates.json``.
+    progress : bool
+        Show progress bars.
+
+    Returns
+    -------
+    dict
+        ``rows`` and the ``markdown`` table.
+    """
     base = config or StudyConfig()
     cfg = copy.deepcopy(base)
     ctrls = {}

@@ -6,9 +6,11 @@ rejects an unknown keyword, naming it. New public API is covered without editing
 a list; a required parameter without a sample value fails the test.
 """
 
+import dataclasses
 import importlib
 import inspect
 import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -122,3 +124,49 @@ def test_unknown_keyword_is_rejected_by_name(qualname):
             args.append(SAMPLES[p.name])
     with pytest.raises((TypeError, ValueError), match="bogus_option"):
         obj(*args, bogus_option=1)
+
+
+def documented_names(doc: str, section: str = "Parameters") -> set[str]:
+    """Names listed in a numpydoc section (``name : type`` or ``a, b : type``)."""
+    m = re.search(rf"^{section}\n-{{3,}}\n(.*?)(?=^\w[\w ]*\n-{{3,}}\n|\Z)", doc, re.S | re.M)
+    if not m:
+        return set()
+    names = set()
+    for line in m.group(1).splitlines():
+        head = re.match(r"^(\*{0,2}[A-Za-z_][\w, *]*?)\s*(?::.*)?$", line)
+        if head and line and not line.startswith(" "):
+            names.update(n.strip().lstrip("*") for n in head.group(1).split(","))
+    return names
+
+
+def _documented(obj) -> set[str]:
+    if inspect.isclass(obj) and dataclasses.is_dataclass(obj):
+        names = set()
+        for cls in obj.__mro__:  # fields of a base options class are documented there
+            doc = inspect.getdoc(cls) if cls.__doc__ else ""
+            names |= documented_names(doc or "", "Attributes") | documented_names(doc or "")
+        return names
+    return documented_names(inspect.getdoc(obj) or "")
+
+
+@pytest.mark.parametrize("qualname", sorted(PUBLIC))
+def test_parameters_are_documented(qualname):
+    obj = PUBLIC[qualname]
+    if inspect.isclass(obj) and "__init__" not in vars(obj) and not dataclasses.is_dataclass(obj):
+        return  # inherited constructor: documented on the base class
+    params = [p for p in _params(obj) if p.kind is not p.VAR_POSITIONAL]
+    missing = [p.name for p in params if p.name not in _documented(obj)]
+    assert not missing, f"{qualname}: parameters {missing} are not documented (numpydoc)"
+
+
+def test_the_docstring_check_can_fail():
+    def f(a, b):
+        """Doc.
+
+        Parameters
+        ----------
+        a : int
+            The a.
+        """
+
+    assert documented_names(inspect.getdoc(f)) == {"a"}

@@ -183,7 +183,19 @@ def least_violation_pdas(A, b, prob, rho: float = 1e-6, iterations: int = 15):
 
 def backend_defaults(backend: str, n_con: int = 4) -> dict[str, Any]:
     """Quiet, accurate default options of a ``casadi.conic`` backend for the
-    6-variable allocation QP with ``n_con`` linear constraints."""
+    6-variable allocation QP with ``n_con`` linear constraints.
+
+    Parameters
+    ----------
+    backend : str
+        A ``casadi.conic`` plugin name.
+    n_con : int
+        Number of linear constraints (HPIPM's dimensions).
+
+    Returns
+    -------
+    dict
+    """
     base: dict[str, Any] = {"error_on_fail": False}
     if backend == "qpoases":
         base.update({"printLevel": "none", "sparse": False})
@@ -209,7 +221,19 @@ def backend_defaults(backend: str, n_con: int = 4) -> dict[str, Any]:
 
 def least_violation_conic(backend: str, options: dict | None = None) -> ca.Function:
     """A box-constrained QP solver (6 variables, no linear constraints) for the
-    least-violation problem, with the quiet defaults of :func:`backend_defaults`."""
+    least-violation problem, with the quiet defaults of :func:`backend_defaults`.
+
+    Parameters
+    ----------
+    backend : str
+        A ``casadi.conic`` plugin name.
+    options : dict, optional
+        Options of the plugin, over the defaults.
+
+    Returns
+    -------
+    casadi.Function
+    """
     opts = {**backend_defaults(backend, n_con=0), **(options or {})}
     with quiet_stdout():
         return ca.conic(
@@ -222,7 +246,23 @@ def least_violation_conic(backend: str, options: dict | None = None) -> ca.Funct
 
 def solve_least_violation(solver: ca.Function, A, b, prob, rho: float = 1e-6):
     """``min 1/2 |A y - b|^2 + rho/2 |y - 1|_W^2`` over the box, with ``solver``
-    (:func:`least_violation_conic`); returns the scaled ``y`` (DM, 6)."""
+    (:func:`least_violation_conic`); returns the scaled ``y`` (DM, 6).
+
+    Parameters
+    ----------
+    solver : casadi.Function
+        A box QP solver (:func:`least_violation_conic`).
+    A, b : DM
+        Scaled constraints (4x6, 4).
+    prob : AllocationProblem
+        Weights, bounds, reference.
+    rho : float
+        Weight of the regularisation.
+
+    Returns
+    -------
+    DM (6,)
+    """
     W = ca.DM(np.diag(prob.weights))
     Hm = A.T @ A + rho * W
     g = -A.T @ b - rho * W @ ca.DM(prob.y_ref)
@@ -232,7 +272,17 @@ def solve_least_violation(solver: ca.Function, A, b, prob, rho: float = 1e-6):
 
 
 def iterations_of(stats: dict) -> int:
-    """The iteration count in a CasADi solver's ``stats()`` (0 if unknown)."""
+    """The iteration count in a CasADi solver's ``stats()`` (0 if unknown).
+
+    Parameters
+    ----------
+    stats : dict
+        The solver's ``stats()``.
+
+    Returns
+    -------
+    int
+    """
     for key in ("iter_count", "iter", "n_iter", "iterations"):
         if key in stats:
             try:
@@ -243,7 +293,25 @@ def iterations_of(stats: dict) -> int:
 
 
 def meets(A: np.ndarray, b: np.ndarray, y: np.ndarray, prob, tol: float) -> bool:
-    """True if ``y`` satisfies ``A y = b`` and the box within tolerance."""
+    """True if ``y`` satisfies ``A y = b`` and the box within tolerance.
+
+    Parameters
+    ----------
+    A : ndarray (4, 6)
+        Scaled structure matrix.
+    b : ndarray (4,)
+        Scaled demand.
+    y : ndarray (6,)
+        Candidate.
+    prob : AllocationProblem
+        Bounds.
+    tol : float
+        Tolerance (scaled units).
+
+    Returns
+    -------
+    bool
+    """
     r = A @ y - b
     scale = max(1.0, float(np.max(np.abs(A))))
     return bool(
@@ -254,7 +322,21 @@ def meets(A: np.ndarray, b: np.ndarray, y: np.ndarray, prob, tol: float) -> bool
 
 
 def check_vector(name: str, value, n: int) -> np.ndarray:
-    """Fast validation of a numeric vector of length n (ModelInputError otherwise)."""
+    """Fast validation of a numeric vector of length n (ModelInputError otherwise).
+
+    Parameters
+    ----------
+    name : str
+        The quantity's name (for the message).
+    value : array-like
+        The value.
+    n : int
+        Its length.
+
+    Returns
+    -------
+    ndarray (n,)
+    """
     try:
         v = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:

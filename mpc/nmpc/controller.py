@@ -68,7 +68,19 @@ def _hpipm_status(code: int) -> tuple[Status, str]:
 
 def sample_reference(reference, times):
     """``(q_r, dq_r, ddq_r)`` at ``times`` (n,), each (n, 4), from a
-    :class:`~cpppms_ocp.references.Reference` or a constant ``(q, dq, ddq)``."""
+    :class:`~cpppms_ocp.references.Reference` or a constant ``(q, dq, ddq)``.
+
+    Parameters
+    ----------
+    reference : Reference or tuple
+        The reference, or constant ``(q, dq, ddq)``.
+    times : array (n,)
+        Times (s).
+
+    Returns
+    -------
+    tuple of 3 ndarray (n, 4)
+    """
     if isinstance(reference, Reference):
         return reference.sample(times)
     q, dq, ddq = (np.asarray(v, dtype=float) for v in reference)
