@@ -115,7 +115,7 @@ def _index_parallel(params: Params, designs: np.ndarray, ws, executor, chunk: in
 
 
 def _index_many(params: Params, designs: np.ndarray, ws, progress=False) -> np.ndarray:
-    qs, _ = workspace_grid(ws, h1=0.4)
+    qs, _ = workspace_grid(ws, h1=params.h1_nominal)
     w = np.cos(qs[:, 1])
     n_q = len(qs)
     nu_all = np.repeat(designs, n_q, axis=0)

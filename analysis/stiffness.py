@@ -253,7 +253,7 @@ def global_stiffness_index(params: Params, n=(13, 9, 9), nu=None, k_c=None) -> f
     """Global minimum torsional stiffness k_r_bar (eq. 11), N m/rad.
 
     ``int k_r,min cos(beta) dW / int cos(beta) dW`` over alpha in [-pi/2, pi/2],
-    beta, gamma in [-pi/3, pi/3], h1 = 0.4 m, by the midpoint rule on an
+    beta, gamma in [-pi/3, pi/3], h1 = ``Params.h1_nominal`` (0.4 m), by the midpoint rule on an
     ``n = (n_alpha, n_beta, n_gamma)`` grid.
 
     Parameters
@@ -272,7 +272,7 @@ def global_stiffness_index(params: Params, n=(13, 9, 9), nu=None, k_c=None) -> f
     float
         k_r_bar (N m/rad).
     """
-    qs, _ = workspace_grid(n, h1=0.4)
+    qs, _ = workspace_grid(n, h1=params.h1_nominal)
     kr = torsional_stiffness_batch(params, qs, nu, k_c)[:, 0]
     w = np.cos(qs[:, 1])
     return float(np.sum(kr * w) / np.sum(w))

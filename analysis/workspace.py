@@ -183,7 +183,8 @@ class WorkspaceResult(Result):
     def summary(self) -> str:
         fr = self.fractions()
         lines = [
-            f"workspace: alpha in [-pi/2, pi/2], beta, gamma in [-pi/3, pi/3], h1 = 0.4 m "
+            "workspace: alpha in [-pi/2, pi/2], beta, gamma in [-pi/3, pi/3], "
+            f"h1 = {self.meta['params']['h1_nominal']:g} m "
             f"({len(self.kr3)} poses, {self.seconds:.1f} s)",
             f"  k_r,min: min {self.kr3.min():.1f}, median {np.median(self.kr3):.1f}, "
             f"max {self.kr3.max():.1f} N m/rad",
@@ -283,10 +284,12 @@ def workspace_analysis(
     B, G = np.meshgrid(b, b, indexing="ij")
     maps = {}
     for name, alpha in (("0", 0.0), ("90", np.pi / 2)):
-        qs = np.column_stack([np.full(B.size, alpha), B.ravel(), G.ravel(), np.full(B.size, 0.4)])
+        qs = np.column_stack(
+            [np.full(B.size, alpha), B.ravel(), G.ravel(), np.full(B.size, p.h1_nominal)]
+        )
         maps["kr" + name] = torsional_stiffness_batch(p, qs)[:, 0].reshape(B.shape)
         maps["f" + name] = static_feasibility_batch(model, qs).reshape(B.shape)
-    grid3, _ = workspace_grid(n3, h1=0.4)
+    grid3, _ = workspace_grid(n3, h1=p.h1_nominal)
     if executor is None:
         kr3 = torsional_stiffness_batch(p, grid3, progress=progress)[:, 0]
     else:

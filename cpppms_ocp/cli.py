@@ -1,4 +1,8 @@
-"""Command-line interface: ``cpppms <command> [options]``."""
+"""Command-line interface: ``cpppms <command> [options]``.
+
+The one composition root: the only module of ``cpppms_ocp`` that imports ``mpc`` and
+``analysis`` (``tests/test_layering.py`` enforces it).
+"""
 
 from __future__ import annotations
 
@@ -85,7 +89,7 @@ def cmd_allocate(args: argparse.Namespace) -> int:
             f"{P_all.min() - p.P_min:.0f} Pa, to P_max {p.P_max - P_all.max():.0f} Pa"
         )
         return 0 if fails == 0 else 1
-    q = np.array(args.pose, dtype=float)
+    q = model.home if args.pose is None else np.array(args.pose, dtype=float)
     dq = np.zeros(4)
     w = (
         np.array(args.wrench, dtype=float)
@@ -167,7 +171,7 @@ def cmd_stiffness(args: argparse.Namespace) -> int:
     from .model import CpppmsModel
 
     model = CpppmsModel(_load_params(args.config))
-    q = np.array(args.pose, dtype=float)
+    q = model.home if args.pose is None else np.array(args.pose, dtype=float)
     K = stiffness_matrix(model, q)
     k_lin, k_tor = eigen_stiffness(model, q)
     print(f"pose q = {_fmt(q)}: stiffness about C (eq. 8-10, Table I), k_c = 1e10 N/m")
@@ -307,13 +311,15 @@ def _executor_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
-    sub = parser.add_subparsers(dest="command", required=True)
+def _add_info(sub) -> None:
+    """The ``info`` subcommand."""
     p = sub.add_parser("info", help="model summary and the home-pose equilibrium")
     p.add_argument("--config", help="TOML file with a [params] table")
     p.set_defaults(func=cmd_info)
 
+
+def _add_allocate(sub) -> None:
+    """The ``allocate`` subcommand."""
     from .allocation import METHODS, QP_BACKENDS
     from .references import REFERENCES
 
@@ -323,8 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=4,
         type=float,
         metavar=("ALPHA", "BETA", "GAMMA", "H1"),
-        default=[0.0, 0.0, 0.0, 0.4],
-        help="pose (rad, rad, rad, m); default home",
+        help="pose (rad, rad, rad, m); default home (h1 = Params.h1_nominal)",
     )
     p.add_argument(
         "--wrench",
@@ -343,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML file with a [params] table")
     p.set_defaults(func=cmd_allocate)
 
+
+def _add_compare(sub) -> None:
+    """The ``compare`` subcommand."""
     p = sub.add_parser("compare", help="the comparison study (Table III, Figs. 11-18)")
     p.add_argument("--config", help="TOML file with [params], [study], [controllers.*]")
     p.add_argument("--out", help="folder for the table, figures and runs")
@@ -362,6 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
+
+def _add_linearize(sub) -> None:
+    """The ``linearize`` subcommand."""
     p = sub.add_parser("linearize", help="poles of the sampled closed loops about home")
     p.add_argument("--config")
     p.add_argument("--dt", type=float, nargs="+", default=[1e-3, 1e-2])
@@ -370,8 +381,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_linearize)
 
+
+def _add_stiffness(sub) -> None:
+    """The ``stiffness`` subcommand."""
     p = sub.add_parser("stiffness", help="screw-theory stiffness at a pose (Sec. 3.1)")
-    p.add_argument("--pose", nargs=4, type=float, default=[0.0, 0.0, 0.0, 0.4])
+    p.add_argument("--pose", nargs=4, type=float, help="pose (rad, rad, rad, m); default home")
     p.add_argument(
         "--grid",
         nargs=3,
@@ -382,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config")
     p.set_defaults(func=cmd_stiffness)
 
+
+def _add_design(sub) -> None:
+    """The ``design`` subcommand."""
     p = sub.add_parser("design", help="dimension optimisation over (nu1, nu2) (Fig. 4)")
     p.add_argument("--out")
     p.add_argument("--n", type=int, default=31, help="grid points per design angle")
@@ -391,6 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_args(p)
     p.set_defaults(func=cmd_design)
 
+
+def _add_workspace(sub) -> None:
+    """The ``workspace`` subcommand."""
     p = sub.add_parser("workspace", help="real and feasible workspace maps (Figs. 5-7)")
     p.add_argument("--out")
     p.add_argument("--n", type=int, default=61, help="map resolution in beta and gamma")
@@ -401,6 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_args(p)
     p.set_defaults(func=cmd_workspace)
 
+
+def _add_codegen(sub) -> None:
+    """The ``codegen`` subcommand."""
     p = sub.add_parser("codegen", help="export a controller as a C99 package")
     p.add_argument("--controller", choices=["smc", "pd", "nmpc"], default="smc")
     p.add_argument("--out", required=True)
@@ -409,6 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config")
     p.set_defaults(func=cmd_codegen)
 
+
+def _add_montecarlo(sub) -> None:
+    """The ``montecarlo`` subcommand."""
     p = sub.add_parser("montecarlo", help="robustness over uncertainty seeds and parameters")
     p.add_argument(
         "--controllers",
@@ -427,6 +453,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_montecarlo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``cpppms`` argument parser, one subcommand per ``_add_<name>``."""
+    parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (
+        _add_info,
+        _add_allocate,
+        _add_compare,
+        _add_linearize,
+        _add_stiffness,
+        _add_design,
+        _add_workspace,
+        _add_codegen,
+        _add_montecarlo,
+    ):
+        add(sub)
     return parser
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -260,92 +261,114 @@ class CpppmsModel:
 
     # ------------------------------------------------------------------ build
     def _build(self) -> None:
-        p = self.params
+        """Build every expression once (SX), in stages, then wrap them as Functions."""
         SX = ca.SX
-        q = SX.sym("q", 4)
-        dq = SX.sym("dq", 4)
-        ddq = SX.sym("ddq", 4)
-        tau = SX.sym("tau", 4)
-        theta = SX.sym("theta", 5)
-        T_in = SX.sym("T", 5)
-        P = SX.sym("P")
-        U = SX.sym("U")
-        f_p_in = SX.sym("f_p")
-        h1 = q[3]
+        v = SimpleNamespace(
+            q=SX.sym("q", 4),
+            dq=SX.sym("dq", 4),
+            ddq=SX.sym("ddq", 4),
+            tau=SX.sym("tau", 4),
+            theta=SX.sym("theta", 5),
+            T_in=SX.sym("T", 5),
+            P=SX.sym("P"),
+            U=SX.sym("U"),
+            f_p_in=SX.sym("f_p"),
+            x=SX.sym("x", 9),
+            u=SX.sym("u", 6),
+        )
+        self._kinematics(v)
+        self._rigid_body(v)
+        self._cables(v)
+        self._support(v)
+        self._valve(v)
+        self._plant_ode(v)
+        self._wrap_geometry(v)
+        self._wrap_dynamics(v)
+        self._wrap_actuators(v)
 
-        # --- kinematics (eq. 1-7)
+    def _kinematics(self, v) -> None:
+        """Eq. 1-7, 32-36: R, attachment points, cable lengths, Jacobians."""
+        p, q = self.params, v.q
         geo = cable_geometry(q, p)
-        R, r_OC, r_OB, S, s = geo["R"], geo["r_OC"], geo["r_OB"], geo["S"], geo["s"]
-        r_OE = r_OC + R @ ca.DM([0.0, 0.0, p.h2])
-        J_t = ca.jacobian(r_OE, q)
+        v.R, v.r_OC, v.r_OB, v.S, v.s = geo["R"], geo["r_OC"], geo["r_OB"], geo["S"], geo["s"]
+        v.r_OE = v.r_OC + v.R @ ca.DM([0.0, 0.0, p.h2])
+        v.J_t = ca.jacobian(v.r_OE, q)
         # angular velocity: skew(omega) = dR/dt R^T  ->  column k = vee(dR/dq_k R^T)
         cols = []
         for k in range(4):
-            Wk = ca.reshape(ca.jacobian(ca.vec(R), q[k]), 3, 3) @ R.T
+            Wk = ca.reshape(ca.jacobian(ca.vec(v.R), q[k]), 3, 3) @ v.R.T
             cols.append(ca.vertcat(Wk[2, 1], Wk[0, 2], Wk[1, 0]))
-        J_r = ca.horzcat(*cols)
-        J_S = ca.jacobian(S, q)
-        dS = J_S @ dq
+        v.J_r = ca.horzcat(*cols)
+        v.J_S = ca.jacobian(v.S, q)
+        v.dS = v.J_S @ v.dq
 
-        # --- rigid-body dynamics (docs/spec.md section 2), Lagrange
+    def _rigid_body(self, v) -> None:
+        """Spec section 2 (docs/spec.md), Lagrange: M, c + g, H by virtual work."""
+        p, q, dq, R = self.params, v.q, v.dq, v.R
         I_E = ca.diag(ca.DM(p.inertia))
         I_world = R @ I_E @ R.T
-        M = p.m_u * J_t.T @ J_t + J_r.T @ I_world @ J_r
-        M = 0.5 * (M + M.T)
-        v_E = J_t @ dq
-        omega = J_r @ dq
-        T_kin = 0.5 * p.m_u * ca.dot(v_E, v_E) + 0.5 * ca.dot(omega, I_world @ omega)
-        V_pot = p.m_u * p.g0 * r_OE[2]
+        M = p.m_u * v.J_t.T @ v.J_t + v.J_r.T @ I_world @ v.J_r
+        v.M = 0.5 * (M + M.T)
+        v_E = v.J_t @ dq
+        omega = v.J_r @ dq
+        v.T_kin = 0.5 * p.m_u * ca.dot(v_E, v_E) + 0.5 * ca.dot(omega, I_world @ omega)
+        v.V_pot = p.m_u * p.g0 * v.r_OE[2]
         # Lagrange: c = d/dt(M) dq - dT/dq, the time derivative as a directional one
-        c = ca.jtimes(M @ dq, q, dq) - ca.gradient(T_kin, q)
-        g = ca.gradient(V_pot, q)
-        bias = c + g
+        c = ca.jtimes(v.M @ dq, q, dq) - ca.gradient(v.T_kin, q)
+        v.g = ca.gradient(v.V_pot, q)
+        v.bias = c + v.g
         # generalized forces by virtual work: cable i pulls B_i toward A_i
         H_cols = []
         for i in range(5):
-            J_Bi = ca.jacobian(r_OB[:, i], q)
-            H_cols.append(-J_Bi.T @ s[:, i])
-        J_C = ca.jacobian(r_OC, q)
+            J_Bi = ca.jacobian(v.r_OB[:, i], q)
+            H_cols.append(-J_Bi.T @ v.s[:, i])
+        J_C = ca.jacobian(v.r_OC, q)
         H_cols.append(J_C.T @ ca.DM([0.0, 0.0, 1.0]))
-        H = ca.horzcat(*H_cols)
+        v.H = ca.horzcat(*H_cols)
 
-        # --- cables (eq. 27-31); see Params.cable_law for the two sign conventions
+    def _cables(self, v) -> None:
+        """Eq. 27-31; see Params.cable_law for the two sign conventions."""
+        p, S, dS, theta, T_in = self.params, v.S, v.dS, v.theta, v.T_in
         EA = p.E * p.A_a
         k_a = EA / S
         if p.cable_law == "physical":
             # R_p theta is the free length; the cable stretches as S grows
             delta = S - p.R_p * theta
-            T_exact = (delta > 0) * ca.fmax(k_a * delta + p.mu * dS, 0)
+            v.T_exact = (delta > 0) * ca.fmax(k_a * delta + p.mu * dS, 0)
             T_raw_s = k_a * smooth_pos(delta, p.slack_eps) + p.mu * dS * smooth_step(
                 delta, p.slack_eps
             )
             # a cable cannot push, even while its damper shortens: smooth clamp at 0
-            T_smooth = smooth_pos(T_raw_s, k_a * p.slack_eps)
-            T_taut = k_a * delta + p.mu * dS
-            theta_inv = (S - (T_in - p.mu * dS) / k_a) / p.R_p
-            theta_rate = (1 - (T_in - p.mu * dS) / EA) * dS / p.R_p
+            v.T_smooth = smooth_pos(T_raw_s, k_a * p.slack_eps)
+            v.T_taut = k_a * delta + p.mu * dS
+            v.theta_inv = (S - (T_in - p.mu * dS) / k_a) / p.R_p
+            v.theta_rate = (1 - (T_in - p.mu * dS) / EA) * dS / p.R_p
         else:  # "paper": eq. 27-31 as printed (docs/spec.md section 3)
             delta = p.R_p * theta - S
-            T_exact = k_a * ca.fmax(delta, 0) - p.mu * dS * (delta > 0)
-            T_smooth = k_a * smooth_pos(delta, p.slack_eps) - p.mu * dS * smooth_step(
+            v.T_exact = k_a * ca.fmax(delta, 0) - p.mu * dS * (delta > 0)
+            v.T_smooth = k_a * smooth_pos(delta, p.slack_eps) - p.mu * dS * smooth_step(
                 delta, p.slack_eps
             )
-            T_taut = k_a * delta - p.mu * dS
-            theta_inv = (S + (T_in + p.mu * dS) / k_a) / p.R_p
-            theta_rate = (1 + (T_in + p.mu * dS) / EA) * dS / p.R_p
+            v.T_taut = k_a * delta - p.mu * dS
+            v.theta_inv = (S + (T_in + p.mu * dS) / k_a) / p.R_p
+            v.theta_rate = (1 + (T_in + p.mu * dS) / EA) * dS / p.R_p
 
-        # --- muscle and support (eq. 12-26)
-        dVdS = 3 * p.a * h1**2 + p.b
-        V = p.a * h1**3 + p.b * h1
-        F_m = ca.fmax(-dVdS, 0) * (P - p.P0)
-        F_m_s = smooth_pos(-dVdS, p.muscle_eps) * (P - p.P0)
-        spring = p.k_s * (p.h10 - h1)
-        f_p = spring - F_m
-        f_p_s = spring - F_m_s
+    def _support(self, v) -> None:
+        """Eq. 12-26: Chou-Hannaford muscle, spring, the support force and its inverse."""
+        p, h1, P = self.params, v.q[3], v.P
+        v.dVdS = 3 * p.a * h1**2 + p.b
+        v.V = p.a * h1**3 + p.b * h1
+        v.F_m = ca.fmax(-v.dVdS, 0) * (P - p.P0)
+        v.F_m_s = smooth_pos(-v.dVdS, p.muscle_eps) * (P - p.P0)
+        v.spring = p.k_s * (p.h10 - h1)
+        v.f_p = v.spring - v.F_m
+        v.f_p_s = v.spring - v.F_m_s
         # inverse of the support law (valid range: dV/dS < 0)
-        P_of_fp = p.P0 + (f_p_in - spring) / dVdS
+        v.P_of_fp = p.P0 + (v.f_p_in - v.spring) / v.dVdS
 
-        # --- valve (eq. 24-25), an orifice between two absolute pressures
+    def _valve(self, v) -> None:
+        """Eq. 20-25: an orifice between two absolute pressures, the pressure rate."""
+        p, P = self.params, v.P
         lam = p.lam
         r_c = (2.0 / (lam + 1.0)) ** (lam / (lam - 1.0))
         psi_choked = lam * (2.0 / (lam + 1.0)) ** ((lam + 1.0) / (lam - 1.0))
@@ -365,165 +388,144 @@ class CpppmsModel:
                 return ca.sign(Pa - Pb) * p.A_e * P_up * gas * root
             return ca.sign(Pa - Pb) * p.A_e * P_up * gas * ca.sqrt(z)
 
-        U_sat = ca.fmin(ca.fmax(U, -p.U_max), p.U_max)
+        U_sat = ca.fmin(ca.fmax(v.U, -p.U_max), p.U_max)
 
         def mass_flow(smooth):
             fill = orifice(p.P_s, P, smooth)
             exhaust = orifice(P, p.P0, smooth)
             return U_sat / p.U_max * ca.if_else(U_sat >= 0, fill, exhaust)
 
-        mdot = mass_flow(False)
-        mdot_s = mass_flow(True)
-        dh1 = dq[3]
+        v.mdot = mass_flow(False)
+        v.mdot_s = mass_flow(True)
+        dh1 = v.dq[3]
 
         def p_rate(mdot_):
-            return lam * p.Rg * p.Tg / V * mdot_ - lam * P * dVdS * dh1 / V
+            return lam * p.Rg * p.Tg / v.V * mdot_ - lam * P * v.dVdS * dh1 / v.V
 
-        dP = p_rate(mdot)
-        dP_s = p_rate(mdot_s)
+        v.dP = p_rate(v.mdot)
+        v.dP_s = p_rate(v.mdot_s)
 
-        # --- plant ODE
-        x = SX.sym("x", 9)
-        u = SX.sym("u", 6)
+    def _plant_ode(self, v) -> None:
+        """The plant ODE ``dx = f(x, u)``, exact and smoothed, in ``x = [q, dq, P]``,
+        ``u = [theta, U]``."""
 
         def ode_expr(T_expr, fp_expr, dP_expr):
             f_all = ca.vertcat(T_expr, fp_expr)
-            acc = ca.solve(M, H @ f_all - bias)
-            rhs = ca.vertcat(dq, acc, dP_expr)
-            args = ca.vertcat(q, dq, P, theta, U)
-            return ca.substitute(rhs, args, ca.vertcat(x, u))
+            acc = ca.solve(v.M, v.H @ f_all - v.bias)
+            rhs = ca.vertcat(v.dq, acc, dP_expr)
+            args = ca.vertcat(v.q, v.dq, v.P, v.theta, v.U)
+            return ca.substitute(rhs, args, ca.vertcat(v.x, v.u))
 
-        dx = ode_expr(T_exact, f_p, dP)
-        dx_s = ode_expr(T_smooth, f_p_s, dP_s)
+        v.dx = ode_expr(v.T_exact, v.f_p, v.dP)
+        v.dx_s = ode_expr(v.T_smooth, v.f_p_s, v.dP_s)
 
-        # --- wrap as validated Functions
-        chk = self._check
-        vq, vdq = chk.q, chk.vector(4)
-        v5, v1 = chk.vector(5), chk.vector(1)
-        vP = chk.pressure
+    def _fn(self, name, ins, outs, names_in, names_out, checks) -> ModelFunction:
+        return ModelFunction(ca.Function(name, ins, outs, names_in, names_out), checks)
 
-        def fn(name, ins, outs, names_in, names_out, checks):
-            f = ca.Function(name, ins, outs, names_in, names_out)
-            return ModelFunction(f, checks)
-
-        self.rotation = fn("rotation", [q], [R], ["q"], ["R"], [vq])
-        self.end_effector = fn("end_effector", [q], [r_OE], ["q"], ["r_OE"], [vq])
-        self.cable_attachments = fn("cable_attachments", [q], [r_OB], ["q"], ["r_OB"], [vq])
-        self.cable_lengths = fn("cable_lengths", [q], [S], ["q"], ["S"], [vq])
-        self.cable_directions = fn("cable_directions", [q], [s], ["q"], ["s"], [vq])
-        self.cable_jacobian = fn("cable_jacobian", [q], [J_S], ["q"], ["J_S"], [vq])
+    def _wrap_geometry(self, v) -> None:
+        fn, vq, vdq = self._fn, self._check.q, self._check.vector(4)
+        q, dq = v.q, v.dq
+        self.rotation = fn("rotation", [q], [v.R], ["q"], ["R"], [vq])
+        self.end_effector = fn("end_effector", [q], [v.r_OE], ["q"], ["r_OE"], [vq])
+        self.cable_attachments = fn("cable_attachments", [q], [v.r_OB], ["q"], ["r_OB"], [vq])
+        self.cable_lengths = fn("cable_lengths", [q], [v.S], ["q"], ["S"], [vq])
+        self.cable_directions = fn("cable_directions", [q], [v.s], ["q"], ["s"], [vq])
+        self.cable_jacobian = fn("cable_jacobian", [q], [v.J_S], ["q"], ["J_S"], [vq])
         self.cable_length_rates = fn(
-            "cable_length_rates", [q, dq], [dS], ["q", "dq"], ["dS"], [vq, vdq]
+            "cable_length_rates", [q, dq], [v.dS], ["q", "dq"], ["dS"], [vq, vdq]
         )
-        self.jacobian_t = fn("jacobian_t", [q], [J_t], ["q"], ["J_t"], [vq])
-        self.jacobian_r = fn("jacobian_r", [q], [J_r], ["q"], ["J_r"], [vq])
+        self.jacobian_t = fn("jacobian_t", [q], [v.J_t], ["q"], ["J_t"], [vq])
+        self.jacobian_r = fn("jacobian_r", [q], [v.J_r], ["q"], ["J_r"], [vq])
+
+    def _wrap_dynamics(self, v) -> None:
+        fn, chk = self._fn, self._check
+        vq, vdq = chk.q, chk.vector(4)
+        q, dq, M, bias = v.q, v.dq, v.M, v.bias
         self.mass_matrix = fn("mass_matrix", [q], [M], ["q"], ["M"], [vq])
         self.bias = fn("bias", [q, dq], [bias], ["q", "dq"], ["bias"], [vq, vdq])
-        self.gravity = fn("gravity", [q], [g], ["q"], ["g"], [vq])
-        self.structure_matrix = fn("structure_matrix", [q], [H], ["q"], ["H"], [vq])
+        self.gravity = fn("gravity", [q], [v.g], ["q"], ["g"], [vq])
+        self.structure_matrix = fn("structure_matrix", [q], [v.H], ["q"], ["H"], [vq])
         self.kinetic_energy = fn(
-            "kinetic_energy", [q, dq], [T_kin], ["q", "dq"], ["E_kin"], [vq, vdq]
+            "kinetic_energy", [q, dq], [v.T_kin], ["q", "dq"], ["E_kin"], [vq, vdq]
         )
-        self.potential_energy = fn("potential_energy", [q], [V_pot], ["q"], ["E_pot"], [vq])
+        self.potential_energy = fn("potential_energy", [q], [v.V_pot], ["q"], ["E_pot"], [vq])
         self.forward_dynamics = fn(
             "forward_dynamics",
-            [q, dq, tau],
-            [ca.solve(M, tau - bias)],
+            [q, dq, v.tau],
+            [ca.solve(M, v.tau - bias)],
             ["q", "dq", "tau"],
             ["ddq"],
             [vq, vdq, chk.vector(4)],
         )
         self.inverse_dynamics = fn(
             "inverse_dynamics",
-            [q, dq, ddq],
-            [M @ ddq + bias],
+            [q, dq, v.ddq],
+            [M @ v.ddq + bias],
             ["q", "dq", "ddq"],
             ["tau"],
             [vq, vdq, chk.vector(4)],
         )
-        self.tensions = fn(
-            "tensions", [q, dq, theta], [T_exact], ["q", "dq", "theta"], ["T"], [vq, vdq, v5]
-        )
+        vx, vu = chk.x, chk.vector(6)
+        self.ode = fn("ode", [v.x, v.u], [v.dx], ["x", "u"], ["dx"], [vx, vu])
+        self.ode_smooth = fn("ode_smooth", [v.x, v.u], [v.dx_s], ["x", "u"], ["dx"], [vx, vu])
+        # symbols kept for other parts of the toolkit (allocation, controllers, NMPC)
+        # so they build on the same graph
+        self.sym = {"q": q, "dq": dq, "theta": v.theta, "P": v.P, "U": v.U, "x": v.x, "u": v.u}
+
+    def _wrap_actuators(self, v) -> None:
+        fn, chk, p = self._fn, self._check, self.params
+        vq, vdq, v5, v1, vP = chk.q, chk.vector(4), chk.vector(5), chk.vector(1), chk.pressure
+        q, dq, theta, T_in, P, U = v.q, v.dq, v.theta, v.T_in, v.P, v.U
+        cable_in = ([q, dq, theta], ["q", "dq", "theta"], [vq, vdq, v5])
+        self.tensions = fn("tensions", cable_in[0], [v.T_exact], cable_in[1], ["T"], cable_in[2])
         self.tensions_smooth = fn(
-            "tensions_smooth",
-            [q, dq, theta],
-            [T_smooth],
-            ["q", "dq", "theta"],
-            ["T"],
-            [vq, vdq, v5],
+            "tensions_smooth", cable_in[0], [v.T_smooth], cable_in[1], ["T"], cable_in[2]
         )
         # the taut-cable law without the slack clamp: affine in theta, equal to the
         # tension wherever it is positive; its gradient never vanishes (NMPC bounds)
         self.tensions_taut = fn(
-            "tensions_taut",
-            [q, dq, theta],
-            [T_taut],
-            ["q", "dq", "theta"],
-            ["T"],
-            [vq, vdq, v5],
+            "tensions_taut", cable_in[0], [v.T_taut], cable_in[1], ["T"], cable_in[2]
         )
+        inverse_in = ([q, dq, T_in], ["q", "dq", "T"], [vq, vdq, v5])
         self.winch_angles = fn(
-            "winch_angles", [q, dq, T_in], [theta_inv], ["q", "dq", "T"], ["theta"], [vq, vdq, v5]
+            "winch_angles", inverse_in[0], [v.theta_inv], inverse_in[1], ["theta"], inverse_in[2]
         )
-        # feed-forward rate of the inverse law (docs/spec.md section 6), from dS/dt with the
-        # tensions and the damping term held: d theta/dt = (d theta/d S) dS
+        # feed-forward rate of the inverse law (docs/spec.md section 6), from dS/dt with
+        # the tensions and the damping term held: d theta/dt = (d theta/d S) dS
         self.winch_rates = fn(
-            "winch_rates",
-            [q, dq, T_in],
-            [theta_rate],
-            ["q", "dq", "T"],
-            ["dtheta"],
-            [vq, vdq, v5],
+            "winch_rates", inverse_in[0], [v.theta_rate], inverse_in[1], ["dtheta"], inverse_in[2]
         )
-        self.muscle_force = fn("muscle_force", [q, P], [F_m], ["q", "P"], ["F_m"], [vq, vP])
+        qP = ([q, P], ["q", "P"], [vq, vP])
+        self.muscle_force = fn("muscle_force", qP[0], [v.F_m], qP[1], ["F_m"], qP[2])
         self.muscle_force_smooth = fn(
-            "muscle_force_smooth", [q, P], [F_m_s], ["q", "P"], ["F_m"], [vq, vP]
+            "muscle_force_smooth", qP[0], [v.F_m_s], qP[1], ["F_m"], qP[2]
         )
-        self.support_force = fn("support_force", [q, P], [f_p], ["q", "P"], ["f_p"], [vq, vP])
+        self.support_force = fn("support_force", qP[0], [v.f_p], qP[1], ["f_p"], qP[2])
         self.support_force_smooth = fn(
-            "support_force_smooth", [q, P], [f_p_s], ["q", "P"], ["f_p"], [vq, vP]
+            "support_force_smooth", qP[0], [v.f_p_s], qP[1], ["f_p"], qP[2]
         )
         self.support_pressure = fn(
-            "support_pressure", [q, f_p_in], [P_of_fp], ["q", "f_p"], ["P"], [vq, v1]
+            "support_pressure", [q, v.f_p_in], [v.P_of_fp], ["q", "f_p"], ["P"], [vq, v1]
         )
-        self.muscle_volume = fn("muscle_volume", [q], [V], ["q"], ["V"], [vq])
-        self.valve_mass_flow = fn("valve_mass_flow", [P, U], [mdot], ["P", "U"], ["mdot"], [vP, v1])
-        self.valve_mass_flow_smooth = fn(
-            "valve_mass_flow_smooth", [P, U], [mdot_s], ["P", "U"], ["mdot"], [vP, v1]
-        )
-        self.pressure_rate = fn(
-            "pressure_rate", [q, dq, P, U], [dP], ["q", "dq", "P", "U"], ["dP"], [vq, vdq, vP, v1]
-        )
-        self.pressure_rate_smooth = fn(
-            "pressure_rate_smooth",
-            [q, dq, P, U],
-            [dP_s],
-            ["q", "dq", "P", "U"],
-            ["dP"],
-            [vq, vdq, vP, v1],
-        )
-        vx, vu = chk.x, chk.vector(6)
-        self.ode = fn("ode", [x, u], [dx], ["x", "u"], ["dx"], [vx, vu])
-        self.ode_smooth = fn("ode_smooth", [x, u], [dx_s], ["x", "u"], ["dx"], [vx, vu])
-
-        # symbols and expressions kept for other parts of the toolkit (allocation,
-        # controllers, NMPC) so they build on the same graph
-        self.sym = {
-            "q": q,
-            "dq": dq,
-            "theta": theta,
-            "P": P,
-            "U": U,
-            "x": x,
-            "u": u,
-        }
         self.support_affine = fn(
             "support_affine",
             [q],
-            [spring - dVdS * p.P0, dVdS],
+            [v.spring - v.dVdS * p.P0, v.dVdS],
             ["q"],
             ["f0", "df_dP"],
             [vq],
+        )
+        self.muscle_volume = fn("muscle_volume", [q], [v.V], ["q"], ["V"], [vq])
+        self.valve_mass_flow = fn(
+            "valve_mass_flow", [P, U], [v.mdot], ["P", "U"], ["mdot"], [vP, v1]
+        )
+        self.valve_mass_flow_smooth = fn(
+            "valve_mass_flow_smooth", [P, U], [v.mdot_s], ["P", "U"], ["mdot"], [vP, v1]
+        )
+        rate_in = ([q, dq, P, U], ["q", "dq", "P", "U"], [vq, vdq, vP, v1])
+        self.pressure_rate = fn("pressure_rate", rate_in[0], [v.dP], rate_in[1], ["dP"], rate_in[2])
+        self.pressure_rate_smooth = fn(
+            "pressure_rate_smooth", rate_in[0], [v.dP_s], rate_in[1], ["dP"], rate_in[2]
         )
 
     # ------------------------------------------------------------------ helpers

@@ -211,6 +211,92 @@ def simulate(
     p = plant_model.params
     t_final = p.t_final if t_final is None else float(t_final)
     dt_log = p.dt_log if dt_log is None else float(dt_log)
+    n_log_every, n_ctrl_every = _check_timing(
+        t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller
+    )
+    plant = plant or Plant(plant_model, substep=substep, compile=compile)
+    run = _Run(plant_model, controller, reference, plant.stepper(dt_control, hold), hold)
+    rng = np.random.default_rng(seed)
+    n_steps = round(t_final / dt_control)
+    log = _Log(n_steps // n_log_every + 1)
+    x = run.initial_state(x0)
+    h1_lo, h1_hi = p.h1_range
+    step_times = []
+    r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
+    fails_in_row = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, desc=getattr(controller, "name", "run"), unit="step", leave=False)
+    cmd = None
+    for k in range(n_steps + 1):
+        t = k * dt_control
+        if k % n_ctrl_every == 0 or cmd is None:
+            try:
+                t0 = time.perf_counter()
+                cmd = controller.step(t, x, reference)
+                step_times.append(time.perf_counter() - t0)
+            except (ValueError, FloatingPointError, ArithmeticError) as exc:
+                run.stop(t, f"controller failed: {exc}")
+                break
+            if cmd.status is not Status.OPTIMAL:
+                fails_in_row += 1
+                run.alloc_failures += 1
+                if fails_in_row >= max_alloc_failures:
+                    run.stop(
+                        t,
+                        f"allocation not optimal for {fails_in_row} consecutive steps "
+                        f"({cmd.status.value})",
+                    )
+                    break
+            else:
+                fails_in_row = 0
+        if k % n_log_every == 0:
+            log.record(t, x, cmd, reference, plant_model.tensions)
+        if k == n_steps:
+            break
+        if uncertainty == "per_step":
+            r = rng.uniform(0.0, 1.0, 2)
+        # advance the held command by the time since the controller's own sample
+        x_next = run.advance(x, cmd, (k % n_ctrl_every) * dt_control, dt_control, r)
+        why = _diverging(x_next, h1_lo, h1_hi, p)
+        if why:
+            run.stop(t + dt_control, why)
+            break
+        x = x_next
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    meta = {
+        "controller": controller.describe() if hasattr(controller, "describe") else {},
+        "solve_times": [st.solve_time for st in getattr(controller, "stats", [])],
+        "reference": reference.name,
+        "t_final": t_final,
+        "dt_control": dt_control,
+        "dt_log": dt_log,
+        "hold": hold,
+        "uncertainty": uncertainty,
+        "seed": seed,
+        "substep": plant.substep,
+        "cable_law": p.cable_law,
+        # extremes on the plant over every control interval (both ends), N and Pa
+        **run.envelope(),
+    }
+    return SimulationResult(
+        **log.arrays(),
+        step_time=np.array(step_times),
+        diverged=run.diverged,
+        diverged_at=run.diverged_at,
+        reason=run.reason,
+        alloc_failures=run.alloc_failures,
+        metadata=meta,
+    )
+
+
+def _check_timing(t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller):
+    """Validate the run's settings; returns (log every k steps, control every k steps)."""
     if not t_final > 0:
         raise OptionError(f"t_final = {t_final} s must be > 0")
     if not dt_control > 0:
@@ -237,138 +323,93 @@ def simulate(
                 f"the controller's dt = {ctrl_dt} s must be a whole multiple of "
                 f"dt_control = {dt_control} s"
             )
-    plant = plant or Plant(plant_model, substep=substep, compile=compile)
-    stepper = plant.stepper(dt_control, hold)
-    tension_fn = plant_model.tensions
-    # the plant's tensions and pressure at both ends of every control interval, not
-    # only at the log times: the bound checks of the study use this envelope
-    tension_fast = BufferedFunction(plant_model.tensions)
-    T_lo, T_hi, P_lo, P_hi = np.inf, -np.inf, np.inf, -np.inf
-    rng = np.random.default_rng(seed)
-    n_steps = round(t_final / dt_control)
-    n_log = n_steps // n_log_every + 1
+    return n_log_every, n_ctrl_every
 
-    q_r0, dq_r0, ddq_r0 = reference(0.0)
-    if hasattr(controller, "reset"):
-        controller.reset()  # a stateful controller starts every run afresh
-    if x0 is None:
-        x = np.concatenate([q_r0, dq_r0, [p.P_mean]])
-        cmd = controller.step(0.0, x, reference)
+
+class _Log:
+    """The logged arrays of a run (every ``dt_log``), NaN until written."""
+
+    def __init__(self, n: int):
+        self.data: dict[str, Any] = {
+            "t": np.full(n, np.nan),
+            "x": np.full((n, 9), np.nan),
+            "q_r": np.full((n, 4), np.nan),
+            "dq_r": np.full((n, 4), np.nan),
+            "theta": np.full((n, 5), np.nan),
+            "dtheta": np.full((n, 5), np.nan),
+            "U": np.full(n, np.nan),
+            "w": np.full((n, 4), np.nan),
+            "tensions": np.full((n, 5), np.nan),
+            "pressure_ref": np.full(n, np.nan),
+            "alloc_status": np.full(n, "", dtype="<U16"),
+        }
+        self.k = 0
+
+    def record(self, t, x, cmd, reference, tension_fn) -> None:
+        d, k = self.data, self.k
+        q_r, dq_r, _ = reference(t)
+        d["t"][k] = t
+        d["x"][k] = x
+        d["q_r"][k], d["dq_r"][k] = q_r, dq_r
+        d["theta"][k], d["dtheta"][k] = cmd.theta, cmd.dtheta
+        d["U"][k], d["w"][k] = cmd.U, cmd.w
+        d["pressure_ref"][k] = cmd.pressure_ref
+        d["alloc_status"][k] = Status(cmd.status).value
+        d["tensions"][k] = np.array(tension_fn(x[:4], x[4:8], cmd.theta).full()).ravel()
+        self.k += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {key: val[: self.k] for key, val in self.data.items()}
+
+
+class _Run:
+    """The plant side of a run: initial state, one control interval, the tension and
+    pressure envelope over both ends of every interval, the stop reason."""
+
+    def __init__(self, plant_model, controller, reference, stepper, hold):
+        self.model, self.controller, self.reference = plant_model, controller, reference
+        self.stepper, self.feedforward = stepper, hold == "feedforward"
+        self.tension_fast = BufferedFunction(plant_model.tensions)
+        self.T_lo, self.T_hi, self.P_lo, self.P_hi = np.inf, -np.inf, np.inf, -np.inf
+        self.diverged, self.diverged_at, self.reason = False, None, ""
+        self.alloc_failures = 0
+
+    def initial_state(self, x0) -> np.ndarray:
+        """``x0``, or the reference at t = 0 at the pressure the controller allocates."""
+        controller = self.controller
+        if hasattr(controller, "reset"):
+            controller.reset()  # a stateful controller starts every run afresh
+        if x0 is not None:
+            return self.model.check_x(x0).copy()
+        q_r0, dq_r0, _ = self.reference(0.0)
+        x = np.concatenate([q_r0, dq_r0, [self.model.params.P_mean]])
+        cmd = controller.step(0.0, x, self.reference)
         x[8] = cmd.pressure_ref  # the static pressure the allocation asks for
         if hasattr(controller, "reset"):
             controller.reset()  # a stateful controller must not keep that trial step
-    else:
-        x = plant_model.check_x(x0).copy()
-    h1_lo, h1_hi = p.h1_range
+        return x
 
-    log: dict[str, Any] = {
-        "t": np.full(n_log, np.nan),
-        "x": np.full((n_log, 9), np.nan),
-        "q_r": np.full((n_log, 4), np.nan),
-        "dq_r": np.full((n_log, 4), np.nan),
-        "theta": np.full((n_log, 5), np.nan),
-        "dtheta": np.full((n_log, 5), np.nan),
-        "U": np.full(n_log, np.nan),
-        "w": np.full((n_log, 4), np.nan),
-        "tensions": np.full((n_log, 5), np.nan),
-        "pressure_ref": np.full(n_log, np.nan),
-        "alloc_status": np.full(n_log, "", dtype="<U16"),
-    }
-    step_times = []
-    r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
-    diverged, diverged_at, reason = False, None, ""
-    fails_in_row, alloc_failures = 0, 0
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    def advance(self, x, cmd, since, dt, r) -> np.ndarray:
+        """One control interval of the plant from ``x`` under the held ``cmd``."""
+        theta = cmd.theta + (cmd.dtheta * since if self.feedforward else 0.0)
+        x_next = self.stepper(x, theta, cmd.dtheta, cmd.U, r)[0]
+        theta_end = theta + (cmd.dtheta * dt if self.feedforward else 0.0)
+        T_start = self.tension_fast(x[:4], x[4:8], theta)[0]
+        T_end = self.tension_fast(x_next[:4], x_next[4:8], theta_end)[0]
+        self.T_lo = min(self.T_lo, T_start.min(), T_end.min())
+        self.T_hi = max(self.T_hi, T_start.max(), T_end.max())
+        self.P_lo, self.P_hi = min(self.P_lo, x[8], x_next[8]), max(self.P_hi, x[8], x_next[8])
+        return x_next
 
-        bar = tqdm(total=n_steps, desc=getattr(controller, "name", "run"), unit="step", leave=False)
-    cmd = None
-    k_log = 0
-    for k in range(n_steps + 1):
-        t = k * dt_control
-        if k % n_ctrl_every == 0 or cmd is None:
-            try:
-                t0 = time.perf_counter()
-                cmd = controller.step(t, x, reference)
-                step_times.append(time.perf_counter() - t0)
-            except (ValueError, FloatingPointError, ArithmeticError) as exc:
-                diverged, diverged_at, reason = True, t, f"controller failed: {exc}"
-                break
-            if cmd.status is not Status.OPTIMAL:
-                fails_in_row += 1
-                alloc_failures += 1
-                if fails_in_row >= max_alloc_failures:
-                    diverged, diverged_at = True, t
-                    reason = (
-                        f"allocation not optimal for {fails_in_row} consecutive steps "
-                        f"({cmd.status.value})"
-                    )
-                    break
-            else:
-                fails_in_row = 0
-        if k % n_log_every == 0:
-            q_r, dq_r, _ = reference(t)
-            log["t"][k_log] = t
-            log["x"][k_log] = x
-            log["q_r"][k_log], log["dq_r"][k_log] = q_r, dq_r
-            log["theta"][k_log], log["dtheta"][k_log] = cmd.theta, cmd.dtheta
-            log["U"][k_log], log["w"][k_log] = cmd.U, cmd.w
-            log["pressure_ref"][k_log] = cmd.pressure_ref
-            log["alloc_status"][k_log] = Status(cmd.status).value
-            log["tensions"][k_log] = np.array(tension_fn(x[:4], x[4:8], cmd.theta).full()).ravel()
-            k_log += 1
-        if k == n_steps:
-            break
-        if uncertainty == "per_step":
-            r = rng.uniform(0.0, 1.0, 2)
-        # advance the held command by the time since the controller's own sample
-        since = (k % n_ctrl_every) * dt_control
-        theta = cmd.theta + (cmd.dtheta * since if hold == "feedforward" else 0.0)
-        x_next = stepper(x, theta, cmd.dtheta, cmd.U, r)[0]
-        theta_end = theta + (cmd.dtheta * dt_control if hold == "feedforward" else 0.0)
-        T_start = tension_fast(x[:4], x[4:8], theta)[0]
-        T_end = tension_fast(x_next[:4], x_next[4:8], theta_end)[0]
-        T_lo = min(T_lo, T_start.min(), T_end.min())
-        T_hi = max(T_hi, T_start.max(), T_end.max())
-        P_lo, P_hi = min(P_lo, x[8], x_next[8]), max(P_hi, x[8], x_next[8])
-        why = _diverging(x_next, h1_lo, h1_hi, p)
-        if why:
-            diverged, diverged_at, reason = True, t + dt_control, why
-            break
-        x = x_next
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    n = k_log
-    arrays = {key: val[:n] for key, val in log.items()}
-    solve_times = [st.solve_time for st in getattr(controller, "stats", [])]
-    meta = {
-        "controller": controller.describe() if hasattr(controller, "describe") else {},
-        "solve_times": solve_times,
-        "reference": reference.name,
-        "t_final": t_final,
-        "dt_control": dt_control,
-        "dt_log": dt_log,
-        "hold": hold,
-        "uncertainty": uncertainty,
-        "seed": seed,
-        "substep": plant.substep,
-        "cable_law": p.cable_law,
-        # extremes on the plant over every control interval (both ends), N and Pa
-        "tension_range": [float(T_lo), float(T_hi)] if np.isfinite(T_lo) else None,
-        "pressure_range": [float(P_lo), float(P_hi)] if np.isfinite(P_lo) else None,
-    }
-    return SimulationResult(
-        **arrays,
-        step_time=np.array(step_times),
-        diverged=diverged,
-        diverged_at=diverged_at,
-        reason=reason,
-        alloc_failures=alloc_failures,
-        metadata=meta,
-    )
+    def stop(self, t: float, reason: str) -> None:
+        self.diverged, self.diverged_at, self.reason = True, t, reason
+
+    def envelope(self) -> dict[str, Any]:
+        finite_T, finite_P = np.isfinite(self.T_lo), np.isfinite(self.P_lo)
+        return {
+            "tension_range": [float(self.T_lo), float(self.T_hi)] if finite_T else None,
+            "pressure_range": [float(self.P_lo), float(self.P_hi)] if finite_P else None,
+        }
 
 
 def _diverging(x: np.ndarray, h1_lo: float, h1_hi: float, p) -> str:

@@ -344,15 +344,15 @@ class NMPCController:
         U = float(U[0])
         self._theta = theta  # the winch state the next solve starts from
         return ControlCommand(
-            theta,
-            dtheta,
-            U,
-            np.full(4, np.nan),
-            P1,
-            T_cmd,
-            status,
-            solve_time if frac == 0.0 else time.perf_counter() - t0,
-            {"solved": np.array([1.0 if frac == 0.0 else 0.0])},
+            theta=theta,
+            dtheta=dtheta,
+            U=U,
+            w=np.full(4, np.nan),
+            pressure_ref=P1,
+            tensions=T_cmd,
+            status=status,
+            solve_time=solve_time if frac == 0.0 else time.perf_counter() - t0,
+            diagnostics={"solved": np.array([1.0 if frac == 0.0 else 0.0])},
         )
 
     def _step_plan(self, t: float, x, reference) -> ControlCommand:
@@ -372,15 +372,15 @@ class NMPCController:
         theta, dtheta, U, T = self._filter(x, theta_k + v_k * (t - t_k), v_k, U_k, delta)
         solved = t == t_k
         return ControlCommand(
-            theta,
-            dtheta,
-            float(U[0]),
-            np.full(4, np.nan),
-            P_ref,
-            T,
-            status,
-            self._plan_cmd.solve_time if solved else time.perf_counter() - t0,
-            {"solved": np.array([1.0 if solved else 0.0])},
+            theta=theta,
+            dtheta=dtheta,
+            U=float(U[0]),
+            w=np.full(4, np.nan),
+            pressure_ref=P_ref,
+            tensions=T,
+            status=status,
+            solve_time=self._plan_cmd.solve_time if solved else time.perf_counter() - t0,
+            diagnostics={"solved": np.array([1.0 if solved else 0.0])},
         )
 
     def _solve_step(self, t: float, x, reference) -> ControlCommand:
@@ -436,15 +436,15 @@ class NMPCController:
         # status is kept in self.stats); only a non-finite step counts as failed
         ok = bool(np.all(np.isfinite(w_new))) and usable
         return ControlCommand(
-            theta,
-            dtheta,
-            U,
-            np.full(4, np.nan),
-            float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max)),
-            np.array(self._tension_fast(w_new[nst : nst + nx]).full()).ravel(),
-            Status.OPTIMAL if ok else Status.SOLVER_FAILED,
-            elapsed,
-            {
+            theta=theta,
+            dtheta=dtheta,
+            U=U,
+            w=np.full(4, np.nan),
+            pressure_ref=float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max)),
+            tensions=np.array(self._tension_fast(w_new[nst : nst + nx]).full()).ravel(),
+            status=Status.OPTIMAL if ok else Status.SOLVER_FAILED,
+            solve_time=elapsed,
+            diagnostics={
                 "iterations": np.array([iters]),
                 "tension_violation": np.array([viol_T]),
                 "pressure_violation": np.array([viol_P]),
