@@ -18,6 +18,9 @@ from .errors import OptionError
 
 __all__ = ["REFERENCES", "Reference", "make_reference"]
 
+#: batch sizes whose mapped Function a Reference keeps
+_MAX_MAPS = 8
+
 
 @dataclass(frozen=True)
 class Reference:
@@ -44,7 +47,7 @@ class Reference:
         )
         object.__setattr__(self, "_dense", dense)
         object.__setattr__(self, "_fast", BufferedFunction(dense))
-        object.__setattr__(self, "_maps", {})  # mapped Functions by batch size
+        object.__setattr__(self, "_maps", {})  # mapped Functions by batch size (bounded)
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q_r, dq_r, ddq_r)`` at time ``t`` (s) as numpy arrays."""
@@ -56,6 +59,8 @@ class Reference:
         times = np.asarray(times, dtype=float).reshape(-1)
         n = times.size
         if n not in self._maps:  # built once per size, not per call
+            if len(self._maps) >= _MAX_MAPS:
+                self._maps.pop(next(iter(self._maps)))  # the oldest size goes
             self._maps[n] = BufferedFunction(self._dense.map(n))
         q, dq, ddq = (v.reshape(n, 4) for v in self._maps[n](times))
         return q, dq, ddq
