@@ -11,6 +11,7 @@ import scipy.optimize
 
 from cpppms_ocp.errors import ParameterError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.params import Params
 from cpppms_ocp.results import Result, Status
 
@@ -125,6 +126,7 @@ def _index_many(params: Params, designs: np.ndarray, ws, progress=False) -> np.n
     return (kr * w).sum(axis=1) / w.sum()
 
 
+@checked_keywords
 def design_sweep(
     params: Params | None = None,
     n_nu: int = 31,

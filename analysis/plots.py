@@ -11,8 +11,12 @@ from matplotlib.figure import Figure
 
 from cpppms_ocp.io import atomic_write_bytes
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import unknown_names_error
 
 __all__ = ["design_figure", "new_figure", "save_figure", "study_figures", "workspace_figures"]
+
+
+_SUBPLOTS = ("sharex", "sharey", "squeeze", "width_ratios", "height_ratios", "subplot_kw")
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots):
@@ -31,6 +35,9 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots
     -------
     (Figure, Axes or array of Axes)
     """
+    unknown = set(subplots) - set(_SUBPLOTS)
+    if unknown:
+        raise unknown_names_error(unknown, "new_figure", ("nrows", "ncols", "figsize", *_SUBPLOTS))
     fig = Figure(figsize=figsize)
     if nrows == 0:
         return fig, None

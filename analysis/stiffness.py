@@ -26,6 +26,7 @@ import numpy as np
 
 from cpppms_ocp.errors import ModelInputError, ParameterError
 from cpppms_ocp.model import CpppmsModel, cable_geometry
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.params import Params
 
 __all__ = [
@@ -153,6 +154,7 @@ def eigen_stiffness(model: CpppmsModel, q, k_c: float | None = None):
     return np.sort(k_lin[0]), k_tor[0]
 
 
+@checked_keywords
 def torsional_stiffness_batch(
     params: Params, qs, nu=None, k_c: float | None = None, chunk: int = 20000, progress=False
 ) -> np.ndarray:
@@ -211,6 +213,7 @@ def torsional_stiffness_batch(
     return out
 
 
+@checked_keywords
 def workspace_grid(
     n=(13, 9, 9),
     h1: float = 0.4,
@@ -249,6 +252,7 @@ def workspace_grid(
     return qs, ax
 
 
+@checked_keywords
 def global_stiffness_index(params: Params, n=(13, 9, 9), nu=None, k_c=None) -> float:
     """Global minimum torsional stiffness k_r_bar (eq. 11), N m/rad.
 

@@ -16,6 +16,7 @@ from cpppms_ocp.allocation.realtime import REALTIME
 from cpppms_ocp.errors import ParameterError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 from cpppms_ocp.results import Result, Status
 
@@ -40,6 +41,7 @@ def _batch_allocator(model: CpppmsModel) -> Allocator:
     return _ALLOCATORS[model]
 
 
+@checked_keywords
 def static_feasibility_batch(
     model: CpppmsModel, qs, dqs=None, ws=None, chunk: int = 5000, progress: bool = False
 ) -> np.ndarray:
@@ -93,6 +95,7 @@ def static_feasibility_batch(
     return out
 
 
+@checked_keywords
 def dynamic_feasibility(
     model: CpppmsModel, periods=(10.0, 2.5, 1.0, 0.5, 0.3, 0.2, 0.15, 0.1), n: int = 400
 ):
@@ -244,6 +247,7 @@ def kr_min_parallel(params, qs: np.ndarray, executor, chunk: int = 5000) -> np.n
     return np.concatenate(executor.gather(_kr_chunk, tasks, "pose chunk"))
 
 
+@checked_keywords
 def workspace_analysis(
     model: CpppmsModel,
     n_map: int = 61,

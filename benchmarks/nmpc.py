@@ -44,11 +44,12 @@ def data_time(ctrl, repeats=200):
     """Median time (ms) of the compiled QP-data Function alone, at the last plan."""
     data = BufferedFunction(compile_function(ctrl.rti_data))
     par = np.zeros(data.inputs[1].size)
-    par[:14] = ctrl._w[:14]
+    plan = ctrl.plan
+    par[:14] = plan[:14]
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        data(ctrl._w, par)
+        data(plan, par)
         times.append(time.perf_counter() - t0)
     return np.median(times) * 1e3
 

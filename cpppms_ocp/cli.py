@@ -8,12 +8,87 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main"]
+from .errors import CpppmsError, OptionError
+from .results import Status
+
+__all__ = ["build_parser", "main"]
+
+
+# ----------------------------------------------------------------------------- checks
+def check_out(out: str | None, option: str = "--out") -> Path | None:
+    """Check that ``out`` can be an output folder before any work is done: not an
+    existing file, inside a writable folder. Nothing is created.
+
+    Parameters
+    ----------
+    out : str or None
+        The folder (None: no output).
+    option : str
+        The option's name (for the message).
+
+    Returns
+    -------
+    Path or None
+    """
+    if out is None:
+        return None
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise OptionError(f"{option} {out} exists and is not a folder")
+    parent = path
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OptionError(f"{option} {out}: {parent} is not a folder")
+    try:  # the only reliable test (root passes access(); /proc refuses mkdir)
+        os.rmdir(tempfile.mkdtemp(prefix=".cpppms-check-", dir=parent))
+    except OSError as exc:
+        raise OptionError(
+            f"{option} {out}: cannot create folders in {parent} ({exc.strerror})"
+        ) from None
+    return path
+
+
+def _number(kind, *, low=None, strict=True, name="value"):
+    """An argparse type: a finite number of ``kind`` above ``low``."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a valid {kind.__name__}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text} must be finite")
+        if low is not None and (value <= low if strict else value < low):
+            raise argparse.ArgumentTypeError(f"{text} must be {'>' if strict else '>='} {low:g}")
+        return value
+
+    parse.__name__ = name
+    return parse
+
+
+POSITIVE = _number(float, low=0.0, name="positive number")
+FINITE = _number(float, name="number")
+COUNT = _number(int, low=1, strict=False, name="integer >= 1")
+NATURAL = _number(int, low=0, strict=False, name="integer >= 0")
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors end in one line, ``cpppms: error: ...``, and exit 2."""
+
+    def error(self, message: str):
+        command = self.prog.removeprefix("cpppms").strip()
+        where = f"{command}: " if command else ""
+        sys.stderr.write(f"cpppms: error: {where}{message}\n")
+        sys.exit(2)
 
 
 def _fmt(v, digits=6) -> str:
@@ -23,10 +98,8 @@ def _fmt(v, digits=6) -> str:
 def cmd_info(args: argparse.Namespace) -> int:
     from .allocation import Allocator, static_demand
     from .model import CpppmsModel
-    from .params import Params
 
-    params = Params.from_toml(args.config, table="params") if args.config else Params()
-    model = CpppmsModel(params)
+    model = CpppmsModel(_load_params(args.config))
     print(model.summary())
     q = model.home
     w = static_demand(model, q)
@@ -46,9 +119,13 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def _load_params(path):
+    """The ``[params]`` of a config file (no other table allowed), or the defaults."""
+    from .config import load_toml, table
     from .params import Params
 
-    return Params.from_toml(path, table="params") if path else Params()
+    if not path:
+        return Params()
+    return Params.from_dict(table(load_toml(path, tables=("params",)), "params", str(path)))
 
 
 def cmd_allocate(args: argparse.Namespace) -> int:
@@ -113,6 +190,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from mpc.study import StudyConfig, run_compare, run_rates
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    check_out(args.out)
     if args.controllers:
         names = [n.strip() for n in args.controllers.split(",")]
         unknown = sorted(set(names) - set(cfg.controllers))
@@ -190,9 +268,11 @@ def cmd_design(args: argparse.Namespace) -> int:
     from analysis.design import design_sweep
     from analysis.plots import design_figure
 
+    params = _load_params(args.config)
+    check_out(args.out)
     with _optional_executor(args) as ex:
         res = design_sweep(
-            _load_params(args.config),
+            params,
             n_nu=args.n,
             ws=tuple(args.grid),
             progress=not args.quiet,
@@ -208,6 +288,7 @@ def cmd_workspace(args: argparse.Namespace) -> int:
     from .model import CpppmsModel
 
     model = CpppmsModel(_load_params(args.config))
+    check_out(args.out)
     with _optional_executor(args) as ex:
         res = workspace_analysis(
             model,
@@ -226,6 +307,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
     from .model import CpppmsModel
 
     model = CpppmsModel(_load_params(args.config))
+    check_out(args.out)
     files = export_controller(
         args.controller, args.out, model=model, prefix=args.prefix, dt=args.dt
     )
@@ -254,13 +336,15 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     study = cfg.study
     if args.t_final is not None:
         study = study.replace(t_final=args.t_final)
+    perturb = load_perturb(args.perturb)
+    check_out(args.out)
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
         res = run_montecarlo(
             chosen,
             args.runs,
             args.out,
             nominal=cfg.params,
-            perturb=load_perturb(args.perturb),
+            perturb=perturb,
             executor=ex,
             study=study,
             base_seed=args.seed,
@@ -272,6 +356,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     )
     print(res.markdown())
     print(f"\nwritten: {', '.join(res.files)} and {args.out}/runs/*.json")
+    if res.status is Status.ERROR:
+        print("cpppms: error: every run failed (see runs.csv)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -299,14 +386,14 @@ def _optional_executor(args: argparse.Namespace):
 def _executor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--workers",
-        type=int,
+        type=NATURAL,
         help="local worker processes (0: in-process; montecarlo default: all cores)",
     )
     p.add_argument("--scheduler", help="Dask scheduler address, tcp://host:port")
     p.add_argument(
         "--dask-local",
         dest="dask_local",
-        type=int,
+        type=COUNT,
         help="start a local Dask cluster with N workers",
     )
 
@@ -327,14 +414,14 @@ def _add_allocate(sub) -> None:
     p.add_argument(
         "--pose",
         nargs=4,
-        type=float,
+        type=FINITE,
         metavar=("ALPHA", "BETA", "GAMMA", "H1"),
         help="pose (rad, rad, rad, m); default home (h1 = Params.h1_nominal)",
     )
     p.add_argument(
         "--wrench",
         nargs=4,
-        type=float,
+        type=FINITE,
         metavar=("W1", "W2", "W3", "W4"),
         help="demanded generalized force (N m x3, N); default: hold the pose at rest",
     )
@@ -361,11 +448,11 @@ def _add_compare(sub) -> None:
         help="'rates': control steps x holds x PD levels (docs/spec.md section 6)",
     )
     p.add_argument("--controllers", help="comma-separated subset of the configured controllers")
-    p.add_argument("--dt-control", dest="dt_control", type=float)
+    p.add_argument("--dt-control", dest="dt_control", type=POSITIVE)
     p.add_argument("--hold", choices=["feedforward", "zoh"])
     p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
-    p.add_argument("--seed", type=int)
-    p.add_argument("--t-final", dest="t_final", type=float)
+    p.add_argument("--seed", type=NATURAL)
+    p.add_argument("--t-final", dest="t_final", type=POSITIVE)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
@@ -375,7 +462,7 @@ def _add_linearize(sub) -> None:
     """The ``linearize`` subcommand."""
     p = sub.add_parser("linearize", help="poles of the sampled closed loops about home")
     p.add_argument("--config")
-    p.add_argument("--dt", type=float, nargs="+", default=[1e-3, 1e-2])
+    p.add_argument("--dt", type=POSITIVE, nargs="+", default=[1e-3, 1e-2])
     p.add_argument(
         "--hold", nargs="+", choices=["feedforward", "zoh"], default=["feedforward", "zoh"]
     )
@@ -385,11 +472,11 @@ def _add_linearize(sub) -> None:
 def _add_stiffness(sub) -> None:
     """The ``stiffness`` subcommand."""
     p = sub.add_parser("stiffness", help="screw-theory stiffness at a pose (Sec. 3.1)")
-    p.add_argument("--pose", nargs=4, type=float, help="pose (rad, rad, rad, m); default home")
+    p.add_argument("--pose", nargs=4, type=FINITE, help="pose (rad, rad, rad, m); default home")
     p.add_argument(
         "--grid",
         nargs=3,
-        type=int,
+        type=COUNT,
         default=[13, 9, 9],
         help="workspace grid of the global index (alpha, beta, gamma)",
     )
@@ -401,8 +488,8 @@ def _add_design(sub) -> None:
     """The ``design`` subcommand."""
     p = sub.add_parser("design", help="dimension optimisation over (nu1, nu2) (Fig. 4)")
     p.add_argument("--out")
-    p.add_argument("--n", type=int, default=31, help="grid points per design angle")
-    p.add_argument("--grid", nargs=3, type=int, default=[13, 9, 9])
+    p.add_argument("--n", type=COUNT, default=31, help="grid points per design angle")
+    p.add_argument("--grid", nargs=3, type=COUNT, default=[13, 9, 9])
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     _executor_args(p)
@@ -413,9 +500,9 @@ def _add_workspace(sub) -> None:
     """The ``workspace`` subcommand."""
     p = sub.add_parser("workspace", help="real and feasible workspace maps (Figs. 5-7)")
     p.add_argument("--out")
-    p.add_argument("--n", type=int, default=61, help="map resolution in beta and gamma")
-    p.add_argument("--grid", nargs=3, type=int, default=[25, 19, 19])
-    p.add_argument("--threshold", type=float, default=100.0, help="k_r,min threshold (N m/rad)")
+    p.add_argument("--n", type=COUNT, default=61, help="map resolution in beta and gamma")
+    p.add_argument("--grid", nargs=3, type=COUNT, default=[25, 19, 19])
+    p.add_argument("--threshold", type=POSITIVE, default=100.0, help="k_r,min threshold (N m/rad)")
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     _executor_args(p)
@@ -428,7 +515,7 @@ def _add_codegen(sub) -> None:
     p.add_argument("--controller", choices=["smc", "pd", "nmpc"], default="smc")
     p.add_argument("--out", required=True)
     p.add_argument("--prefix", help="C symbol prefix (default cpppms_<controller>)")
-    p.add_argument("--dt", type=float, default=1e-3, help="control step of the demo (s)")
+    p.add_argument("--dt", type=POSITIVE, default=1e-3, help="control step of the demo (s)")
     p.add_argument("--config")
     p.set_defaults(func=cmd_codegen)
 
@@ -441,15 +528,15 @@ def _add_montecarlo(sub) -> None:
         default="smc,pd",
         help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc",
     )
-    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--runs", type=COUNT, default=20)
     p.add_argument("--out", required=True)
     p.add_argument(
         "--perturb",
         help="TOML of fractions, e.g. E = 0.1 (default: +-10 %% on E, k_s, m_u, a, b, A_e)",
     )
     _executor_args(p)
-    p.add_argument("--seed", type=int, default=0, help="first uncertainty seed")
-    p.add_argument("--t-final", dest="t_final", type=float)
+    p.add_argument("--seed", type=NATURAL, default=0, help="first uncertainty seed")
+    p.add_argument("--t-final", dest="t_final", type=POSITIVE)
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_montecarlo)
@@ -457,8 +544,8 @@ def _add_montecarlo(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``cpppms`` argument parser, one subcommand per ``_add_<name>``."""
-    parser = argparse.ArgumentParser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in (
         _add_info,
         _add_allocate,
@@ -475,13 +562,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``cpppms`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code.
+
+    A user error (bad option, value, file or folder) prints one line,
+    ``cpppms: error: ...``, and returns 2; a closed output pipe ends quietly. Only
+    an internal error shows a traceback.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments.
+
+    Returns
+    -------
+    int
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:  # bad input: a clear message, no traceback
-        print(f"cpppms: error: {exc}", file=sys.stderr)
+    except (CpppmsError, ValueError) as exc:  # bad input: a clear message, no traceback
+        print(f"cpppms: error: {'; '.join(str(exc).splitlines())}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `cpppms info | head -1`: the reader left
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except KeyboardInterrupt:
+        print("cpppms: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,12 +22,14 @@ import casadi as ca
 import numpy as np
 
 from .errors import OptionError
-from .io import atomic_write_text
+from .io import atomic_write_bytes, atomic_write_text
+from .options import checked_keywords
 
 __all__ = [
     "CFLAGS",
     "HPIPM_STATUS",
     "CPackage",
+    "bundle_hpipm",
     "c_array",
     "check_prefix",
     "dense_function",
@@ -259,6 +261,7 @@ class CPackage:
         Applied to the generated source after :func:`patch_generated_c`.
     """
 
+    @checked_keywords
     def __init__(
         self,
         name: str,
@@ -375,6 +378,43 @@ class CPackage:
         )
 
 
+def bundle_hpipm(out: str | os.PathLike) -> list[str]:
+    """Copy the HPIPM and BLASFEO libraries and headers CasADi ships into the
+    package (``lib/``, ``include/``), so it builds and runs wherever it is copied.
+
+    Parameters
+    ----------
+    out : path-like
+        The package folder.
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
+    root = Path(ca.__file__).parent
+    out = Path(out)
+    lib, inc = out / "lib", out / "include"
+    lib.mkdir(parents=True, exist_ok=True)
+    inc.mkdir(parents=True, exist_ok=True)
+    files = []
+    for src_name, dst_name in (
+        ("libhpipm.so", "libhpipm.so"),
+        ("libblasfeo.so.0", "libblasfeo.so.0"),  # libhpipm's NEEDED
+        ("libblasfeo.so.0", "libblasfeo.so"),  # the linker's -lblasfeo
+    ):
+        src = root / src_name
+        if not src.exists():
+            raise RuntimeError(f"CasADi {ca.__version__} ships no {src_name} at {root}")
+        atomic_write_bytes(lib / dst_name, src.read_bytes())
+        files.append(str(lib / dst_name))
+    for header in sorted((root / "include").glob("*.h")):
+        if header.name.startswith(("hpipm", "blasfeo")):
+            atomic_write_bytes(inc / header.name, header.read_bytes())
+            files.append(str(inc / header.name))
+    return files
+
+
 # ----------------------------------------------------------------------------- templates
 def harness_c(name: str, title: str, ncols: str, header_out: str, body: str, defines="") -> str:
     """C: a CSV harness ``harness in.csv out.csv``: reads a header line, then rows of
@@ -462,7 +502,8 @@ TIMING_C = """static double now(void) {
 """
 
 
-def makefile(name: str, *, hpipm: tuple[Path, Path] | None = None) -> str:
+@checked_keywords
+def makefile(name: str, *, hpipm: bool = False) -> str:
     """The package's Makefile: ``make`` builds ``harness``, ``demo`` and ``bench``
     with warnings as errors.
 
@@ -470,28 +511,36 @@ def makefile(name: str, *, hpipm: tuple[Path, Path] | None = None) -> str:
     ----------
     name : str
         Package prefix.
-    hpipm : (include folder, library folder), optional
-        Link HPIPM and BLASFEO (defaults of ``HPIPM_INC`` and ``HPIPM_LIB``).
+    hpipm : bool
+        Link HPIPM and BLASFEO: by default the copies in the package's ``lib/`` and
+        ``include/`` (:func:`bundle_hpipm`, found at run time through
+        ``$ORIGIN/lib``); ``make HPIPM_DIR=/path`` takes a user's build (its
+        ``include/`` and ``lib/``) instead.
 
     Returns
     -------
     str
     """
-    if hpipm is None:
+    if not hpipm:
         libs, extra_rule, note = "LDLIBS = -lm", "", ""
     else:
-        inc, lib = hpipm
         note = (
-            "\n# against HPIPM and BLASFEO (default: the copies CasADi ships; override with"
-            "\n# `make HPIPM_INC=... HPIPM_LIB=...`)."
+            "\n# Links HPIPM and BLASFEO: the copies in lib/ and include/ (CasADi's) by"
+            "\n# default, or an optimised build with `make HPIPM_DIR=/path` (its include/,"
+            "\n# lib/). No path of the machine that generated the package is used."
         )
         libs = (
-            f"HPIPM_INC ?= {inc}\nHPIPM_LIB ?= {lib}\n"
-            "LDLIBS = -L$(HPIPM_LIB) -lhpipm -lblasfeo -Wl,-rpath,$(HPIPM_LIB) -lm"
+            "HPIPM_DIR ?= .\n"
+            "ifeq ($(HPIPM_DIR),.)\n"
+            "HPIPM_RPATH = $$ORIGIN/lib\n"
+            "else\n"
+            "HPIPM_RPATH = $(abspath $(HPIPM_DIR))/lib\n"
+            "endif\n"
+            "LDLIBS = -L$(HPIPM_DIR)/lib -lhpipm -lblasfeo -Wl,-rpath,'$(HPIPM_RPATH)' -lm"
         )
         extra_rule = (
             f"{name}_casadi.o: {name}_casadi.c {name}_casadi.h\n"
-            "\t$(CC) $(CFLAGS) -I$(HPIPM_INC) -c $< -o $@\n\n"
+            "\t$(CC) $(CFLAGS) -I$(HPIPM_DIR)/include -c $< -o $@\n\n"
         )
     programs = "".join(
         f"{prog}: {src}.o $(OBJ)\n\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)\n\n"

@@ -13,6 +13,7 @@ conversion (about 8-25 µs per call from Python) and leaves only the evaluation.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import hashlib
 import os
 import shutil
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
+from .options import checked_keywords
 
 __all__ = ["BufferedFunction", "cache_dir", "compile_function", "have_compiler", "quiet_stdout"]
 
@@ -37,14 +40,23 @@ def quiet_stdout():
         yield
         return
     sys.stdout.flush()
+    _c_flush()
     saved = os.dup(fd)
     try:
         with open(os.devnull, "w") as devnull:
             os.dup2(devnull.fileno(), fd)
             yield
     finally:
+        _c_flush()  # C's buffered stdout (solver banners) goes to /dev/null too
         os.dup2(saved, fd)
         os.close(saved)
+
+
+def _c_flush() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - no C runtime symbols
+        pass
 
 
 def cache_dir() -> Path:
@@ -70,6 +82,7 @@ def have_compiler(cc: str | None = None) -> bool:
     return shutil.which(cc or os.environ.get("CC", "gcc")) is not None
 
 
+@checked_keywords
 def compile_function(
     function: ca.Function,
     *,
@@ -150,6 +163,7 @@ class BufferedFunction:
     >>> out0, out1 = fast(q, w)             # numpy arrays, copies of the outputs
     """
 
+    @checked_keywords
     def __init__(self, function: ca.Function, *, via_call: bool = False):
         self.function = function
         self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]

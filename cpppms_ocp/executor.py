@@ -11,15 +11,49 @@ its error text and the sweep goes on.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import ctypes
+import ctypes.util
 import multiprocessing as mp
 import os
+import signal
+import sys
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from .errors import OptionError
+from .options import checked_keywords
 
-__all__ = ["Executor", "LocalExecutor", "DaskExecutor", "SerialExecutor", "make_executor"]
+__all__ = [
+    "DaskExecutor",
+    "Executor",
+    "LocalExecutor",
+    "SerialExecutor",
+    "die_with_parent",
+    "make_executor",
+]
+
+#: seconds to wait for a Dask scheduler before giving up
+CONNECT_TIMEOUT = 5.0
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: the worker is killed when its parent dies, even by SIGKILL
+    (Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; elsewhere a no-op).
+
+    Parameters
+    ----------
+    parent_pid : int
+        The parent's process id (a worker whose parent is already gone exits).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):  # pragma: no cover - unusual libc
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the prctl
+        os._exit(1)
 
 
 def _guarded(fn: Callable[[Any], Any], task: Any) -> tuple[Any, str | None]:
@@ -95,8 +129,14 @@ class LocalExecutor(Executor):
 
     def _ensure(self) -> cf.ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=self._ctx)
+            self._pool = self._new_pool(self.workers)
         return self._pool
+
+    def _new_pool(self, n: int) -> cf.ProcessPoolExecutor:
+        # workers die with this process, SIGKILL included (no orphaned pool)
+        return cf.ProcessPoolExecutor(
+            n, mp_context=self._ctx, initializer=die_with_parent, initargs=(os.getpid(),)
+        )
 
     def map(self, fn, tasks, key=lambda t: t):
         pool = self._ensure()
@@ -116,7 +156,7 @@ class LocalExecutor(Executor):
             # retry each alone in a fresh single-worker pool: a task that kills its worker
             # again is the culprit and is reported; the others complete normally
             for t in unfinished:
-                with cf.ProcessPoolExecutor(1, mp_context=self._ctx) as solo:
+                with self._new_pool(1) as solo:
                     try:
                         value, err = solo.submit(_guarded, fn, t).result()
                     except cf.process.BrokenProcessPool as exc:
@@ -163,7 +203,17 @@ class DaskExecutor(Executor):
             self.workers = local
             self.name = "dask LocalCluster"
         else:
-            self._client = Client(scheduler)
+            if not (isinstance(scheduler, str) and "://" in scheduler):
+                raise OptionError(
+                    f"scheduler = {scheduler!r} must be an address like tcp://host:port"
+                )
+            try:
+                self._client = Client(scheduler, timeout=CONNECT_TIMEOUT)
+            except (OSError, TimeoutError) as exc:
+                raise OptionError(
+                    f"cannot reach the Dask scheduler at {scheduler} within "
+                    f"{CONNECT_TIMEOUT:g} s ({type(exc).__name__})"
+                ) from None
             self.workers = len(self._client.scheduler_info().get("workers", {})) or 1
             self.name = f"dask at {scheduler}"
 
@@ -187,6 +237,7 @@ class DaskExecutor(Executor):
             self._cluster.close()
 
 
+@checked_keywords
 def make_executor(
     workers: int | None = None, scheduler: str | None = None, dask_local: int | None = None
 ) -> Executor:

@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ModelInputError
+from .options import checked_keywords
 from .params import Params
 
 __all__ = ["CpppmsModel", "ModelFunction", "cable_geometry", "rotation_zyx"]
@@ -119,7 +120,7 @@ class ModelFunction(ca.Function):
         self._checks = tuple(checks)
         self._names = tuple(function.name_in())
 
-    def __call__(self, *args, **kwargs):
+    def _validate(self, args, kwargs) -> None:
         if args:
             if not any(isinstance(a, _SYMBOLIC) for a in args):
                 if len(args) != len(self._checks):
@@ -138,7 +139,19 @@ class ModelFunction(ca.Function):
             for check, name in zip(self._checks, self._names):
                 if name in kwargs:
                     check(f"{self.name()}: {name}", kwargs[name])
+
+    def __call__(self, *args, **kwargs):
+        self._validate(args, kwargs)
         return super().__call__(*args, **kwargs)
+
+    def call(self, *args, **kwargs):
+        """``casadi.Function.call`` with the same validation of numeric inputs
+        (a list or a dict of them) as a direct call."""
+        if args and isinstance(args[0], dict):
+            self._validate((), args[0])
+        elif args and isinstance(args[0], (list, tuple)):
+            self._validate(tuple(args[0]), {})
+        return super().call(*args, **kwargs)
 
 
 # ----------------------------------------------------------------------------
@@ -250,6 +263,7 @@ class CpppmsModel:
     wrench_names = ("yaw", "pitch", "roll", "support axis")
     wrench_units = ("N m", "N m", "N m", "N")
 
+    @checked_keywords
     def __init__(self, params: Params | None = None):
         if params is None:
             params = Params()
@@ -563,9 +577,24 @@ class CpppmsModel:
         return _as_columns(name, dq, 4).reshape(4)
 
     def check_x(self, x, name: str = "x") -> np.ndarray:
-        """Validate a plant state and return it as a float array of shape (9,)."""
-        self._check.x(name, x)
-        return np.asarray(x, dtype=float).reshape(9)
+        """Validate a plant state ``[q, dq, P]`` (finite, pose in range, positive
+        absolute pressure) and return it as a float array of shape (9,)."""
+        try:
+            v = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            v = None
+        if v is not None and v.shape in ((9,), (9, 1)):
+            v = v.reshape(9)
+            beta, h1, P = float(v[1]), float(v[3]), float(v[8])
+            if (
+                abs(beta) < 0.5 * math.pi - 1e-9
+                and self._check.h1_lo < h1 < self._check.h1_hi
+                and P > 0.0
+                and math.isfinite(v.sum())
+            ):
+                return v
+        self._check.x(name, x)  # raises with the precise reason
+        raise ModelInputError(f"{name} must have shape (9,), got {np.shape(x)}")
 
     def summary(self) -> str:
         """Human-readable summary of the model and its parameters."""

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import math
 import numbers
 from collections.abc import Mapping, Sequence
@@ -29,7 +30,16 @@ from typing import Any, Literal
 
 from .errors import OptionError
 
-__all__ = ["Kind", "option", "options_class", "reject_unknown_keywords", "unknown_names_error"]
+__all__ = [
+    "Kind",
+    "check_number",
+    "check_value",
+    "checked_keywords",
+    "option",
+    "options_class",
+    "reject_unknown_keywords",
+    "unknown_names_error",
+]
 
 Kind = Literal["number", "int", "bool", "choice", "vector", "mapping", "any"]
 
@@ -123,18 +133,32 @@ def _bound_error(name: str, value: Any, meta: Mapping[str, Any]) -> str | None:
     if has_upper and has_lower:
         return f"must be in {_range_text(meta)}{unit}"
     if meta["gt"] is not None:
-        return f"must be > {meta['gt']:g}{unit}"
+        return f"must be > {meta['gt']:g}"
     if meta["ge"] is not None:
-        return f"must be >= {meta['ge']:g}{unit}"
+        return f"must be >= {meta['ge']:g}"
     if meta["lt"] is not None:
-        return f"must be < {meta['lt']:g}{unit}"
-    return f"must be <= {meta['le']:g}{unit}"
+        return f"must be < {meta['lt']:g}"
+    return f"must be <= {meta['le']:g}"
 
 
 def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
     """Validate one option value against its field metadata; return it normalised.
 
     Raises :class:`OptionError` naming the option, its value and the valid range.
+
+    Parameters
+    ----------
+    name : str
+        The option's name.
+    value : object
+        The value.
+    meta : mapping
+        The field's metadata (:func:`option`).
+
+    Returns
+    -------
+    object
+        The value, normalised (floats, ints, tuples).
     """
     unit = f" {meta['unit']}" if meta["unit"] else ""
     if value is None and meta["none_ok"]:
@@ -199,6 +223,55 @@ def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
     return tuple(items)
 
 
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    unit: str = "",
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    integer: bool = False,
+) -> float | int:
+    """Validate one numeric argument (finite, a number, in range) like an option.
+
+    Parameters
+    ----------
+    name : str
+        The argument's name (for the message).
+    value : object
+        The value.
+    unit : str
+        Its SI unit.
+    gt, ge, lt, le : float, optional
+        Bounds.
+    integer : bool
+        Require an integer.
+
+    Returns
+    -------
+    float or int
+
+    Raises
+    ------
+    OptionError
+        Naming the argument, its value and the valid range.
+    """
+    meta = {
+        "kind": "int" if integer else "number",
+        "unit": unit,
+        "gt": gt,
+        "ge": ge,
+        "lt": lt,
+        "le": le,
+        "none_ok": False,
+        "choices": None,
+        "size": None,
+    }
+    return check_value(name, value, meta)
+
+
 def unknown_names_error(
     unknown: Sequence[str], owner: str, valid: Sequence[str], error=OptionError, what="option"
 ) -> Exception:
@@ -256,6 +329,39 @@ def reject_unknown_keywords(cls: type, error=OptionError, what: str = "option") 
 
     cls.__init__ = __init__
     return cls
+
+
+def checked_keywords(fn):
+    """Decorator: an unknown keyword argument of ``fn`` raises :class:`OptionError`
+    naming it and listing the valid ones (instead of Python's bare ``TypeError``).
+
+    Parameters
+    ----------
+    fn : callable
+        A function or a class's ``__init__``.
+
+    Returns
+    -------
+    callable
+    """
+    sig = inspect.signature(fn)
+    if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        raise TypeError(f"{fn.__qualname__} takes **kwargs: it checks its own keywords")
+    valid = tuple(
+        n
+        for n, p in sig.parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n not in ("self", "cls")
+    )
+    owner = fn.__qualname__.removesuffix(".__init__")
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        unknown = set(kwargs) - set(valid)
+        if unknown:
+            raise unknown_names_error(unknown, owner, valid)
+        return fn(*args, **kwargs)
+
+    return wrapper
 
 
 def _post_init(self) -> None:
@@ -320,3 +426,7 @@ def options_class(cls: type) -> type:
     cls.from_mapping = classmethod(_from_mapping)
     cls = dataclasses.dataclass(frozen=True, kw_only=True)(cls)
     return reject_unknown_keywords(cls)
+
+
+option = checked_keywords(option)
+check_number = checked_keywords(check_number)

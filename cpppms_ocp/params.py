@@ -14,11 +14,8 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
-
+from .config import load_toml
+from .config import table as get_table
 from .errors import ParameterError
 from .io import atomic_write_text
 from .options import reject_unknown_keywords
@@ -229,8 +226,12 @@ class Params:
                 continue
             if n is not None:
                 try:
+                    if isinstance(value, (str, bytes)) or any(
+                        isinstance(v, (bool, str, bytes)) for v in value
+                    ):
+                        raise TypeError(value)
                     value = tuple(float(v) for v in value)
-                except TypeError as exc:
+                except (TypeError, ValueError) as exc:
                     raise ParameterError(
                         f"{f.name} must be a sequence of {n} numbers, got {value!r}"
                     ) from exc
@@ -372,14 +373,12 @@ class Params:
             The TOML file. Keys are field names; missing fields keep their defaults.
         table : str, optional
             Read the fields from this table (e.g. ``"params"``) instead of the top
-            level. A missing table gives the defaults.
+            level (other tables are left to their readers). A missing table gives
+            the defaults.
         """
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        data = load_toml(path)
         if table is not None:
-            data = data.get(table, {})
-            if not isinstance(data, dict):
-                raise ParameterError(f"[{table}] in {path} must be a table")
+            data = get_table(data, table, str(path))
         return cls.from_dict(data)
 
     def to_toml(self, path: str | os.PathLike | None = None) -> str:

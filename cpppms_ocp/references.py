@@ -15,6 +15,7 @@ import numpy as np
 
 from .compiled import BufferedFunction
 from .errors import OptionError
+from .options import check_number, checked_keywords
 
 __all__ = ["REFERENCES", "Reference", "make_reference"]
 
@@ -72,6 +73,7 @@ def _smoothstep(x):
     return xc**3 * (10 - 15 * xc + 6 * xc**2)
 
 
+@checked_keywords
 def make_reference(
     name: str = "circle",
     *,
@@ -114,8 +116,18 @@ def make_reference(
         raise OptionError(
             f"reference {name!r} is not valid; valid references: {', '.join(REFERENCES)}"
         )
-    if not period > 0 or not duration > 0:
-        raise OptionError(f"period = {period} s and duration = {duration} s must be > 0")
+    period = check_number("period", period, unit="s", gt=0)
+    duration = check_number("duration", duration, unit="s", gt=0)
+    amplitude = check_number("amplitude", amplitude, unit="rad", ge=-math.pi, le=math.pi)
+    h1 = check_number("h1", h1, unit="m", gt=0)
+    t_step = check_number("t_step", t_step, unit="s")
+    if target is not None:
+        try:
+            target = np.asarray(target, dtype=float).reshape(4)
+        except (TypeError, ValueError):
+            raise OptionError(f"target = {target!r} must be 4 numbers (rad, rad, rad, m)") from None
+        if not np.all(np.isfinite(target)):
+            raise OptionError(f"target = {target.tolist()} must be finite")
     t = ca.SX.sym("t")
     w = 2 * math.pi / period
     A = amplitude

@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.allocation import Allocator, closed_form_qp
+from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import option, options_class, unknown_names_error
@@ -370,8 +371,13 @@ class Controller:
         ControlCommand
         """
         t0 = time.perf_counter()
-        x = np.asarray(x, dtype=float).reshape(9)
-        q_r, dq_r, ddq_r = reference(t) if isinstance(reference, Reference) else reference
+        x = self.model.check_x(x)
+        if isinstance(reference, Reference):
+            q_r, dq_r, ddq_r = reference(t)
+        else:
+            q_r, dq_r, ddq_r = (
+                check_vector(n, v, 4) for n, v in zip(("q_r", "dq_r", "ddq_r"), reference)
+            )
         out = self._step(x, q_r, dq_r, ddq_r, self._gains)[0]
         return self._command(x, out, t0)
 

@@ -44,6 +44,7 @@ from cpppms_ocp.codegen import (
 )
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
 from .controllers import STEP, PDController, SlidingModeController
@@ -116,6 +117,7 @@ def _allocate_fn(controller, name: str) -> ca.Function:
     )
 
 
+@checked_keywords
 def export_controller(
     controller: str = "smc",
     out: str | Path = "build/smc",

@@ -19,6 +19,7 @@ error rate; it is linearised at a small rate error ``rate_offset`` (default
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -26,9 +27,13 @@ import control
 import numpy as np
 import scipy.linalg
 
+from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_json
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.results import Result, Status, save_folder
+
+from .plant import HOLDS
 
 __all__ = ["LinearAnalysis", "linearize_closed_loop"]
 
@@ -108,6 +113,7 @@ class LinearAnalysis(Result):
         return "\n".join(parts)
 
 
+@checked_keywords
 def linearize_closed_loop(
     model: CpppmsModel,
     controller,
@@ -138,6 +144,12 @@ def linearize_closed_loop(
     -------
     LinearAnalysis
     """
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf:
+        raise OptionError(f"dt = {dt!r} s must be a finite number > 0")
+    if hold not in HOLDS:
+        raise OptionError(f"hold = {hold!r} is not valid; valid: {', '.join(HOLDS)}")
+    if not (isinstance(rate_offset, (int, float)) and 0 < rate_offset < math.inf):
+        raise OptionError(f"rate_offset = {rate_offset!r} rad/s must be a finite number > 0")
     q0 = model.home if q0 is None else model.check_q(q0)
     zero = np.zeros(4)
     ref = (q0, zero, zero)

@@ -5,8 +5,11 @@ Each run is one task: the controller is built from the *nominal* parameters, the
 plant from parameters perturbed uniformly by +-fraction (seeded), and the eq. 54 study
 runs with the run's own uncertainty seed. Every finished run is written at once as
 ``runs/<controller>_seed<seed>_<hash>.json`` (atomically); a sweep started again
-with the same command skips what exists. A run that raises, or whose worker dies, is
-written with ``status = "failed"`` and its error.
+with the same configuration skips what exists: the file name holds a hash of the
+run's whole resolved configuration (:func:`run_key`), so changed settings, gains, a
+reference or a code version give new runs. A run that raises, or whose worker dies,
+is written with ``status = "error"`` and its error, and is retried by the next
+sweep; an unreadable run file is named in a warning and recomputed.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import io
 import json
 import os
 import time
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,14 +28,12 @@ from typing import Any
 
 import numpy as np
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib
-
+from cpppms_ocp._version import __version__
+from cpppms_ocp.config import load_toml
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.executor import Executor, SerialExecutor
 from cpppms_ocp.io import atomic_write_json, atomic_write_text
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.params import Params
 from cpppms_ocp.results import Result, Status, save_folder
 
@@ -41,6 +43,7 @@ __all__ = [
     "MonteCarloResult",
     "perturbed_params",
     "run_montecarlo",
+    "run_key",
     "run_task",
 ]
 
@@ -73,6 +76,10 @@ TABLE_METRICS = (
 )
 
 
+#: fields that are not perturbed (vectors and the cable law)
+_FIXED = ("phi", "inertia", "smc_C1", "smc_nb", "cable_law")
+
+
 def perturbed_params(nominal: Params, perturb: dict[str, float], seed: int) -> tuple[Params, dict]:
     """Plant parameters with each named field scaled by ``1 + U(-f, f)`` (seeded).
 
@@ -92,19 +99,12 @@ def perturbed_params(nominal: Params, perturb: dict[str, float], seed: int) -> t
     (Params, dict)
         The perturbed parameters and the factor of each field.
     """
+    perturb = check_perturb(perturb)
     rng = np.random.default_rng([seed, 7919])
-    fixed = ("phi", "inertia", "smc_C1", "smc_nb", "cable_law")
-    scalars = [n for n in Params.field_names() if n not in fixed]
     factors = {}
     changes: dict[str, Any] = {}
     for name in sorted(perturb):
-        f = float(perturb[name])
-        if name not in scalars:
-            raise OptionError(
-                f"cannot perturb {name!r}; perturbable scalar parameters: {', '.join(scalars)}"
-            )
-        if not 0.0 <= f < 1.0:
-            raise OptionError(f"perturbation of {name} = {f} must lie in [0, 1)")
+        f = perturb[name]
         factors[name] = float(1.0 + rng.uniform(-f, f))
         changes[name] = getattr(nominal, name) * factors[name]
     if "m_u" in factors:
@@ -112,10 +112,57 @@ def perturbed_params(nominal: Params, perturb: dict[str, float], seed: int) -> t
     return nominal.replace(**changes), factors
 
 
-def _key(controller: str, seed: int, params: Params) -> str:
-    h = hashlib.sha256(json.dumps(params.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
+def run_key(controller: str, seed: int, config: dict[str, Any]) -> str:
+    """The run file's name: controller, seed and a hash of everything that determines
+    the run (``config``: controller options, nominal and plant parameters, study
+    settings, perturbation, code version), so a resumed sweep never reuses a run made
+    under other settings.
+
+    Parameters
+    ----------
+    controller : str
+        Controller name.
+    seed : int
+        Uncertainty seed.
+    config : dict
+        The run's whole resolved configuration (JSON-serialisable).
+
+    Returns
+    -------
+    str
+    """
+    text = json.dumps(config, sort_keys=True, default=_plain_json)
+    h = hashlib.sha256(text.encode()).hexdigest()[:16]
     slug = "".join(c if c.isalnum() else "_" for c in controller).strip("_")
     return f"{slug}_seed{seed:05d}_{h}"
+
+
+def _plain_json(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, tuple):
+        return list(obj)
+    raise TypeError(f"cannot hash a {type(obj).__name__} in a run configuration")
+
+
+def _load_record(path: Path, key: str) -> dict[str, Any] | None:
+    """A finished run's record, or None when it must be (re)computed: missing, a
+    failed run (retried), or a corrupt file (named in a warning, recomputed)."""
+    try:
+        rec = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        warnings.warn(f"run file {path} is unreadable ({exc}); recomputing it", stacklevel=3)
+        return None
+    if not isinstance(rec, dict) or rec.get("key") != key or "status" not in rec:
+        warnings.warn(f"run file {path} is not a run record of {key}; recomputing it", stacklevel=3)
+        return None
+    if rec["status"] == Status.ERROR.value:
+        return None  # a failed run is retried
+    return rec
 
 
 # ----------------------------------------------------------------------------- worker
@@ -304,15 +351,58 @@ class MonteCarloResult(Result):
 
 
 def load_perturb(path: str | os.PathLike | None) -> dict[str, float]:
-    """Perturbation fractions from a TOML file (``name = fraction``) or the default."""
+    """Perturbation fractions from a TOML file (``name = fraction``, or a
+    ``[perturb]`` table) or the default.
+
+    Parameters
+    ----------
+    path : path-like or None
+        The file; None gives :data:`DEFAULT_PERTURB`.
+
+    Returns
+    -------
+    dict
+        Parameter name to a fraction in [0, 1).
+    """
     if path is None:
         return dict(DEFAULT_PERTURB)
-    with open(path, "rb") as fh:
-        data = tomllib.load(fh)
+    data = load_toml(path)
     data = data.get("perturb", data)
-    return {k: float(v) for k, v in data.items()}
+    if not isinstance(data, dict):
+        raise OptionError(f"{path}: [perturb] must be a table of fractions")
+    return check_perturb(data, str(path))
 
 
+def check_perturb(perturb: dict[str, Any], source: str = "perturb") -> dict[str, float]:
+    """Validate perturbation fractions: known scalar parameters, numbers in [0, 1).
+
+    Parameters
+    ----------
+    perturb : dict
+        Parameter name to fraction.
+    source : str
+        Where they come from (for the message).
+
+    Returns
+    -------
+    dict
+    """
+    scalars = [n for n in Params.field_names() if n not in _FIXED]
+    out = {}
+    for name, frac in perturb.items():
+        if name not in scalars:
+            raise OptionError(
+                f"{source}: {name!r} cannot be perturbed; valid: {', '.join(scalars)}"
+            )
+        if isinstance(frac, bool) or not isinstance(frac, (int, float)):
+            raise OptionError(f"{source}: {name} = {frac!r} must be a fraction in [0, 1)")
+        if not 0.0 <= float(frac) < 1.0:
+            raise OptionError(f"{source}: {name} = {frac!r} must be a fraction in [0, 1)")
+        out[name] = float(frac)
+    return out
+
+
+@checked_keywords
 def run_montecarlo(
     controllers: dict[str, dict[str, Any]],
     runs: int,
@@ -359,7 +449,7 @@ def run_montecarlo(
     if not (isinstance(runs, int) and runs >= 1):
         raise OptionError(f"runs = {runs!r} must be an integer >= 1")
     nominal = nominal or Params()
-    perturb = DEFAULT_PERTURB if perturb is None else perturb
+    perturb = DEFAULT_PERTURB if perturb is None else check_perturb(perturb)
     from .study import StudySettings
 
     if study is None:
@@ -375,20 +465,20 @@ def run_montecarlo(
         for i in range(runs):
             seed = base_seed + i
             plant, factors = perturbed_params(nominal, perturb, seed)
-            tasks.append(
-                {
-                    "key": _key(name, seed, plant),
-                    "controller": name,
-                    "spec": spec,
-                    "seed": seed,
-                    "params": plant.to_dict(),
-                    "nominal": nominal.to_dict(),
-                    "study": s,
-                    "perturbation": factors,
-                }
-            )
+            task = {
+                "controller": name,
+                "spec": spec,
+                "seed": seed,
+                "params": plant.to_dict(),
+                "nominal": nominal.to_dict(),
+                "study": s,
+                "perturbation": factors,
+            }
+            config = {**task, "perturb": dict(perturb), "version": __version__}
+            tasks.append({"key": run_key(name, seed, config), **task})
     tasks += extra_tasks or []
-    todo = [t for t in tasks if not (runs_dir / f"{t['key']}.json").exists()]
+    done = {t["key"]: _load_record(runs_dir / f"{t['key']}.json", t["key"]) for t in tasks}
+    todo = [t for t in tasks if done[t["key"]] is None]
     executor = executor or SerialExecutor()
     t0 = time.perf_counter()
     bar = None
@@ -409,11 +499,12 @@ def run_montecarlo(
             "error": err,
         }
         atomic_write_json(runs_dir / f"{key}.json", record)
+        done[key] = record
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
-    records = [json.loads((runs_dir / f"{t['key']}.json").read_text()) for t in tasks]
+    records = [done[t["key"]] for t in tasks]
     names = list(controllers) + sorted(
         {t["controller"] for t in (extra_tasks or [])} - set(controllers)
     )

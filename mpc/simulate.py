@@ -15,6 +15,7 @@ from cpppms_ocp.compiled import BufferedFunction
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import check_number, checked_keywords
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Result, Status, save_folder
 
@@ -58,7 +59,9 @@ class SimulationResult(Result):
         Time of divergence (s).
     reason : str
     alloc_failures : int
-        Control steps whose allocation was not optimal.
+        Control steps whose allocation failed (INFEASIBLE or SOLVER_FAILED); steps
+        whose solver stopped at its iteration limit are counted in
+        ``metadata["iteration_limits"]``.
     metadata : dict
         Controller, gains, steps, hold, uncertainty, seed.
     """
@@ -145,6 +148,7 @@ class SimulationResult(Result):
         return cls(**arrays, **meta)
 
 
+@checked_keywords
 def simulate(
     plant_model: CpppmsModel,
     controller,
@@ -199,7 +203,8 @@ def simulate(
     substep : float
         RK4 substep of the plant (s).
     max_alloc_failures : int
-        Consecutive non-optimal allocations after which the run counts as diverged.
+        Consecutive failed allocations (INFEASIBLE or SOLVER_FAILED) after which the
+        run counts as diverged.
     progress : bool
         Show a tqdm progress bar.
 
@@ -209,8 +214,12 @@ def simulate(
         A diverging run stops cleanly with ``diverged = True``, the time and reason.
     """
     p = plant_model.params
-    t_final = p.t_final if t_final is None else float(t_final)
-    dt_log = p.dt_log if dt_log is None else float(dt_log)
+    t_final = p.t_final if t_final is None else check_number("t_final", t_final, unit="s", gt=0)
+    dt_log = p.dt_log if dt_log is None else check_number("dt_log", dt_log, unit="s", gt=0)
+    dt_control = check_number("dt_control", dt_control, unit="s", gt=0)
+    substep = check_number("substep", substep, unit="s", gt=0)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise OptionError(f"seed = {seed!r} must be an integer >= 0")
     n_log_every, n_ctrl_every = _check_timing(
         t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller
     )
@@ -240,13 +249,17 @@ def simulate(
             except (ValueError, FloatingPointError, ArithmeticError) as exc:
                 run.stop(t, f"controller failed: {exc}")
                 break
-            if cmd.status is not Status.OPTIMAL:
+            if cmd.status is Status.ITERATION_LIMIT:
+                # the solver's last iterate is applied: usable, not a failure, counted
+                run.iteration_limits += 1
+                fails_in_row = 0
+            elif cmd.status is not Status.OPTIMAL:
                 fails_in_row += 1
                 run.alloc_failures += 1
                 if fails_in_row >= max_alloc_failures:
                     run.stop(
                         t,
-                        f"allocation not optimal for {fails_in_row} consecutive steps "
+                        f"allocation failed for {fails_in_row} consecutive steps "
                         f"({cmd.status.value})",
                     )
                     break
@@ -281,6 +294,8 @@ def simulate(
         "seed": seed,
         "substep": plant.substep,
         "cable_law": p.cable_law,
+        # control steps whose solver stopped at its iteration limit (step applied)
+        "iteration_limits": run.iteration_limits,
         # extremes on the plant over every control interval (both ends), N and Pa
         **run.envelope(),
     }
@@ -297,10 +312,6 @@ def simulate(
 
 def _check_timing(t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller):
     """Validate the run's settings; returns (log every k steps, control every k steps)."""
-    if not t_final > 0:
-        raise OptionError(f"t_final = {t_final} s must be > 0")
-    if not dt_control > 0:
-        raise OptionError(f"dt_control = {dt_control} s must be > 0")
     if hold not in HOLDS:
         raise OptionError(f"hold = {hold!r} is not valid; valid holds: {', '.join(HOLDS)}")
     if uncertainty not in UNCERTAINTIES:
@@ -373,6 +384,7 @@ class _Run:
         self.T_lo, self.T_hi, self.P_lo, self.P_hi = np.inf, -np.inf, np.inf, -np.inf
         self.diverged, self.diverged_at, self.reason = False, None, ""
         self.alloc_failures = 0
+        self.iteration_limits = 0
 
     def initial_state(self, x0) -> np.ndarray:
         """``x0``, or the reference at t = 0 at the pressure the controller allocates."""

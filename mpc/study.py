@@ -28,15 +28,11 @@ from typing import Any
 
 import numpy as np
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib
-
+from cpppms_ocp.config import load_toml, table
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_json, atomic_write_text
 from cpppms_ocp.model import CpppmsModel
-from cpppms_ocp.options import option, options_class
+from cpppms_ocp.options import checked_keywords, option, options_class
 from cpppms_ocp.params import Params
 from cpppms_ocp.references import REFERENCES, make_reference
 from cpppms_ocp.results import Result, Status, save_folder
@@ -136,9 +132,7 @@ class StudyConfig:
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> StudyConfig:
         """Load ``[params]``, ``[study]`` and ``[controllers.NAME]`` from a TOML file."""
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(load_toml(path), source=str(path))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> StudyConfig:
@@ -149,10 +143,12 @@ class StudyConfig:
             raise OptionError(
                 f"{source}: unknown table(s) {unknown}; valid: params, study, controllers"
             )
-        params = Params.from_dict(data.get("params", {}))
-        study = StudySettings.from_mapping(data.get("study", {}), owner=f"{source}: [study]")
-        controllers = data.get("controllers") or copy.deepcopy(DEFAULT_CONTROLLERS)
+        params = Params.from_dict(table(data, "params", source))
+        study = StudySettings.from_mapping(table(data, "study", source), owner=f"{source}: [study]")
+        controllers = table(data, "controllers", source) or copy.deepcopy(DEFAULT_CONTROLLERS)
         for name, c in controllers.items():
+            if not isinstance(c, dict):
+                raise OptionError(f"{source}: [controllers.{name}] must be a table, got {c!r}")
             if c.get("kind") not in _KINDS:
                 raise OptionError(
                     f"{source}: controller {name!r} needs kind = one of {', '.join(_KINDS)}"
@@ -290,54 +286,78 @@ class StudyResult(Result):
         """Write the table, metrics, runs and (optionally) figures into ``folder``."""
         return write_study(self, save_folder(folder), figures=figures)
 
-    def table(self) -> tuple[list[str], list[list[str]]]:
-        """Header and rows of the Table III comparison (plus RMS, bounds, timing)."""
+    def table(self, numeric: bool = False) -> tuple[list[str], list[list]]:
+        """Header and rows of the Table III comparison (plus RMS, bounds, timing).
+
+        The first row is each run's outcome (``ran to the end`` or where and why it
+        diverged); the metrics of a diverged run are those up to its divergence, its
+        extremes included.
+
+        Parameters
+        ----------
+        numeric : bool
+            Metric cells as numbers (full precision; ``None`` where undefined) instead
+            of display text.
+
+        Returns
+        -------
+        (list of str, list of list)
+        """
         names = list(self.metrics)
         header = ["metric", "unit", *names]
-        rows = []
+        rows: list[list] = [["outcome", "-", *(_outcome(self.metrics[n]) for n in names)]]
         for label, key, unit in METRIC_ROWS:
             row = [label, unit]
             for n in names:
-                m = self.metrics[n]
-                row.append(_cell(m, key))
+                v = self.metrics[n][key]
+                row.append(_number(v) if numeric else _cell(key, v))
             rows.append(row)
         # (e_s - e_p) / e_p between each SMC and PD of the same tag
         for s_name, p_name in _pairs(names):
             for label, key, _ in METRIC_ROWS[:4]:
                 ms, mp = self.metrics[s_name], self.metrics[p_name]
                 if ms["diverged"] or mp["diverged"]:
-                    val = "n/a (diverged)"
+                    val = None if numeric else "n/a (diverged)"
                 else:
-                    val = f"{(ms[key] - mp[key]) / mp[key]:+.2f}"
+                    ratio = (ms[key] - mp[key]) / mp[key]
+                    val = ratio if numeric else f"{ratio:+.2f}"
                 row = [f"({label}) (e_s - e_p)/e_p: {s_name} vs {p_name}", "-"]
-                row += [val if n == s_name else "" for n in names]
+                row += [val if n == s_name else (None if numeric else "") for n in names]
                 rows.append(row)
         return header, rows
 
     def markdown(self) -> str:
+        """Table III as Markdown (display precision)."""
         header, rows = self.table()
         lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         return "\n".join(lines)
 
     def csv(self) -> str:
-        header, rows = self.table()
+        """Table III as CSV: the outcome row is text, every metric cell a number
+        (full precision) or empty."""
+        header, rows = self.table(numeric=True)
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(header)
-        w.writerows(rows)
+        for r in rows:
+            w.writerow(["" if v is None else (repr(v) if isinstance(v, float) else v) for v in r])
         return buf.getvalue()
 
 
-def _cell(m: dict[str, Any], key: str) -> str:
-    if m["diverged"] and key not in ("alloc_failures",):
-        if key == "max_angle_error":
-            return f"diverged at t = {m['diverged_at']:.3f} s"
-        if key == "max_angle_rate_error":
-            return m["reason"]
-        if key.startswith(("max_", "rms_")):
-            return "-"
-    v = m[key]
+def _outcome(m: dict[str, Any]) -> str:
+    if m["diverged"]:
+        return f"diverged at t = {m['diverged_at']:.3f} s: {m['reason']}"
+    return "ran to the end"
+
+
+def _number(v):
+    if v is None or isinstance(v, bool):
+        return None if v is None else int(v)
+    return v if isinstance(v, int) else float(v)
+
+
+def _cell(key: str, v) -> str:
     if isinstance(v, int):
         return str(v)
     if key.endswith("pressure") or key == "pressure_violation":
@@ -360,6 +380,7 @@ def _pairs(names: list[str]) -> list[tuple[str, str]]:
 
 
 # ----------------------------------------------------------------------------- runs
+@checked_keywords
 def simulate_settings(model, controller, settings: StudySettings, *, seed=None, progress=False):
     """:func:`~mpc.simulate.simulate` of ``controller`` on ``model`` with ``settings``.
 
@@ -409,6 +430,7 @@ def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
     return runs, mets
 
 
+@checked_keywords
 def run_compare(
     config: StudyConfig | None = None,
     out: str | os.PathLike | None = None,
@@ -479,6 +501,7 @@ RATE_CASES = (
 )
 
 
+@checked_keywords
 def run_rates(
     config: StudyConfig | None = None,
     out: str | os.PathLike | None = None,

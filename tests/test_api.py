@@ -15,7 +15,8 @@ import re
 import numpy as np
 import pytest
 
-from cpppms_ocp import CpppmsModel, Params, make_reference
+from cpppms_ocp import CpppmsError, CpppmsModel, Params, Result, make_reference
+from mpc import NMPCStats
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 MODEL = CpppmsModel()
@@ -61,6 +62,8 @@ def _params(obj):
 def has_options(obj) -> bool:
     if inspect.isclass(obj) and (issubclass(obj, BaseException) or obj.__init__ is object.__init__):
         return False
+    if inspect.isclass(obj) and (issubclass(obj, Result) or obj is NMPCStats):
+        return False  # result records: built by the toolkit, their fields are data
     ps = _params(obj)
     # ``**arrays`` of atomic_savez are data, not options
     return any(
@@ -99,6 +102,7 @@ SAMPLES = {
     "function": MODEL.cable_lengths,
     "path": "/nonexistent/never-written",
     "settings": None,
+    "value": 1.0,
 }
 
 
@@ -122,7 +126,7 @@ def test_unknown_keyword_is_rejected_by_name(qualname):
         if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty:
             assert p.name in SAMPLES, f"add a sample value for parameter {p.name!r}"
             args.append(SAMPLES[p.name])
-    with pytest.raises((TypeError, ValueError), match="bogus_option"):
+    with pytest.raises(CpppmsError, match="bogus_option"):  # not a bare TypeError
         obj(*args, bogus_option=1)
 
 

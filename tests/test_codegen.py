@@ -1,5 +1,6 @@
 """Generated C: compiles with -Wall -Wextra -Werror, reproduces Python (issue 7)."""
 
+import pathlib
 import shutil
 import subprocess
 
@@ -124,6 +125,23 @@ def test_generated_nmpc_matches_python(tmp_path):
     assert p.f_min <= T_lo and T_hi <= p.f_max
     bench = subprocess.run([str(out / "bench"), "50"], capture_output=True, text=True)
     assert bench.returncode == 0 and "sample_ms_median" in bench.stdout
+    # the package carries the libraries it links: copied elsewhere (the original
+    # folder gone), it builds and runs, and no path of this machine is in it
+    import casadi
+
+    moved = tmp_path / "elsewhere" / "pkg"
+    shutil.copytree(out, moved, symlinks=True)
+    shutil.rmtree(out)
+    subprocess.run(["make", "-C", str(moved), "clean"], check=True, capture_output=True)
+    build(moved)
+    demo = subprocess.run([str(moved / "demo")], capture_output=True, text=True, timeout=300)
+    assert demo.returncode == 0 and "QPs not optimal 0" in demo.stdout, demo.stderr
+    casadi_dir = str(pathlib.Path(casadi.__file__).parent)
+    texts = [f for f in moved.rglob("*") if f.suffix in (".c", ".h", ".md") or f.name == "Makefile"]
+    assert len(texts) > 10
+    for f in texts:
+        text = f.read_text(errors="ignore")
+        assert casadi_dir not in text and str(tmp_path) not in text, f.name
 
 
 def test_codegen_cli_and_bad_options(tmp_path, capsys):

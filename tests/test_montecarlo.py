@@ -125,9 +125,9 @@ def test_perturbations_are_seeded_and_bounded():
     b, fb = perturbed_params(p, {"E": 0.1, "m_u": 0.1}, 4)
     assert a == b and fa == fb
     assert 0.9 <= fa["E"] <= 1.1 and a.inertia[0] == pytest.approx(p.inertia[0] * fa["m_u"])
-    with pytest.raises(OptionError, match="cannot perturb 'phi'"):
+    with pytest.raises(OptionError, match="'phi' cannot be perturbed"):
         perturbed_params(p, {"phi": 0.1}, 0)
-    with pytest.raises(OptionError, match=r"must lie in \[0, 1\)"):
+    with pytest.raises(OptionError, match=r"E = 1.5 must be a fraction in \[0, 1\)"):
         perturbed_params(p, {"E": 1.5}, 0)
 
 

@@ -145,7 +145,7 @@ def test_bad_options_raise(model):
         NMPCController(model, mode="ipopt", hessian="bfgs")
     with pytest.raises(OptionError, match=r"tension_margin = 100 N must be in \[0, 95\) N"):
         NMPCController(model, tension_margin=100)
-    with pytest.raises(OptionError, match=r"pressure_margin = -1 Pa must be >= 0 Pa"):
+    with pytest.raises(OptionError, match=r"pressure_margin = -1 Pa must be >= 0"):
         NMPCController(model, pressure_margin=-1)
     with pytest.raises(OptionError, match=r"max_iter = 0 must be an integer >= 1"):
         NMPCController(model, mode="ipopt", max_iter=0)

@@ -243,7 +243,7 @@ def test_bad_configs_raise(model):
     with pytest.raises(OptionError, match=r"level = 'torque' is not valid"):
         PDController(model, level="torque")
     pd = PDController(model)
-    with pytest.raises(OptionError, match=r"dt_control = 0.0 s must be > 0"):
+    with pytest.raises(OptionError, match=r"dt_control = 0 s must be > 0"):
         simulate(model, pd, NOD, 1.0, 0.0)
     with pytest.raises(OptionError, match=r"hold = 'foh' is not valid; valid holds"):
         simulate(model, pd, NOD, 1.0, 1e-3, hold="foh")

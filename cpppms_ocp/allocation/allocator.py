@@ -121,13 +121,21 @@ class Allocator:
             raise SolverError(f"allocation failed at q = {q.tolist()}: {result.message}", result)
         return result
 
+    def _meets(self, w, residual) -> bool:
+        """``|H f - w|`` within tolerance, relative to the demand; False when any of
+        it is not finite (an overflowing demand is never met)."""
+        r_max = float(np.max(np.abs(residual)))
+        w_max = float(np.max(np.abs(w)))
+        tol = 1e3 * self.options.tol * max(1.0, w_max)
+        return math.isfinite(r_max) and math.isfinite(tol) and r_max <= tol
+
     def _status(self, w, attempt: Attempt, residual) -> Status:
         prob, tol = self.problem, self.options.tol
         y, out = attempt.y, attempt.out
-        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(out))):
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(out[: RECOVERY.size]))):
             return Status.SOLVER_FAILED
         in_bounds = bool(np.all(y >= prob.y_lo - 10 * tol) and np.all(y <= prob.y_hi + 10 * tol))
-        meets = float(np.linalg.norm(residual)) <= 1e3 * tol * max(1.0, float(np.linalg.norm(w)))
+        meets = self._meets(w, residual)
         if in_bounds and meets:
             return Status.OPTIMAL
         if in_bounds and (attempt.solver_ok or attempt.detail == "infeasible"):
@@ -149,7 +157,7 @@ class Allocator:
             method=self.name,
             w=w,
         )
-        if attempt.detail == "optimal" and math.isfinite(out.sum()):
+        if attempt.detail == "optimal" and math.isfinite(out.sum()) and self._meets(w, residual):
             # closed form: bounds and equality hold by construction; packed cost, norm
             active, message = prob.describe(y, residual, Status.OPTIMAL, 1e3 * tol)
             return AllocationResult(
@@ -169,7 +177,7 @@ class Allocator:
         return AllocationResult(
             **values,
             status=status,
-            residual_norm=math.sqrt(sum(r * r for r in residual.tolist())),
+            residual_norm=_norm(residual),
             active=active,
             message=message,
             cost=prob.cost(y),
@@ -191,3 +199,11 @@ def static_demand(model: CpppmsModel, q) -> np.ndarray:
     ndarray (4,)
     """
     return np.array(model.gravity(q).full()).ravel()
+
+
+def _norm(v: np.ndarray) -> float:
+    """Euclidean norm without overflow of the squares (inf only if an entry is)."""
+    scale = float(np.max(np.abs(v))) if v.size else 0.0
+    if scale == 0.0 or not math.isfinite(scale):
+        return scale
+    return scale * math.sqrt(sum((r / scale) ** 2 for r in v.tolist()))

@@ -46,7 +46,8 @@ class QPBackend(AllocationBackend):
                 {"h": ca.Sparsity.diag(6), "a": ca.Sparsity.dense(4, 6)},
                 {**backend_defaults(backend), **user},
             )
-        self._qp_fast = BufferedFunction(self._qp, via_call=backend == "hpipm")
+        with quiet_stdout():  # qpOASES prints its licence banner with its memory
+            self._qp_fast = BufferedFunction(self._qp, via_call=backend == "hpipm")
         self._qp_in = {n: i for i, n in enumerate(self._qp.name_in())}
         fixed = self._qp_fast.inputs
         fixed[self._qp_in["h"]][:] = problem.weights
@@ -54,6 +55,8 @@ class QPBackend(AllocationBackend):
         fixed[self._qp_in["lbx"]][:] = problem.y_lo
         fixed[self._qp_in["ubx"]][:] = problem.y_hi
         self._lv = least_violation_conic(backend, user)
+        with quiet_stdout():  # and the least-violation solver's, at its first solve
+            solve_least_violation(self._lv, ca.DM.zeros(4, 6), ca.DM.zeros(4), problem)
 
     @property
     def name(self) -> str:

@@ -158,8 +158,11 @@ class NMPCController:
             "sb": "yes",
             "max_iter": self.options.max_iter,
             "tol": 1e-6,
-            # exact Hessian of the expanded (SX) NLP: 5-8 iterations per sample;
-            # limited-memory needed 200 and more on the same samples
+            # exact Hessian: 5-8 iterations per sample; limited-memory needed 200 and
+            # more on the same samples. Through the mapped stage Functions (MX) by
+            # default: expanding the whole NLP to SX is about 2x faster per iteration
+            # but its Hessian takes about 0.4 GB and 3 s to build per stage
+            # (15.5 GB at N = 40), see options.expand_nlp
             "hessian_approximation": self.options.hessian,
             "warm_start_init_point": "yes",
             "mu_init": 1e-4,
@@ -170,7 +173,12 @@ class NMPCController:
             "nmpc_nlp",
             "ipopt",
             self.ocp.nlp(),
-            {"ipopt": ipopt, "expand": True, "print_time": False, "error_on_fail": False},
+            {
+                "ipopt": ipopt,
+                "expand": self.options.expand_nlp,
+                "print_time": False,
+                "error_on_fail": False,
+            },
         )
 
     def _qp_options(self) -> dict[str, Any]:
@@ -279,6 +287,12 @@ class NMPCController:
         self._plan = None  # the running plan (its layout depends on `inner`)
         self._t_last = None
         self.stats: list[NMPCStats] = []
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The current stage-wise plan ``w = [z_0, u_0, s_0, ..., z_N]`` (scaled, see
+        :class:`~mpc.nmpc.ocp.NMPCOcp`), a copy; None before the first sample."""
+        return None if self._w is None else self._w.copy()
 
     def set_winch_state(self, theta) -> None:
         """Set the winch angles (5,) the next sample starts from (rad)."""
@@ -432,8 +446,10 @@ class NMPCController:
                 pressure_violation=viol_P,
             )
         )
-        # an RTI step is usable even when its QP stopped at the iteration limit (the
-        # status is kept in self.stats); only a non-finite step counts as failed
+        # an RTI step is usable even when its QP stopped at the iteration limit: it is
+        # applied, and the command reports the QP's status (ITERATION_LIMIT, or
+        # SOLVER_FAILED for HPIPM's min_step/nan with a finite step); a non-finite
+        # step is not used
         ok = bool(np.all(np.isfinite(w_new))) and usable
         return ControlCommand(
             theta=theta,
@@ -442,7 +458,7 @@ class NMPCController:
             w=np.full(4, np.nan),
             pressure_ref=float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max)),
             tensions=np.array(self._tension_fast(w_new[nst : nst + nx]).full()).ravel(),
-            status=Status.OPTIMAL if ok else Status.SOLVER_FAILED,
+            status=status if ok else Status.SOLVER_FAILED,
             solve_time=elapsed,
             diagnostics={
                 "iterations": np.array([iters]),

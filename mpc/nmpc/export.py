@@ -12,8 +12,12 @@
     plan, one RTI step), ``<prefix>_filter`` (every control step), the plant.
 ``main.c``, ``demo.c``, ``bench.c``, ``Makefile``, ``README.md``
     CSV harness, closed loop in C, timing; ``make`` builds them with
-    ``gcc -std=c99 -O2 -Wall -Wextra -Werror`` against HPIPM and BLASFEO (by default
-    the copies CasADi ships; ``make HPIPM_INC=... HPIPM_LIB=...`` for others).
+    ``gcc -std=c99 -O2 -Wall -Wextra -Werror`` against HPIPM and BLASFEO.
+``lib/``, ``include/``
+    The HPIPM and BLASFEO that CasADi ships, copied into the package
+    (:func:`cpppms_ocp.codegen.bundle_hpipm`): the package builds and runs wherever
+    it is copied (rpath ``$ORIGIN/lib``); ``make HPIPM_DIR=/path`` links another
+    build.
 
 The API's memory is static. HPIPM allocates its workspace on every solve
 (``malloc`` in CasADi's generated call), which the README states.
@@ -23,12 +27,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import casadi as ca
-
 from cpppms_ocp.codegen import (
     CFLAGS,
     TIMING_C,
     CPackage,
+    bundle_hpipm,
     c_array,
     dense_function,
     harness_c,
@@ -38,6 +41,7 @@ from cpppms_ocp.codegen import (
 )
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
 from ..plant import Plant
@@ -46,6 +50,7 @@ from .controller import NMPCController
 __all__ = ["export_nmpc"]
 
 
+@checked_keywords
 def export_nmpc(
     out: str | Path = "build/nmpc",
     *,
@@ -111,17 +116,16 @@ def export_nmpc(
         "NPAR": ocp.n_par,
         "NREF": 8 * (ocp.N + 1),
     }
-    hpipm = (Path(ca.__file__).parent / "include", Path(ca.__file__).parent)
     texts = {
         f"{name}.h": _header(pkg, dims, ctrl, dt, reference.description),
         f"{name}.c": _source(pkg, dims, ctrl),
         "main.c": _harness(name),
         "demo.c": _demo(name, ctrl, dt),
         "bench.c": _bench(name, model.params),
-        "Makefile": makefile(name, hpipm=hpipm),
+        "Makefile": makefile(name, hpipm=True),
         "README.md": _readme(name, ctrl, dt),
     }
-    return pkg.write(out, texts)
+    return pkg.write(out, texts) + bundle_hpipm(out)
 
 
 # ----------------------------------------------------------------------------- C text

@@ -57,6 +57,10 @@ class NMPCOptions:
         IPOPT iteration limit (>= 1).
     hessian : {"exact", "limited-memory"}
         IPOPT's Hessian of the Lagrangian.
+    expand_nlp : bool
+        IPOPT mode: expand the whole NLP to SX. About 2x faster per iteration, but
+        building its exact Hessian takes about 0.4 GB and 3 s per stage (15.5 GB at
+        N = 40); the default differentiates through the mapped stage Functions.
     compile : bool or None
         Compile the RTI data Function with the system C compiler (default: if one
         is found).
@@ -96,6 +100,7 @@ class NMPCOptions:
     pressure_margin: float = option(1e3, ge=0.0, unit="Pa")
     max_iter: int = option(50, kind="int", ge=1)
     hessian: str = option("exact", kind="choice", choices=HESSIANS)
+    expand_nlp: bool = option(False, kind="bool")
     compile: bool | None = option(None, kind="bool", none_ok=True)
     generated_step: bool = option(True, kind="bool")
     initial_guess: str = option("reference", kind="choice", choices=("reference", "state"))

@@ -6,6 +6,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
 from .controller import NMPCController
@@ -13,6 +14,7 @@ from .controller import NMPCController
 __all__ = ["prediction_error"]
 
 
+@checked_keywords
 def prediction_error(
     model: CpppmsModel, substeps: int, *, samples: int = 5, seed: int = 3, dt: float = 0.01
 ) -> float:
