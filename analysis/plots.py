@@ -19,7 +19,9 @@ __all__ = ["design_figure", "new_figure", "save_figure", "study_figures", "works
 _SUBPLOTS = ("sharex", "sharey", "squeeze", "width_ratios", "height_ratios", "subplot_kw")
 
 
-def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots):
+def new_figure(
+    nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), layout="constrained", **subplots
+):
     """A figure and its axes, without pyplot (no backend, no global state).
 
     Parameters
@@ -28,6 +30,9 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots
         Grid of axes (``nrows = 0``: no axes).
     figsize : (float, float)
         Size in inches.
+    layout : str or None
+        Matplotlib layout engine; ``"constrained"`` (default) keeps colour bars,
+        labels and outside legends from overlapping.
     **subplots
         Passed to ``Figure.subplots`` (``sharex``, ``squeeze``, ...).
 
@@ -37,8 +42,10 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), **subplots
     """
     unknown = set(subplots) - set(_SUBPLOTS)
     if unknown:
-        raise unknown_names_error(unknown, "new_figure", ("nrows", "ncols", "figsize", *_SUBPLOTS))
-    fig = Figure(figsize=figsize)
+        raise unknown_names_error(
+            unknown, "new_figure", ("nrows", "ncols", "figsize", "layout", *_SUBPLOTS)
+        )
+    fig = Figure(figsize=figsize, layout=layout)
     if nrows == 0:
         return fig, None
     return fig, fig.subplots(nrows, ncols, **subplots)
@@ -115,7 +122,7 @@ def study_figures(runs: dict, out: Path) -> list[str]:
 
     def series(fig_id, title, getter, ylabels, fname):
         n = len(ylabels)
-        fig, axes = new_figure(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
+        fig, axes = new_figure(n, 1, figsize=(8.5, 1.9 * n + 0.6), sharex=True, squeeze=False)
         for name, res in runs.items():
             data = getter(res)
             for i in range(n):
@@ -127,7 +134,8 @@ def study_figures(runs: dict, out: Path) -> list[str]:
             axes[i, 0].grid(alpha=0.3)
         axes[-1, 0].set_xlabel("t (s)")
         axes[0, 0].set_title(f"Fig. {fig_id}: {title}")
-        axes[0, 0].legend(fontsize=7, loc="best")
+        # outside the axes: a legend inside covered the curves (Fig. 16)
+        fig.legend(*axes[0, 0].get_legend_handles_labels(), fontsize=7, loc="outside right upper")
         return save_figure(fig, out / fname)
 
     files += series(
@@ -185,11 +193,21 @@ def design_figure(res, out: Path) -> list[str]:
     list of str
         The files written (PNG and PDF).
     """
-    fig, ax = new_figure(figsize=(6, 5))
+    fig, ax = new_figure(figsize=(6, 5.6))
     cs = ax.contourf(res.nu, res.nu, res.index.T, levels=24, cmap="viridis")
     fig.colorbar(cs, ax=ax, label="k_r_bar (N m/rad)")
     ax.plot(res.nu, res.nu, "r-", lw=1.5, label="nu1 = nu2")
-    ax.plot(*res.best_any[:2], "w*", ms=12, label=f"best overall ({res.best_any[2]:.0f})")
+    # a white star vanished on the map's yellow: magenta with a black edge
+    ax.plot(
+        *res.best_any[:2],
+        marker="*",
+        ls="none",
+        color="magenta",
+        mec="k",
+        mew=1.0,
+        ms=15,
+        label=f"best overall ({res.best_any[2]:.0f})",
+    )
     ax.plot(*res.best_ordered[:2], "ro", ms=8, label=f"best nu1 <= nu2 ({res.best_ordered[2]:.0f})")
     if res.refined:
         ax.plot(*res.refined[:2], "r+", ms=12, mew=2, label="refined (SLSQP)")
@@ -197,7 +215,8 @@ def design_figure(res, out: Path) -> list[str]:
     ax.set_xlabel("nu1 (rad)")
     ax.set_ylabel("nu2 (rad)")
     ax.set_title("Fig. 4: global minimum torsional stiffness")
-    ax.legend(fontsize=7, loc="lower right")
+    # below the map: inside, the legend hid the optimum it marks
+    fig.legend(*ax.get_legend_handles_labels(), fontsize=7, loc="outside lower center", ncols=3)
     return save_figure(fig, out / "fig4_design", ("png", "pdf"))
 
 

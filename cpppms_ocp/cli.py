@@ -10,8 +10,10 @@ import argparse
 import contextlib
 import math
 import os
+import shutil
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -191,6 +193,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
     check_out(args.out)
+    if args.animate and not args.out:
+        raise OptionError("--animate needs --out (the animations go to OUT/animations/)")
     if args.controllers:
         names = [n.strip() for n in args.controllers.split(",")]
         unknown = sorted(set(names) - set(cfg.controllers))
@@ -221,6 +225,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(res.markdown())
     if args.out:
         print(f"\nwritten {len(res.files)} files to {args.out}")
+    if args.animate:
+        from analysis.view import animate_run
+
+        from .model import CpppmsModel
+
+        model = CpppmsModel(cfg.params)
+        for name, run in res.runs.items():
+            slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
+            path = Path(args.out) / "animations" / f"{slug}.gif"
+            t0 = time.perf_counter()
+            animate_run(run, path, model=model, progress=not args.quiet)
+            print(f"animation: {path} ({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
@@ -362,6 +378,52 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_animate(args: argparse.Namespace) -> int:
+    from analysis.view import ANIMATION_FORMATS, animate_run
+    from mpc.simulate import SimulationResult
+
+    from .model import CpppmsModel
+
+    out = Path(args.out)
+    if out.suffix not in ANIMATION_FORMATS:
+        raise OptionError(f"--out {args.out} must end in {' or '.join(ANIMATION_FORMATS)}")
+    if out.suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        raise OptionError(f"--out {args.out}: .mp4 needs ffmpeg on the PATH; write a .gif")
+    run_path = Path(args.run)
+    if not run_path.with_suffix(".npz").exists() or not run_path.with_suffix(".json").exists():
+        raise OptionError(
+            f"RUN {args.run}: a saved run is a .npz with its .json beside it "
+            "(cpppms compare --out D writes D/runs/*.npz)"
+        )
+    model = CpppmsModel(_load_params(args.config)) if args.config else None
+    check_out(str(out.parent) if str(out.parent) else ".", "--out")
+    try:
+        run = SimulationResult.load(run_path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise OptionError(f"RUN {args.run} cannot be read: {exc}") from None
+    t0 = time.perf_counter()
+    files = animate_run(
+        run, out, model=model, fps=args.fps, speedup=args.speedup, progress=not args.quiet
+    )
+    print(f"wrote {files[0]} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def cmd_pose(args: argparse.Namespace) -> int:
+    from analysis.view import pose_figure
+
+    from .model import CpppmsModel
+
+    model = CpppmsModel(_load_params(args.config))
+    q = model.check_q(np.array(args.q, dtype=float), "--q")
+    out = Path(args.out)
+    if out.suffix not in (".png", ".pdf", ".svg"):
+        raise OptionError(f"--out {args.out} must end in .png, .pdf or .svg")
+    check_out(str(out.parent) if str(out.parent) else ".", "--out")
+    print(f"wrote {pose_figure(model, q, out)[0]}")
+    return 0
+
+
 def _report(res, out, figures) -> int:
     """Print a result's summary; with ``out``, save its data and figures there."""
     print(res.summary())
@@ -454,6 +516,9 @@ def _add_compare(sub) -> None:
     p.add_argument("--seed", type=NATURAL)
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument(
+        "--animate", action="store_true", help="one 3-D GIF per controller in OUT/animations/"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
@@ -520,6 +585,36 @@ def _add_codegen(sub) -> None:
     p.set_defaults(func=cmd_codegen)
 
 
+def _add_animate(sub) -> None:
+    """The ``animate`` subcommand."""
+    p = sub.add_parser("animate", help="animate a saved run in 3-D (GIF, or MP4 with ffmpeg)")
+    p.add_argument("run", metavar="RUN", help="a saved run: D/runs/<name>.npz")
+    p.add_argument("--out", required=True, help="FILE.gif or FILE.mp4")
+    p.add_argument("--fps", type=POSITIVE, default=25.0, help="frames per second")
+    p.add_argument(
+        "--speedup", type=POSITIVE, default=1.0, help="simulated seconds per second shown"
+    )
+    p.add_argument("--config", help="TOML with [params] (default: the run's own)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_animate)
+
+
+def _add_pose(sub) -> None:
+    """The ``pose`` subcommand."""
+    p = sub.add_parser("pose", help="3-D picture at a pose with its allocation")
+    p.add_argument(
+        "--q",
+        nargs=4,
+        type=FINITE,
+        required=True,
+        metavar=("ALPHA", "BETA", "GAMMA", "H1"),
+        help="pose (rad, rad, rad, m)",
+    )
+    p.add_argument("--out", required=True, help="FILE.png, .pdf or .svg")
+    p.add_argument("--config", help="TOML file with a [params] table")
+    p.set_defaults(func=cmd_pose)
+
+
 def _add_montecarlo(sub) -> None:
     """The ``montecarlo`` subcommand."""
     p = sub.add_parser("montecarlo", help="robustness over uncertainty seeds and parameters")
@@ -556,6 +651,8 @@ def build_parser() -> argparse.ArgumentParser:
         _add_workspace,
         _add_codegen,
         _add_montecarlo,
+        _add_animate,
+        _add_pose,
     ):
         add(sub)
     return parser

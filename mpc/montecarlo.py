@@ -540,6 +540,19 @@ def _box_plots(res: MonteCarloResult, out: Path) -> list[str]:
         if data:
             ax.boxplot(data, tick_labels=labels)
             ax.set_yscale("log")
+        else:  # no run went to its end: say so rather than show empty axes
+            ax.text(
+                0.5,
+                0.5,
+                "no run ran to the end\n(every run diverged or failed)",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+                fontsize=8,
+                color="firebrick",
+            )
+            ax.set_xticks([])
+            ax.set_yticks([])
         ax.set_title(f"{key.replace('_', ' ')} ({unit})", fontsize=9)
         ax.tick_params(axis="x", labelrotation=30, labelsize=7)
     fig.suptitle("Monte-Carlo: runs that ran to the end")

@@ -294,6 +294,7 @@ def simulate(
         "seed": seed,
         "substep": plant.substep,
         "cable_law": p.cable_law,
+        "params": p.to_dict(),  # the plant's: a saved run can be redrawn (cpppms animate)
         # control steps whose solver stopped at its iteration limit (step applied)
         "iteration_limits": run.iteration_limits,
         # extremes on the plant over every control interval (both ends), N and Pa

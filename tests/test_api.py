@@ -103,6 +103,7 @@ SAMPLES = {
     "path": "/nonexistent/never-written",
     "settings": None,
     "value": 1.0,
+    "run": None,
 }
 
 
