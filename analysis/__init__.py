@@ -3,7 +3,10 @@ CPPPMS, and the figures."""
 
 from .design import DesignResult, design_sweep, refine_design
 from .stiffness import (
+    STIFFNESS_TERMS,
+    angle_stiffness,
     eigen_stiffness,
+    full_stiffness,
     global_stiffness_index,
     stiffness_matrix,
     torsional_stiffness_batch,
@@ -17,7 +20,10 @@ from .workspace import (
 )
 
 __all__ = [
+    "STIFFNESS_TERMS",
     "DesignResult",
+    "angle_stiffness",
+    "full_stiffness",
     "WorkspaceResult",
     "design_sweep",
     "dynamic_feasibility",

@@ -31,6 +31,9 @@ from cpppms_ocp.params import Params
 
 __all__ = [
     "DEFAULT_K_C",
+    "STIFFNESS_TERMS",
+    "angle_stiffness",
+    "full_stiffness",
     "eigen_stiffness",
     "global_stiffness_index",
     "stiffness_matrix",
@@ -280,3 +283,66 @@ def global_stiffness_index(params: Params, n=(13, 9, 9), nu=None, k_c=None) -> f
     kr = torsional_stiffness_batch(params, qs, nu, k_c)[:, 0]
     w = np.cos(qs[:, 1])
     return float(np.sum(kr * w) / np.sum(w))
+
+
+#: terms of :func:`full_stiffness`: the paper's elastic-only stiffness (Table I,
+#: Figs. 4-7) is ``("elastic", "spring")``
+STIFFNESS_TERMS = ("elastic", "geometric", "spring", "muscle", "gravity")
+
+
+@checked_keywords
+def full_stiffness(model: CpppmsModel, q, tensions, pressure, *, terms=STIFFNESS_TERMS):
+    """The static stiffness in the generalized coordinates with every term
+    (eq. 8-10 extended): ``K = -d(H f - g)/dq`` at rest, pulleys and pressure held.
+
+    - ``"elastic"``: the cables' axial stiffness, ``J_S^T diag(dT/dS) J_S``;
+    - ``"geometric"``: the cables' tension-dependent term ``sum_i T_i d^2 S_i/dq^2``;
+    - ``"spring"``: ``k_s`` on the h1 axis;
+    - ``"muscle"``: the muscle's pressure-dependent ``dF_m/dh1 = -6 a h1 (P - P0)``;
+    - ``"gravity"``: ``d^2 V/dq^2``.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    q : array (4,)
+        Pose (rad, rad, rad, m).
+    tensions : array (5,)
+        Cable tensions (N).
+    pressure : float
+        Muscle pressure (Pa).
+    terms : sequence of str
+        Which terms to add (a subset of :data:`STIFFNESS_TERMS`).
+
+    Returns
+    -------
+    ndarray (4, 4)
+        Units N m/rad (angle block), N/m (h1), N/rad (coupling).
+    """
+    unknown = sorted(set(terms) - set(STIFFNESS_TERMS))
+    if unknown:
+        raise ParameterError(f"terms {unknown} are not valid; valid: {', '.join(STIFFNESS_TERMS)}")
+    parts = model.stiffness(q, tensions, pressure)[1:]
+    K = sum(np.array(k.full()) for name, k in zip(STIFFNESS_TERMS, parts) if name in terms)
+    return 0.5 * (K + K.T)
+
+
+def angle_stiffness(K: np.ndarray) -> np.ndarray:
+    """Torsional eigen-stiffnesses (N m/rad, ascending) of a generalized stiffness
+    ``K`` (4, 4): the eigenvalues of its angle block with h1 eliminated (the Schur
+    complement, as in Table I's compliance inversion).
+
+    Parameters
+    ----------
+    K : ndarray (4, 4)
+        Stiffness in ``q = [alpha, beta, gamma, h1]``.
+
+    Returns
+    -------
+    ndarray (3,)
+    """
+    K = np.asarray(K, dtype=float)
+    if K.shape != (4, 4) or not np.all(np.isfinite(K)):
+        raise ModelInputError(f"K must be a finite 4x4 stiffness, got shape {K.shape}")
+    S = K[:3, :3] - np.outer(K[:3, 3], K[3, :3]) / K[3, 3]
+    return np.linalg.eigvalsh(0.5 * (S + S.T))

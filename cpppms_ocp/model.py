@@ -296,6 +296,7 @@ class CpppmsModel:
         self._support(v)
         self._valve(v)
         self._plant_ode(v)
+        self._stiffness(v)
         self._wrap_geometry(v)
         self._wrap_dynamics(v)
         self._wrap_actuators(v)
@@ -433,6 +434,32 @@ class CpppmsModel:
         v.dx = ode_expr(v.T_exact, v.f_p, v.dP)
         v.dx_s = ode_expr(v.T_smooth, v.f_p_s, v.dP_s)
 
+    def _stiffness(self, v) -> None:
+        """The static stiffness in the generalized coordinates, every term.
+
+        At rest (dq = 0) with the pulleys and the pressure held, the restoring
+        generalized force is ``r(q) = H(q) f(q) - g(q)``; ``K = -dr/dq``:
+
+        - cables, elastic: ``J_S^T diag(dT_i/dS_i) J_S`` (eq. 8-10; dT/dS = k_a - T/S
+          for the physical law, -(k_a + T/S) for the paper's),
+        - cables, geometric: ``sum_i T_i d^2 S_i / dq^2`` (tension-dependent),
+        - support: the spring ``k_s`` and the muscle's ``dF_m/dh1 = -6 a h1 (P - P0)``
+          (pressure-dependent) on the h1 axis,
+        - gravity: ``d^2 V/dq^2``.
+
+        Each part is affine in the tensions and the pressure.
+        """
+        p, q, T = self.params, v.q, v.T_in
+        k_a = p.E * p.A_a / v.S
+        dT_dS = k_a - T / v.S if p.cable_law == "physical" else -(k_a + T / v.S)
+        v.K_elastic = v.J_S.T @ ca.diag(dT_dS) @ v.J_S
+        v.K_geometric = sum(T[i] * ca.hessian(v.S[i], q)[0] for i in range(5))
+        e4 = ca.DM([[0.0], [0.0], [0.0], [1.0]])
+        v.K_spring = p.k_s * (e4 @ e4.T)
+        dFm_dh1 = ca.jacobian(v.F_m, q)[3]
+        v.K_muscle = dFm_dh1 * (e4 @ e4.T)
+        v.K_gravity = ca.hessian(v.V_pot, q)[0]
+
     def _fn(self, name, ins, outs, names_in, names_out, checks) -> ModelFunction:
         return ModelFunction(ca.Function(name, ins, outs, names_in, names_out), checks)
 
@@ -535,6 +562,16 @@ class CpppmsModel:
         )
         self.valve_mass_flow_smooth = fn(
             "valve_mass_flow_smooth", [P, U], [v.mdot_s], ["P", "U"], ["mdot"], [vP, v1]
+        )
+        # the static stiffness in q (see _stiffness), every term and the total
+        parts = [v.K_elastic, v.K_geometric, v.K_spring, v.K_muscle, v.K_gravity]
+        self.stiffness = fn(
+            "stiffness",
+            [q, T_in, P],
+            [ca.densify(sum(parts)), *(ca.densify(k) for k in parts)],
+            ["q", "T", "P"],
+            ["K", "K_elastic", "K_geometric", "K_spring", "K_muscle", "K_gravity"],
+            [vq, chk.vector(5), vP],
         )
         rate_in = ([q, dq, P, U], ["q", "dq", "P", "U"], [vq, vdq, vP, v1])
         self.pressure_rate = fn("pressure_rate", rate_in[0], [v.dP], rate_in[1], ["dP"], rate_in[2])

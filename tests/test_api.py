@@ -104,6 +104,11 @@ SAMPLES = {
     "settings": None,
     "value": 1.0,
     "run": None,
+    "tensions": [100.0] * 5,
+    "pressure": 3e5,
+    "nlp": None,
+    "solver": None,
+    "times": [0.0, 0.1],
 }
 
 

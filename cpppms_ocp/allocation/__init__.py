@@ -23,13 +23,19 @@ export.
 
 from .allocator import BACKENDS, Allocator, static_demand
 from .base import AllocationBackend, Attempt
+from .custom import OBJECTIVES, AllocationNLP, CustomBackend, builtin_objective
 from .kernels import closed_form_qp, least_violation_pdas
 from .options import METHODS, QP_BACKENDS, NLPOptions, QPOptions, RealtimeOptions
 from .problem import RECOVERY, AllocationProblem
 from .result import AllocationResult, AllocationStatus
+from .trajectory import TrajectoryAllocation, allocate_trajectory
 
 __all__ = [
     "BACKENDS",
+    "OBJECTIVES",
+    "AllocationNLP",
+    "CustomBackend",
+    "builtin_objective",
     "METHODS",
     "QP_BACKENDS",
     "RECOVERY",
@@ -42,6 +48,8 @@ __all__ = [
     "NLPOptions",
     "QPOptions",
     "RealtimeOptions",
+    "TrajectoryAllocation",
+    "allocate_trajectory",
     "closed_form_qp",
     "least_violation_pdas",
     "static_demand",

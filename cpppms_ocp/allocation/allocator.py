@@ -13,9 +13,10 @@ from ..model import CpppmsModel
 from ..options import unknown_names_error
 from ..results import Status
 from .base import AllocationBackend, Attempt
+from .custom import AllocationNLP, CustomBackend, builtin_objective
 from .kernels import check_vector
 from .nlp import NLPBackend
-from .options import METHODS, OPTIONS, Method
+from .options import METHODS, OPTIONS, Method, _Common
 from .problem import RECOVERY, AllocationProblem
 from .qp import QPBackend
 from .realtime import REALTIME, RealtimeBackend
@@ -69,8 +70,84 @@ class Allocator:
         self.model = model
         self.method = method
         self.options = cls(**options)
-        self.problem = AllocationProblem(model, self.options.weights)
-        self.backend = BACKENDS[method](self.problem, self.options)
+        objective = getattr(self.options, "objective", "l2")
+        if objective != "l2":
+            nlp = builtin_objective(model, objective, self.options.weights)
+            self.backend = CustomBackend(
+                nlp, None, None, name=f"nlp-{objective}", tol=self.options.tol
+            )
+            self.problem = self.backend.problem
+        else:
+            self.problem = AllocationProblem(model, self.options.weights)
+            self.backend = BACKENDS[method](self.problem, self.options)
+
+    @classmethod
+    def from_nlp(
+        cls,
+        nlp: AllocationNLP,
+        solver: str | None = None,
+        options: dict | None = None,
+        *,
+        name: str = "custom",
+        strict: bool = False,
+        tol: float = 1e-7,
+    ) -> Allocator:
+        """The allocator solving a user-written :class:`AllocationNLP`.
+
+        Parameters
+        ----------
+        nlp : AllocationNLP
+            The problem (with its objective set).
+        solver : str, optional
+            A ``casadi.nlpsol`` plugin (default ``"ipopt"``) or, for an LP or QP, a
+            ``casadi.qpsol`` plugin (default ``"highs"``).
+        options : dict, optional
+            Options of the solver plugin.
+        name : str
+            The method name in results.
+        strict : bool
+            Raise instead of returning a non-optimal result.
+        tol : float
+            Feasibility tolerance of the result check (scaled units).
+
+        Returns
+        -------
+        Allocator
+        """
+        if nlp._objective is None:
+            raise OptionError("no objective: call nlp.minimize(expr) first")
+        backend = CustomBackend(nlp, solver, options, name=name, tol=tol)
+        return cls.with_backend(nlp.model, backend, strict=strict, tol=tol)
+
+    @classmethod
+    def with_backend(
+        cls, model: CpppmsModel, backend: AllocationBackend, *, strict=False, tol=1e-9
+    ) -> Allocator:
+        """An allocator over a prebuilt backend (user-written NLPs,
+        :meth:`~cpppms_ocp.allocation.AllocationNLP.allocator`).
+
+        Parameters
+        ----------
+        model : CpppmsModel
+            The model.
+        backend : AllocationBackend
+            The backend.
+        strict : bool
+            Raise instead of returning a non-optimal result.
+        tol : float
+            Feasibility tolerance (scaled units).
+
+        Returns
+        -------
+        Allocator
+        """
+        self = cls.__new__(cls)
+        self.model = model
+        self.method = backend.method
+        self.options = _Common(strict=strict, tol=tol)
+        self.problem = backend.problem
+        self.backend = backend
+        return self
 
     @property
     def name(self) -> str:
@@ -91,7 +168,7 @@ class Allocator:
         """Forget the warm start."""
         self.backend.reset()
 
-    def solve(self, q, dq, w, strict: bool | None = None) -> AllocationResult:
+    def solve(self, q, dq, w, strict: bool | None = None, **parameters) -> AllocationResult:
         """Allocate for pose ``q`` (4,), velocity ``dq`` (4,) and demand ``w`` (4,).
 
         Parameters
@@ -105,6 +182,9 @@ class Allocator:
             Demanded generalized force (N m for the three angles, N along the support).
         strict : bool, optional
             Override the ``strict`` option for this call.
+        **parameters
+            Named parameters of a user-written or built-in NLP (e.g. ``previous``
+            of ``objective="smooth"``); other methods take none.
 
         Returns
         -------
@@ -114,7 +194,12 @@ class Allocator:
         dq = self.model.check_dq(dq)
         w = check_vector("w", w, 4)
         t0 = time.perf_counter()
-        attempt = self.backend.solve(q, dq, w)
+        if parameters and not hasattr(self.backend, "parameters"):
+            raise OptionError(
+                f"unknown option(s) {sorted(parameters)} for Allocator.solve of method "
+                f"{self.name!r}; it takes no parameters"
+            )
+        attempt = self.backend.solve(q, dq, w, **parameters)
         elapsed = time.perf_counter() - t0
         result = self._finish(w, attempt, elapsed)
         if (self.options.strict if strict is None else strict) and not result.success:
@@ -124,8 +209,8 @@ class Allocator:
     def _meets(self, w, residual) -> bool:
         """``|H f - w|`` within tolerance, relative to the demand; False when any of
         it is not finite (an overflowing demand is never met)."""
-        r_max = float(np.max(np.abs(residual)))
-        w_max = float(np.max(np.abs(w)))
+        r_max = max(abs(r) for r in residual.tolist())  # 4 entries: plain floats are fastest
+        w_max = max(abs(v) for v in w.tolist())
         tol = 1e3 * self.options.tol * max(1.0, w_max)
         return math.isfinite(r_max) and math.isfinite(tol) and r_max <= tol
 
@@ -146,28 +231,30 @@ class Allocator:
         prob, tol = self.problem, self.options.tol
         out, y = attempt.out, attempt.y
         residual = out[RECOVERY.residual]
-        values = dict(
-            tensions=out[RECOVERY.T],
-            theta=out[RECOVERY.theta],
-            pressure=float(out[RECOVERY.P]),
-            support_force=float(out[RECOVERY.f_p]),
-            residual=residual,
-            iterations=int(attempt.iterations),
-            solve_time=elapsed,
-            method=self.name,
-            w=w,
-        )
-        if attempt.detail == "optimal" and math.isfinite(out.sum()) and self._meets(w, residual):
-            # closed form: bounds and equality hold by construction; packed cost, norm
-            active, message = prob.describe(y, residual, Status.OPTIMAL, 1e3 * tol)
-            return AllocationResult(
-                **values,
-                status=Status.OPTIMAL,
-                residual_norm=float(out[REALTIME.norm]),
-                active=active,
-                message=message,
-                cost=float(out[REALTIME.cost]),
-            )
+        if attempt.detail == "optimal":
+            # closed form: the bounds hold by construction; the packed norm and cost.
+            # The balance is checked, relative to the demand: an overflowing demand
+            # passes the construction but not this
+            norm = float(out[REALTIME.norm])
+            w_max = max(abs(v) for v in w.tolist())
+            if norm <= 1e3 * tol * max(1.0, w_max) and math.isfinite(out.sum()):
+                active, message = prob.describe(y, residual, Status.OPTIMAL, 1e3 * tol)
+                return AllocationResult(
+                    tensions=out[RECOVERY.T],
+                    theta=out[RECOVERY.theta],
+                    pressure=float(out[RECOVERY.P]),
+                    support_force=float(out[RECOVERY.f_p]),
+                    status=Status.OPTIMAL,
+                    residual=residual,
+                    residual_norm=norm,
+                    active=active,
+                    iterations=int(attempt.iterations),
+                    solve_time=elapsed,
+                    message=message,
+                    method=self.name,
+                    cost=float(out[REALTIME.cost]),
+                    w=w,
+                )
         status = self._status(w, attempt, residual)
         active, message = prob.describe(y, residual, status, 1e3 * tol)
         if status is Status.SOLVER_FAILED and attempt.detail:
@@ -175,12 +262,20 @@ class Allocator:
         if status is not Status.OPTIMAL:
             self.backend.reset()
         return AllocationResult(
-            **values,
+            tensions=out[RECOVERY.T],
+            theta=out[RECOVERY.theta],
+            pressure=float(out[RECOVERY.P]),
+            support_force=float(out[RECOVERY.f_p]),
             status=status,
+            residual=residual,
             residual_norm=_norm(residual),
             active=active,
+            iterations=int(attempt.iterations),
+            solve_time=elapsed,
             message=message,
-            cost=prob.cost(y),
+            method=self.name,
+            cost=prob.cost(y) if attempt.cost is None else attempt.cost,
+            w=w,
         )
 
 

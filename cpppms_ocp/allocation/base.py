@@ -29,6 +29,9 @@ class Attempt:
     detail : str
         ``"optimal"`` when the closed form certifies optimality, ``"infeasible"``
         after a successful least-violation solve, else the solver's own status.
+    cost : float or None
+        The backend's own objective value (None: the default ``l2`` cost is
+        reported).
     """
 
     out: np.ndarray
@@ -36,6 +39,7 @@ class Attempt:
     iterations: int
     solver_ok: bool
     detail: str = ""
+    cost: float | None = None
 
 
 class AllocationBackend:

@@ -82,11 +82,18 @@ class NLPOptions(_Common):
         IPOPT convergence tolerance, > 0.
     ipopt_options : dict or None
         Further IPOPT options.
+    objective : {"l2", "max-tension", "margin", "smooth", "stiffness"}
+        The allocation's objective (:mod:`cpppms_ocp.allocation.custom`); the
+        others than ``"l2"`` are solved in the tensions and pressure directly (LPs
+        and QPs by HiGHS, ``"stiffness"`` by IPOPT).
     """
 
     max_iter: int = option(200, kind="int", ge=1)
     ipopt_tol: float = option(1e-12, gt=0.0)
     ipopt_options: dict | None = option(None, kind="mapping", none_ok=True)
+    objective: str = option(
+        "l2", kind="choice", choices=("l2", "max-tension", "margin", "smooth", "stiffness")
+    )
 
 
 OPTIONS = {"realtime": RealtimeOptions, "qp": QPOptions, "nlp": NLPOptions}

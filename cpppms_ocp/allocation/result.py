@@ -47,7 +47,8 @@ class AllocationResult(Result):
     method : str
         ``"nlp"``, ``"qp/<backend>"`` or ``"realtime"``.
     cost : float
-        Objective value ``1/2 sum w_i (y_i - 1)^2``.
+        Objective value: ``1/2 sum w_i (y_i - 1)^2``, or the objective of a
+        built-in or user-written NLP.
     w : ndarray (4,)
         The demanded generalized force.
     """

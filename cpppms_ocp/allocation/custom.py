@@ -1,0 +1,334 @@
+"""Allocation NLPs users write themselves, and the built-in objectives.
+
+:class:`AllocationNLP` is a builder on the model's CasADi symbols: the tensions
+``T`` (5, N) and the pressure ``P`` (Pa) are the decision variables, the pose ``q``,
+velocity ``dq`` and demand ``w`` are parameters, and the user adds an objective,
+constraints, extra variables (e.g. an epigraph variable) and named parameters (e.g.
+the previous allocation). The wrench balance ``H(q) f(T, P) = w`` and the bounds
+``f_min <= T <= f_max``, ``P_min <= P <= P_max`` are always part of the problem.
+:meth:`Allocator.from_nlp <cpppms_ocp.allocation.Allocator.from_nlp>` returns an
+:class:`~cpppms_ocp.allocation.Allocator`
+with the same ``solve`` and :class:`~cpppms_ocp.allocation.AllocationResult`; the
+problem is solved by ``casadi.qpsol`` (HiGHS) when it is an LP or a QP, else by
+``casadi.nlpsol`` (IPOPT by default), built once with the online data as parameters.
+
+Built-in objectives (:data:`OBJECTIVES`, ``Allocator(model, "nlp", objective=...)``)
+in the scaled variables ``y = [T / f_mean, P / P_mean]``:
+
+``"l2"``
+    ``1/2 sum_i w_i (y_i - 1)^2``, the default (the smoothed-law NLP of
+    :mod:`.nlp`).
+``"max-tension"``
+    minimise the largest tension (an LP with an epigraph variable).
+``"margin"``
+    maximise the smallest distance to any bound, each scaled by its range (the
+    optimally safe allocation; an LP).
+``"smooth"``
+    closest to the previous allocation (parameter ``previous``, default the last
+    solution; a QP).
+``"stiffness"``
+    maximise the torsional stiffness of the platform: ``log det`` of the angle block
+    of the full static stiffness (``CpppmsModel.stiffness``: elastic and geometric
+    cable terms, spring, muscle, gravity) after eliminating h1, a smooth concave
+    surrogate of its smallest eigenvalue (IPOPT).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..compiled import quiet_stdout
+from ..errors import ModelInputError, OptionError
+from ..model import CpppmsModel
+from ..options import checked_keywords
+from .base import AllocationBackend, Attempt
+from .kernels import check_vector, iterations_of
+from .problem import RECOVERY, AllocationProblem
+
+__all__ = ["OBJECTIVES", "AllocationNLP", "CustomBackend", "builtin_objective"]
+
+OBJECTIVES = ("l2", "max-tension", "margin", "smooth", "stiffness")
+
+
+class AllocationNLP:
+    """Builder of an allocation NLP on the model's symbols.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model (structure matrix, support force, bounds).
+
+    Attributes
+    ----------
+    T : casadi.SX (5,)
+        Cable tensions (N), decision variables.
+    P : casadi.SX
+        Muscle pressure (Pa), a decision variable.
+    q, dq, w : casadi.SX (4,)
+        Pose, velocity and demand: parameters of every solve.
+
+    Examples
+    --------
+    >>> nlp = AllocationNLP(model)                                 # doctest: +SKIP
+    >>> nlp.minimize(ca.sumsqr(nlp.T - 80.0))                      # doctest: +SKIP
+    >>> alloc = Allocator.from_nlp(nlp)                            # doctest: +SKIP
+    """
+
+    def __init__(self, model: CpppmsModel):
+        if not isinstance(model, CpppmsModel):
+            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
+        self.model = model
+        self.problem = AllocationProblem(model)
+        p = model.params
+        self._y = ca.SX.sym("y", 6)  # scaled: T / f_mean, P / P_mean
+        self.T = self._y[:5] * p.f_mean
+        self.P = self._y[5] * p.P_mean
+        self.q, self.dq, self.w = (self.problem.sym[k] for k in ("q", "dq", "w"))
+        self._extra: list[tuple[Any, float, float, float]] = []  # (sym, lb, ub, x0)
+        self._params: dict[str, tuple[Any, np.ndarray | None]] = {}
+        self._objective = None
+        self._g: list[tuple[Any, float, float]] = []
+
+    def variable(self, name: str, size: int = 1, *, lb=-np.inf, ub=np.inf, init=0.0):
+        """Add a decision variable (scaled to O(1) by the user).
+
+        Parameters
+        ----------
+        name : str
+            Its name.
+        size : int
+            Its length.
+        lb, ub : float
+            Bounds.
+        init : float
+            Initial guess.
+
+        Returns
+        -------
+        casadi.SX
+        """
+        x = ca.SX.sym(name, size)
+        self._extra.append((x, float(lb), float(ub), float(init)))
+        return x
+
+    def parameter(self, name: str, size: int = 1, default=None):
+        """Add a named parameter, given to every ``solve`` as a keyword.
+
+        Parameters
+        ----------
+        name : str
+            Its name (the keyword of ``Allocator.solve``).
+        size : int
+            Its length.
+        default : array, optional
+            The value when a solve does not give one; None: required.
+
+        Returns
+        -------
+        casadi.SX
+        """
+        if name in self._params or name in ("q", "dq", "w", "strict"):
+            raise OptionError(f"parameter name {name!r} is taken")
+        sym = ca.SX.sym(name, size)
+        value = None if default is None else np.asarray(default, dtype=float).reshape(size)
+        self._params[name] = (sym, value)
+        return sym
+
+    def minimize(self, expr) -> None:
+        """Set the objective (a scalar expression of the symbols)."""
+        expr = ca.SX(expr)
+        if expr.numel() != 1:
+            raise OptionError(f"the objective must be a scalar, got shape {expr.shape}")
+        self._objective = expr
+
+    def subject_to(self, expr, lb=-np.inf, ub=np.inf) -> None:
+        """Add constraints ``lb <= expr <= ub`` (elementwise).
+
+        Parameters
+        ----------
+        expr : casadi.SX
+            Expression of the symbols.
+        lb, ub : float
+            Bounds.
+        """
+        expr = ca.vec(ca.SX(expr))
+        self._g.append((expr, float(lb), float(ub)))
+
+    # ------------------------------------------------------------------ build
+    def _assemble(self):
+        prob = self.problem
+        H = self.model.structure_matrix(self.q)
+        f_p = self.model.support_force(self.q, self.P)
+        balance = H @ ca.vertcat(self.T, f_p) - self.w
+        extra = [x for x, *_ in self._extra]
+        x = ca.vertcat(self._y, *extra)
+        lbx = np.concatenate([prob.y_lo, *[np.full(v.numel(), lb) for v, lb, _, _ in self._extra]])
+        ubx = np.concatenate([prob.y_hi, *[np.full(v.numel(), ub) for v, _, ub, _ in self._extra]])
+        x0 = np.concatenate([prob.y_ref, *[np.full(v.numel(), i0) for v, _, _, i0 in self._extra]])
+        g = [balance] + [e for e, _, _ in self._g]
+        lbg = np.concatenate([np.zeros(4), *[np.full(e.numel(), lb) for e, lb, _ in self._g]])
+        ubg = np.concatenate([np.zeros(4), *[np.full(e.numel(), ub) for e, _, ub in self._g]])
+        par = ca.vertcat(self.q, self.dq, self.w, *[s for s, _ in self._params.values()])
+        return x, ca.vertcat(*g), par, (lbx, ubx, x0, lbg, ubg)
+
+
+class CustomBackend(AllocationBackend):
+    """The backend of a user-written (or built-in) allocation NLP.
+
+    Parameters
+    ----------
+    nlp : AllocationNLP
+        The problem.
+    solver : str or None
+        Solver plugin (see :meth:`Allocator.from_nlp`).
+    options : dict or None
+        Plugin options.
+    name : str
+        The method name in results.
+    tol : float
+        Feasibility tolerance (scaled units).
+    """
+
+    method = "custom"
+
+    @checked_keywords
+    def __init__(self, nlp: AllocationNLP, solver, options, *, name: str, tol: float):
+        super().__init__(nlp.problem, None)
+        self.nlp = nlp
+        self._name = name
+        fname = "alloc_" + "_".join(
+            filter(None, "".join(c if c.isalnum() else "_" for c in name).split("_"))
+        )
+        x, g, par, self._bounds = nlp._assemble()
+        f = nlp._objective
+        self._param_names = list(nlp._params)
+        linear = bool(ca.is_linear(g, x)) and bool(ca.is_quadratic(f, x))
+        self.kind = "qp" if linear else "nlp"
+        if self.kind == "qp":
+            plugin = solver or "highs"
+            opts = {"error_on_fail": False, **(options or {})}
+            if plugin == "highs":
+                opts.setdefault("highs", {"output_flag": False})
+            with quiet_stdout():
+                self._solver = ca.qpsol(fname, plugin, {"x": x, "p": par, "f": f, "g": g}, opts)
+        else:
+            plugin = solver or "ipopt"
+            opts = {"error_on_fail": False, "print_time": False, **(options or {})}
+            if plugin == "ipopt":
+                opts["ipopt"] = {
+                    "print_level": 0,
+                    "sb": "yes",
+                    "tol": 1e-10,
+                    "constr_viol_tol": 1e-10,
+                    "bound_relax_factor": 0.0,
+                    **opts.get("ipopt", {}),
+                }
+            self._solver = ca.nlpsol(fname, plugin, {"x": x, "p": par, "f": f, "g": g}, opts)
+        self.plugin = plugin
+        self._n_y = 6
+        self._last_y = None
+
+    @property
+    def name(self) -> str:
+        """The method's name in results."""
+        return f"{self._name}/{self.plugin}"
+
+    def reset(self) -> None:
+        """Forget the warm start and the previous solution."""
+        super().reset()
+        self._last_y = None
+
+    def parameters(self, values: dict[str, Any]) -> np.ndarray:
+        """The named parameters' values in order (defaults filled, checked)."""
+        unknown = sorted(set(values) - set(self._param_names))
+        if unknown:
+            raise OptionError(
+                f"unknown parameter(s) {unknown} of {self._name}; "
+                f"valid: {', '.join(self._param_names) or 'none'}"
+            )
+        out = []
+        p = self.problem.model.params
+        for name in self._param_names:
+            sym, default = self.nlp._params[name]
+            if name in values:
+                out.append(check_vector(name, values[name], sym.numel()))
+            elif name == "previous" and self._last_y is not None:  # the last allocation
+                out.append(self._last_y * np.r_[np.full(5, p.f_mean), p.P_mean])
+            elif default is not None:
+                out.append(default)
+            else:
+                raise ModelInputError(f"{self._name} needs the parameter {name!r}")
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def solve(self, q, dq, w, **parameters) -> Attempt:
+        """One solve; returns the recovery of the scaled solution."""
+        lbx, ubx, x0, lbg, ubg = self._bounds
+        par = np.concatenate([q, dq, w, self.parameters(parameters)])
+        args = dict(p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, x0=x0)
+        if self._warm is not None:
+            args.update(self._warm)
+        sol = self._solver(**args)
+        stats = self._solver.stats()
+        xs = np.array(sol["x"].full()).ravel()
+        y = xs[: self._n_y]
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(xs)))
+        if ok:
+            self._warm = {"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
+            self._last_y = y.copy()
+        else:
+            self._warm = None
+        out = self.problem.recover_numeric(q, dq, w, y)
+        detail = "" if ok else f"{self.plugin}: {stats.get('return_status', '')}"
+        cost = float(sol["f"])
+        return Attempt(out[: RECOVERY.size], y, iterations_of(stats), ok, detail, cost)
+
+
+def builtin_objective(model: CpppmsModel, objective: str, weights=None) -> AllocationNLP:
+    """The :class:`AllocationNLP` of a built-in objective (module docstring).
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model.
+    objective : {"max-tension", "margin", "smooth", "stiffness"}
+        Which one (``"l2"`` is the default NLP backend, not built here).
+    weights : array (6,), optional
+        Weights of ``"smooth"`` (cables 1-5, pressure), default ones.
+
+    Returns
+    -------
+    AllocationNLP
+    """
+    if objective not in OBJECTIVES or objective == "l2":
+        raise OptionError(
+            f"objective = {objective!r} is not valid here; valid: {', '.join(OBJECTIVES[1:])}"
+        )
+    nlp = AllocationNLP(model)
+    p = model.params
+    y = nlp._y
+    if objective == "max-tension":
+        t = nlp.variable("t_max", lb=0.0, init=1.0)  # scaled by f_mean
+        nlp.subject_to(y[:5] - t, ub=0.0)
+        nlp.minimize(t * p.f_mean)
+    elif objective == "margin":
+        lo, hi = nlp.problem.y_lo, nlp.problem.y_hi
+        m = nlp.variable("margin", lb=-1.0, ub=0.5, init=0.0)
+        span = ca.DM(hi - lo)
+        nlp.subject_to((y - ca.DM(lo)) / span - m, lb=0.0)
+        nlp.subject_to((ca.DM(hi) - y) / span - m, lb=0.0)
+        nlp.minimize(-m)
+    elif objective == "smooth":
+        prev = nlp.parameter("previous", 6, default=np.r_[np.full(5, p.f_mean), p.P_mean])
+        scale = ca.DM([p.f_mean] * 5 + [p.P_mean])
+        wts = ca.DM(np.ones(6) if weights is None else np.asarray(weights, dtype=float))
+        d = y - prev / scale
+        nlp.minimize(0.5 * ca.sum1(wts * d * d))
+    else:  # stiffness
+        K = model.stiffness(nlp.q, nlp.T, nlp.P)[0]
+        S = K[:3, :3] - K[:3, 3] @ K[3, :3] / K[3, 3]  # angles, h1 eliminated
+        scale = 1.0 / float(p.E * p.A_a * p.Rb**2)  # O(1) entries
+        nlp.minimize(-ca.log(ca.det(S * scale)))
+    return nlp

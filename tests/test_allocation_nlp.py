@@ -1,0 +1,190 @@
+"""Allocation NLPs users write themselves, the built-in objectives, and the
+stiffness with every term (issue 17)."""
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.optimize
+from conftest import random_poses
+
+from analysis import STIFFNESS_TERMS, angle_stiffness, full_stiffness
+from cpppms_ocp import ModelInputError, OptionError, Status, make_reference
+from cpppms_ocp.allocation import AllocationNLP, AllocationResult, Allocator
+
+
+@pytest.fixture(scope="module")
+def demands(model):
+    """100 random poses with demands made from admissible tensions and pressures."""
+    rng = np.random.default_rng(17)
+    p = model.params
+    out = []
+    for q in random_poses(rng, 100, h1=(0.36, 0.44)):
+        T = rng.uniform(p.f_min + 5, p.f_max - 5, 5)
+        P = rng.uniform(p.P_min + 1e4, p.P_max - 1e4)
+        H = np.array(model.structure_matrix(q).full())
+        w = H @ np.r_[T, float(model.support_force(q, P))]
+        out.append((q, w))
+    return out
+
+
+def lp(model, q, w, kind):
+    """The same LP by scipy's linprog (HiGHS through scipy), independently built."""
+    alloc = Allocator(model, "realtime", compile=False)
+    A, b = alloc.problem.constraints_numeric(q, w)
+    lo, hi = alloc.problem.y_lo, alloc.problem.y_hi
+    p = model.params
+    A_eq = np.hstack([A, np.zeros((4, 1))])
+    bounds = [(lo[i], hi[i]) for i in range(6)] + [(None, None)]
+    if kind == "max-tension":
+        c = np.r_[np.zeros(6), p.f_mean]  # t scaled by f_mean
+        A_ub = np.hstack([np.eye(6)[:5], -np.ones((5, 1))])
+        b_ub = np.zeros(5)
+    else:  # margin: max m, (y - lo)/span >= m, (hi - y)/span >= m
+        span = hi - lo
+        c = np.r_[np.zeros(6), -1.0]
+        A_ub = np.vstack(
+            [np.hstack([-np.diag(1 / span), np.ones((6, 1))]),
+             np.hstack([np.diag(1 / span), np.ones((6, 1))])]
+        )  # fmt: skip
+        b_ub = np.r_[-lo / span, hi / span]
+    res = scipy.optimize.linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b, bounds=bounds)
+    assert res.status == 0, res.message
+    return res.fun
+
+
+@pytest.mark.parametrize("kind", ["max-tension", "margin"])
+def test_lp_objectives_equal_an_independent_lp(model, demands, kind):
+    alloc = Allocator(model, "nlp", objective=kind)
+    for q, w in demands:
+        res = alloc.solve(q, np.zeros(4), w)
+        assert res.status is Status.OPTIMAL, res.message
+        p = model.params
+        if kind == "max-tension":
+            value = float(np.max(res.tensions))
+        else:
+            y = np.r_[res.tensions / p.f_mean, res.pressure / p.P_mean]
+            lo, hi = alloc.problem.y_lo, alloc.problem.y_hi
+            value = -float(np.min(np.minimum(y - lo, hi - y) / (hi - lo)))
+        assert value == pytest.approx(lp(model, q, w, kind), abs=1e-6)
+
+
+def test_smooth_stays_near_the_previous_allocation(model, demands):
+    alloc = Allocator(model, "nlp", objective="smooth")
+    q, w = demands[0]
+    first = alloc.solve(q, np.zeros(4), w)
+    second = alloc.solve(q, np.zeros(4), w)  # previous: the last solution
+    assert np.allclose(first.tensions, second.tensions, atol=1e-6)
+    given = alloc.solve(q, np.zeros(4), w, previous=np.r_[np.full(5, 150.0), 4e5])
+    assert given.status is Status.OPTIMAL
+    assert np.mean(given.tensions) > np.mean(first.tensions)  # pulled toward 150 N
+    with pytest.raises(OptionError, match=r"unknown parameter\(s\) \['bogus'\]"):
+        alloc.solve(q, np.zeros(4), w, bogus=1)
+    with pytest.raises(OptionError, match="takes no parameters"):
+        Allocator(model, "realtime").solve(q, np.zeros(4), w, previous=np.ones(6))
+
+
+def test_a_user_written_nlp(model, demands):
+    nlp = AllocationNLP(model)
+    target = nlp.parameter("target", 5, default=np.full(5, 80.0))
+    # a non-quadratic objective: IPOPT; closest to a target, pressure kept low
+    nlp.minimize(ca.sumsqr((nlp.T - target) / 10.0) + (nlp.P / 1e5) ** 4)
+    nlp.subject_to(nlp.T[0] - nlp.T[1], lb=-5.0, ub=5.0)
+    alloc = Allocator.from_nlp(nlp)
+    q = model.home
+    w = np.array(model.gravity(q).full()).ravel()  # symmetric: T1 = T2 is reachable
+    res = alloc.solve(q, np.zeros(4), w, target=np.full(5, 60.0))
+    assert isinstance(res, AllocationResult) and res.status is Status.OPTIMAL, res.message
+    assert abs(res.tensions[0] - res.tensions[1]) <= 5.0 + 1e-6
+    assert res.residual_norm < 1e-6 and res.method == "custom/ipopt"
+    quad = AllocationNLP(model)
+    quad.minimize(ca.sumsqr(quad.T - 100.0))
+    assert Allocator.from_nlp(quad).method == "custom"  # a QP: HiGHS
+    assert Allocator.from_nlp(quad).name == "custom/highs"
+    with pytest.raises(OptionError, match="no objective"):
+        Allocator.from_nlp(AllocationNLP(model))
+    with pytest.raises(ModelInputError, match="needs the parameter 'x'"):
+        n2 = AllocationNLP(model)
+        n2.parameter("x", 1)
+        n2.minimize(ca.sumsqr(n2.T))
+        Allocator.from_nlp(n2).solve(q, np.zeros(4), w)
+
+
+def restoring(model, q, theta, P):
+    H = np.array(model.structure_matrix(q).full())
+    T = np.array(model.tensions(q, np.zeros(4), theta).full()).ravel()
+    return (
+        H @ np.r_[T, float(model.support_force(q, P))] - np.array(model.gravity(q).full()).ravel()
+    )
+
+
+def test_full_stiffness_matches_finite_differences(model, rng):
+    p = model.params
+    for q in random_poses(rng, 10, h1=(0.35, 0.45)):
+        T = rng.uniform(p.f_min + 20, p.f_max - 20, 5)
+        P = rng.uniform(p.P_min, p.P_max)
+        theta = np.array(model.winch_angles(q, np.zeros(4), T).full()).ravel()
+        h = 1e-6
+        r = [restoring(model, q + h * e, theta, P) - restoring(model, q - h * e, theta, P)
+             for e in np.eye(4)]  # fmt: skip
+        J = np.column_stack(r) / (2 * h)
+        K = full_stiffness(model, q, T, P)
+        assert np.max(np.abs(K + J)) <= 1e-6 * np.max(np.abs(K))
+
+
+def test_the_terms_add_up_and_the_muscle_term_follows_the_pressure(model):
+    q = model.home
+    T = np.full(5, 100.0)
+    parts = {t: full_stiffness(model, q, T, 3e5, terms=(t,)) for t in STIFFNESS_TERMS}
+    np.testing.assert_allclose(sum(parts.values()), full_stiffness(model, q, T, 3e5), atol=1e-9)
+    p = model.params
+    h1 = q[3]
+    expected = -6 * p.a * h1 * (3e5 - p.P0)  # dF_m/dS = -6 a S (P - P0)
+    assert parts["muscle"][3, 3] == pytest.approx(expected, rel=1e-12)
+    assert full_stiffness(model, q, T, 4e5, terms=("muscle",))[3, 3] > parts["muscle"][3, 3]
+    # the geometric term grows with the tensions
+    g2 = full_stiffness(model, q, 2 * T, 3e5, terms=("geometric",))
+    np.testing.assert_allclose(g2, 2 * parts["geometric"], rtol=1e-12)
+    with pytest.raises(ValueError, match="terms"):
+        full_stiffness(model, q, T, 3e5, terms=("bogus",))
+
+
+def test_stiffness_aware_allocation_is_stiffer(model, demands):
+    stiff = Allocator(model, "nlp", objective="stiffness")
+    l2 = Allocator(model, "realtime")
+    for q, w in demands[:5]:
+        a, b = stiff.solve(q, np.zeros(4), w), l2.solve(q, np.zeros(4), w)
+        assert a.status is Status.OPTIMAL, a.message
+        ka = angle_stiffness(full_stiffness(model, q, a.tensions, a.pressure))
+        kb = angle_stiffness(full_stiffness(model, q, b.tensions, b.pressure))
+        assert np.prod(ka) >= np.prod(kb) * (1 - 1e-9)  # it maximises the determinant
+
+
+def test_trajectory_allocation_limits_rates_and_follows_the_valve(model):
+    from cpppms_ocp.allocation.trajectory import allocate_trajectory
+
+    circle = make_reference("circle")
+    times = np.linspace(0.0, 2.0, 21)
+    per_step = [
+        Allocator(model, "realtime").solve(
+            q, dq, np.array(model.inverse_dynamics(q, dq, a).full()).ravel()
+        )
+        for q, dq, a in zip(*circle.sample(times))
+    ]
+    rate_step = np.max(np.abs(np.diff([r.tensions for r in per_step], axis=0))) / 0.1
+    res = allocate_trajectory(model, circle, times, rate_max=0.6 * rate_step)
+    assert res.status is Status.OPTIMAL, res.message
+    assert np.max(res.residual) < 1e-8
+    assert res.max_tension_rate() <= 0.6 * rate_step * (1 + 1e-6)  # per-step: rate_step
+    p = model.params
+    qs, dqs, _ = circle.sample(times)
+    for k in range(len(times) - 1):  # the pressure moves only as the valve can move it
+        hi = float(model.pressure_rate(qs[k], dqs[k], res.pressure[k], p.U_max))
+        lo = float(model.pressure_rate(qs[k], dqs[k], res.pressure[k], -p.U_max))
+        assert lo - 1e-3 <= res.pressure_rate[k] <= hi + 1e-3
+    assert np.all((p.f_min - 1e-6 <= res.tensions) & (res.tensions <= p.f_max + 1e-6))
+    fast = allocate_trajectory(
+        model, make_reference("circle", period=0.15), np.linspace(0, 0.15, 16)
+    )
+    assert fast.status is Status.INFEASIBLE and "cannot be balanced" in fast.message
+    with pytest.raises(OptionError, match="equally spaced"):
+        allocate_trajectory(model, circle, [0.0, 0.1, 0.3])
