@@ -11,7 +11,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_savez"]
+__all__ = [
+    "atomic_savez",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "json_default",
+]
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -69,9 +75,7 @@ def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
     data : object
         JSON-serialisable data (numpy arrays and scalars allowed).
     """
-    atomic_write_text(
-        path, json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
-    )
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
 def atomic_savez(path: str | os.PathLike, **arrays: Any) -> None:
@@ -89,7 +93,19 @@ def atomic_savez(path: str | os.PathLike, **arrays: Any) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _json_default(obj: Any) -> Any:
+def json_default(obj: Any) -> Any:
+    """JSON for numpy arrays and scalars and paths (``json.dumps(default=...)``).
+
+    Parameters
+    ----------
+    obj : object
+        What ``json`` cannot serialise by itself.
+
+    Returns
+    -------
+    object
+        A list, a Python scalar or a string.
+    """
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, (np.floating, np.integer, np.bool_)):

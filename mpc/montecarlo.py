@@ -32,7 +32,7 @@ from cpppms_ocp._version import __version__
 from cpppms_ocp.config import load_toml
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.executor import Executor, SerialExecutor
-from cpppms_ocp.io import atomic_write_json, atomic_write_text
+from cpppms_ocp.io import atomic_write_json, atomic_write_text, json_default
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.params import Params
 from cpppms_ocp.results import Result, Status, save_folder
@@ -131,20 +131,10 @@ def run_key(controller: str, seed: int, config: dict[str, Any]) -> str:
     -------
     str
     """
-    text = json.dumps(config, sort_keys=True, default=_plain_json)
+    text = json.dumps(config, sort_keys=True, default=json_default)
     h = hashlib.sha256(text.encode()).hexdigest()[:16]
     slug = "".join(c if c.isalnum() else "_" for c in controller).strip("_")
     return f"{slug}_seed{seed:05d}_{h}"
-
-
-def _plain_json(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, tuple):
-        return list(obj)
-    raise TypeError(f"cannot hash a {type(obj).__name__} in a run configuration")
 
 
 def _load_record(path: Path, key: str) -> dict[str, Any] | None:

@@ -188,3 +188,32 @@ def test_trajectory_allocation_limits_rates_and_follows_the_valve(model):
     assert fast.status is Status.INFEASIBLE and "cannot be balanced" in fast.message
     with pytest.raises(OptionError, match="equally spaced"):
         allocate_trajectory(model, circle, [0.0, 0.1, 0.3])
+
+
+def test_improved_closed_form_against_the_qp_it_approximates(model):
+    """The improved closed form is the QP's optimum without an active bound, and a
+    feasible allocation no cheaper than the QP's otherwise; it may fail where the QP
+    succeeds, which it reports as a solver failure, never as infeasible."""
+    rng = np.random.default_rng(2)
+    p = model.params
+    cf, qp = Allocator(model, "closed-form"), Allocator(model, "realtime")
+    succeeded = with_bounds = 0
+    for _ in range(200):
+        q = np.r_[rng.uniform(-1, 1), rng.uniform(-0.6, 0.6, 2), rng.uniform(0.36, 0.44)]
+        near = rng.choice([p.f_min + 0.5, p.f_max - 0.5], 5)
+        T = np.where(rng.random(5) < 0.4, near, rng.uniform(p.f_min, p.f_max, 5))
+        P = rng.uniform(p.P_min, p.P_max)
+        H = np.array(model.structure_matrix(q).full())
+        w = H @ np.r_[T, float(model.support_force(q, P))]
+        a, b = cf.solve(q, np.zeros(4), w), qp.solve(q, np.zeros(4), w)
+        assert b.success
+        with_bounds += bool(b.active)
+        if not a.success:
+            assert a.status is Status.SOLVER_FAILED and "closed form" in a.message
+            continue
+        succeeded += 1
+        assert a.residual_norm < 1e-8
+        assert a.cost >= b.cost - 1e-9
+        if not b.active:
+            np.testing.assert_allclose(a.tensions, b.tensions, atol=1e-7)
+    assert with_bounds > 50 and succeeded >= 190  # measured: 199 of 200

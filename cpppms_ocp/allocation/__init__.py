@@ -25,7 +25,14 @@ from .allocator import BACKENDS, Allocator, static_demand
 from .base import AllocationBackend, Attempt
 from .custom import OBJECTIVES, AllocationNLP, CustomBackend, builtin_objective
 from .kernels import closed_form_qp, least_violation_pdas
-from .options import METHODS, QP_BACKENDS, NLPOptions, QPOptions, RealtimeOptions
+from .options import (
+    METHODS,
+    QP_BACKENDS,
+    ClosedFormOptions,
+    NLPOptions,
+    QPOptions,
+    RealtimeOptions,
+)
 from .problem import RECOVERY, AllocationProblem
 from .result import AllocationResult, AllocationStatus
 from .trajectory import TrajectoryAllocation, allocate_trajectory
@@ -45,6 +52,7 @@ __all__ = [
     "AllocationStatus",
     "Allocator",
     "Attempt",
+    "ClosedFormOptions",
     "NLPOptions",
     "QPOptions",
     "RealtimeOptions",

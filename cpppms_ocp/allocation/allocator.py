@@ -13,6 +13,7 @@ from ..model import CpppmsModel
 from ..options import unknown_names_error
 from ..results import Status
 from .base import AllocationBackend, Attempt
+from .closed_form import ClosedFormBackend
 from .custom import AllocationNLP, CustomBackend, builtin_objective
 from .kernels import check_vector
 from .nlp import NLPBackend
@@ -29,6 +30,7 @@ BACKENDS: dict[str, type[AllocationBackend]] = {
     "realtime": RealtimeBackend,
     "qp": QPBackend,
     "nlp": NLPBackend,
+    "closed-form": ClosedFormBackend,
 }
 
 
@@ -39,7 +41,9 @@ class Allocator:
     ``H(q) f = w`` with ``f = [T_1..T_5, f_p(P)]`` (eq. 44 and the index below it;
     :class:`AllocationProblem`). Three interchangeable methods return the same
     :class:`AllocationResult`: ``"realtime"`` (exact closed form, the default),
-    ``"qp"`` (``casadi.conic``) and ``"nlp"`` (IPOPT on the smoothed cable law).
+    ``"qp"`` (``casadi.conic``), ``"nlp"`` (IPOPT on the smoothed cable law, or a
+    built-in ``objective``) and ``"closed-form"`` (the improved closed form of the
+    cable-robot literature: fast, feasible when it succeeds, not always optimal).
     Infeasible demands give status ``INFEASIBLE`` with the least-violation
     allocation and a message naming what saturates; ``strict=True`` raises
     :class:`~cpppms_ocp.errors.SolverError` instead.
@@ -48,7 +52,7 @@ class Allocator:
     ----------
     model : CpppmsModel
         The model.
-    method : {"nlp", "qp", "realtime"}
+    method : {"nlp", "qp", "realtime", "closed-form"}
         Solver strategy. Default ``"realtime"``.
     **options
         The method's options: :class:`RealtimeOptions`, :class:`QPOptions` or

@@ -6,9 +6,16 @@ from typing import Literal, get_args
 
 from ..options import option, options_class
 
-__all__ = ["METHODS", "QP_BACKENDS", "NLPOptions", "QPOptions", "RealtimeOptions"]
+__all__ = [
+    "METHODS",
+    "QP_BACKENDS",
+    "ClosedFormOptions",
+    "NLPOptions",
+    "QPOptions",
+    "RealtimeOptions",
+]
 
-Method = Literal["nlp", "qp", "realtime"]
+Method = Literal["nlp", "qp", "realtime", "closed-form"]
 METHODS: tuple[str, ...] = get_args(Method)
 QPBackend = Literal["qpoases", "osqp", "hpipm", "qrqp", "daqp", "highs", "proxqp"]
 QP_BACKENDS: tuple[str, ...] = get_args(QPBackend)
@@ -96,4 +103,15 @@ class NLPOptions(_Common):
     )
 
 
-OPTIONS = {"realtime": RealtimeOptions, "qp": QPOptions, "nlp": NLPOptions}
+@options_class
+class ClosedFormOptions(_Common):
+    """Options of ``Allocator(model, "closed-form")`` (the improved closed form):
+    ``strict``, ``weights``, ``tol``, ``warm_start`` (unused: no iterations)."""
+
+
+OPTIONS = {
+    "realtime": RealtimeOptions,
+    "qp": QPOptions,
+    "nlp": NLPOptions,
+    "closed-form": ClosedFormOptions,
+}
