@@ -217,3 +217,25 @@ def test_improved_closed_form_against_the_qp_it_approximates(model):
         if not b.active:
             np.testing.assert_allclose(a.tensions, b.tensions, atol=1e-7)
     assert with_bounds > 50 and succeeded >= 190  # measured: 199 of 200
+
+
+def test_barycenter_against_the_margin_lp_it_approximates(model, demands):
+    """The mean of the admissible polygon's vertices is admissible, balances the
+    demand, and keeps a margin between 0 and the largest margin (the LP)."""
+    bary, lp_margin = Allocator(model, "barycenter"), Allocator(model, "nlp", objective="margin")
+    lo, hi = bary.problem.y_lo, bary.problem.y_hi
+    p = model.params
+
+    def margin(r):
+        y = np.r_[r.tensions / p.f_mean, r.pressure / p.P_mean]
+        return float(np.min(np.minimum(y - lo, hi - y) / (hi - lo)))
+
+    ratios = []
+    for q, w in demands:
+        a, b = bary.solve(q, np.zeros(4), w), lp_margin.solve(q, np.zeros(4), w)
+        assert a.status is Status.OPTIMAL and a.residual_norm < 1e-8, a.message
+        assert 0.0 <= margin(a) <= margin(b) + 1e-9
+        ratios.append(margin(a) / margin(b))
+    assert np.median(ratios) > 0.5  # measured on these demands: about 0.77
+    res = bary.solve(model.home, np.zeros(4), [0, 60, 0, 0])
+    assert res.status is Status.INFEASIBLE and "cable 5 at f_max 200 N" in res.message

@@ -13,7 +13,7 @@ from ..model import CpppmsModel
 from ..options import unknown_names_error
 from ..results import Status
 from .base import AllocationBackend, Attempt
-from .closed_form import ClosedFormBackend
+from .closed_form import BarycenterBackend, ClosedFormBackend
 from .custom import AllocationNLP, CustomBackend, builtin_objective
 from .kernels import check_vector
 from .nlp import NLPBackend
@@ -31,6 +31,7 @@ BACKENDS: dict[str, type[AllocationBackend]] = {
     "qp": QPBackend,
     "nlp": NLPBackend,
     "closed-form": ClosedFormBackend,
+    "barycenter": BarycenterBackend,
 }
 
 
@@ -43,7 +44,8 @@ class Allocator:
     :class:`AllocationResult`: ``"realtime"`` (exact closed form, the default),
     ``"qp"`` (``casadi.conic``), ``"nlp"`` (IPOPT on the smoothed cable law, or a
     built-in ``objective``) and ``"closed-form"`` (the improved closed form of the
-    cable-robot literature: fast, feasible when it succeeds, not always optimal).
+    cable-robot literature: fast, feasible when it succeeds, not always optimal)
+    and ``"barycenter"`` (the mean of the admissible polygon's vertices).
     Infeasible demands give status ``INFEASIBLE`` with the least-violation
     allocation and a message naming what saturates; ``strict=True`` raises
     :class:`~cpppms_ocp.errors.SolverError` instead.
@@ -52,7 +54,7 @@ class Allocator:
     ----------
     model : CpppmsModel
         The model.
-    method : {"nlp", "qp", "realtime", "closed-form"}
+    method : {"nlp", "qp", "realtime", "closed-form", "barycenter"}
         Solver strategy. Default ``"realtime"``.
     **options
         The method's options: :class:`RealtimeOptions`, :class:`QPOptions` or

@@ -1,4 +1,6 @@
-"""``method="closed-form"``: the improved closed-form force distribution (Pott et al.,
+"""The classic closed-form family: ``method="closed-form"`` and ``"barycenter"``.
+
+``"closed-form"``: the improved closed-form force distribution (Pott et al.,
 "A fast algorithm for force distribution of cable-driven parallel robots", 2009),
 generalized to the pressure and to weights.
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from .base import AllocationBackend, Attempt
 
-__all__ = ["ClosedFormBackend"]
+__all__ = ["BarycenterBackend", "ClosedFormBackend"]
 
 
 class ClosedFormBackend(AllocationBackend):
@@ -67,3 +69,70 @@ class ClosedFormBackend(AllocationBackend):
             free[worst] = False
         out = prob.recover_numeric(q, dq, w, np.clip(y, lo, hi) if not ok else y)
         return Attempt(out, y if ok else np.clip(y, lo, hi), 1, ok, "" if ok else detail)
+
+
+_I, _J = np.triu_indices(12, k=1)  # the 66 pairs of the 12 bound lines
+
+
+class BarycenterBackend(AllocationBackend):
+    """``method="barycenter"``: the barycentric force distribution (Mikelsons et al.,
+    "A real-time capable force calculation algorithm for redundant tendon-based
+    parallel manipulators", 2008), for the two-dimensional null space of this
+    platform.
+
+    The admissible allocations ``y = y_p + N z`` (N a basis of the null space of A,
+    ``lo <= y <= hi``) form a convex polygon in z. Its vertices are the feasible
+    intersections of pairs of bound lines; the allocation is their mean, a point far
+    from every bound without an optimisation. It approximates the LP of the largest
+    margin (``objective="margin"``): the mean of the vertices lies inside the
+    polygon, with a margin between 0 and the LP's. Infeasible demands get the
+    least-violation allocation (DAQP), as the realtime method does.
+
+    Parameters
+    ----------
+    problem : AllocationProblem
+        The problem.
+    options : object
+        Tolerance (``tol``).
+    """
+
+    method = "barycenter"
+
+    def __init__(self, problem, options):
+        super().__init__(problem, options)
+        from .kernels import least_violation_conic
+
+        self._lv = least_violation_conic("daqp")
+
+    def solve(self, q, dq, w) -> Attempt:
+        """The mean of the feasible polygon's vertices."""
+        import casadi as ca
+
+        from .kernels import iterations_of, solve_least_violation
+
+        prob = self.problem
+        A, b = prob.constraints_numeric(q, w)
+        lo, hi = prob.y_lo, prob.y_hi
+        y_p = np.linalg.lstsq(A, b, rcond=None)[0]
+        N = np.linalg.svd(A)[2][4:].T  # (6, 2) basis of the null space
+        # half-planes N z >= lo - y_p and N z <= hi - y_p, as rows G z <= h
+        G = np.vstack([-N, N])
+        h = np.r_[y_p - lo, hi - y_p]
+        # every pair of bound lines at once (Cramer's rule), the feasible crossings
+        g1, g2, h1, h2 = G[_I], G[_J], h[_I], h[_J]
+        det = g1[:, 0] * g2[:, 1] - g1[:, 1] * g2[:, 0]
+        ok = np.abs(det) > 1e-12
+        safe = np.where(ok, det, 1.0)
+        z = np.column_stack(
+            [(h1 * g2[:, 1] - g1[:, 1] * h2) / safe, (g1[:, 0] * h2 - h1 * g2[:, 0]) / safe]
+        )
+        inside = ok & np.all(z @ G.T <= h + 1e-9, axis=1)
+        if inside.any():
+            y = y_p + N @ z[inside].mean(axis=0)
+            out = prob.recover_numeric(q, dq, w, y)
+            return Attempt(out, y, 1, True, "")
+        y = np.array(solve_least_violation(self._lv, ca.DM(A), ca.DM(b), prob).full()).ravel()
+        ok = bool(self._lv.stats().get("success", False))
+        out = prob.recover_numeric(q, dq, w, y)
+        iterations = 1 + iterations_of(self._lv.stats())
+        return Attempt(out, y, iterations, ok, "infeasible" if ok else "daqp")
