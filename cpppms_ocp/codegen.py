@@ -28,6 +28,7 @@ from .options import checked_keywords
 __all__ = [
     "CFLAGS",
     "HPIPM_STATUS",
+    "QRQP_UNUSED",
     "CPackage",
     "bundle_hpipm",
     "c_array",
@@ -49,7 +50,10 @@ _SIG = re.compile(
     r"(static int \w+\(const casadi_real\*\* arg, casadi_real\*\* res, casadi_int\* iw, "
     r"casadi_real\* w, int mem\) \{)"
 )
-_REL = re.compile(r"(CASADI_SYMBOL_EXPORT void \w+_(?:release|decref|incref)\(int mem\) \{)")
+_REL = re.compile(
+    r"((?:CASADI_SYMBOL_EXPORT void \w+_(?:release|decref|incref)"
+    r"|(?:int|void) \w+_(?:init_mem|free_mem))\(int mem\) \{)"
+)
 
 
 # ----------------------------------------------------------------------------- patches
@@ -130,6 +134,14 @@ def hpipm_link_args() -> tuple[str, ...]:
     root = os.path.dirname(ca.__file__)
     return (f"-I{root}/include", f"-L{root}", "-lhpipm", "-lblasfeo", f"-Wl,-rpath,{root}")
 
+
+# CasADi runtime functions of sqpmethod with qrqp whose parameters go unused
+QRQP_UNUSED = {
+    "casadi_qp_work": ("p",),
+    "casadi_qrqp_print_header": ("d",),
+    "casadi_qrqp_print_colcomb": ("d", "j"),
+    "casadi_qrqp_print_iteration": ("d",),
+}
 
 # CasADi runtime functions of the HPIPM call whose parameters go unused
 HPIPM_UNUSED = {

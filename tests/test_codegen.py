@@ -159,3 +159,33 @@ def test_codegen_cli_and_bad_options(tmp_path, capsys):
     )
     assert (tmp_path / "pd" / "rig.h").exists()
     assert "make -C" in capsys.readouterr().out
+
+
+def test_a_user_written_allocation_nlp_as_c(tmp_path):
+    """AllocationNLP.export: the problem through CasADi's SQP + qrqp as C, built with
+    -Werror; the harness reproduces the Python Function and IPOPT's optimum."""
+    import casadi as ca
+
+    from cpppms_ocp.allocation import AllocationNLP, Allocator
+
+    model = CpppmsModel()
+    nlp = AllocationNLP(model)
+    target = nlp.parameter("target", 5, default=np.full(5, 80.0))
+    nlp.minimize(ca.sumsqr((nlp.T - target) / 10.0) + (nlp.P / 1e5) ** 4)
+    out = tmp_path / "nlp"
+    nlp.export(out, prefix="myalloc")
+    build(out)
+    rng = np.random.default_rng(5)
+    rows, fn = [], nlp.function()
+    ipopt = Allocator.from_nlp(nlp)
+    for _ in range(5):
+        q = np.r_[rng.uniform(-0.3, 0.3, 3), rng.uniform(0.38, 0.42)]
+        w = np.array(model.gravity(q).full()).ravel()
+        rows.append(np.r_[q, np.zeros(4), w, rng.uniform(60, 120, 5)])
+    c_out = run_harness(out, np.array(rows))
+    for row, c in zip(rows, c_out):
+        T, P = (np.array(v).ravel() for v in fn(row[:4], row[4:8], row[8:12], row[12:]))
+        np.testing.assert_allclose(c, np.r_[T, P], rtol=1e-10, atol=1e-8)
+        ref = ipopt.solve(row[:4], row[4:8], row[8:12], target=row[12:])
+        assert ref.success
+        np.testing.assert_allclose(T, ref.tensions, atol=1e-4)  # SQP and IPOPT agree
