@@ -227,13 +227,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(f"\nwritten {len(res.files)} files to {args.out}")
     if args.animate:
         from analysis.view import animate_run
+        from mpc.study import slug
 
         from .model import CpppmsModel
 
         model = CpppmsModel(cfg.params)
         for name, run in res.runs.items():
-            slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
-            path = Path(args.out) / "animations" / f"{slug}.gif"
+            path = Path(args.out) / "animations" / f"{slug(name)}.gif"
             t0 = time.perf_counter()
             animate_run(run, path, model=model, progress=not args.quiet)
             print(f"animation: {path} ({time.perf_counter() - t0:.1f} s)")
@@ -396,7 +396,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
             "(cpppms compare --out D writes D/runs/*.npz)"
         )
     model = CpppmsModel(_load_params(args.config)) if args.config else None
-    check_out(str(out.parent) if str(out.parent) else ".", "--out")
+    check_out(str(out.parent), "--out")
     try:
         run = SimulationResult.load(run_path)
     except (OSError, ValueError, KeyError) as exc:
@@ -419,7 +419,7 @@ def cmd_pose(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix not in (".png", ".pdf", ".svg"):
         raise OptionError(f"--out {args.out} must end in .png, .pdf or .svg")
-    check_out(str(out.parent) if str(out.parent) else ".", "--out")
+    check_out(str(out.parent), "--out")
     print(f"wrote {pose_figure(model, q, out)[0]}")
     return 0
 

@@ -133,8 +133,9 @@ def run_key(controller: str, seed: int, config: dict[str, Any]) -> str:
     """
     text = json.dumps(config, sort_keys=True, default=json_default)
     h = hashlib.sha256(text.encode()).hexdigest()[:16]
-    slug = "".join(c if c.isalnum() else "_" for c in controller).strip("_")
-    return f"{slug}_seed{seed:05d}_{h}"
+    from .study import slug
+
+    return f"{slug(controller)}_seed{seed:05d}_{h}"
 
 
 def _load_record(path: Path, key: str) -> dict[str, Any] | None:

@@ -47,6 +47,7 @@ __all__ = [
     "StudyResult",
     "StudySettings",
     "simulate_settings",
+    "slug",
     "make_controller",
     "metrics",
     "run_compare",
@@ -471,7 +472,7 @@ def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[st
     files += [str(out / "table.md"), str(out / "table.csv")]
     runs_dir = out / "runs"
     for name, res in result.runs.items():
-        files.append(res.save(runs_dir, _slug(name))[0])
+        files.append(res.save(runs_dir, slug(name))[0])
     atomic_write_json(
         out / "metrics.json",
         {
@@ -489,7 +490,18 @@ def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[st
     return files
 
 
-def _slug(name: str) -> str:
+def slug(name: str) -> str:
+    """A file-name stem for a controller name (``"smc (paper)"`` -> ``"smc__paper"``).
+
+    Parameters
+    ----------
+    name : str
+        The name.
+
+    Returns
+    -------
+    str
+    """
     return "".join(c if c.isalnum() else "_" for c in name).strip("_")
 
 
