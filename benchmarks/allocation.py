@@ -1,4 +1,5 @@
-"""Allocation cost per solve: realtime, QP backends and IPOPT on the same demands.
+"""Allocation cost per solve: realtime, QP backends, IPOPT and the classic closed-form
+family on the same demands.
 
 Usage::
 
@@ -53,6 +54,7 @@ def main(argv=None) -> int:
     methods = [("realtime", Allocator(model, "realtime"))]
     methods += [(f"qp/{b}", Allocator(model, "qp", backend=b)) for b in QP_BACKENDS]
     methods += [("nlp (ipopt)", Allocator(model, "nlp"))]
+    methods += [(m, Allocator(model, m)) for m in ("closed-form", "puncture", "barycenter")]
     floor = np.median(trivial_call_floor()) * 1e6
     stats = {}
     for name, alloc in methods:

@@ -219,6 +219,70 @@ def test_improved_closed_form_against_the_qp_it_approximates(model):
     assert with_bounds > 50 and succeeded >= 190  # measured: 199 of 200
 
 
+_MIN_NORM_QP = {}
+
+
+def min_norm_qp(A, b, lo, hi, weights):
+    """``min 1/2 sum w_i y_i^2`` s.t. ``A y = b``, ``lo <= y <= hi``, built here on
+    CasADi's qpOASES (an exact active-set QP solver none of the project's allocators
+    uses), independently of the project's problem code; returns its optimal value."""
+    if "solver" not in _MIN_NORM_QP:
+        y, Am, bm = ca.SX.sym("y", 6), ca.SX.sym("A", 4, 6), ca.SX.sym("b", 4)
+        wm = ca.SX.sym("w", 6)
+        qp = {"x": y, "p": ca.vertcat(ca.vec(Am), bm, wm),
+              "f": 0.5 * ca.dot(wm, y**2), "g": Am @ y - bm}  # fmt: skip
+        _MIN_NORM_QP["solver"] = ca.qpsol(
+            "min_norm", "qpoases", qp, {"printLevel": "none", "error_on_fail": True}
+        )
+    sol = _MIN_NORM_QP["solver"](
+        p=np.r_[A.ravel(order="F"), b, weights], lbx=lo, ubx=hi, lbg=0, ubg=0
+    )
+    return float(sol["f"])
+
+
+def test_puncture_against_the_min_norm_qp_it_approximates(model, demands):
+    """The puncture method is the minimum-norm QP's optimum when the minimum-norm
+    allocation is admissible, and otherwise an admissible allocation balancing the
+    demand whose cost is no lower than the QP's; where the improved closed form it
+    starts from fails, it says so as a solver failure."""
+    rng = np.random.default_rng(5)
+    p = model.params
+    pm = Allocator(model, "puncture")
+    lo, hi, wts = pm.problem.y_lo, pm.problem.y_hi, pm.problem.weights
+    near_bounds = []
+    for q in random_poses(rng, 200, h1=(0.36, 0.44)):
+        near = rng.choice([p.f_min + 0.5, p.f_max - 0.5], 5)
+        T = np.where(rng.random(5) < 0.4, near, rng.uniform(p.f_min, p.f_max, 5))
+        H = np.array(model.structure_matrix(q).full())
+        P = rng.uniform(p.P_min, p.P_max)
+        near_bounds.append((q, H @ np.r_[T, float(model.support_force(q, P))]))
+    ratios, failed, exact = [], 0, 0
+    for q, w in demands + near_bounds:
+        res = pm.solve(q, np.zeros(4), w)
+        if not res.success:
+            assert res.status is Status.SOLVER_FAILED and "puncture method" in res.message
+            failed += 1
+            continue
+        A, b = pm.problem.constraints_numeric(q, w)
+        y = np.r_[res.tensions / p.f_mean, res.pressure / p.P_mean]
+        assert np.all(y >= lo - 1e-12) and np.all(y <= hi + 1e-12)
+        assert res.residual_norm < 1e-8
+        assert res.cost == pytest.approx(0.5 * wts @ y**2, rel=1e-12)
+        best = min_norm_qp(A, b, lo, hi, wts)
+        assert res.cost >= best * (1 - 1e-9)
+        if not res.active:  # the minimum-norm allocation itself: the QP's optimum
+            assert res.cost == pytest.approx(best, rel=1e-9)
+            exact += 1
+        ratios.append(res.cost / best)
+    # measured on these 300 demands: 1 failure (the improved closed form's), the
+    # minimum-norm allocation admissible in 155; where it is not, the cost is
+    # 0.1 % above the QP's in the median and 20 % at most. The improved closed form
+    # alone (the segment's far end) fails this test.
+    punctured = [r for r in ratios if r > 1 + 1e-9]
+    assert failed <= 5 and exact > 50 and len(punctured) > 50
+    assert np.median(punctured) < 1.005 and max(punctured) < 1.3
+
+
 def test_barycenter_against_the_margin_lp_it_approximates(model, demands):
     """The mean of the admissible polygon's vertices is admissible, balances the
     demand, and keeps a margin between 0 and the largest margin (the LP)."""

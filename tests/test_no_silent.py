@@ -24,6 +24,7 @@ from cpppms_ocp import (
     Status,
     make_reference,
 )
+from cpppms_ocp.allocation import METHODS
 from cpppms_ocp.cli import main
 from cpppms_ocp.io import atomic_write_text
 from mpc import NMPCController, PDController, SlidingModeController, simulate
@@ -77,7 +78,7 @@ def test_model_function_call_is_validated_too():
 
 
 # ------------------------------------------------------------------ overflow
-@pytest.mark.parametrize("method", ["realtime", "qp", "nlp"])
+@pytest.mark.parametrize("method", METHODS)
 def test_an_overflowing_demand_is_never_optimal(method):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

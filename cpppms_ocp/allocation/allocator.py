@@ -13,7 +13,7 @@ from ..model import CpppmsModel
 from ..options import unknown_names_error
 from ..results import Status
 from .base import AllocationBackend, Attempt
-from .closed_form import BarycenterBackend, ClosedFormBackend
+from .closed_form import BarycenterBackend, ClosedFormBackend, PunctureBackend
 from .custom import AllocationNLP, CustomBackend, builtin_objective
 from .kernels import check_vector
 from .nlp import NLPBackend
@@ -31,6 +31,7 @@ BACKENDS: dict[str, type[AllocationBackend]] = {
     "qp": QPBackend,
     "nlp": NLPBackend,
     "closed-form": ClosedFormBackend,
+    "puncture": PunctureBackend,
     "barycenter": BarycenterBackend,
 }
 
@@ -44,8 +45,10 @@ class Allocator:
     :class:`AllocationResult`: ``"realtime"`` (exact closed form, the default),
     ``"qp"`` (``casadi.conic``), ``"nlp"`` (IPOPT on the smoothed cable law, or a
     built-in ``objective``) and ``"closed-form"`` (the improved closed form of the
-    cable-robot literature: fast, feasible when it succeeds, not always optimal)
-    and ``"barycenter"`` (the mean of the admissible polygon's vertices).
+    cable-robot literature: fast, feasible when it succeeds, not always optimal),
+    ``"puncture"`` (the puncture method: the minimum-norm allocation, or where its
+    segment to the improved closed form enters the bounds) and ``"barycenter"`` (the
+    mean of the admissible polygon's vertices).
     Infeasible demands give status ``INFEASIBLE`` with the least-violation
     allocation and a message naming what saturates; ``strict=True`` raises
     :class:`~cpppms_ocp.errors.SolverError` instead.
@@ -54,7 +57,7 @@ class Allocator:
     ----------
     model : CpppmsModel
         The model.
-    method : {"nlp", "qp", "realtime", "closed-form", "barycenter"}
+    method : {"nlp", "qp", "realtime", "closed-form", "puncture", "barycenter"}
         Solver strategy. Default ``"realtime"``.
     **options
         The method's options: :class:`RealtimeOptions`, :class:`QPOptions` or
@@ -265,6 +268,9 @@ class Allocator:
         active, message = prob.describe(y, residual, status, 1e3 * tol)
         if status is Status.SOLVER_FAILED and attempt.detail:
             message += f" ({attempt.detail})"
+        if not np.all(np.isfinite(out[: RECOVERY.size])):
+            demand = ", ".join(f"{v:.4g}" for v in w.tolist())
+            message += f"; no finite allocation for the demand w = [{demand}] (N m, N)"
         if status is not Status.OPTIMAL:
             self.backend.reset()
         return AllocationResult(
@@ -303,8 +309,11 @@ def static_demand(model: CpppmsModel, q) -> np.ndarray:
 
 
 def _norm(v: np.ndarray) -> float:
-    """Euclidean norm without overflow of the squares (inf only if an entry is)."""
+    """Euclidean norm without overflow of the squares; inf if an entry is not finite
+    (a residual that cannot be computed is not met)."""
     scale = float(np.max(np.abs(v))) if v.size else 0.0
-    if scale == 0.0 or not math.isfinite(scale):
+    if not math.isfinite(scale):
+        return math.inf
+    if scale == 0.0:
         return scale
     return scale * math.sqrt(sum((r / scale) ** 2 for r in v.tolist()))

@@ -15,7 +15,7 @@ __all__ = [
     "RealtimeOptions",
 ]
 
-Method = Literal["nlp", "qp", "realtime", "closed-form", "barycenter"]
+Method = Literal["nlp", "qp", "realtime", "closed-form", "puncture", "barycenter"]
 METHODS: tuple[str, ...] = get_args(Method)
 QPBackend = Literal["qpoases", "osqp", "hpipm", "qrqp", "daqp", "highs", "proxqp"]
 QP_BACKENDS: tuple[str, ...] = get_args(QPBackend)
@@ -105,9 +105,9 @@ class NLPOptions(_Common):
 
 @options_class
 class ClosedFormOptions(_Common):
-    """Options of ``Allocator(model, "closed-form")`` (the improved closed form) and
-    ``"barycenter"``: ``strict``, ``weights``, ``tol``, ``warm_start`` (unused: no
-    iterations)."""
+    """Options of ``Allocator(model, "closed-form")`` (the improved closed form),
+    ``"puncture"`` and ``"barycenter"``: ``strict``, ``weights``, ``tol``,
+    ``warm_start`` (unused: no iterations)."""
 
 
 OPTIONS = {
@@ -115,5 +115,6 @@ OPTIONS = {
     "qp": QPOptions,
     "nlp": NLPOptions,
     "closed-form": ClosedFormOptions,
+    "puncture": ClosedFormOptions,
     "barycenter": ClosedFormOptions,
 }
