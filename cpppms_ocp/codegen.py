@@ -330,10 +330,13 @@ class CPackage:
             files.append(str(out / fname))
         return files
 
-    def buffers(self) -> str:
-        """C: static argument, result and work arrays of every generated function."""
+    def buffers(self, exclude: Sequence[str] = ()) -> str:
+        """C: static argument, result and work arrays of every generated function but
+        the roles in ``exclude`` (called elsewhere, with their own arrays)."""
         parts = []
         for role, (na, nr, niw, nw) in self.sizes.items():
+            if role in exclude:
+                continue
             parts.append(
                 f"static const casadi_real* arg_{role}[{max(na, 1)}];\n"
                 f"static casadi_real* res_{role}[{max(nr, 1)}];\n"
@@ -515,7 +518,7 @@ TIMING_C = """static double now(void) {
 
 
 @checked_keywords
-def makefile(name: str, *, hpipm: bool = False) -> str:
+def makefile(name: str, *, hpipm: bool = False, objects: Sequence[str] = ()) -> str:
     """The package's Makefile: ``make`` builds ``harness``, ``demo`` and ``bench``
     with warnings as errors.
 
@@ -525,34 +528,47 @@ def makefile(name: str, *, hpipm: bool = False) -> str:
         Package prefix.
     hpipm : bool
         Link HPIPM and BLASFEO: by default the copies in the package's ``lib/`` and
-        ``include/`` (:func:`bundle_hpipm`, found at run time through
-        ``$ORIGIN/lib``); ``make HPIPM_DIR=/path`` takes a user's build (its
-        ``include/`` and ``lib/``) instead.
+        ``include/`` (:func:`bundle_hpipm`), found at run time through
+        ``$ORIGIN/lib``. ``make HPIPM_DIR=/path`` takes a user's build instead: its
+        libraries (``/path/lib``) and headers (anywhere under ``/path/include``) are
+        copied into ``lib/`` and ``include/`` first, so the programs still run from
+        the package's own folder.
+    objects : sequence of str
+        Further objects (file stems) of the library part, beside ``<name>`` and
+        ``<name>_casadi``.
 
     Returns
     -------
     str
     """
+    obj = " ".join(f"{o}.o" for o in (name, f"{name}_casadi", *objects))
     if not hpipm:
-        libs, extra_rule, note = "LDLIBS = -lm", "", ""
+        libs, deps, note, stamp_rule = "LDLIBS = -lm", "", "", ""
     else:
         note = (
             "\n# Links HPIPM and BLASFEO: the copies in lib/ and include/ (CasADi's) by"
-            "\n# default, or an optimised build with `make HPIPM_DIR=/path` (its include/,"
-            "\n# lib/). No path of the machine that generated the package is used."
+            "\n# default; `make HPIPM_DIR=/path` copies another build's libraries"
+            "\n# (/path/lib) and headers (under /path/include) into lib/ and include/ first."
+            "\n# No path of the machine that generated the package is used."
         )
         libs = (
             "HPIPM_DIR ?= .\n"
-            "ifeq ($(HPIPM_DIR),.)\n"
-            "HPIPM_RPATH = $$ORIGIN/lib\n"
-            "else\n"
-            "HPIPM_RPATH = $(abspath $(HPIPM_DIR))/lib\n"
-            "endif\n"
-            "LDLIBS = -L$(HPIPM_DIR)/lib -lhpipm -lblasfeo -Wl,-rpath,'$(HPIPM_RPATH)' -lm"
+            "CPPFLAGS = -Iinclude\n"
+            "LDLIBS = -Llib -lhpipm -lblasfeo -Wl,-rpath,'$$ORIGIN/lib' -lm\n"
+            "ifneq ($(HPIPM_DIR),.)\n"
+            "STAMP = lib/.user-hpipm\n"
+            "endif"
         )
-        extra_rule = (
-            f"{name}_casadi.o: {name}_casadi.c {name}_casadi.h\n"
-            "\t$(CC) $(CFLAGS) -I$(HPIPM_DIR)/include -c $< -o $@\n\n"
+        deps = " $(STAMP)"
+        stamp_rule = (
+            "lib/.user-hpipm: FORCE\n"
+            "\tcp -L $(HPIPM_DIR)/lib/libhpipm.so lib/libhpipm.so\n"
+            "\tcp -L $(HPIPM_DIR)/lib/libblasfeo.so lib/libblasfeo.so\n"
+            "\tcp -L $(HPIPM_DIR)/lib/libblasfeo.so lib/libblasfeo.so.0\n"
+            "\tfind $(HPIPM_DIR)/include \\( -name 'hpipm*.h' -o -name 'blasfeo*.h' \\) "
+            "-exec cp {} include/ \\;\n"
+            "\techo $(HPIPM_DIR) > $@\n\n"
+            "FORCE:\n\n"
         )
     programs = "".join(
         f"{prog}: {src}.o $(OBJ)\n\t$(CC) $(CFLAGS) $^ -o $@ $(LDLIBS)\n\n"
@@ -563,15 +579,15 @@ def makefile(name: str, *, hpipm: bool = False) -> str:
 CC ?= gcc
 CFLAGS ?= {CFLAGS}
 {libs}
-OBJ = {name}.o {name}_casadi.o
+OBJ = {obj}
 
 all: harness demo bench
 
-{extra_rule}%.o: %.c {name}.h {name}_casadi.h
-\t$(CC) $(CFLAGS) -c $< -o $@
+{stamp_rule}%.o: %.c $(wildcard *.h){deps}
+\t$(CC) $(CFLAGS) $(CPPFLAGS) -c $< -o $@
 
 {programs}clean:
 \trm -f *.o harness demo bench
 
-.PHONY: all clean
+.PHONY: all clean{" FORCE" if hpipm else ""}
 """

@@ -28,7 +28,14 @@ import numpy as np
 
 from .options import checked_keywords
 
-__all__ = ["BufferedFunction", "cache_dir", "compile_function", "have_compiler", "quiet_stdout"]
+__all__ = [
+    "BufferedFunction",
+    "cache_dir",
+    "compile_function",
+    "compile_sources",
+    "have_compiler",
+    "quiet_stdout",
+]
 
 
 @contextlib.contextmanager
@@ -141,6 +148,73 @@ def compile_function(
                 raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
             os.replace(out, lib)  # atomic: concurrent processes never load a partial file
     return ca.external(name, str(lib)) if load else lib
+
+
+@checked_keywords
+def compile_sources(
+    name: str,
+    sources: dict[str, str],
+    *,
+    flags: tuple[str, ...] = ("-O2",),
+    cc: str | None = None,
+    link: tuple[str, ...] = (),
+) -> Path:
+    """Compile C sources (file name to text; the ``.c`` files are compiled, the
+    others are headers beside them) into one shared library, cached by the hash of
+    every text, the compiler, its flags and the CasADi version.
+
+    Parameters
+    ----------
+    name : str
+        Stem of the library's file name.
+    sources : dict of str to str
+        The files.
+    flags : tuple of str
+        Compiler optimisation flags.
+    cc : str, optional
+        C compiler; ``$CC`` or ``gcc`` by default.
+    link : tuple of str
+        Extra compiler arguments after the sources: include folders and libraries.
+
+    Returns
+    -------
+    Path
+        The library.
+    """
+    cc = cc or os.environ.get("CC", "gcc")
+    if not have_compiler(cc):
+        raise RuntimeError(f"no C compiler {cc!r} on the PATH; install gcc or set CC")
+    digest = hashlib.sha256()
+    for fname in sorted(sources):
+        digest.update(fname.encode() + b"\0" + sources[fname].encode() + b"\0")
+    digest.update(" ".join((cc, *flags, *link)).encode() + ca.__version__.encode())
+    lib = cache_dir() / f"{name}_{digest.hexdigest()[:16]}.so"
+    if not lib.exists():
+        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+            for fname, text in sources.items():
+                (Path(tmp) / fname).write_text(text)
+            c_files = [str(Path(tmp) / f) for f in sorted(sources) if f.endswith(".c")]
+            out = Path(tmp) / lib.name
+            proc = subprocess.run(
+                [
+                    cc,
+                    *flags,
+                    "-shared",
+                    "-fPIC",
+                    f"-I{tmp}",
+                    *c_files,
+                    "-o",
+                    str(out),
+                    *link,
+                    "-lm",
+                ],
+                capture_output=True,
+                text=True,
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
+            os.replace(out, lib)  # atomic: concurrent processes never load a partial file
+    return lib
 
 
 class BufferedFunction:

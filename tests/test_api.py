@@ -100,6 +100,7 @@ SAMPLES = {
     "hold": "zoh",
     "default": 0.0,
     "function": MODEL.cable_lengths,
+    "sources": {},
     "path": "/nonexistent/never-written",
     "settings": None,
     "value": 1.0,

@@ -85,21 +85,42 @@ def test_rti_and_ipopt_agree_on_an_easy_reference(model):
     np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-2)
 
 
-def test_generated_rti_step_matches_the_casadi_plugin(model):
-    """The RTI step as generated C (data and HPIPM, with the codegen patch) gives the
-    plugin's answer, on a sequence of samples (a stale result would fail)."""
-    gen = NMPCController(model, horizon=8, inner="none", compile=True)
-    plug = NMPCController(model, horizon=8, inner="none", compile=False)
+TIGHT = {**{f"qp_tol_{k}": 1e-10 for k in ("stat", "eq", "ineq", "comp")}, "qp_iter_max": 100}
+
+
+@pytest.mark.parametrize("cond", [0, 4])
+def test_rti_step_in_c_matches_the_casadi_plugin(model, cond):
+    """The RTI step in C (QP data straight into HPIPM's OCP QP, the initial state
+    eliminated, one-sided rows masked, optionally partially condensed) solves the
+    same QP as CasADi's HPIPM plugin on the full sparse QP: converged tightly, the
+    same step, on a sequence of samples (a stale result would fail)."""
+    gen = NMPCController(model, horizon=8, inner="none", qp_cond_horizon=cond, **TIGHT)
+    plug = NMPCController(model, horizon=8, inner="none", compile=False, **TIGHT)
     assert gen.generated and not plug.generated
     x = np.concatenate([*NOD(0.0)[:2], [299561.5]])
     for k in range(4):
         t = 0.01 * k
         a, b = gen.step(t, x, NOD), plug.step(t, x, NOD)
-        np.testing.assert_allclose(a.dtheta, b.dtheta, rtol=1e-6, atol=1e-8)
-        np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-8)
-        assert gen.stats[-1].iterations == plug.stats[-1].iterations
-        assert gen.stats[-1].status == plug.stats[-1].status == "optimal"
+        np.testing.assert_allclose(a.dtheta, b.dtheta, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-9)
+        np.testing.assert_allclose(gen.plan, plug.plan, rtol=1e-7, atol=1e-9)
+        # the plugin's QP (every state boxed at +-1e8) stalls near 1e-10; the C step
+        # converges in 7-8 iterations
+        assert gen.stats[-1].status == "optimal" and gen.stats[-1].iterations < 15
         x = x + np.r_[x[4:8], np.zeros(5)] * 0.01  # a new state each sample
+
+
+def test_rti_step_in_c_at_the_default_tolerances(model):
+    """At the RTI's default tolerances the two agree to those tolerances."""
+    gen = NMPCController(model, horizon=8, inner="none")
+    plug = NMPCController(model, horizon=8, inner="none", compile=False)
+    x = np.concatenate([*NOD(0.0)[:2], [299561.5]])
+    for k in range(4):
+        a, b = gen.step(0.01 * k, x, NOD), plug.step(0.01 * k, x, NOD)
+        np.testing.assert_allclose(a.dtheta, b.dtheta, rtol=1e-3, atol=1e-4)
+        assert gen.stats[-1].status == plug.stats[-1].status == "optimal"
+        assert abs(gen.stats[-1].iterations - plug.stats[-1].iterations) <= 2
+        x = x + np.r_[x[4:8], np.zeros(5)] * 0.01
 
 
 def test_hpipm_patch_refuses_unknown_code():

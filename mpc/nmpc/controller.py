@@ -3,7 +3,6 @@ runtime state (plan, multipliers, winch state) of one closed loop."""
 
 from __future__ import annotations
 
-import ctypes
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -12,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.allocation import Allocator
-from cpppms_ocp.codegen import HPIPM_STATUS, hpipm_codegen_patch, hpipm_link_args
+from cpppms_ocp.codegen import HPIPM_STATUS
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler, quiet_stdout
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
@@ -21,6 +20,7 @@ from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Status
 
 from ..controllers import ControlCommand
+from .native import NativeRTI
 from .ocp import NMPCOcp, shift_plan
 from .options import NMPCOptions
 from .safety import inner_loop, plan_filter
@@ -200,13 +200,14 @@ class NMPCController:
         elif backend == "hpipm":
             qp_opts.update(self.ocp.hpipm_structure())
             # RTI needs a good step, not 1e-8 optimality of one linearisation
+            o = self.options
             qp_opts["hpipm"] = {
-                "iter_max": 30,
-                "mode": "speed",
-                "res_g_max": 1e-5,
-                "res_b_max": 1e-7,
-                "res_d_max": 1e-7,
-                "res_m_max": 1e-6,
+                "iter_max": o.qp_iter_max,
+                "mode": o.qp_mode,
+                "res_g_max": o.qp_tol_stat,
+                "res_b_max": o.qp_tol_eq,
+                "res_d_max": o.qp_tol_ineq,
+                "res_m_max": o.qp_tol_comp,
             }
         return qp_opts
 
@@ -265,16 +266,11 @@ class NMPCController:
         )
 
     def _build_generated_step(self) -> None:
-        """One generated C function for the RTI step (:meth:`rti_step_function`),
-        compiled against the HPIPM and BLASFEO that CasADi ships, with the fix of
-        :func:`~cpppms_ocp.codegen.hpipm_codegen_patch`. The QP's status and
-        iteration count are read from the library after each call."""
-        step = self.rti_step = self.rti_step_function()
-        lib = compile_function(step, patch=hpipm_codegen_patch, link=hpipm_link_args(), load=False)
-        self._step_fast = BufferedFunction(ca.external("nmpc_rti_step", str(lib)))
-        so = ctypes.CDLL(str(lib))  # the same handle CasADi opened: its status globals
-        self._qp_status = ctypes.c_int.in_dll(so, "cpppms_hpipm_status")
-        self._qp_iter = ctypes.c_int.in_dll(so, "cpppms_hpipm_iter")
+        """The RTI step in C (:class:`~mpc.nmpc.native.NativeRTI`): the stage QP data
+        written straight into HPIPM's OCP QP, memory created once, compiled against
+        the HPIPM and BLASFEO that CasADi ships."""
+        self._native = NativeRTI(self.ocp, self.options)
+        self._step_fast = self._native
         self.generated = True
 
     # ------------------------------------------------------------------ run
@@ -468,13 +464,13 @@ class NMPCController:
         )
 
     def _rti(self, w_lin, par, lbw, ubw):
-        if self._step_fast is not None:  # generated C: data and HPIPM in one call
-            lam_a, lam_x = self._lam if self._lam else (0.0, 0.0)
-            w_new, lam_a, lam_x = self._step_fast(w_lin, par, lbw, ubw, lam_a, lam_x)
-            code, iters = self._qp_status.value, self._qp_iter.value
+        if self._step_fast is not None:  # the step in C: data and HPIPM in one call
+            w_new = self._native.step(w_lin, par)
+            code, iters = self._native.status, self._native.iterations
+            if code < 0:
+                return w_lin, 0, Status.SOLVER_FAILED, "evaluation error in the C step", False
             if not np.all(np.isfinite(w_new)):
                 return w_lin, max(iters, 0), Status.SOLVER_FAILED, "qp_failed", False
-            self._lam = (lam_a, lam_x)
             return (w_new, max(iters, 1), *_hpipm_status(code), True)
         # H and A stay CasADi matrices from the data Function to the QP solver: building
         # them from numpy would cost about 50 ns per nonzero

@@ -27,6 +27,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from cpppms_ocp.codegen import dense_function
 from cpppms_ocp.model import CpppmsModel
 
 from .options import NMPCOptions
@@ -193,6 +194,30 @@ class NMPCOcp:
             names,
             ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
         )
+        # the same stage in HPIPM's OCP-QP layout, dense and column-major
+        # (mpc.nmpc.native): x = dz, u = [du, ds]; rows of the path on z_{k+1}
+        C_zu_s = ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B))
+        H_y, g_y = Jr.T @ Jr, Jr.T @ res + lin
+        self.stage_hpipm = ca.Function(
+            "nmpc_stage_hpipm",
+            ins,
+            [
+                z_next,
+                A,
+                ca.horzcat(B, ca.DM.zeros(nx, ns)),
+                H_y[:nx, :nx],
+                H_y[nx:, :nx],
+                H_y[nx:, nx:],
+                g_y[:nx],
+                g_y[nx:],
+                C_zu_s[:, :nx],
+                ca.horzcat(C_zu_s[:, nx:], Gs),
+                zs,
+            ],
+            names,
+            ["z_next", "A", "B", "Q", "S", "R", "q", "r", "C", "D", "path"],
+        )
+        self.stage_hpipm = dense_function(self.stage_hpipm)
         # IPOPT differentiates the same map exactly
         self.stage_nlp = ca.Function(
             "nmpc_stage_nlp",
@@ -207,6 +232,11 @@ class NMPCOcp:
             [Jt.T @ Jt, Jt.T @ term, 0.5 * ca.dot(term, term)],
             ["z", "ref"],
             ["H", "g", "cost"],
+        )
+        self.terminal_hpipm = dense_function(
+            ca.Function(
+                "nmpc_terminal_hpipm", [z, ref], [Jt.T @ Jt, Jt.T @ term], ["z", "ref"], ["Q", "q"]
+            )
         )
         # the prediction map, for users and for peers' formulations (benchmarks)
         self.step_map = ca.Function("nmpc_step", [z, u], [z_next], ["z", "u"], ["z_next"])

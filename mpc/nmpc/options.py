@@ -6,14 +6,16 @@ from typing import Literal, get_args
 
 from cpppms_ocp.options import option, options_class
 
-__all__ = ["HESSIANS", "INNER_LOOPS", "MODES", "QP_SOLVERS", "NMPCOptions"]
+__all__ = ["HESSIANS", "INNER_LOOPS", "MODES", "QP_MODES", "QP_SOLVERS", "NMPCOptions"]
 
 Mode = Literal["rti", "ipopt"]
 QPSolver = Literal["osqp", "qpoases", "hpipm", "qrqp"]
 Hessian = Literal["exact", "limited-memory"]
 Inner = Literal["plan", "tension", "none"]
+QPMode = Literal["speed_abs", "speed", "balance", "robust"]
 MODES, QP_SOLVERS = get_args(Mode), get_args(QPSolver)
 HESSIANS, INNER_LOOPS = get_args(Hessian), get_args(Inner)
+QP_MODES = get_args(QPMode)
 
 
 @options_class
@@ -65,9 +67,22 @@ class NMPCOptions:
         Compile the RTI data Function with the system C compiler (default: if one
         is found).
     generated_step : bool
-        With ``compile`` and HPIPM, generate and compile the whole RTI step (QP data
-        and HPIPM, :func:`cpppms_ocp.codegen.hpipm_codegen_patch`); else the QP goes
-        through CasADi's HPIPM plugin.
+        With ``compile`` and HPIPM, the whole RTI step in C: the stage QP data
+        written straight into HPIPM's OCP QP (:mod:`mpc.nmpc.native`); else the QP
+        goes through CasADi's HPIPM plugin.
+    qp_iter_max : int
+        HPIPM's iteration limit (>= 1).
+    qp_tol_stat, qp_tol_eq, qp_tol_ineq, qp_tol_comp : float
+        HPIPM's tolerances on the stationarity, equality, inequality and
+        complementarity residuals, > 0 (an RTI needs a good step, not 1e-8
+        optimality of one linearisation).
+    qp_mode : {"speed", "speed_abs", "balance", "robust"}
+        HPIPM's IPM mode.
+    qp_warm_start : bool
+        Start HPIPM's IPM from the last QP's solution (the C step; default cold).
+    qp_cond_horizon : int
+        Partial condensing of the C step's QP to this many stages (HPIPM's
+        ``part_cond``); 0 (default) or >= N: none.
     initial_guess : {"reference", "state"}
         The first plan: along the reference with the allocation's winch angles, or
         the measured state held over the horizon (what the C export does).
@@ -103,5 +118,13 @@ class NMPCOptions:
     expand_nlp: bool = option(False, kind="bool")
     compile: bool | None = option(None, kind="bool", none_ok=True)
     generated_step: bool = option(True, kind="bool")
+    qp_iter_max: int = option(30, kind="int", ge=1)
+    qp_tol_stat: float = option(1e-5, gt=0.0)
+    qp_tol_eq: float = option(1e-7, gt=0.0)
+    qp_tol_ineq: float = option(1e-7, gt=0.0)
+    qp_tol_comp: float = option(1e-6, gt=0.0)
+    qp_mode: str = option("speed", kind="choice", choices=QP_MODES)
+    qp_warm_start: bool = option(False, kind="bool")
+    qp_cond_horizon: int = option(0, kind="int", ge=0)
     initial_guess: str = option("reference", kind="choice", choices=("reference", "state"))
     inner: str = option("plan", kind="choice", choices=INNER_LOOPS)
