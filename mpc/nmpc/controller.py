@@ -136,13 +136,18 @@ class NMPCController:
         self.ocp = NMPCOcp(model, o)
         self.step_map = self.ocp.step_map
         self.violation_fn = self.ocp.violation_fn
-        self._viol = BufferedFunction(self.ocp.violation_fn)
-        self._tension_fast = self.ocp.tension
+        self.compiled = have_compiler() if o.compile is None else o.compile
+        # evaluated every sample: compiled, on preallocated arrays
+        fast = compile_function if self.compiled else (lambda f: f)
+        self._viol = BufferedFunction(fast(self.ocp.violation_fn))
+        self._tension_buf = BufferedFunction(fast(self.ocp.tension))
+        self._sample_offsets = self.dt * np.arange(self.N + 1)
+        self._horizon_cache = None
+        self._native = None
         #: the safety filter of ``inner="plan"`` (:func:`~mpc.nmpc.safety.plan_filter`)
         self.plan_filter = plan_filter(model, o)
         self._filter = BufferedFunction(self.plan_filter)
         self._inner = BufferedFunction(inner_loop(model, o))
-        self.compiled = have_compiler() if o.compile is None else o.compile
         self._step_fast = None
         self.generated = False
         if self.mode == "rti":
@@ -271,6 +276,9 @@ class NMPCController:
         the HPIPM and BLASFEO that CasADi ships."""
         self._native = NativeRTI(self.ocp, self.options)
         self._step_fast = self._native
+        nx = self.ocp.nx
+        #: the reference block of the C step's parameter array, (N + 1, 8), a view
+        self._par_ref = self._native.par[nx : nx + 8 * (self.N + 1)].reshape(self.N + 1, 8)
         self.generated = True
 
     # ------------------------------------------------------------------ run
@@ -331,7 +339,7 @@ class NMPCController:
         if self._plan is None or t >= self._plan[0] + self.dt - 1e-9:
             cmd = self._solve_step(t, x, reference)
             N, nx, nu, ns, nst = self.ocp.layout
-            T0 = np.array(self._tension_fast(self._w[:nx]).full()).ravel()
+            T0 = self._tension_buf(self._w[:nx])[0]
             self._plan = (
                 t,
                 T0,
@@ -393,10 +401,131 @@ class NMPCController:
             diagnostics={"solved": np.array([1.0 if solved else 0.0])},
         )
 
+    def _solve_native(self, t0: float, t: float, x: np.ndarray, reference) -> ControlCommand:
+        """:meth:`_solve_step` of the C step after the first sample: the shift and the
+        parameters written into its input arrays in place, one call, one evaluation of
+        the report (:attr:`~mpc.nmpc.ocp.NMPCOcp.report_fn`)."""
+        nat, ocp = self._native, self.ocp
+        N, nx, nu, ns, nst = ocp.layout
+        par, w_lin, w_old = nat.par, nat.w_lin, self._w
+        horizon = self._horizon_function(reference)
+        if horizon is not None:  # (8, N + 1), column-major: the parameters' layout
+            par[nx : nx + 8 * (N + 1)] = horizon(t + self._sample_offsets)[0]
+        else:
+            qr, dqr, _ = sample_reference(reference, t + self._sample_offsets)
+            self._par_ref[:, :4] = qr
+            self._par_ref[:, 4:] = dqr
+        par[:9] = x
+        par[9:nx] = self._theta
+        par[:nx] /= ocp.scale
+        par[-nu:] = self._u_prev
+        # the plan shifted by one stage (shift_plan), the first state measured
+        w_lin[: (N - 1) * nst] = w_old[nst : N * nst]
+        w_lin[(N - 1) * nst : (N - 1) * nst + nx] = w_old[N * nst :]
+        w_lin[(N - 1) * nst + nx : N * nst] = w_old[(N - 1) * nst + nx : N * nst]
+        w_lin[N * nst :] = w_old[N * nst :]
+        w_lin[:nx] = par[:nx]
+        code = nat.run()
+        iters = nat.iterations
+        if code < 0 or code == 3:  # an evaluation error, or NaN: the plan is kept
+            self._w = w_lin.copy()
+            message = "evaluation error in the C step" if code < 0 else "qp_failed"
+            return self._failed(t0, max(iters, 0), message)
+        status, message = _hpipm_status(code)
+        iters = max(iters, 1)
+        # the plan is the C step's output array itself: the next shift reads it before
+        # the next step overwrites it (the plan property returns copies)
+        w_new = self._w = nat.w
+        theta, dtheta, U = self._theta, w_new[nx : nx + 5].copy(), float(w_new[nx + 5])
+        self._theta = theta + self.dt * dtheta  # the winch state at the next sample
+        if self.options.inner == "tension":
+            self._theta = theta
+        self._u_prev = w_new[nx : nx + nu].copy()
+        rep = nat.report
+        viol_T, viol_P, P1 = float(rep[0]), float(rep[1]), float(rep[7])
+        elapsed = time.perf_counter() - t0
+        self.stats.append(
+            NMPCStats(
+                solve_time=elapsed,
+                iterations=iters,
+                status=status,
+                message=message,
+                tension_violation=viol_T,
+                pressure_violation=viol_P,
+            )
+        )
+        return ControlCommand(
+            theta=theta,
+            dtheta=dtheta,
+            U=U,
+            w=np.full(4, np.nan),
+            pressure_ref=P1,
+            tensions=rep[2:7].copy(),
+            status=status,
+            solve_time=elapsed,
+            diagnostics={
+                "iterations": np.array([iters]),
+                "tension_violation": np.array([viol_T]),
+                "pressure_violation": np.array([viol_P]),
+            },
+        )
+
+    def _horizon_function(self, reference):
+        """A compiled ``times (N + 1) -> [q_r; dq_r] (8 x (N + 1))`` of ``reference``
+        (built once per reference object), or None for a constant reference or
+        without a compiler."""
+        if not (self.compiled and isinstance(reference, Reference)):
+            return None
+        cached = self._horizon_cache
+        if cached is None or cached[0] is not reference:
+            f = reference.function
+            t = ca.SX.sym("t")
+            q, dq, _ = f(t)
+            one = ca.Function(f"{f.name()}_q_dq", [t], [ca.densify(ca.vertcat(q, dq))])
+            horizon = one.map(self.N + 1)
+            cached = self._horizon_cache = (reference, BufferedFunction(compile_function(horizon)))
+        return cached[1]
+
+    def _failed(self, t0: float, iters: int, message: str) -> ControlCommand:
+        """A sample whose step is not used: the plan kept, the last command held."""
+        nx, nu = self.ocp.nx, self.ocp.nu
+        elapsed = time.perf_counter() - t0
+        nan = float("nan")
+        self.stats.append(
+            NMPCStats(
+                solve_time=elapsed,
+                iterations=iters,
+                status=Status.SOLVER_FAILED,
+                message=message,
+                tension_violation=nan,
+                pressure_violation=nan,
+            )
+        )
+        u0 = self._w[nx : nx + nu]
+        theta, dtheta = self._theta.copy(), u0[:5].copy()
+        self._theta = theta + self.dt * dtheta
+        return ControlCommand(
+            theta=theta,
+            dtheta=dtheta,
+            U=float(u0[5]),
+            w=np.full(4, np.nan),
+            pressure_ref=float(self._w[self.ocp.nstage + 8] * self.ocp.scale[8]),
+            tensions=self._tension_buf(self._w[self.ocp.nstage : self.ocp.nstage + nx])[0],
+            status=Status.SOLVER_FAILED,
+            solve_time=elapsed,
+            diagnostics={
+                "iterations": np.array([iters]),
+                "tension_violation": np.array([nan]),
+                "pressure_violation": np.array([nan]),
+            },
+        )
+
     def _solve_step(self, t: float, x, reference) -> ControlCommand:
         """One NMPC sample at ``t`` from the measured plant state ``x`` (9,)."""
         t0 = time.perf_counter()
         x = self.model.check_x(x)
+        if self._native is not None and self._w is not None and self._theta is not None:
+            return self._solve_native(t0, t, x, reference)
         N, nx, nu, ns, nst = self.ocp.layout
         if self._theta is None:
             _, _, ddq_r = sample_reference(reference, np.array([t]))
@@ -453,7 +582,7 @@ class NMPCController:
             U=U,
             w=np.full(4, np.nan),
             pressure_ref=float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max)),
-            tensions=np.array(self._tension_fast(w_new[nst : nst + nx]).full()).ravel(),
+            tensions=self._tension_buf(w_new[nst : nst + nx])[0],
             status=status if ok else Status.SOLVER_FAILED,
             solve_time=elapsed,
             diagnostics={

@@ -102,6 +102,7 @@ def export_nmpc(
         {
             "stage": ocp.stage_hpipm,
             "terminal": ocp.terminal_hpipm,
+            "report": ocp.report_fn,
             "plan_filter": ctrl.plan_filter,
             "plant_step": plant.step_function(plant.substeps(dt), "feedforward"),
             "tensions_fn": model.tensions,
@@ -228,7 +229,7 @@ def _source(pkg: CPackage, dims: dict, ctrl: NMPCController) -> str:
         f"static int have_plan_ = 0;\n"
         f"static {name}_rti *rti_ = NULL; /* HPIPM's memory, created once */\n\n"
     ]
-    parts.append(pkg.buffers(exclude=("stage", "terminal")))
+    parts.append(pkg.buffers(exclude=("stage", "terminal", "report")))
     parts.append(f"""int {name}_reset(const double theta[5]) {{
   have_plan_ = 0;
   memcpy(theta_, theta, sizeof theta_);
@@ -257,7 +258,7 @@ int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11]
   memcpy(w_, z0, sizeof z0);
   if (!rti_) return -1;
   int iter = 0;
-  int status = {name}_rti_step(rti_, w_, par_, w_new_, &iter);
+  int status = {name}_rti_step(rti_, w_, par_, w_new_, NULL, &iter);
   if (status < 0) return -1;
   if (iterations) *iterations = iter;
   for (int i = 0; i < {N}_NW; ++i) if (!isfinite(w_new_[i])) return {N}_NAN;

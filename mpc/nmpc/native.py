@@ -99,11 +99,15 @@ typedef struct {name}_rti {name}_rti;
 
 /* One RTI from the stage-wise plan w_lin[NW] = [z_0, u_0, s_0, ..., z_N] (scaled; z_0
  * is the measured state) with p[NPAR] = [z_0, ref (8 x (N + 1)), u_prev (6)]: the new
- * plan w[NW] (may alias neither input). *iterations (may be NULL): the QP's iteration
- * count. Returns HPIPM's status (0 optimal, 1 iteration limit, 2 minimum step, 3
- * NaN) or -1 when a generated function reported an error. Allocates nothing. */
+ * plan w[NW] (may alias neither input). report[8] (may be NULL): the plan's largest
+ * tension (N) and pressure (Pa) bound violations (plant law), its taut-law tensions
+ * (N, 5) and pressure (Pa, within its bounds) at stage 1, evaluated after the step's
+ * clock stops. *iterations (may be NULL): the QP's iteration count. Returns HPIPM's
+ * status (0 optimal, 1 iteration limit, 2 minimum step, 3 NaN, also when any entry of
+ * w is not finite) or -1 when a generated function reported an error. Allocates
+ * nothing. */
 int {name}_rti_step({name}_rti *s, const double *w_lin, const double *p, double *w,
-                    int *iterations);
+                    double *report, int *iterations);
 
 /* Largest residuals of the last QP: stationarity, equality, inequality,
  * complementarity (res[4]). */
@@ -151,8 +155,11 @@ def rti_source(name: str, ocp: NMPCOcp, options: NMPCOptions, sizes: dict, casad
     cond = int(options.qp_cond_horizon)
     if cond >= N:
         cond = 0  # N blocks of one stage: the OCP itself
-    sz_iw = max(sizes["stage"][2], sizes["terminal"][2], 1)
-    sz_w = max(sizes["stage"][3], sizes["terminal"][3], 1)
+    roles = ("stage", "terminal", "report")
+    sz_iw = max(max(sizes[r][2] for r in roles), 1)
+    sz_w = max(max(sizes[r][3] for r in roles), 1)
+    sz_arg = max(max(sizes[r][0] for r in roles), 6)
+    sz_res = max(max(sizes[r][1] for r in roles), 11)
     o = options
     sets_k = "\n".join(
         f"    d_ocp_qp_set_{m}(k, s->{m}, &s->qp);" for m in ("A", "Q", "S", "q", "C")
@@ -305,10 +312,10 @@ void {name}_rti_free({name}_rti *s) {{
 }}
 
 int {name}_rti_step({name}_rti *s, const double *w_lin, const double *p, double *w,
-                    int *iterations) {{
-  const casadi_real *arg[6];
-  casadi_real *res[11] = {{s->z_next, s->A, s->B, s->Q, s->S, s->R, s->q, s->r, s->C, s->D,
-                          s->path}};
+                    double *report, int *iterations) {{
+  const casadi_real *arg[{sz_arg}];
+  casadi_real *res[{sz_res}] = {{s->z_next, s->A, s->B, s->Q, s->S, s->R, s->q, s->r, s->C,
+                                s->D, s->path}};
   const double *u_prev = p + NX_ + NREF_;
   double t0 = now_();
   for (int k = 0; k < N_; ++k) {{
@@ -365,6 +372,16 @@ int {name}_rti_step({name}_rti *s, const double *w_lin, const double *p, double 
     d_ocp_qp_sol_get_x(k + 1, &s->sol, s->dx);
     for (int i = 0; i < NX_; ++i) w[(k + 1) * NST_ + i] += s->dx[i];
   }}
+  for (int i = 0; i < {N * ocp.nstage + nx}; ++i)
+    if (!isfinite(w[i])) return 3; /* as HPIPM's NaN status: the plan is not used */
+  if (report) {{ /* not part of the step's clock */
+    arg[0] = w;
+    res[0] = report;
+    res[1] = report + 1;
+    res[2] = report + 2;
+    res[3] = report + 7;
+    if ({name}_report(arg, res, s->iw, s->w, 0)) return -1;
+  }}
   return status;
 }}
 
@@ -384,9 +401,11 @@ void {name}_rti_timings(const {name}_rti *s, double t[2]) {{
 
 
 def rti_package(name: str, ocp: NMPCOcp) -> CPackage:
-    """The generated stage Functions of the RTI step as a :class:`CPackage`
-    (``<name>_stage``, ``<name>_terminal`` in ``<name>_casadi.c``)."""
-    return CPackage(name, {"stage": ocp.stage_hpipm, "terminal": ocp.terminal_hpipm})
+    """The generated Functions of the RTI step as a :class:`CPackage`
+    (``<name>_stage``, ``<name>_terminal``, ``<name>_report`` in ``<name>_casadi.c``)."""
+    return CPackage(
+        name, {"stage": ocp.stage_hpipm, "terminal": ocp.terminal_hpipm, "report": ocp.report_fn}
+    )
 
 
 class NativeRTI:
@@ -428,7 +447,7 @@ class NativeRTI:
             getattr(so, f"{name}_rti_residuals"),
         )
         create.restype = ctypes.c_void_p
-        step.argtypes = [ctypes.c_void_p, dptr, dptr, dptr, ctypes.POINTER(ctypes.c_int)]
+        step.argtypes = [ctypes.c_void_p, dptr, dptr, dptr, dptr, ctypes.POINTER(ctypes.c_int)]
         step.restype = ctypes.c_int
         self._residuals.argtypes = [ctypes.c_void_p, dptr]
         self._timings = getattr(so, f"{name}_rti_timings")
@@ -441,6 +460,8 @@ class NativeRTI:
         self.w_lin = np.zeros(ocp.nw)
         self.par = np.zeros(ocp.n_par)
         self.w = np.zeros(ocp.nw)
+        #: the last step's report (:attr:`~mpc.nmpc.ocp.NMPCOcp.report_fn`, 8 values)
+        self.report = np.zeros(8)
         self._iter = ctypes.c_int(0)
         self._res = np.zeros(4)
         self._args = (
@@ -448,6 +469,7 @@ class NativeRTI:
             self.w_lin.ctypes.data_as(dptr),
             self.par.ctypes.data_as(dptr),
             self.w.ctypes.data_as(dptr),
+            self.report.ctypes.data_as(dptr),
             ctypes.byref(self._iter),
         )
         self._step = step
@@ -462,12 +484,18 @@ class NativeRTI:
     def step(self, w_lin: np.ndarray, par: np.ndarray) -> np.ndarray:
         """One RTI: the new plan (a copy) from ``w_lin`` and ``par``; the QP's status
         and iterations in :attr:`status` and :attr:`iterations` (status -1: a
-        generated function reported an error)."""
+        generated function reported an error; 3: NaN, or a plan not finite)."""
         self.w_lin[:] = w_lin
         self.par[:] = par
+        self.run()
+        return self.w.copy()
+
+    def run(self) -> int:
+        """One RTI on the arrays :attr:`w_lin` and :attr:`par` as they are, into
+        :attr:`w` (no copies); returns and stores the status."""
         self.status = int(self._step(*self._args))
         self.iterations = self._iter.value
-        return self.w.copy()
+        return self.status
 
     def timings(self) -> tuple[float, float]:
         """Wall times of the last step in C (s): the QP data, the QP solve."""

@@ -68,6 +68,17 @@ class NMPCOcp:
         ``z -> T`` (N): the taut-cable law at a scaled state.
     violation_fn : casadi.Function
         ``w -> [T (5 x N), P (N)]``: the plan's tensions (smoothed law) and pressures.
+    stage_residual, terminal_residual : casadi.Function
+        The least-squares residuals of a stage ``(z, u, ref, u_prev, c0) -> r`` (the
+        cost is ``1/2 |r|^2`` plus the slack terms) and of the terminal state
+        ``(z, ref) -> r``.
+    path_state : casadi.Function
+        ``z -> [T_hat / f_mean (5), P / P_mean]``: what the path rows bound, at a
+        state (bounds: :meth:`path_state_bounds`).
+    report_fn : casadi.Function
+        ``w -> (tension_violation (N), pressure_violation (Pa), T1 (5, N), P1 (Pa))``:
+        the plan's largest bound violations, its taut-law tensions and pressure (in
+        its bounds) at stage 1.
     rti_data : casadi.Function
         ``(w, p) -> (H, g, A, G)``: the Gauss-Newton QP of one RTI at ``w``.
     """
@@ -170,12 +181,26 @@ class NMPCOcp:
             c0 * o.w_dv * (u[:5] - up[:5]),  # c0 = 1 at stage 0: change from the last u
         ]
         res = ca.vertcat(*track, *redundancy, *effort, np.sqrt(o.w_slack) * s)
+        # the pieces a peer's formulation takes (benchmarks/nmpc_acados.py)
+        self.stage_residual = ca.Function(
+            "nmpc_stage_residual",
+            [z, u, ref, up, c0],
+            [ca.vertcat(*track, *redundancy, *effort)],
+            ["z", "u", "ref", "u_prev", "c0"],
+            ["r"],
+        )
+        self.path_state = ca.Function(
+            "nmpc_path_state", [z], [ca.vertcat(Tz, z[8])], ["z"], ["T_hat_P"]
+        )
         y = ca.vertcat(z, u, s)
         Jr = ca.jacobian(res, y)
         lin = ca.vertcat(ca.DM.zeros(nx + nu), o.w_slack_l1 * ca.DM.ones(ns))
         stage_cost = 0.5 * ca.dot(res, res) + ca.dot(lin, y)
         term = ca.vertcat(*[o.w_terminal * r for r in track], *redundancy)
         Jt = ca.jacobian(term, z)
+        self.terminal_residual = ca.Function(
+            "nmpc_terminal_residual", [z, ref], [term], ["z", "ref"], ["r"]
+        )
         ins, names = [z, u, s, ref, up, c0], ["z", "u", "s", "ref", "u_prev", "c0"]
         zs = ca.substitute(path_expr, zp, z_next)
         self.stage_qp = ca.Function(
@@ -277,6 +302,29 @@ class NMPCOcp:
             [w],
             [ca.vertcat(self.tension_smooth.map(N)(X[:, 1:]), X[8, 1:] * p.P_mean)],
         )
+
+        # what a sample reports besides the plan, in one evaluation: the largest
+        # tension (N) and pressure (Pa) bound violation of the plan (plant law), the
+        # taut-law tensions (N) and the pressure (Pa, within its bounds) at stage 1
+        TP = self.violation_fn(w)
+        T_plan, P_plan = TP[:5, :], TP[5, :]
+        zero = ca.MX(0)
+        viol_T = ca.fmax(zero, ca.fmax(ca.mmax(p.f_min - T_plan), ca.mmax(T_plan - p.f_max)))
+        viol_P = ca.fmax(zero, ca.fmax(ca.mmax(p.P_min - P_plan), ca.mmax(P_plan - p.P_max)))
+        z1 = w[nstage : nstage + nx]
+        P1 = ca.fmin(ca.fmax(z1[8] * self.scale[8], p.P_min), p.P_max)
+        self.report_fn = ca.Function(
+            "nmpc_report",
+            [w],
+            [viol_T, viol_P, self.tension(z1), P1],
+            ["w"],
+            ["tension_violation", "pressure_violation", "T1", "P1"],
+        )
+
+    def path_state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (6,) of :attr:`path_state`: the margins applied."""
+        lb, ub = self.path_lb, self.path_ub
+        return np.r_[lb[:5], lb[10]], np.r_[ub[5:10], ub[11]]
 
     def nlp(self) -> dict:
         """The NLP ``{"x", "p", "f", "g"}`` over ``w`` (rows: per stage, the dynamics,

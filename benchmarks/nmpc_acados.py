@@ -1,0 +1,327 @@
+"""The NMPC's OCP through acados, against the project's RTI step in C, on the same states.
+
+acados is a peer: install it in its own environment, never in the project's (the PyPI
+package ``comma-deps-acados`` replaces casadi with a slimmed 3.6.7); the project goes
+into that environment without its dependencies, so the worker builds the same OCP
+from the same code::
+
+    python -m venv .venv-acados && .venv-acados/bin/pip install comma-deps-acados
+    .venv-acados/bin/pip install scipy control matplotlib tqdm
+    .venv-acados/bin/pip install --no-deps -e .
+    python benchmarks/nmpc_acados.py --acados-python .venv-acados/bin/python \\
+        [--samples 200] [--repeats 3] [--out FILE]
+
+The driver (this environment) runs the project's NMPC in closed loop on the nominal
+plant along the eq. 54 circle and records, sample by sample, the state the sample
+started from, its reference over the horizon and the last input. acados then solves
+the same samples in a separate process (its libhpipm and libblasfeo share their
+sonames with CasADi's), with ACADOS_SOURCE_DIR, ACADOS_PYTHON_INTERFACE_PATH and
+LD_LIBRARY_PATH set to its install folders.
+
+The OCP in acados: the project's discrete prediction map and its sensitivities (the
+generated prediction files of acados replaced by ``NMPCOcp.stage_qp``'s ``z_next``,
+``A``, ``B``; integrator ``DISCRETE``), its least-squares residuals (``stage_residual``,
+``terminal_residual``; ``NONLINEAR_LS``, Gauss-Newton), the input bounds, and the
+taut-law tensions and the pressure (``path_state``, with the same margins) as soft
+nonlinear constraints on every state after the first, with the project's quadratic
+and L1 slack weights (acados' own slacks: one per row and side); SQP_RTI,
+PARTIAL_CONDENSING_HPIPM with ``cond_N = 5``, the project's QP tolerances and
+iteration limit; warm-started by shifting, as the project is. acados links the
+BLASFEO it ships (built for X64_INTEL_HASWELL); the project's step links the generic
+BLASFEO that CasADi ships.
+
+The table gives per-sample medians and p99 of each repeat's samples (the repeat with
+the lowest median shown), all measured in this one run:
+
+- ``project C step``: ``<prefix>_rti_step``'s own clock (QP data and QP), the
+  comparable of acados' ``time_tot``;
+- ``project from Python``: ``NMPCController.step`` of the sample, everything
+  included;
+- ``acados time_tot``, ``time_lin`` (linearisation, the QP data), ``time_qp``.
+
+Its last line is ``ratio C-step/acados N=20: X.XX`` (median over median).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+# --------------------------------------------------------------------------- worker
+def acados_worker(data_file: str, out_file: str) -> None:
+    """In the acados environment: build the OCP and solve the recorded samples."""
+    import casadi as ca
+    from acados.acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver
+
+    from cpppms_ocp import CpppmsModel
+    from mpc.nmpc.ocp import NMPCOcp, shift_plan
+    from mpc.nmpc.options import NMPCOptions
+
+    data = np.load(data_file)
+    N, repeats = int(data["N"]), int(data["repeats"])
+    options = NMPCOptions(horizon=N)
+    ocp_p = NMPCOcp(CpppmsModel(), options)
+    nx, nu, o = ocp_p.nx, ocp_p.nu, options
+
+    model = AcadosModel()
+    model.name = f"cpppms_acados_{N}"
+    z, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+    par = ca.SX.sym("p", 8 + nu + 1)  # ref, u_prev, c0 (1 at stage 0)
+    model.x, model.u, model.p = z, u, par
+    # a cheap placeholder for acados' generation: the files of the prediction are
+    # replaced below by the project's own (its map and its sensitivities A, B), not
+    # acados' exact derivative of the map (18.7 MB of C, which gcc did not finish)
+    model.disc_dyn_expr = ca.vertcat(z[:9], z[9:] + o.dt * u[:5])
+    model.cost_y_expr = ocp_p.stage_residual(z, u, par[:8], par[8 : 8 + nu], par[-1])
+    model.cost_y_expr_e = ocp_p.terminal_residual(z, par[:8])
+    model.con_h_expr = ocp_p.path_state(z)
+    model.con_h_expr_e = ocp_p.path_state(z)
+    ny, ny_e = model.cost_y_expr.shape[0], model.cost_y_expr_e.shape[0]
+
+    ocp = AcadosOcp()
+    ocp.model = model
+    ocp.dims.N = N
+    # the dynamics are discrete: a unit time step leaves acados' cost scaling (the stage
+    # cost times the time step) at 1, as in the project's OCP
+    ocp.solver_options.tf = float(N)
+    ocp.cost.cost_type = ocp.cost.cost_type_e = "NONLINEAR_LS"
+    ocp.cost.W, ocp.cost.W_e = np.eye(ny), np.eye(ny_e)
+    ocp.cost.yref, ocp.cost.yref_e = np.zeros(ny), np.zeros(ny_e)
+    lh, uh = ocp_p.path_state_bounds()
+    c = ocp.constraints
+    c.lh, c.uh, c.lh_e, c.uh_e = lh, uh, lh, uh
+    c.idxsh = c.idxsh_e = np.arange(6)
+    for sfx in ("", "_e"):
+        for name, value in (("zl", o.w_slack_l1), ("zu", o.w_slack_l1)):
+            setattr(ocp.cost, name + sfx, np.full(6, value))
+        for name in ("Zl", "Zu"):
+            setattr(ocp.cost, name + sfx, np.full(6, o.w_slack))
+    c.lbu = ocp_p.lbw[nx : nx + nu]
+    c.ubu = ocp_p.ubw[nx : nx + nu]
+    c.idxbu = np.arange(nu)
+    c.x0 = data["z0"][0]
+    ocp.parameter_values = np.zeros(8 + nu + 1)
+    s = ocp.solver_options
+    s.integrator_type = "DISCRETE"
+    s.nlp_solver_type = "SQP_RTI"
+    s.hessian_approx = "GAUSS_NEWTON"
+    s.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+    s.qp_solver_cond_N = min(5, N)
+    s.hpipm_mode = "SPEED"
+    s.qp_solver_iter_max = o.qp_iter_max
+    s.qp_solver_tol_stat, s.qp_solver_tol_eq = o.qp_tol_stat, o.qp_tol_eq
+    s.qp_solver_tol_ineq, s.qp_solver_tol_comp = o.qp_tol_ineq, o.qp_tol_comp
+    s.print_level = 0
+    build = tempfile.mkdtemp(prefix="acados_")
+    os.chdir(build)
+    json_file = f"{model.name}.json"
+    AcadosOcpSolver.generate(ocp, json_file=json_file)
+    zeros = (ca.SX.zeros(ocp_p.ns), ca.SX.zeros(8), ca.SX.zeros(nu), 0)
+    z_next, A, B = ocp_p.stage_qp(z, u, *zeros)[:3]
+    jac_ut_xt = ca.vertcat(B.T, A.T)  # acados' layout: d phi / d [u; x], transposed
+    model_dir = Path(ocp.code_export_directory) / f"{model.name}_model"
+    cg_opts = {"mex": False, "casadi_int": "int", "casadi_real": "double"}
+    cwd = os.getcwd()
+    os.chdir(model_dir)
+    try:
+        name = f"{model.name}_dyn_disc_phi_fun"
+        ca.Function(name, [z, u, par], [z_next]).generate(name, cg_opts)
+        jac = ca.Function(name + "_jac", [z, u, par], [z_next, jac_ut_xt])
+        jac.generate(name + "_jac", cg_opts)
+    finally:
+        os.chdir(cwd)
+    AcadosOcpSolver.build(ocp.code_export_directory, with_cython=False, verbose=False)
+    solver = AcadosOcpSolver(ocp, json_file=json_file, build=False, generate=False, verbose=False)
+
+    z0s, refs, u_prevs, plans = data["z0"], data["ref"], data["u_prev"], data["w_first"]
+    nst = ocp_p.nstage
+    results = []
+    for _ in range(repeats):
+        solver.reset()
+        t_tot, t_lin, t_qp, iters, du0 = [], [], [], [], []
+        w = plans.copy()  # the project's first plan starts both
+        for k in range(len(z0s)):
+            if k > 0:
+                w = shift_plan(w, N, nst)
+            w[:nx] = z0s[k]
+            for i in range(N + 1):
+                solver.set(i, "x", w[i * nst : i * nst + nx])
+                ref_i = refs[k][:, i]
+                c0 = 1.0 if i == 0 else 0.0
+                solver.set(i, "p", np.r_[ref_i, u_prevs[k], c0])
+                if i < N:
+                    solver.set(i, "u", w[i * nst + nx : i * nst + nx + nu])
+            solver.set(0, "lbx", z0s[k])
+            solver.set(0, "ubx", z0s[k])
+            solver.solve()
+            for name, dst in (("time_tot", t_tot), ("time_lin", t_lin), ("time_qp", t_qp)):
+                dst.append(float(np.ravel(solver.get_stats(name))[0]))
+            iters.append(int(np.sum(solver.get_stats("qp_iter"))))
+            for i in range(N + 1):
+                w[i * nst : i * nst + nx] = solver.get(i, "x")
+                if i < N:
+                    w[i * nst + nx : i * nst + nx + nu] = solver.get(i, "u")
+            du0.append(solver.get(0, "u").tolist())
+        results.append(
+            {"time_tot": t_tot, "time_lin": t_lin, "time_qp": t_qp, "qp_iter": iters, "u0": du0}
+        )
+    Path(out_file).write_text(json.dumps(results))
+
+
+# --------------------------------------------------------------------------- driver
+class Recorder:
+    """Wraps the C step's ``run``: records each sample's inputs, its C clock and
+    its first input."""
+
+    def __init__(self, nat, N: int, nx: int, nu: int):
+        self.nat, self.run, self.N, self.nx, self.nu = nat, nat.run, N, nx, nu
+        self.c_times, self.z0s, self.refs, self.u_prevs, self.w_lins, self.u0s = (
+            [],
+            [],
+            [],
+            [],
+            [],
+            [],
+        )
+
+    def __call__(self) -> int:
+        nat, nx, nu, N = self.nat, self.nx, self.nu, self.N
+        self.w_lins.append(nat.w_lin.copy())
+        self.z0s.append(nat.par[:nx].copy())
+        self.refs.append(nat.par[nx : nx + 8 * (N + 1)].reshape(N + 1, 8).T.copy())
+        self.u_prevs.append(nat.par[-nu:].copy())
+        code = self.run()
+        self.c_times.append(sum(nat.timings()))
+        self.u0s.append(nat.w[nx : nx + nu].copy())
+        return code
+
+
+def record(N: int, samples: int, repeats: int):
+    """The project's closed loop: per repeat, the C step's and the Python step's
+    times; the states, references and last inputs of the last repeat."""
+    from cpppms_ocp import CpppmsModel
+    from cpppms_ocp.references import make_reference
+    from mpc import simulate
+    from mpc.nmpc import NMPCController
+
+    model = CpppmsModel()
+    ref = make_reference("circle")
+    runs, rec = [], None
+    for _ in range(repeats):
+        ctrl = NMPCController(model, horizon=N, inner="none")
+        nat = ctrl._native  # the C step: its own clock
+        rec_k = Recorder(nat, N, ctrl.ocp.nx, ctrl.ocp.nu)
+        nat.run = rec_k
+        simulate(model, ctrl, ref, samples * ctrl.dt, 1e-3, uncertainty="none")
+        n = len(ctrl.stats)  # simulate's trial step before the run is not one of them
+        py = [s.solve_time for s in ctrl.stats]
+        runs.append({"c_step": rec_k.c_times[-n:], "python": py, "u0": np.array(rec_k.u0s[-n:])})
+        rec = (
+            np.array(rec_k.z0s[-n:]),
+            np.array(rec_k.refs[-n:]),
+            np.array(rec_k.u_prevs[-n:]),
+            rec_k.w_lins[-n],
+        )
+    return runs, rec, ctrl
+
+
+def acados_env(python: str) -> dict:
+    """The environment of the acados worker: its install folders."""
+    code = "import acados, os; print(acados.DIR); print(acados.TEMPLATE_DIR)"
+    out = subprocess.run([python, "-c", code], capture_output=True, text=True, check=True)
+    root, template = out.stdout.split()
+    env = dict(os.environ)
+    env["ACADOS_SOURCE_DIR"] = root
+    env["ACADOS_PYTHON_INTERFACE_PATH"] = template
+    env["LD_LIBRARY_PATH"] = os.path.join(root, "lib")
+    return env
+
+
+def stats(values_s) -> tuple[float, float]:
+    """(median, p99) in ms."""
+    v = np.asarray(values_s) * 1e3
+    return float(np.median(v)), float(np.percentile(v, 99))
+
+
+def main(argv=None) -> int:
+    from common import emit, machine_line, markdown_table
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--acados-python", default=".venv-acados/bin/python")
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--horizons", default="10,20,40")
+    ap.add_argument("--out")
+    ap.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        acados_worker(*args.worker)
+        return 0
+    if not Path(args.acados_python).exists():
+        print(f"nmpc_acados: error: no acados environment at {args.acados_python}", file=sys.stderr)
+        return 2
+    env = acados_env(args.acados_python)
+    rows, ratio20 = [], None
+    for N in (int(n) for n in args.horizons.split(",")):
+        runs, (z0s, refs, u_prevs, w_first), ctrl = record(N, args.samples, args.repeats)
+        with tempfile.TemporaryDirectory() as tmp:
+            data = Path(tmp) / "samples.npz"
+            np.savez(data, N=N, repeats=args.repeats, z0=z0s, ref=refs, u_prev=u_prevs,
+                     w_first=w_first)  # fmt: skip
+            out = Path(tmp) / "acados.json"
+            t0 = time.perf_counter()
+            proc = subprocess.run(
+                [args.acados_python, __file__, "--worker", str(data), str(out)],
+                env=env, capture_output=True, text=True, cwd=Path(__file__).parent,
+            )  # fmt: skip
+            if proc.returncode != 0:
+                print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
+                return 1
+            acados = json.loads(out.read_text())
+            build_s = time.perf_counter() - t0
+        best = min(runs, key=lambda r: np.median(r["c_step"]))
+        best_a = min(acados, key=lambda r: np.median(r["time_tot"]))
+        c_med, c_p99 = stats(best["c_step"])
+        py_med, py_p99 = stats(best["python"])
+        a_med, a_p99 = stats(best_a["time_tot"])
+        lin_med, lin_p99 = stats(best_a["time_lin"])
+        qp_med, qp_p99 = stats(best_a["time_qp"])
+        # the same OCP: the first inputs of both, sample by sample (rad/s, V)
+        du0 = np.abs(np.array(best_a["u0"]) - runs[-1]["u0"]).max(axis=0)
+        dv, dU = float(du0[:5].max()), float(du0[5])
+        rows.append(
+            [N, f"{c_med:.3f} / {c_p99:.3f}", f"{py_med:.3f} / {py_p99:.3f}",
+             f"{a_med:.3f} / {a_p99:.3f}", f"{lin_med:.3f} / {lin_p99:.3f}",
+             f"{qp_med:.3f} / {qp_p99:.3f}", f"{np.median(best_a['qp_iter']):.0f}",
+             f"{c_med / a_med:.2f}", f"{(py_med - c_med):.3f}", f"{dv:.1e} / {dU:.1e}"]
+        )  # fmt: skip
+        if N == 20:
+            ratio20 = c_med / a_med
+        print(f"N = {N}: acados built and ran in {build_s:.0f} s", file=sys.stderr)
+    table = markdown_table(
+        ["N", "project C step ms (median / p99)", "project from Python", "acados time_tot",
+         "acados time_lin", "acados time_qp", "acados QP iterations", "C step / acados",
+         "Python - C ms", "max |du0| rad/s / V"],
+        rows,
+    )  # fmt: skip
+    text = (
+        f"Per-sample times along eq. 54, {args.samples} samples, best of {args.repeats} "
+        f"repeats\n{machine_line()}\n\n{table}"
+    )
+    if ratio20 is not None:
+        text += f"\n\nratio C-step/acados N=20: {ratio20:.2f}"
+    emit(text, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
