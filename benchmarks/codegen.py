@@ -21,9 +21,8 @@ import numpy as np
 from common import emit, machine_line, markdown_table, time_calls
 
 from cpppms_ocp import CpppmsModel
-from cpppms_ocp.codegen import export_controller
 from cpppms_ocp.compiled import BufferedFunction
-from mpc import PDController, SlidingModeController
+from mpc import PDController, SlidingModeController, export_controller
 
 
 def c_times(folder: Path, calls: int, repeats: int):

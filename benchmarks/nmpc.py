@@ -1,4 +1,4 @@
-"""NMPC per-sample solve time: RTI (generated C and CasADi plugin) and IPOPT, N = 10, 20, 40.
+"""NMPC per-sample solve time: RTI (the step in C, and CasADi's plugin) and IPOPT, N = 10, 20, 40.
 
 Usage::
 
@@ -8,50 +8,47 @@ Closed loop on the nominal plant along the eq. 54 circle: each variant solves it
 samples in sequence (warm-started by shifting). The table gives the median and p99
 of the solve times measured in the same run, and the ratios to the generated RTI:
 
-- ``RTI (generated)``: the whole RTI step (QP data and HPIPM) as one generated and
-  compiled C function (the default);
+- ``RTI (C step)``: the whole RTI step in C, the stage QP data written straight into
+  HPIPM's OCP QP (:mod:`mpc.nmpc.native`, the default), timed from Python
+  (``NMPCController.step`` of the sample, everything included);
+- ``in C``: the same samples on the step's own clock, split into the QP data and the
+  QP; ``Python - C`` is the median over samples of the difference;
 - ``RTI (plugin)``: the QP data compiled, the QP through CasADi's HPIPM plugin;
 - ``IPOPT``: the same NLP solved to convergence each sample (exact Hessian).
-
-``of which QP data`` times the compiled QP-data Function alone (the rest of a
-generated step is HPIPM and Python's share).
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 from common import emit, machine_line, markdown_table
 
 from cpppms_ocp import CpppmsModel
-from cpppms_ocp.compiled import BufferedFunction, compile_function
 from cpppms_ocp.references import make_reference
 from mpc import simulate
 from mpc.nmpc import NMPCController
 
 
 def solve_times(model, samples, **options):
+    """Closed loop; per-sample times (ms) from Python and, for the C step, in C."""
     ctrl = NMPCController(model, **options)
+    clock = []
+    nat = getattr(ctrl, "_native", None)
+    if nat is not None and options.get("mode", "rti") == "rti":
+        run = nat.run
+
+        def timed_run():
+            code = run()
+            clock.append(nat.timings())
+            return code
+
+        nat.run = timed_run
     simulate(model, ctrl, make_reference("circle"), samples * ctrl.dt, 1e-3, uncertainty="none")
     t = np.array([s.solve_time for s in ctrl.stats]) * 1e3
     iters = np.median([s.iterations for s in ctrl.stats])
-    return np.median(t), np.percentile(t, 99), iters, ctrl
-
-
-def data_time(ctrl, repeats=200):
-    """Median time (ms) of the compiled QP-data Function alone, at the last plan."""
-    data = BufferedFunction(compile_function(ctrl.rti_data))
-    par = np.zeros(data.inputs[1].size)
-    plan = ctrl.plan
-    par[:14] = plan[:14]
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        data(plan, par)
-        times.append(time.perf_counter() - t0)
-    return np.median(times) * 1e3
+    c = np.array(clock[-len(t) :]) * 1e3 if clock else np.full((len(t), 2), np.nan)
+    return t, c, iters
 
 
 def main(argv=None) -> int:
@@ -63,35 +60,42 @@ def main(argv=None) -> int:
     model = CpppmsModel()
     rows = []
     for N in (10, 20, 40):
-        g_med, g_p99, g_it, gen = solve_times(model, args.samples, horizon=N)
-        p_med, p_p99, _, _ = solve_times(model, args.samples, horizon=N, generated_step=False)
-        i_med, i_p99, i_it, _ = solve_times(model, args.ipopt_samples, horizon=N, mode="ipopt")
+        t, c, g_it = solve_times(model, args.samples, horizon=N)
+        p, _, _ = solve_times(model, args.samples, horizon=N, generated_step=False)
+        ipopt, _, i_it = solve_times(model, args.ipopt_samples, horizon=N, mode="ipopt")
+        g_med, c_step = np.median(t), c.sum(axis=1)
         rows.append(
             [
                 N,
                 f"{g_med:.2f}",
-                f"{g_p99:.2f}",
+                f"{np.percentile(t, 99):.2f}",
+                f"{np.median(c_step):.2f}",
+                f"{np.median(c[:, 0]):.2f}",
+                f"{np.median(c[:, 1]):.2f}",
+                f"{np.median(t - c_step):.3f}",
                 f"{g_it:.0f}",
-                f"{data_time(gen):.2f}",
-                f"{p_med:.2f}",
-                f"{p_med / g_med:.2f}",
-                f"{i_med:.0f}",
+                f"{np.median(p):.2f}",
+                f"{np.median(p) / g_med:.2f}",
+                f"{np.median(ipopt):.0f}",
                 f"{i_it:.0f}",
-                f"{i_med / g_med:.0f}",
+                f"{np.median(ipopt) / g_med:.0f}",
             ]
         )
     table = markdown_table(
         [
             "N",
-            "RTI generated median ms",
+            "RTI (C step) from Python, median ms",
             "p99 ms",
+            "in C ms",
+            "of which QP data",
+            "of which QP",
+            "Python - C ms",
             "QP iterations",
-            "of which QP data ms",
             "RTI plugin median ms",
-            "plugin / generated",
+            "plugin / C step",
             "IPOPT median ms",
             "IPOPT iterations",
-            "IPOPT / generated",
+            "IPOPT / C step",
         ],
         rows,
     )

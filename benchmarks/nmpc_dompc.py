@@ -29,7 +29,7 @@ from common import emit, machine_line, markdown_table
 
 from cpppms_ocp import CpppmsModel
 from cpppms_ocp.references import make_reference
-from mpc.nmpc import NMPCController, _sample
+from mpc.nmpc import NMPCController, sample_reference
 
 
 def build_dompc(ctrl: NMPCController, ref):
@@ -50,19 +50,19 @@ def build_dompc(ctrl: NMPCController, ref):
     T_hat = ctrl.ocp.tension(z) / p.f_mean
 
     def track(weight):
-        e_q = weight * ca.DM(o["w_q"]) * (z[:4] - r[:4])
-        e_dq = weight * ca.DM(o["w_dq"]) * (z[4:8] - r[4:8])
+        e_q = weight * ca.DM(o.w_q) * (z[:4] - r[:4])
+        e_dq = weight * ca.DM(o.w_dq) * (z[4:8] - r[4:8])
         return ca.sumsqr(e_q) + ca.sumsqr(e_dq)
 
-    reg = ca.sumsqr(o["w_tension"] * (T_hat - 1)) + (o["w_pressure"] * (z[8] - 1)) ** 2
-    effort = ca.sumsqr(o["w_v"] * u[:5]) + (o["w_U"] * u[5] / p.U_max) ** 2
-    mpc.set_objective(lterm=track(1.0) + reg + effort, mterm=track(o["w_terminal"]) + reg)
-    mpc.set_rterm(u=np.array([o["w_dv"] ** 2] * 5 + [0.0]))
-    mpc.bounds["lower", "_u", "u"] = np.array([-o["v_max"]] * 5 + [-p.U_max])
-    mpc.bounds["upper", "_u", "u"] = np.array([o["v_max"]] * 5 + [p.U_max])
+    reg = ca.sumsqr(o.w_tension * (T_hat - 1)) + (o.w_pressure * (z[8] - 1)) ** 2
+    effort = ca.sumsqr(o.w_v * u[:5]) + (o["w_U"] * u[5] / p.U_max) ** 2
+    mpc.set_objective(lterm=track(1.0) + reg + effort, mterm=track(o.w_terminal) + reg)
+    mpc.set_rterm(u=np.array([o.w_dv**2] * 5 + [0.0]))
+    mpc.bounds["lower", "_u", "u"] = np.array([-o.v_max] * 5 + [-p.U_max])
+    mpc.bounds["upper", "_u", "u"] = np.array([o.v_max] * 5 + [p.U_max])
     pen = o["w_slack_l1"]
-    f_lo = (p.f_min + o["tension_margin"]) / p.f_mean
-    f_hi = (p.f_max - o["tension_margin"]) / p.f_mean
+    f_lo = (p.f_min + o.tension_margin) / p.f_mean
+    f_hi = (p.f_max - o.tension_margin) / p.f_mean
     mpc.set_nl_cons("T_low", f_lo - T_hat, ub=0, soft_constraint=True, penalty_term_cons=pen)
     mpc.set_nl_cons("T_high", T_hat - f_hi, ub=0, soft_constraint=True, penalty_term_cons=pen)
     mpc.set_nl_cons(
@@ -74,7 +74,7 @@ def build_dompc(ctrl: NMPCController, ref):
     template = mpc.get_tvp_template()
 
     def tvp(t_now):
-        qr, dqr, _ = _sample(ref, t_now + dt * np.arange(N + 1))
+        qr, dqr, _ = sample_reference(ref, t_now + dt * np.arange(N + 1))
         for k in range(N + 1):
             template["_tvp", k, "ref"] = np.concatenate([qr[k], dqr[k]])
         return template
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
     times = rti.dt * np.arange(args.samples)
     t_rti, t_dompc = [], []
     for t in times:
-        q, dq, ddq = (v[0] for v in _sample(ref, np.array([t])))
+        q, dq, ddq = (v[0] for v in sample_reference(ref, np.array([t])))
         tau = np.array(model.inverse_dynamics(q, dq, ddq).full()).ravel()
         res = rti.allocator.solve(q, dq, tau)
         x = np.concatenate([q, dq, [res.pressure]])

@@ -271,6 +271,9 @@ class CPackage:
         C type of CasADi's integers (e.g. ``"long long int"``).
     patch : callable, optional
         Applied to the generated source after :func:`patch_generated_c`.
+    file : str, optional
+        Stem of the generated files; default ``<name>_casadi`` (a package may
+        generate its functions into several files).
     """
 
     @checked_keywords
@@ -281,8 +284,10 @@ class CPackage:
         *,
         casadi_int: str | None = None,
         patch: Callable[[str], str] | None = None,
+        file: str | None = None,
     ):
         self.name = check_prefix(name)
+        self.file = check_prefix(file or f"{name}_casadi")
         self.functions = {
             role: renamed_function(f, f"{name}_{role}") for role, f in functions.items()
         }
@@ -294,19 +299,19 @@ class CPackage:
         self._patch = patch
 
     def generate(self, out: Path) -> list[str]:
-        """Write ``<name>_casadi.c`` and ``.h`` into ``out``; returns the files."""
+        """Write ``<file>.c`` and ``.h`` into ``out``; returns the files."""
         opts = {"with_header": True}
         if self._casadi_int:
             opts["casadi_int"] = self._casadi_int
-        cg = ca.CodeGenerator(f"{self.name}_casadi.c", opts)
+        cg = ca.CodeGenerator(f"{self.file}.c", opts)
         for f in self.functions.values():
             cg.add(f)
         tmp = out / ".gen"
         tmp.mkdir(exist_ok=True)
         try:
             cg.generate(str(tmp) + "/")
-            src = (tmp / f"{self.name}_casadi.c").read_text()
-            header = (tmp / f"{self.name}_casadi.h").read_text()
+            src = (tmp / f"{self.file}.c").read_text()
+            header = (tmp / f"{self.file}.h").read_text()
         finally:
             shutil.rmtree(tmp)
         if self._patch is not None:
@@ -314,7 +319,7 @@ class CPackage:
         src = patch_generated_c(src)
         files = []
         for suffix, text in (("c", src), ("h", header)):
-            path = out / f"{self.name}_casadi.{suffix}"
+            path = out / f"{self.file}.{suffix}"
             atomic_write_text(path, text)
             files.append(str(path))
         return files

@@ -16,6 +16,7 @@ import contextlib
 import ctypes
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -150,6 +151,9 @@ def compile_function(
     return ca.external(name, str(lib)) if load else lib
 
 
+_INCLUDE = re.compile(r'^#include "([^"]+)"', re.MULTILINE)
+
+
 @checked_keywords
 def compile_sources(
     name: str,
@@ -160,8 +164,12 @@ def compile_sources(
     link: tuple[str, ...] = (),
 ) -> Path:
     """Compile C sources (file name to text; the ``.c`` files are compiled, the
-    others are headers beside them) into one shared library, cached by the hash of
-    every text, the compiler, its flags and the CasADi version.
+    others are headers beside them) into one shared library.
+
+    Each object is cached by the hash of its source, the local headers it includes,
+    the compiler, its flags and the CasADi version, so a large generated file that
+    does not change is compiled once however the others change; the library is
+    cached by the hash of its objects and the link arguments.
 
     Parameters
     ----------
@@ -184,36 +192,38 @@ def compile_sources(
     cc = cc or os.environ.get("CC", "gcc")
     if not have_compiler(cc):
         raise RuntimeError(f"no C compiler {cc!r} on the PATH; install gcc or set CC")
-    digest = hashlib.sha256()
-    for fname in sorted(sources):
-        digest.update(fname.encode() + b"\0" + sources[fname].encode() + b"\0")
-    digest.update(" ".join((cc, *flags, *link)).encode() + ca.__version__.encode())
-    lib = cache_dir() / f"{name}_{digest.hexdigest()[:16]}.so"
+    includes = [a for a in link if a.startswith("-I")]
+    tag = " ".join((cc, *flags, *includes)).encode() + ca.__version__.encode()
+    objects = []
+    obj_dir = cache_dir() / "objects"
+    obj_dir.mkdir(exist_ok=True)
+    for fname in sorted(f for f in sources if f.endswith(".c")):
+        digest = hashlib.sha256(tag + b"\0" + sources[fname].encode())
+        for header in sorted(set(_INCLUDE.findall(sources[fname]))):
+            if header in sources:
+                digest.update(header.encode() + b"\0" + sources[header].encode())
+        obj = obj_dir / f"{Path(fname).stem}_{digest.hexdigest()[:16]}.o"
+        if not obj.exists():
+            with tempfile.TemporaryDirectory(dir=obj_dir) as tmp:
+                for other, text in sources.items():
+                    (Path(tmp) / other).write_text(text)
+                out = Path(tmp) / obj.name
+                cmd = [cc, *flags, "-fPIC", f"-I{tmp}", *includes, "-c", str(Path(tmp) / fname)]
+                proc = subprocess.run([*cmd, "-o", str(out)], capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"compiling {fname} of {name} failed:\n{proc.stderr}")
+                os.replace(out, obj)  # atomic: concurrent processes never see a partial file
+        objects.append(obj)
+    key = hashlib.sha256(" ".join([*(o.name for o in objects), *link]).encode())
+    lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
     if not lib.exists():
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-            for fname, text in sources.items():
-                (Path(tmp) / fname).write_text(text)
-            c_files = [str(Path(tmp) / f) for f in sorted(sources) if f.endswith(".c")]
             out = Path(tmp) / lib.name
-            proc = subprocess.run(
-                [
-                    cc,
-                    *flags,
-                    "-shared",
-                    "-fPIC",
-                    f"-I{tmp}",
-                    *c_files,
-                    "-o",
-                    str(out),
-                    *link,
-                    "-lm",
-                ],
-                capture_output=True,
-                text=True,
-            )
+            cmd = [cc, *flags, "-shared", *map(str, objects), "-o", str(out), *link, "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
-                raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
-            os.replace(out, lib)  # atomic: concurrent processes never load a partial file
+                raise RuntimeError(f"linking {name} failed:\n{proc.stderr}")
+            os.replace(out, lib)
     return lib
 
 

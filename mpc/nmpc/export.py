@@ -121,7 +121,7 @@ def export_nmpc(
     }
     texts = {
         f"{name}_rti.h": rti_header(name, ocp),
-        f"{name}_rti.c": rti_source(name, ocp, ctrl.options, pkg.sizes, f"{name}_casadi.h"),
+        f"{name}_rti.c": rti_source(name, ocp, ctrl.options, pkg.sizes, (f"{name}_casadi.h",)),
         f"{name}.h": _header(pkg, dims, ctrl, dt, reference.description),
         f"{name}.c": _source(pkg, dims, ctrl),
         "main.c": _harness(name),

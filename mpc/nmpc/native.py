@@ -127,7 +127,9 @@ void {name}_rti_free({name}_rti *s);
 """
 
 
-def rti_source(name: str, ocp: NMPCOcp, options: NMPCOptions, sizes: dict, casadi: str) -> str:
+def rti_source(
+    name: str, ocp: NMPCOcp, options: NMPCOptions, sizes: dict, casadi: tuple[str, ...]
+) -> str:
     """C source ``<name>_rti.c`` of the RTI step.
 
     Parameters
@@ -142,8 +144,8 @@ def rti_source(name: str, ocp: NMPCOcp, options: NMPCOptions, sizes: dict, casad
     sizes : dict
         ``role -> (sz_arg, sz_res, sz_iw, sz_w)`` of ``"stage"`` and ``"terminal"``
         (:attr:`cpppms_ocp.codegen.CPackage.sizes`).
-    casadi : str
-        The header of the generated stage Functions.
+    casadi : tuple of str
+        The headers of the generated Functions.
 
     Returns
     -------
@@ -161,6 +163,7 @@ def rti_source(name: str, ocp: NMPCOcp, options: NMPCOptions, sizes: dict, casad
     sz_arg = max(max(sizes[r][0] for r in roles), 6)
     sz_res = max(max(sizes[r][1] for r in roles), 11)
     o = options
+    includes = "\n".join(f'#include "{h}"' for h in casadi)
     sets_k = "\n".join(
         f"    d_ocp_qp_set_{m}(k, s->{m}, &s->qp);" for m in ("A", "Q", "S", "q", "C")
     )
@@ -216,7 +219,7 @@ def rti_source(name: str, ocp: NMPCOcp, options: NMPCOptions, sizes: dict, casad
 #include "hpipm_d_part_cond.h"
 
 #include "{name}_rti.h"
-#include "{casadi}"
+{includes}
 
 #define N_ {N}
 #define NX_ {nx}
@@ -400,12 +403,10 @@ void {name}_rti_timings(const {name}_rti *s, double t[2]) {{
 """
 
 
-def rti_package(name: str, ocp: NMPCOcp) -> CPackage:
-    """The generated Functions of the RTI step as a :class:`CPackage`
-    (``<name>_stage``, ``<name>_terminal``, ``<name>_report`` in ``<name>_casadi.c``)."""
-    return CPackage(
-        name, {"stage": ocp.stage_hpipm, "terminal": ocp.terminal_hpipm, "report": ocp.report_fn}
-    )
+def rti_functions(ocp: NMPCOcp) -> dict:
+    """The generated Functions the RTI step calls, by role: ``stage`` and ``terminal``
+    (the QP data; independent of the horizon) and ``report``."""
+    return {"stage": ocp.stage_hpipm, "terminal": ocp.terminal_hpipm, "report": ocp.report_fn}
 
 
 class NativeRTI:
@@ -432,12 +433,22 @@ class NativeRTI:
     def __init__(self, ocp: NMPCOcp, options: NMPCOptions):
         self.ocp = ocp
         name = self.prefix
-        pkg = rti_package(name, ocp)
+        functions = rti_functions(ocp)
+        # two generated files: the QP data (the same for every horizon, compiled
+        # once) and the report (which depends on it)
+        packages = [
+            CPackage(name, {r: functions[r] for r in ("stage", "terminal")}, file=f"{name}_qp"),
+            CPackage(name, {"report": functions["report"]}, file=f"{name}_report"),
+        ]
+        sources, sizes = {}, {}
         with tempfile.TemporaryDirectory() as tmp:
-            files = pkg.generate(Path(tmp))
-            sources = {Path(f).name: Path(f).read_text() for f in files}
+            for pkg in packages:
+                files = pkg.generate(Path(tmp))
+                sources.update({Path(f).name: Path(f).read_text() for f in files})
+                sizes.update(pkg.sizes)
+        headers = tuple(f"{p.file}.h" for p in packages)
         sources[f"{name}_rti.h"] = rti_header(name, ocp)
-        sources[f"{name}_rti.c"] = rti_source(name, ocp, options, pkg.sizes, f"{name}_casadi.h")
+        sources[f"{name}_rti.c"] = rti_source(name, ocp, options, sizes, headers)
         self.library = compile_sources(name, sources, link=hpipm_link_args())
         so = ctypes.CDLL(str(self.library))
         dptr = ctypes.POINTER(ctypes.c_double)
