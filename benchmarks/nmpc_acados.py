@@ -39,6 +39,11 @@ the lowest median shown), all measured in this one run:
   included;
 - ``acados time_tot``, ``time_lin`` (linearisation, the QP data), ``time_qp``.
 
+A second table times the exported C package's ``bench`` (``<prefix>_sample`` in C
+along its closed-loop demo, N = 20) built twice: against the HPIPM and BLASFEO that
+CasADi ships (the default), and with ``make HPIPM_DIR=<acados install>``, which
+copies acados' HPIPM and its Haswell BLASFEO into the package.
+
 Its last line is ``ratio C-step/acados N=20: X.XX`` (median over median).
 """
 
@@ -246,6 +251,33 @@ def acados_env(python: str) -> dict:
     return env
 
 
+def package_bench(acados_root: str, repeats: int, samples: int = 300) -> list[list]:
+    """The exported package's bench, stock libraries and acados' (N = 20)."""
+    import shutil
+
+    from mpc import export_controller
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        stock = Path(tmp) / "stock"
+        export_controller("nmpc", stock)
+        theirs = Path(tmp) / "acados"
+        shutil.copytree(stock, theirs)
+        for folder, make_args, label in (
+            (stock, [], "CasADi's HPIPM + generic BLASFEO (default)"),
+            (theirs, [f"HPIPM_DIR={acados_root}"], "acados' HPIPM + Haswell BLASFEO (HPIPM_DIR)"),
+        ):
+            subprocess.run(["make", "-C", str(folder), *make_args], check=True, capture_output=True)
+            medians = []
+            for _ in range(repeats):
+                cmd = [str(folder / "bench"), str(samples)]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+                vals = dict(line.split() for line in out.strip().splitlines())
+                medians.append(float(vals["sample_ms_median"]))
+            rows.append([label, f"{min(medians):.3f}"])
+    return rows
+
+
 def stats(values_s) -> tuple[float, float]:
     """(median, p99) in ms."""
     v = np.asarray(values_s) * 1e3
@@ -261,6 +293,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--horizons", default="10,20,40")
     ap.add_argument("--out")
+    ap.add_argument("--no-package", action="store_true", help="skip the package bench")
     ap.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -317,6 +350,13 @@ def main(argv=None) -> int:
         f"Per-sample times along eq. 54, {args.samples} samples, best of {args.repeats} "
         f"repeats\n{machine_line()}\n\n{table}"
     )
+    if not args.no_package:
+        pkg = package_bench(env["ACADOS_SOURCE_DIR"], args.repeats)
+        first = float(pkg[0][1])
+        for row in pkg:
+            row.append(f"{float(row[1]) / first:.2f}")
+        text += "\n\nThe exported package's bench (N = 20, `<prefix>_sample` in C, best median)\n\n"
+        text += markdown_table(["package built against", "sample ms", "ratio"], pkg)
     if ratio20 is not None:
         text += f"\n\nratio C-step/acados N=20: {ratio20:.2f}"
     emit(text, args.out)

@@ -559,7 +559,7 @@ def makefile(name: str, *, hpipm: bool = False, objects: Sequence[str] = ()) -> 
         libs = (
             "HPIPM_DIR ?= .\n"
             "CPPFLAGS = -Iinclude\n"
-            "LDLIBS = -Llib -lhpipm -lblasfeo -Wl,-rpath,'$$ORIGIN/lib' -lm\n"
+            "LDLIBS = -Llib -lhpipm -lblasfeo -Wl,--disable-new-dtags,-rpath,'$$ORIGIN/lib' -lm\n"
             "ifneq ($(HPIPM_DIR),.)\n"
             "STAMP = lib/.user-hpipm\n"
             "endif"

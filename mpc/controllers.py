@@ -29,7 +29,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cpppms_ocp.allocation import Allocator, closed_form_qp
+from cpppms_ocp.allocation import Allocator, closed_form_qp_function
 from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.model import CpppmsModel
@@ -280,19 +280,33 @@ class Controller:
         )
         prob = self.allocator.problem
         A, b = prob.linear_constraints(q, w)
-        y, found = closed_form_qp(
-            A, b, prob.weights, prob.y_lo, prob.y_hi, self.allocator.options.tol
-        )
+        # law and constraints, the closed-form allocation (stopping early where the
+        # unconstrained minimiser is admissible), then the actuation: one Function
+        y = ca.SX.sym("y", 6)
         T = y[:5] * p.f_mean
         P_r = y[5] * p.P_mean
         theta, dtheta, U = self.actuation_expr(q, dq, P, T, P_r, gains)
-        packed = ca.cse(ca.vertcat(theta, dtheta, U, w, P_r, T, found, diag_vec))
+        ins = [x, q_r, dq_r, ddq_r, g]
+        pre = ca.Function(
+            f"{self.name}_law_constraints", ins, [ca.cse(ca.vertcat(w, diag_vec)), A, b]
+        )
+        post = ca.Function(
+            f"{self.name}_actuation_packed", [x, g, y], [ca.cse(ca.vertcat(theta, dtheta, U))]
+        )
+        qp = closed_form_qp_function(
+            prob.weights, prob.y_lo, prob.y_hi, self.allocator.options.tol, f"{self.name}_qp"
+        )
+        in_names = ["x", "q_r", "dq_r", "ddq_r", "gains"]
+        ins_m = [ca.MX.sym(n, v.sparsity()) for n, v in zip(in_names, ins)]
+        w_diag, Am, bm = pre(*ins_m)
+        ym, fm = qp(Am, bm)
+        act = post(ins_m[0], ins_m[4], ym)
+        n_w = int(w.numel())
+        packed = ca.vertcat(
+            act, w_diag[:n_w], ym[5] * p.P_mean, ym[:5] * p.f_mean, fm, w_diag[n_w:]
+        )
         self.step_function = ca.Function(
-            f"{self.name}_step",
-            [x, q_r, dq_r, ddq_r, g],
-            [packed],
-            ["x", "q_r", "dq_r", "ddq_r", "gains"],
-            ["out"],
+            f"{self.name}_step", ins_m, [packed], ["x", "q_r", "dq_r", "ddq_r", "gains"], ["out"]
         )
         # actuation from given tensions and pressure (least-violation fallback path)
         Ts, Ps = ca.SX.sym("T", 5), ca.SX.sym("P_r")

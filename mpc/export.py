@@ -32,7 +32,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from cpppms_ocp.allocation import RECOVERY, closed_form_qp, least_violation_pdas
+from cpppms_ocp.allocation import RECOVERY, closed_form_qp_function, least_violation_pdas
 from cpppms_ocp.codegen import (
     CFLAGS,
     TIMING_C,
@@ -104,14 +104,20 @@ def _allocate_fn(controller, name: str) -> ca.Function:
     prob = controller.allocator.problem
     q, dq, w = ca.SX.sym("q", 4), ca.SX.sym("dq", 4), ca.SX.sym("w", 4)
     A, b = prob.linear_constraints(q, w)
-    y, found = closed_form_qp(
-        A, b, prob.weights, prob.y_lo, prob.y_hi, controller.allocator.options.tol
-    )
+    y, found = ca.SX.sym("y", 6), ca.SX.sym("found")
     rec = ca.cse(ca.vertcat(prob.recovery(q, dq, w, y), found))
+    pre = ca.Function(f"{name}_allocator_constraints", [q, w], [A, b])
+    post = ca.Function(f"{name}_allocator_recovery", [q, dq, w, y, found], [rec])
+    qp = closed_form_qp_function(
+        prob.weights, prob.y_lo, prob.y_hi, controller.allocator.options.tol, f"{name}_qp"
+    )
+    qm, dqm, wm = ca.MX.sym("q", 4), ca.MX.sym("dq", 4), ca.MX.sym("w", 4)
+    ym, fm = qp(*pre(qm, wm))
+    out = post(qm, dqm, wm, ym, fm)
     return ca.Function(
         f"{name}_allocator",
-        [q, dq, w],
-        [rec[RECOVERY.T], rec[RECOVERY.theta], rec[RECOVERY.P], rec[RECOVERY.size]],
+        [qm, dqm, wm],
+        [out[RECOVERY.T], out[RECOVERY.theta], out[RECOVERY.P], out[RECOVERY.size]],
         ["q", "dq", "w"],
         ["T", "theta", "P", "found"],
     )

@@ -137,6 +137,25 @@ def test_generated_nmpc_matches_python(tmp_path):
     demo = subprocess.run([str(moved / "demo")], capture_output=True, text=True, timeout=300)
     assert demo.returncode == 0 and "QPs not optimal 0" in demo.stdout, demo.stderr
     casadi_dir = str(pathlib.Path(casadi.__file__).parent)
+    # another HPIPM and BLASFEO, laid out as an acados install (headers in
+    # include/hpipm/include and include/blasfeo/include): make HPIPM_DIR copies them in
+    user = tmp_path / "user-install"
+    for sub in ("lib", "include/hpipm/include", "include/blasfeo/include"):
+        (user / sub).mkdir(parents=True)
+    for lib in ("libhpipm.so", "libblasfeo.so"):
+        shutil.copy(pathlib.Path(casadi_dir) / lib, user / "lib" / lib)
+    for header in pathlib.Path(casadi_dir, "include").glob("*.h"):
+        if header.name.startswith(("hpipm", "blasfeo")):
+            kind = "hpipm" if header.name.startswith("hpipm") else "blasfeo"
+            shutil.copy(header, user / "include" / kind / "include" / header.name)
+    (moved / "lib" / "libhpipm.so").unlink()  # the package's own copy is replaced
+    subprocess.run(["make", "-C", str(moved), "clean"], check=True, capture_output=True)
+    subprocess.run(["make", "-C", str(moved), f"HPIPM_DIR={user}"], check=True, capture_output=True)
+    assert (moved / "lib" / "libhpipm.so").exists()
+    assert (moved / "lib" / ".user-hpipm").read_text().strip() == str(user)
+    bench = subprocess.run([str(moved / "bench"), "20"], capture_output=True, text=True)
+    assert bench.returncode == 0 and "sample_ms_median" in bench.stdout, bench.stderr
+    (moved / "lib" / ".user-hpipm").unlink()  # the stamp names this machine's path
     texts = [f for f in moved.rglob("*") if f.suffix in (".c", ".h", ".md") or f.name == "Makefile"]
     assert len(texts) > 10
     for f in texts:

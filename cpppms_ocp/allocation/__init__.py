@@ -24,7 +24,7 @@ export.
 from .allocator import BACKENDS, Allocator, static_demand
 from .base import AllocationBackend, Attempt
 from .custom import OBJECTIVES, AllocationNLP, CustomBackend, builtin_objective
-from .kernels import closed_form_qp, least_violation_pdas
+from .kernels import closed_form_qp, closed_form_qp_function, least_violation_pdas
 from .options import (
     METHODS,
     QP_BACKENDS,
@@ -59,6 +59,7 @@ __all__ = [
     "TrajectoryAllocation",
     "allocate_trajectory",
     "closed_form_qp",
+    "closed_form_qp_function",
     "least_violation_pdas",
     "static_demand",
 ]

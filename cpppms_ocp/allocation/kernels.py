@@ -17,6 +17,7 @@ __all__ = [
     "backend_defaults",
     "check_vector",
     "closed_form_qp",
+    "closed_form_qp_function",
     "iterations_of",
     "least_violation_conic",
     "least_violation_pdas",
@@ -126,6 +127,45 @@ def closed_form_qp(A, b, weights, lo, hi, tol: float = 1e-9):
         best_y = ca.if_else(better, y, best_y)
         best_c = ca.if_else(better, c, best_c)
     return best_y, best_c < _BIG
+
+
+def closed_form_qp_function(weights, lo, hi, tol: float = 1e-9, name: str = "closed_form_qp"):
+    """:func:`closed_form_qp` as a ``casadi.Function`` ``(A, b) -> (y, found)`` that
+    stops early: the unconstrained minimiser ``y0`` first, and the 72 faces only when
+    ``y0`` leaves the box (``casadi.Function.conditional``: generated C runs one
+    branch). Where ``y0`` is admissible it is the optimum, so the result is that of
+    :func:`closed_form_qp`.
+
+    Parameters
+    ----------
+    weights : array (6,)
+        Objective weights, > 0.
+    lo, hi : array (6,)
+        Scaled bounds.
+    tol : float
+        Feasibility tolerance (scaled units).
+    name : str
+        Name of the Function (and prefix of its parts).
+
+    Returns
+    -------
+    casadi.Function
+        ``(A (4x6), b (4)) -> (y (6), found)``; call it with MX arguments (an SX
+        call evaluates both branches).
+    """
+    wts = np.asarray(weights, dtype=float)
+    A, b = ca.SX.sym("A", 4, 6), ca.SX.sym("b", 4)
+    y_faces, found = closed_form_qp(A, b, wts, lo, hi, tol)
+    faces = ca.Function(f"{name}_faces", [A, b], [y_faces, found])
+    y0 = _projection(A, b, wts)[0]
+    inside = _in_box(y0, ca.DM(lo), ca.DM(hi), tol)
+    start = ca.Function(f"{name}_y0", [A, b], [y0, inside])
+    keep = ca.Function(f"{name}_keep", [A, b], [y0, ca.SX(1)])
+    select = ca.Function.conditional(f"{name}_select", [faces], keep)
+    Am, bm = ca.MX.sym("A", 4, 6), ca.MX.sym("b", 4)
+    y0m, inside_m = start(Am, bm)
+    y, found_m = select(inside_m, Am, bm)  # 0: the faces; otherwise y0 as it is
+    return ca.Function(name, [Am, bm], [y, found_m], ["A", "b"], ["y", "found"])
 
 
 def least_violation_pdas(A, b, prob, rho: float = 1e-6, iterations: int = 15):

@@ -15,7 +15,7 @@ import numpy as np
 from ..compiled import BufferedFunction, compile_function, have_compiler
 from .base import AllocationBackend, Attempt
 from .kernels import (
-    closed_form_qp,
+    closed_form_qp_function,
     iterations_of,
     least_violation_conic,
     solve_least_violation,
@@ -47,13 +47,26 @@ class RealtimeBackend(AllocationBackend):
         prob = problem
         A, b = prob.sym["A"], prob.sym["b"]
         q, dq, w = prob.sym["q"], prob.sym["dq"], prob.sym["w"]
-        y, found = closed_form_qp(A, b, prob.weights, prob.y_lo, prob.y_hi, options.tol)
+        # the constraints, the closed form (stopping early where the unconstrained
+        # minimiser is admissible) and the recovery, composed as one Function
+        y, found = ca.SX.sym("y", 6), ca.SX.sym("found")
         rec = prob.recovery(q, dq, w, y)
         packed = ca.cse(
             ca.vertcat(rec, y, found, prob.cost_expr(y), ca.norm_2(rec[RECOVERY.residual]))
         )
+        pre = ca.Function("allocate_constraints", [q, w], [A, b])
+        post = ca.Function("allocate_recovery", [q, dq, w, y, found], [packed])
+        qp = closed_form_qp_function(
+            prob.weights, prob.y_lo, prob.y_hi, options.tol, "allocate_closed_form"
+        )
+        qm, dqm, wm = ca.MX.sym("q", 4), ca.MX.sym("dq", 4), ca.MX.sym("w", 4)
+        ym, fm = qp(*pre(qm, wm))
         self.function = ca.Function(
-            "allocate_realtime", [q, dq, w], [packed], ["q", "dq", "w"], ["out"]
+            "allocate_realtime",
+            [qm, dqm, wm],
+            [post(qm, dqm, wm, ym, fm)],
+            ["q", "dq", "w"],
+            ["out"],
         )
         compile_ = have_compiler() if options.compile is None else options.compile
         self.compiled = bool(compile_)
