@@ -15,10 +15,14 @@ from .linear import LinearAnalysis, linearize_closed_loop
 from .montecarlo import MonteCarloResult, run_montecarlo
 from .nmpc import NMPCController, NMPCOptions, NMPCStats, prediction_error
 from .plant import Plant
+from .sensors import Measurement, RigSensorOptions, Sensors
 from .simulate import SimulationResult, simulate
 from .study import StudyConfig, StudyResult, StudySettings, make_controller, run_compare, run_rates
 
 __all__ = [
+    "Measurement",
+    "RigSensorOptions",
+    "Sensors",
     "ControlCommand",
     "Controller",
     "ControllerOptions",

@@ -17,6 +17,7 @@ import pytest
 
 from cpppms_ocp import CpppmsError, CpppmsModel, Params, Result, make_reference
 from mpc import NMPCStats
+from mpc.sensors import Measurement
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 MODEL = CpppmsModel()
@@ -62,7 +63,7 @@ def _params(obj):
 def has_options(obj) -> bool:
     if inspect.isclass(obj) and (issubclass(obj, BaseException) or obj.__init__ is object.__init__):
         return False
-    if inspect.isclass(obj) and (issubclass(obj, Result) or obj is NMPCStats):
+    if inspect.isclass(obj) and (issubclass(obj, Result) or obj in (NMPCStats, Measurement)):
         return False  # result records: built by the toolkit, their fields are data
     ps = _params(obj)
     # ``**arrays`` of atomic_savez are data, not options

@@ -1,0 +1,88 @@
+"""The measurement models (mpc.sensors): exact values against independent formulas,
+the rig's noise, quantisation, bias and delay, and bad input."""
+
+import numpy as np
+import pytest
+
+from cpppms_ocp import CpppmsModel, ModelInputError, OptionError
+from mpc.sensors import RigSensorOptions, Sensors
+
+MODEL = CpppmsModel()
+X = np.r_[0.2, -0.3, 0.4, 0.41, 0.5, -0.2, 0.3, 0.01, 3.1e5]
+THETA = np.array([20.7, 20.9, 20.6, 21.0, 19.9])
+
+
+def vee(S):
+    return np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def test_ideal_is_exact():
+    """Tensions from the cable law, pose and pressure as they are, and body rates
+    equal to R^T dR/dt from central differences of the rotation matrix."""
+    y = Sensors(MODEL).measure(0.5, X, THETA)
+    T = np.array(MODEL.tensions(X[:4], X[4:8], THETA).full()).ravel()
+    np.testing.assert_array_equal(y.tensions, T)
+    np.testing.assert_array_equal(y.theta, THETA)
+    assert (y.h1, y.pressure, y.t) == (X[3], X[8], 0.5)
+    np.testing.assert_array_equal(y.orientation, X[:3])
+    h = 1e-6
+    R = lambda q: np.array(MODEL.rotation(q).full())  # noqa: E731
+    dR = (R(X[:4] + h * X[4:8]) - R(X[:4] - h * X[4:8])) / (2 * h)
+    np.testing.assert_allclose(y.body_rates, vee(R(X[:4]).T @ dR), rtol=1e-7, atol=1e-9)
+    assert y.vector().shape == (18,)
+
+
+def test_rig_noise_bias_and_quantisation():
+    o = RigSensorOptions()
+    rig = Sensors(MODEL, "rig", seed=7)
+    exact = Sensors(MODEL).measure(0.0, X, THETA)
+    ys = [rig.measure(0.001 * k, X, THETA) for k in range(4000)]
+    T = np.array([y.tensions for y in ys])
+    n = len(ys)
+    np.testing.assert_allclose(T.std(axis=0), o.load_cell_sigma, rtol=0.06)
+    assert np.all(np.abs(T.mean(axis=0) - exact.tensions) < 5 * o.load_cell_sigma / np.sqrt(n))
+    P = np.array([y.pressure for y in ys])
+    assert P.std() == pytest.approx(o.pressure_sigma, rel=0.06)
+    rates = np.array([y.body_rates for y in ys])
+    assert np.all(np.abs(rig.bias) <= o.imu_rate_bias) and np.any(rig.bias != 0)
+    offset = rates.mean(axis=0) - exact.body_rates
+    np.testing.assert_allclose(offset, rig.bias, atol=5 * o.imu_rate_sigma / np.sqrt(n))
+    step = 2 * np.pi / o.encoder_counts
+    th = ys[0].theta
+    np.testing.assert_allclose(th / step, np.round(th / step), atol=1e-9)
+    assert np.all(np.abs(th - THETA) <= step / 2 + 1e-12)
+
+
+def test_rig_is_seeded_and_resets():
+    a, b = Sensors(MODEL, "rig", seed=3), Sensors(MODEL, "rig", seed=3)
+    c = Sensors(MODEL, "rig", seed=4)
+    ya, yb, yc = (s.measure(0.0, X, THETA) for s in (a, b, c))
+    np.testing.assert_array_equal(ya.vector(), yb.vector())
+    assert not np.array_equal(ya.vector(), yc.vector())
+    a.reset()
+    np.testing.assert_array_equal(a.measure(0.0, X, THETA).vector(), ya.vector())
+
+
+def test_one_step_delay():
+    now = Sensors(MODEL, "rig", seed=2)
+    late = Sensors(MODEL, "rig", seed=2, delay=True)
+    xs = [X + np.r_[0.01 * k, np.zeros(8)] for k in range(4)]
+    fresh = [now.measure(0.001 * k, x, THETA) for k, x in enumerate(xs)]
+    held = [late.measure(0.001 * k, x, THETA) for k, x in enumerate(xs)]
+    np.testing.assert_array_equal(held[0].vector(), fresh[0].vector())  # nothing older yet
+    for k in range(1, 4):
+        np.testing.assert_array_equal(held[k].vector(), fresh[k - 1].vector())
+        assert held[k].t == fresh[k - 1].t
+
+
+def test_bad_input():
+    with pytest.raises(OptionError, match="sensors = 'lab' is not valid; valid values: ideal, rig"):
+        Sensors(MODEL, "lab")
+    with pytest.raises(OptionError, match="imu_rate_bias"):
+        Sensors(MODEL, "ideal", seed=1)
+    with pytest.raises(OptionError, match="load_cell_sigma"):
+        Sensors(MODEL, "rig", load_cell_sigma=-1)
+    with pytest.raises(OptionError, match="bogus"):
+        Sensors(MODEL, "rig", bogus=1)
+    with pytest.raises(ModelInputError):
+        Sensors(MODEL).measure(0.0, np.r_[X[:8], np.nan], THETA)
