@@ -10,6 +10,7 @@ from .controllers import (
     SlidingModeController,
     SMCOptions,
 )
+from .estimators import EKFOptions, ExtendedKalmanFilter
 from .export import export_controller
 from .linear import LinearAnalysis, linearize_closed_loop
 from .montecarlo import MonteCarloResult, run_montecarlo
@@ -20,6 +21,8 @@ from .simulate import SimulationResult, simulate
 from .study import StudyConfig, StudyResult, StudySettings, make_controller, run_compare, run_rates
 
 __all__ = [
+    "EKFOptions",
+    "ExtendedKalmanFilter",
     "Measurement",
     "RigSensorOptions",
     "Sensors",

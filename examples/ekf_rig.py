@@ -1,0 +1,77 @@
+"""The EKF on rig sensors: state, IMU bias and a spring-stiffness error estimated.
+
+The plant's spring is 10 % stiffer than the estimator's model (a constant force on
+the support axis). The winches move the head open loop around the home pose while
+the rig's sensors (quantised encoders, noisy load cells, length and pressure sensors,
+an IMU with a rate bias) are sampled every 1 ms and fed to the EKF. Prints the
+estimation errors over the last second and the estimated disturbance and bias
+against the truth.
+"""
+
+import dataclasses
+
+import numpy as np
+
+from cpppms_ocp import CpppmsModel
+from cpppms_ocp.allocation import Allocator, static_demand
+from mpc.estimators import ExtendedKalmanFilter
+from mpc.plant import Plant
+from mpc.sensors import Sensors
+
+SHAPE = np.array([1.0, -1.0, 0.5, -0.5, 0.2])  # the winches' relative motion
+
+
+def run(t_final: float = 3.0, dt: float = 1e-3, seed: int = 1) -> dict:
+    nominal = CpppmsModel()
+    p = nominal.params
+    plant_model = CpppmsModel(dataclasses.replace(p, k_s=1.1 * p.k_s))
+    q0 = nominal.home
+    hold = Allocator(nominal).solve(q0, np.zeros(4), static_demand(nominal, q0))
+    x = np.r_[q0, np.zeros(4), hold.pressure]
+    step = Plant(plant_model).stepper(dt, "feedforward")
+    sensors = Sensors(plant_model, "rig", seed=seed)
+    ekf = ExtendedKalmanFilter(nominal, dt=dt)
+    ekf.reset(x + np.r_[5e-3, -5e-3, 3e-3, 2e-3, np.zeros(4), 2e3])  # a wrong start
+    errors = []
+    n = round(t_final / dt)
+    for k in range(n):
+        t = k * dt
+        theta = hold.theta + 0.16 * np.sin(np.pi * t) * SHAPE
+        dtheta = 0.5 * np.cos(np.pi * t) * SHAPE
+        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
+        y = sensors.measure(t + dt, x, theta + dtheta * dt)
+        errors.append(x - ekf.update(theta, dtheta, 0.0, y))
+    last = np.abs(np.array(errors[-round(1.0 / dt) :]))
+    H = np.array(nominal.structure_matrix(x[:4]).full())
+    offset = H[:, 5] * float(
+        plant_model.support_force(x[:4], x[8]) - nominal.support_force(x[:4], x[8])
+    )
+    d = ekf.disturbance
+    return {
+        "angle_error": float(last[:, :3].max()),
+        "length_error": float(last[:, 3].max()),
+        "rate_error": float(last[:, 4:7].max()),
+        "pressure_error": float(last[:, 8].max()),
+        "support_offset_true": float(offset[3]),
+        "support_offset_estimated": float(d[3] + H[3, 5] * d[4]),
+        "bias_true": sensors.bias,
+        "bias_estimated": ekf.rate_bias,
+        "update_us": float(np.median(ekf.update_times) * 1e6),
+    }
+
+
+def main() -> dict:
+    out = run()
+    print(f"last second: max angle error {out['angle_error']:.2e} rad, length "
+          f"{out['length_error']:.2e} m, angle rates {out['rate_error']:.2e} rad/s, "
+          f"pressure {out['pressure_error']:.0f} Pa")  # fmt: skip
+    print(f"support-axis force offset: true {out['support_offset_true']:.1f} N, "
+          f"estimated {out['support_offset_estimated']:.1f} N")  # fmt: skip
+    print(f"IMU rate bias: true {np.round(out['bias_true'], 4)} rad/s, estimated "
+          f"{np.round(out['bias_estimated'], 4)} rad/s")  # fmt: skip
+    print(f"EKF update from Python: {out['update_us']:.0f} us (median)")
+    return out
+
+
+if __name__ == "__main__":
+    main()

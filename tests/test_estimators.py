@@ -1,0 +1,81 @@
+"""The EKF (mpc.estimators): convergence on ideal sensors, the rig scenario of
+examples/ekf_rig.py (state, IMU bias and a spring-stiffness error), bad input."""
+
+import importlib.util
+import pathlib
+
+import numpy as np
+import pytest
+
+from cpppms_ocp import CpppmsModel, ModelInputError, OptionError
+from cpppms_ocp.allocation import Allocator, static_demand
+from mpc.estimators import NX_AUG, ExtendedKalmanFilter
+from mpc.plant import Plant
+from mpc.sensors import Sensors
+
+MODEL = CpppmsModel()
+EXAMPLE = pathlib.Path(__file__).parents[1] / "examples" / "ekf_rig.py"
+
+
+@pytest.fixture(scope="module")
+def ekf():
+    return ExtendedKalmanFilter(MODEL)
+
+
+def load_example():
+    spec = importlib.util.spec_from_file_location("ekf_rig", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_converges_on_ideal_sensors(ekf):
+    """Nominal plant, exact sensors, a wrong start (5 mrad, 2 mm, 2 kPa): the
+    estimate reaches the state and no disturbance is invented."""
+    q0 = MODEL.home
+    hold = Allocator(MODEL).solve(q0, np.zeros(4), static_demand(MODEL, q0))
+    x = np.r_[q0, np.zeros(4), hold.pressure]
+    step = Plant(MODEL).stepper(1e-3, "feedforward")
+    sensors = Sensors(MODEL)
+    ekf.reset(x + np.r_[5e-3, -5e-3, 3e-3, 2e-3, np.zeros(4), 2e3])
+    first = np.abs(ekf.state - x)
+    for k in range(1000):
+        theta = hold.theta + 0.05 * np.sin(np.pi * k * 1e-3)
+        dtheta = np.full(5, 0.05 * np.pi * np.cos(np.pi * k * 1e-3))
+        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
+        ekf.update(theta, dtheta, 0.0, sensors.measure(0.0, x, theta + 1e-3 * dtheta))
+    err = np.abs(ekf.state - x)
+    assert np.all(err[:4] < 1e-2 * first[:4])  # 100x better than the start
+    assert err[:3].max() < 2e-5 and err[3] < 1e-5 and err[8] < 50.0
+    assert np.all(np.abs(ekf.disturbance) < 2.0) and np.all(np.abs(ekf.rate_bias) < 1e-3)
+    assert np.all(np.linalg.eigvalsh(ekf.cov) > 0)  # Joseph form: positive definite
+
+
+def test_rig_scenario_estimates_state_bias_and_offset():
+    """A 10 % stiffer spring (65 N on the support axis) and the rig's sensors: the
+    state to the sensors' accuracy, the support-axis offset to 10 %, the IMU bias
+    to 1.5e-3 rad/s (seeded; measured: 1.2e-4 rad, 2.9e-5 m, 63.0 of 65.2 N)."""
+    out = load_example().run()
+    assert out["angle_error"] < 5e-4 and out["length_error"] < 1e-4
+    assert out["rate_error"] < 0.1 and out["pressure_error"] < 1500.0
+    true, est = out["support_offset_true"], out["support_offset_estimated"]
+    assert 50.0 < true < 80.0 and abs(est - true) < 0.1 * true
+    np.testing.assert_allclose(out["bias_estimated"], out["bias_true"], atol=1.5e-3)
+
+
+def test_bad_input(ekf):
+    with pytest.raises(OptionError, match="bogus.*valid options: dt"):
+        ExtendedKalmanFilter(MODEL, bogus=1)
+    with pytest.raises(OptionError, match="dt"):
+        ExtendedKalmanFilter(MODEL, dt=0.0)
+    with pytest.raises(TypeError, match="CpppmsModel"):
+        ExtendedKalmanFilter("model")
+    with pytest.raises(ModelInputError):
+        ekf.reset(np.r_[MODEL.home, np.zeros(4), np.nan])
+    with pytest.raises(OptionError, match="17 finite values"):
+        ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5], sigma=np.zeros(NX_AUG))
+    ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5])
+    y = Sensors(MODEL).measure(0.0, np.r_[MODEL.home, np.zeros(4), 3e5], np.full(5, 20.8))
+    bad = type(y)(**{**y.__dict__, "pressure": float("nan")})
+    with pytest.raises(OptionError, match="not finite"):
+        ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, bad)
