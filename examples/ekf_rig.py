@@ -1,20 +1,25 @@
-"""The EKF on rig sensors: state, IMU bias and a spring-stiffness error estimated.
+"""The EKF on rig sensors: state, IMU bias and a spring-stiffness error estimated,
+then the NMPC closing its loop through the EKF.
 
 The plant's spring is 10 % stiffer than the estimator's model (a constant force on
 the support axis). The winches move the head open loop around the home pose while
 the rig's sensors (quantised encoders, noisy load cells, length and pressure sensors,
 an IMU with a rate bias) are sampled every 1 ms and fed to the EKF. Prints the
 estimation errors over the last second and the estimated disturbance and bias
-against the truth.
+against the truth. Then the NMPC tracks the circle for 3 s reading the EKF's
+estimate from the rig's sensors; prints its tracking and estimation errors after
+the first second, against the same run on the exact state.
 """
 
 import dataclasses
 
 import numpy as np
 
-from cpppms_ocp import CpppmsModel
+from cpppms_ocp import CpppmsModel, make_reference
 from cpppms_ocp.allocation import Allocator, static_demand
+from mpc import simulate
 from mpc.estimators import ExtendedKalmanFilter
+from mpc.nmpc import NMPCController
 from mpc.plant import Plant
 from mpc.sensors import Sensors
 
@@ -60,6 +65,28 @@ def run(t_final: float = 3.0, dt: float = 1e-3, seed: int = 1) -> dict:
     }
 
 
+def closed_loop(sensors: str | None, t_final: float = 3.0) -> dict:
+    """The NMPC on the circle, on the exact state (``sensors=None``) or through the
+    EKF on ``sensors``; errors after the first second."""
+    model = CpppmsModel()
+    extra = {}
+    if sensors is not None:
+        kw = {"seed": 1} if sensors == "rig" else {}
+        extra = {"sensors": Sensors(model, sensors, **kw), "estimator": ExtendedKalmanFilter(model)}
+    res = simulate(
+        model, NMPCController(model), make_reference("circle"), t_final, 1e-3,
+        uncertainty="none", **extra,
+    )  # fmt: skip
+    late = res.t >= 1.0
+    return {
+        "diverged": res.diverged,
+        "angle_error": float(np.abs(res.x[late, :3] - res.q_r[late, :3]).max()),
+        "length_error": float(np.abs(res.x[late, 3] - res.q_r[late, 3]).max()),
+        "tension_range": res.metadata["tension_range"],
+        "estimation": res.metadata["estimation"],
+    }
+
+
 def main() -> dict:
     out = run()
     print(f"last second: max angle error {out['angle_error']:.2e} rad, length "
@@ -70,6 +97,15 @@ def main() -> dict:
     print(f"IMU rate bias: true {np.round(out['bias_true'], 4)} rad/s, estimated "
           f"{np.round(out['bias_estimated'], 4)} rad/s")  # fmt: skip
     print(f"EKF update from Python: {out['update_us']:.0f} us (median)")
+    for label, sensors in (("exact state", None), ("rig sensors + EKF", "rig")):
+        loop = closed_loop(sensors)
+        T_lo, T_hi = loop["tension_range"]
+        line = (f"NMPC on {label}: max angle error {loop['angle_error']:.2e} rad, length "
+                f"{loop['length_error']:.2e} m, tensions {T_lo:.1f}-{T_hi:.1f} N")  # fmt: skip
+        if loop["estimation"]:
+            line += f", estimate within {loop['estimation']['angle_error_max']:.1e} rad"
+        print(line)
+        out[label] = loop
     return out
 
 

@@ -166,6 +166,8 @@ def simulate(
     max_alloc_failures: int = 50,
     progress: bool = False,
     compile: bool | None = None,
+    sensors=None,
+    estimator=None,
 ) -> SimulationResult:
     """Run ``controller`` on the flexible plant along ``reference``.
 
@@ -207,6 +209,13 @@ def simulate(
         run counts as diverged.
     progress : bool
         Show a tqdm progress bar.
+    sensors : mpc.sensors.Sensors, optional
+        What the estimator reads each control step (default with an estimator: the
+        ideal sensors of the plant).
+    estimator : mpc.estimators.ExtendedKalmanFilter, optional
+        Feed the controller the estimate from ``sensors`` instead of the plant's
+        state; its ``dt`` must be ``dt_control``. The estimation errors go into
+        ``metadata["estimation"]``.
 
     Returns
     -------
@@ -239,12 +248,14 @@ def simulate(
 
         bar = tqdm(total=n_steps, desc=getattr(controller, "name", "run"), unit="step", leave=False)
     cmd = None
+    est = _Estimation(plant_model, sensors, estimator, dt_control, x)
+    x_ctrl = x
     for k in range(n_steps + 1):
         t = k * dt_control
         if k % n_ctrl_every == 0 or cmd is None:
             try:
                 t0 = time.perf_counter()
-                cmd = controller.step(t, x, reference)
+                cmd = controller.step(t, x_ctrl, reference)
                 step_times.append(time.perf_counter() - t0)
             except (ValueError, FloatingPointError, ArithmeticError) as exc:
                 run.stop(t, f"controller failed: {exc}")
@@ -272,12 +283,18 @@ def simulate(
         if uncertainty == "per_step":
             r = rng.uniform(0.0, 1.0, 2)
         # advance the held command by the time since the controller's own sample
-        x_next = run.advance(x, cmd, (k % n_ctrl_every) * dt_control, dt_control, r)
+        since = (k % n_ctrl_every) * dt_control
+        x_next = run.advance(x, cmd, since, dt_control, r)
         why = _diverging(x_next, h1_lo, h1_hi, p)
         if why:
             run.stop(t + dt_control, why)
             break
         x = x_next
+        try:
+            x_ctrl = est.update(t + dt_control, x, cmd, since, run.feedforward)
+        except (ValueError, FloatingPointError, ArithmeticError) as exc:
+            run.stop(t + dt_control, f"estimator failed: {exc}")
+            break
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -299,6 +316,7 @@ def simulate(
         "iteration_limits": run.iteration_limits,
         # extremes on the plant over every control interval (both ends), N and Pa
         **run.envelope(),
+        "estimation": est.summary(),
     }
     return SimulationResult(
         **log.arrays(),
@@ -422,6 +440,61 @@ class _Run:
         return {
             "tension_range": [float(self.T_lo), float(self.T_hi)] if finite_T else None,
             "pressure_range": [float(self.P_lo), float(self.P_hi)] if finite_P else None,
+        }
+
+
+class _Estimation:
+    """The loop's measurement and estimation (or the plant's state as it is)."""
+
+    def __init__(self, plant_model, sensors, estimator, dt_control, x0):
+        if sensors is not None and estimator is None:
+            raise OptionError("sensors need an estimator: the controllers read a full state")
+        self.estimator = estimator
+        if estimator is None:
+            return
+        from .sensors import Sensors
+
+        dt_est = getattr(getattr(estimator, "options", None), "dt", dt_control)
+        if abs(dt_est - dt_control) > 1e-12:
+            raise OptionError(
+                f"the estimator's dt = {dt_est} s must equal dt_control = {dt_control} s"
+            )
+        self.sensors = sensors if sensors is not None else Sensors(plant_model, "ideal")
+        self.sensors.reset()
+        estimator.reset(x0)
+        self.errors: list[np.ndarray] = []
+        self.times: list[float] = []
+
+    def update(self, t, x, cmd, since, feedforward) -> np.ndarray:
+        """The state the controller reads at ``t``, after the interval just ended."""
+        if self.estimator is None:
+            return x
+        rate = cmd.dtheta if feedforward else np.zeros(5)
+        theta = cmd.theta + rate * since
+        dt = self.estimator.options.dt
+        y = self.sensors.measure(t, x, theta + rate * dt)
+        x_hat = self.estimator.update(theta, rate, cmd.U, y)
+        self.errors.append(x - x_hat)
+        self.times.append(t)
+        return x_hat
+
+    def summary(self) -> dict[str, Any] | None:
+        """Largest estimation errors after the first second (the filter's start), the
+        median update time."""
+        if self.estimator is None:
+            return None
+        e = np.abs(np.array(self.errors)) if self.errors else np.zeros((0, 9))
+        late = e[np.array(self.times) >= 1.0] if len(e) else e
+        late = late if len(late) else e
+        worst = late.max(axis=0) if len(late) else np.full(9, np.nan)
+        times = getattr(self.estimator, "update_times", [])
+        return {
+            "sensors": self.sensors.kind,
+            "angle_error_max": float(worst[:3].max()),
+            "length_error_max": float(worst[3]),
+            "rate_error_max": float(worst[4:8].max()),
+            "pressure_error_max": float(worst[8]),
+            "update_time_median": float(np.median(times)) if times else None,
         }
 
 

@@ -79,3 +79,43 @@ def test_bad_input(ekf):
     bad = type(y)(**{**y.__dict__, "pressure": float("nan")})
     with pytest.raises(OptionError, match="not finite"):
         ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, bad)
+
+
+def test_nmpc_closes_the_loop_on_rig_sensors_through_the_ekf():
+    """The NMPC reads the EKF's estimate from the rig's sensors (noise, quantised
+    encoders, IMU bias) for 3 s of the circle: no divergence, the plant's tensions and
+    pressure in their bounds, tracking within 1e-3 rad and 5e-4 m after the first
+    second (measured: 4.8e-4 rad, 2.3e-4 m; 2.0e-5 rad on the exact state)."""
+    from cpppms_ocp import make_reference
+    from mpc import simulate
+    from mpc.nmpc import NMPCController
+
+    p = MODEL.params
+    res = simulate(
+        MODEL, NMPCController(MODEL), make_reference("circle"), 3.0, 1e-3,
+        uncertainty="none", sensors=Sensors(MODEL, "rig", seed=1),
+        estimator=ExtendedKalmanFilter(MODEL),
+    )  # fmt: skip
+    assert not res.diverged, res.reason
+    T_lo, T_hi = res.metadata["tension_range"]
+    P_lo, P_hi = res.metadata["pressure_range"]
+    assert p.f_min <= T_lo and T_hi <= p.f_max and p.P_min <= P_lo and P_hi <= p.P_max
+    late = res.t >= 1.0
+    assert np.abs(res.x[late, :3] - res.q_r[late, :3]).max() < 1e-3
+    assert np.abs(res.x[late, 3] - res.q_r[late, 3]).max() < 5e-4
+    est = res.metadata["estimation"]
+    assert est["sensors"] == "rig" and est["angle_error_max"] < 5e-4
+    assert est["length_error_max"] < 1e-4 and est["update_time_median"] > 0
+
+
+def test_simulate_refuses_sensors_without_an_estimator():
+    from cpppms_ocp import make_reference
+    from mpc import PDController, simulate
+
+    ctrl = PDController(MODEL)
+    with pytest.raises(OptionError, match="sensors need an estimator"):
+        simulate(MODEL, ctrl, make_reference("nod"), 0.1, sensors=Sensors(MODEL, "rig"))
+    with pytest.raises(OptionError, match="must equal dt_control"):
+        simulate(
+            MODEL, ctrl, make_reference("nod"), 0.1, estimator=ExtendedKalmanFilter(MODEL, dt=2e-3)
+        )
