@@ -205,7 +205,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         cfg.controllers = {n: cfg.controllers[n] for n in names}
     overrides = {
         key: getattr(args, key)
-        for key in ("dt_control", "hold", "uncertainty", "seed", "t_final")
+        for key in ("dt_control", "hold", "uncertainty", "seed", "t_final", "sensors")
         if getattr(args, key) is not None
     }
     cfg.study = cfg.study.replace(**overrides)
@@ -352,6 +352,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     study = cfg.study
     if args.t_final is not None:
         study = study.replace(t_final=args.t_final)
+    if args.sensors is not None:
+        study = study.replace(sensors=args.sensors)
     perturb = load_perturb(args.perturb)
     check_out(args.out)
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
@@ -513,6 +515,11 @@ def _add_compare(sub) -> None:
     p.add_argument("--dt-control", dest="dt_control", type=POSITIVE)
     p.add_argument("--hold", choices=["feedforward", "zoh"])
     p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
+    p.add_argument(
+        "--sensors",
+        choices=["ideal", "rig"],
+        help="'rig': the controllers read an EKF's estimate from the rig's sensors",
+    )
     p.add_argument("--seed", type=NATURAL)
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
     p.add_argument("--no-figures", action="store_true")
@@ -632,6 +639,11 @@ def _add_montecarlo(sub) -> None:
     _executor_args(p)
     p.add_argument("--seed", type=NATURAL, default=0, help="first uncertainty seed")
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
+    p.add_argument(
+        "--sensors",
+        choices=["ideal", "rig"],
+        help="'rig': the controllers read an EKF's estimate from the rig's sensors",
+    )
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_montecarlo)

@@ -39,6 +39,7 @@ from cpppms_ocp.results import Result, Status, save_folder
 
 from .controllers import PDController, SlidingModeController
 from .plant import HOLDS
+from .sensors import SENSOR_KINDS
 from .simulate import UNCERTAINTIES, SimulationResult, simulate
 
 __all__ = [
@@ -98,6 +99,12 @@ class StudySettings:
         Reference name (:data:`cpppms_ocp.references.REFERENCES`).
     substep : float
         RK4 substep of the plant (s), > 0.
+    sensors : {"ideal", "rig"}
+        ``"ideal"`` (default, the paper's study): the controllers read the plant's
+        state. ``"rig"``: they read an EKF's estimate (on the controller's model,
+        :class:`mpc.estimators.ExtendedKalmanFilter`) from the rig's sensors
+        (:class:`mpc.sensors.RigSensorOptions`, seeded with the run's seed); the table
+        gains the estimation rows.
     """
 
     t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
@@ -108,6 +115,7 @@ class StudySettings:
     seed: int = option(0, kind="int", ge=0)
     reference: str = option("circle", kind="choice", choices=REFERENCES)
     substep: float = option(2.5e-4, gt=0.0, unit="s")
+    sensors: str = option("ideal", kind="choice", choices=SENSOR_KINDS)
 
 
 @dataclass
@@ -204,6 +212,15 @@ METRIC_ROWS = (
     ("step (or solve) time max", "step_time_max", "µs"),
 )
 
+#: rows of the runs that read an estimate (``StudySettings.sensors = "rig"``): the
+#: largest estimation errors after the first second and the median update time
+ESTIMATION_ROWS = (
+    ("max angle estimation error", "estimation_angle_error", "rad"),
+    ("max length estimation error", "estimation_length_error", "m"),
+    ("max pressure estimation error", "estimation_pressure_error", "Pa"),
+    ("estimator update time median", "estimator_time_median", "µs"),
+)
+
 
 def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
     """Table III metrics and more of one run.
@@ -250,6 +267,15 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
         "diverged_at": res.diverged_at,
         "reason": res.reason,
     }
+    est = res.metadata.get("estimation")
+    if est:
+        t_us = est["update_time_median"]
+        out.update(
+            estimation_angle_error=est["angle_error_max"],
+            estimation_length_error=est["length_error_max"],
+            estimation_pressure_error=est["pressure_error_max"],
+            estimator_time_median=None if t_us is None else 1e6 * t_us,
+        )
     return out
 
 
@@ -307,10 +333,11 @@ class StudyResult(Result):
         names = list(self.metrics)
         header = ["metric", "unit", *names]
         rows: list[list] = [["outcome", "-", *(_outcome(self.metrics[n]) for n in names)]]
-        for label, key, unit in METRIC_ROWS:
+        estimated = any("estimation_angle_error" in self.metrics[n] for n in names)
+        for label, key, unit in METRIC_ROWS + (ESTIMATION_ROWS if estimated else ()):
             row = [label, unit]
             for n in names:
-                v = self.metrics[n][key]
+                v = self.metrics[n].get(key)
                 row.append(_number(v) if numeric else _cell(key, v))
             rows.append(row)
         # (e_s - e_p) / e_p between each SMC and PD of the same tag
@@ -359,11 +386,13 @@ def _number(v):
 
 
 def _cell(key: str, v) -> str:
+    if v is None:
+        return "-"
     if isinstance(v, int):
         return str(v)
-    if key.endswith("pressure") or key == "pressure_violation":
+    if key.endswith("pressure") or key in ("pressure_violation", "estimation_pressure_error"):
         return f"{v:.0f}"
-    if key.startswith("step_time"):
+    if key.startswith(("step_time", "estimator_time")):
         return f"{v:.1f}"
     if key.endswith("tension") or key == "tension_violation":
         return f"{v:.2f}"
@@ -403,6 +432,16 @@ def simulate_settings(model, controller, settings: StudySettings, *, seed=None, 
     SimulationResult
     """
     s = settings
+    run_seed = s.seed if seed is None else seed
+    extra = {}
+    if s.sensors != "ideal":
+        from .estimators import ExtendedKalmanFilter
+        from .sensors import Sensors
+
+        extra = {
+            "sensors": Sensors(model, s.sensors, seed=run_seed),
+            "estimator": ExtendedKalmanFilter(controller.model, dt=s.dt_control),
+        }
     return simulate(
         model,
         controller,
@@ -412,9 +451,10 @@ def simulate_settings(model, controller, settings: StudySettings, *, seed=None, 
         dt_log=s.dt_log,
         hold=s.hold,
         uncertainty=s.uncertainty,
-        seed=s.seed if seed is None else seed,
+        seed=run_seed,
         substep=s.substep,
         progress=progress,
+        **extra,
     )
 
 

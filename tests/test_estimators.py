@@ -119,3 +119,37 @@ def test_simulate_refuses_sensors_without_an_estimator():
         simulate(
             MODEL, ctrl, make_reference("nod"), 0.1, estimator=ExtendedKalmanFilter(MODEL, dt=2e-3)
         )
+
+
+def test_compare_and_montecarlo_on_rig_sensors(tmp_path, capsys):
+    """``--sensors rig``: the controllers read the EKF's estimate; the table gains the
+    estimation rows (absent from the ideal study), the Monte-Carlo's runs.csv keeps
+    its columns, a bad value ends in one line."""
+    import json
+
+    from cpppms_ocp.cli import main
+
+    out = tmp_path / "rig"
+    args = ["compare", "--sensors", "rig", "--controllers", "nmpc (rti)", "--t-final", "1.5"]
+    assert main([*args, "--no-figures", "--quiet", "--out", str(out)]) == 0
+    table = (out / "table.md").read_text()
+    assert "max angle estimation error" in table and "estimator update time median" in table
+    m = json.loads((out / "metrics.json").read_text())["metrics"]["nmpc (rti)"]
+    assert not m["diverged"] and m["estimation_angle_error"] < 5e-4
+    ideal = tmp_path / "ideal"
+    args = ["compare", "--controllers", "pd (tuned)", "--t-final", "0.2", "--no-figures"]
+    assert main([*args, "--quiet", "--out", str(ideal)]) == 0
+    assert "estimation" not in (ideal / "table.md").read_text()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        main(["compare", "--sensors", "lab"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cpppms: error: ") and "\n" not in err and "'lab'" in err
+    headers = []
+    for sensors in ("ideal", "rig"):
+        mc = tmp_path / f"mc_{sensors}"
+        args = ["montecarlo", "--controllers", "nmpc", "--runs", "1", "--t-final", "0.3"]
+        assert main([*args, "--sensors", sensors, "--quiet", "--out", str(mc)]) == 0
+        headers.append((mc / "runs.csv").read_text().splitlines()[0])
+    assert headers[0] == headers[1]
