@@ -443,32 +443,10 @@ class NMPCController:
         self._u_prev = w_new[nx : nx + nu].copy()
         rep = nat.report
         viol_T, viol_P, P1 = float(rep[0]), float(rep[1]), float(rep[7])
-        elapsed = time.perf_counter() - t0
-        self.stats.append(
-            NMPCStats(
-                solve_time=elapsed,
-                iterations=iters,
-                status=status,
-                message=message,
-                tension_violation=viol_T,
-                pressure_violation=viol_P,
-            )
-        )
-        return ControlCommand(
-            theta=theta,
-            dtheta=dtheta,
-            U=U,
-            w=np.full(4, np.nan),
-            pressure_ref=P1,
-            tensions=rep[2:7].copy(),
-            status=status,
-            solve_time=elapsed,
-            diagnostics={
-                "iterations": np.array([iters]),
-                "tension_violation": np.array([viol_T]),
-                "pressure_violation": np.array([viol_P]),
-            },
-        )
+        return self._report(
+            t0, theta, dtheta, U, P1, rep[2:7].copy(), iters=iters, status=status,
+            message=message, viol_T=viol_T, viol_P=viol_P, command_status=status,
+        )  # fmt: skip
 
     def _horizon_function(self, reference):
         """A compiled ``times (N + 1) -> [q_r; dq_r] (8 x (N + 1))`` of ``reference``
@@ -488,35 +466,46 @@ class NMPCController:
 
     def _failed(self, t0: float, iters: int, message: str) -> ControlCommand:
         """A sample whose step is not used: the plan kept, the last command held."""
-        nx, nu = self.ocp.nx, self.ocp.nu
-        elapsed = time.perf_counter() - t0
+        nx, nu, nst = self.ocp.nx, self.ocp.nu, self.ocp.nstage
         nan = float("nan")
+        u0 = self._w[nx : nx + nu]
+        theta, dtheta = self._theta.copy(), u0[:5].copy()
+        self._theta = theta + self.dt * dtheta
+        P_ref = float(self._w[nst + 8] * self.ocp.scale[8])
+        tensions = self._tension_buf(self._w[nst : nst + nx])[0]
+        return self._report(
+            t0, theta, dtheta, float(u0[5]), P_ref, tensions, iters=iters,
+            status=Status.SOLVER_FAILED, message=message, viol_T=nan, viol_P=nan,
+            command_status=Status.SOLVER_FAILED,
+        )  # fmt: skip
+
+    def _report(self, t0, theta, dtheta, U, P_ref, tensions, *, iters, status, message,
+                viol_T, viol_P, command_status) -> ControlCommand:  # fmt: skip
+        """Record the sample's :class:`NMPCStats` and return its command."""
+        elapsed = time.perf_counter() - t0
         self.stats.append(
             NMPCStats(
                 solve_time=elapsed,
                 iterations=iters,
-                status=Status.SOLVER_FAILED,
+                status=status,
                 message=message,
-                tension_violation=nan,
-                pressure_violation=nan,
+                tension_violation=viol_T,
+                pressure_violation=viol_P,
             )
         )
-        u0 = self._w[nx : nx + nu]
-        theta, dtheta = self._theta.copy(), u0[:5].copy()
-        self._theta = theta + self.dt * dtheta
         return ControlCommand(
             theta=theta,
             dtheta=dtheta,
-            U=float(u0[5]),
+            U=U,
             w=np.full(4, np.nan),
-            pressure_ref=float(self._w[self.ocp.nstage + 8] * self.ocp.scale[8]),
-            tensions=self._tension_buf(self._w[self.ocp.nstage : self.ocp.nstage + nx])[0],
-            status=Status.SOLVER_FAILED,
+            pressure_ref=P_ref,
+            tensions=tensions,
+            status=command_status,
             solve_time=elapsed,
             diagnostics={
                 "iterations": np.array([iters]),
-                "tension_violation": np.array([nan]),
-                "pressure_violation": np.array([nan]),
+                "tension_violation": np.array([viol_T]),
+                "pressure_violation": np.array([viol_P]),
             },
         )
 
@@ -560,37 +549,17 @@ class NMPCController:
         T_pred, P_pred = pred[:, :5], pred[:, 5]
         viol_T = max(0.0, float(np.max(p.f_min - T_pred)), float(np.max(T_pred - p.f_max)))
         viol_P = max(0.0, float(np.max(p.P_min - P_pred)), float(np.max(P_pred - p.P_max)))
-        elapsed = time.perf_counter() - t0
-        self.stats.append(
-            NMPCStats(
-                solve_time=elapsed,
-                iterations=iters,
-                status=status,
-                message=message,
-                tension_violation=viol_T,
-                pressure_violation=viol_P,
-            )
-        )
         # an RTI step is usable even when its QP stopped at the iteration limit: it is
         # applied, and the command reports the QP's status (ITERATION_LIMIT, or
         # SOLVER_FAILED for HPIPM's min_step/nan with a finite step); a non-finite
         # step is not used
         ok = bool(np.all(np.isfinite(w_new))) and usable
-        return ControlCommand(
-            theta=theta,
-            dtheta=dtheta,
-            U=U,
-            w=np.full(4, np.nan),
-            pressure_ref=float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max)),
-            tensions=self._tension_buf(w_new[nst : nst + nx])[0],
-            status=status if ok else Status.SOLVER_FAILED,
-            solve_time=elapsed,
-            diagnostics={
-                "iterations": np.array([iters]),
-                "tension_violation": np.array([viol_T]),
-                "pressure_violation": np.array([viol_P]),
-            },
-        )
+        P_ref = float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max))
+        return self._report(
+            t0, theta, dtheta, U, P_ref, self._tension_buf(w_new[nst : nst + nx])[0],
+            iters=iters, status=status, message=message, viol_T=viol_T, viol_P=viol_P,
+            command_status=status if ok else Status.SOLVER_FAILED,
+        )  # fmt: skip
 
     def _rti(self, w_lin, par, lbw, ubw):
         if self._step_fast is not None:  # the step in C: data and HPIPM in one call
