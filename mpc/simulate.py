@@ -20,6 +20,7 @@ from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Result, Status, save_folder
 
 from .plant import HOLDS, Plant
+from .sensors import Sensors
 
 __all__ = ["SimulationResult", "simulate"]
 
@@ -452,8 +453,6 @@ class _Estimation:
         self.estimator = estimator
         if estimator is None:
             return
-        from .sensors import Sensors
-
         dt_est = getattr(getattr(estimator, "options", None), "dt", dt_control)
         if abs(dt_est - dt_control) > 1e-12:
             raise OptionError(

@@ -38,8 +38,9 @@ from cpppms_ocp.references import REFERENCES, make_reference
 from cpppms_ocp.results import Result, Status, save_folder
 
 from .controllers import PDController, SlidingModeController
+from .estimators import ExtendedKalmanFilter
 from .plant import HOLDS
-from .sensors import SENSOR_KINDS
+from .sensors import SENSOR_KINDS, Sensors
 from .simulate import UNCERTAINTIES, SimulationResult, simulate
 
 __all__ = [
@@ -435,9 +436,6 @@ def simulate_settings(model, controller, settings: StudySettings, *, seed=None, 
     run_seed = s.seed if seed is None else seed
     extra = {}
     if s.sensors != "ideal":
-        from .estimators import ExtendedKalmanFilter
-        from .sensors import Sensors
-
         extra = {
             "sensors": Sensors(model, s.sensors, seed=run_seed),
             "estimator": ExtendedKalmanFilter(controller.model, dt=s.dt_control),

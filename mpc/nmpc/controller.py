@@ -148,7 +148,6 @@ class NMPCController:
         self.plan_filter = plan_filter(model, o)
         self._filter = BufferedFunction(self.plan_filter)
         self._inner = BufferedFunction(inner_loop(model, o))
-        self._step_fast = None
         self.generated = False
         if self.mode == "rti":
             self._build_rti()
@@ -275,7 +274,6 @@ class NMPCController:
         written straight into HPIPM's OCP QP, memory created once, compiled against
         the HPIPM and BLASFEO that CasADi ships."""
         self._native = NativeRTI(self.ocp, self.options)
-        self._step_fast = self._native
         nx = self.ocp.nx
         #: the reference block of the C step's parameter array, (N + 1, 8), a view
         self._par_ref = self._native.par[nx : nx + 8 * (self.N + 1)].reshape(self.N + 1, 8)
@@ -562,7 +560,7 @@ class NMPCController:
         )  # fmt: skip
 
     def _rti(self, w_lin, par, lbw, ubw):
-        if self._step_fast is not None:  # the step in C: data and HPIPM in one call
+        if self._native is not None:  # the step in C: data and HPIPM in one call
             w_new = self._native.step(w_lin, par)
             code, iters = self._native.status, self._native.iterations
             if code < 0:
