@@ -244,7 +244,10 @@ class CpppmsModel:
         ``valve_mass_flow(P, U)``, ``pressure_rate(q, dq, P, U)`` and ``*_smooth``
         variants of the last four.
     Plant:
-        ``ode(x, u) -> dx`` and ``ode_smooth(x, u) -> dx`` with x (9), u (6).
+        ``ode(x, u) -> dx`` and ``ode_smooth(x, u) -> dx`` with x (9), u (6);
+        ``ode_disturbed(x, u, d) -> dx``: the smoothed ODE with the disturbances
+        ``d`` (5) of the offset-free controllers and the estimators,
+        ``M ddq = H [T; F_m + d[4]] - bias + d[:4]`` (N m, N m, N m, N; N).
 
     Parameters
     ----------
@@ -289,6 +292,7 @@ class CpppmsModel:
             f_p_in=SX.sym("f_p"),
             x=SX.sym("x", 9),
             u=SX.sym("u", 6),
+            d=SX.sym("d", 5),
         )
         self._kinematics(v)
         self._rigid_body(v)
@@ -424,15 +428,20 @@ class CpppmsModel:
         """The plant ODE ``dx = f(x, u)``, exact and smoothed, in ``x = [q, dq, P]``,
         ``u = [theta, U]``."""
 
-        def ode_expr(T_expr, fp_expr, dP_expr):
-            f_all = ca.vertcat(T_expr, fp_expr)
-            acc = ca.solve(v.M, v.H @ f_all - v.bias)
+        def ode_expr(T_expr, fp_expr, dP_expr, d=None):
+            f_all = ca.vertcat(T_expr, fp_expr if d is None else fp_expr + d[4])
+            tau = v.H @ f_all - v.bias
+            acc = ca.solve(v.M, tau if d is None else tau + d[:4])
             rhs = ca.vertcat(v.dq, acc, dP_expr)
             args = ca.vertcat(v.q, v.dq, v.P, v.theta, v.U)
             return ca.substitute(rhs, args, ca.vertcat(v.x, v.u))
 
         v.dx = ode_expr(v.T_exact, v.f_p, v.dP)
         v.dx_s = ode_expr(v.T_smooth, v.f_p_s, v.dP_s)
+        # with the disturbances of an offset-free controller and of the estimators
+        # (mpc.estimators): generalised-force offsets d[:4] and a muscle-force offset
+        # d[4], M ddq = H [T; F_m + d_m] - bias + d
+        v.dx_d = ode_expr(v.T_smooth, v.f_p_s, v.dP_s, v.d)
 
     def _stiffness(self, v) -> None:
         """The static stiffness in the generalized coordinates, every term.
@@ -509,6 +518,14 @@ class CpppmsModel:
         vx, vu = chk.x, chk.vector(6)
         self.ode = fn("ode", [v.x, v.u], [v.dx], ["x", "u"], ["dx"], [vx, vu])
         self.ode_smooth = fn("ode_smooth", [v.x, v.u], [v.dx_s], ["x", "u"], ["dx"], [vx, vu])
+        self.ode_disturbed = fn(
+            "ode_disturbed",
+            [v.x, v.u, v.d],
+            [v.dx_d],
+            ["x", "u", "d"],
+            ["dx"],
+            [vx, vu, chk.vector(5)],
+        )
         # symbols kept for other parts of the toolkit (allocation, controllers, NMPC)
         # so they build on the same graph
         self.sym = {"q": q, "dq": dq, "theta": v.theta, "P": v.P, "U": v.U, "x": v.x, "u": v.u}

@@ -7,14 +7,16 @@ converts the tensions to pulley angles by the inverse cable law with their rate 
 the feed-forward hold, and closes the pressure P-loop of eq. 52.
 
 The whole step is one ``casadi.Function`` (:attr:`Controller.step_function`):
-``step(x, q_r, dq_r, ddq_r, gains) -> out`` packed as
+``step(x, q_r, dq_r, ddq_r, gains, d) -> out`` packed as
 
     [theta (5), dtheta (5), U (1), w (4), P_r (1), T (5), found (1), diagnostics ...]
 
 The gains are an input (:meth:`Controller.gain_vector`, names in
 :attr:`Controller.gain_names`), so retuning needs no rebuild and no recompilation.
-
-so the Python controller and the C export (``cpppms codegen``) run the same graph.
+``d`` (5) is an estimated disturbance fed forward (the offset-free controllers,
+``offset_free=True``; zero for the paper's): the demand allocated is the law's
+``w - d[:4] - H[:, 5] d[4]``. The Python controller and the C export
+(``cpppms codegen``) run the same graph.
 When the closed-form allocation finds no admissible solution (``found = 0``) the
 Python controller falls back to the allocator's least-violation solution.
 """
@@ -42,6 +44,7 @@ __all__ = [
     "ControlCommand",
     "Controller",
     "ControllerOptions",
+    "DisturbanceFilter",
     "PDController",
     "PDOptions",
     "SMCOptions",
@@ -52,6 +55,8 @@ __all__ = [
 
 #: Packed output of :attr:`Controller.step_function` (the controller's diagnostics
 #: follow it, see :attr:`Controller.layout`).
+_ZERO5 = np.zeros(5)
+
 STEP = Layout([("theta", 5), ("dtheta", 5), ("U", 1), ("w", 4), ("P_r", 1), ("T", 5), ("found", 1)])
 
 
@@ -94,6 +99,37 @@ def pressure_loop(P_r, P, k1: float, k2: float, U_max: float):
     e = P_r - P
     U = ca.if_else(e <= 0, k1 * e, k2 * e)
     return ca.fmin(ca.fmax(U, -U_max), U_max)
+
+
+class DisturbanceFilter:
+    """First-order low-pass of a disturbance estimate, in continuous time:
+    ``tau dv/dt = d - v``, discretised exactly over the time between calls.
+
+    Parameters
+    ----------
+    tau : float
+        Time constant (s), >= 0; 0 passes the estimate through.
+    """
+
+    def __init__(self, tau: float):
+        self.tau = float(tau)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state: the next estimate passes through."""
+        self.value: np.ndarray | None = None
+        self._t: float | None = None
+
+    def __call__(self, t: float, d: np.ndarray) -> np.ndarray:
+        """The filtered value at ``t`` (s) after the estimate ``d``; a call at an
+        earlier time than the last starts afresh."""
+        if self.value is None or self.tau == 0.0 or self._t is None or t < self._t:
+            self.value = np.array(d, dtype=float)
+        else:
+            a = -math.expm1(-(t - self._t) / self.tau)
+            self.value = self.value + a * (d - self.value)
+        self._t = t
+        return self.value
 
 
 @dataclass
@@ -151,12 +187,22 @@ class ControllerOptions:
     allocation : dict or None
         Options of the realtime :class:`~cpppms_ocp.allocation.Allocator` (its
         least-violation fallback and tolerance).
+    offset_free : bool
+        Read an estimator's disturbance estimate in the loop and feed it forward
+        (``step(..., disturbance=)``; :func:`mpc.simulate.simulate` passes it). The
+        paper's controllers (False) ignore it.
+    disturbance_filter : float
+        Time constant (s) of the first-order low-pass the disturbance passes
+        before it is fed forward, >= 0 (0: none; see
+        :class:`~mpc.nmpc.options.NMPCOptions`).
     """
 
     k1: float | None = option(None, gt=0.0, unit="V/Pa", none_ok=True)
     k2: float | None = option(None, gt=0.0, unit="V/Pa", none_ok=True)
     compile: bool | None = option(None, kind="bool", none_ok=True)
     allocation: dict | None = option(None, kind="mapping", none_ok=True)
+    offset_free: bool = option(False, kind="bool")
+    disturbance_filter: float = option(0.05, ge=0.0, unit="s")
 
 
 @options_class
@@ -232,7 +278,12 @@ class Controller:
         self.model = model
         self.k1, self.k2 = self.options.k1, self.options.k2
         self.allocator = Allocator(model, "realtime", **(self.options.allocation or {}))
+        self.disturbance_filter = DisturbanceFilter(self.options.disturbance_filter)
         self._build()
+
+    def reset(self) -> None:
+        """Start a run afresh (the disturbance filter's state)."""
+        self.disturbance_filter.reset()
 
     # -- to override
     def _defaults(self, model: CpppmsModel) -> dict[str, Any]:
@@ -266,7 +317,12 @@ class Controller:
         g = ca.SX.sym("gains", len(names))
         gains = {n: g[i] for i, n in enumerate(names)}
         q, dq, P = x[:4], x[4:8], x[8]
-        w, diag = self.law_expr(q, dq, q_r, dq_r, ddq_r, gains)
+        d = ca.SX.sym("d", 5)
+        w_law, diag = self.law_expr(q, dq, q_r, dq_r, ddq_r, gains)
+        # the disturbance estimate fed forward (offset-free): the plant is
+        # M ddq = H f - bias + d[:4] + H[:, 5] d[4] (CpppmsModel.ode_disturbed), so the
+        # actuators produce the law's force less the estimated offsets (d = 0: the law)
+        w = w_law - d[:4] - model.structure_matrix(q)[:, 5] * d[4]
         self.diagnostic_names = tuple(diag)
         diag_vec = ca.vertcat(*diag.values()) if diag else ca.SX(0, 1)
         self.diagnostic_sizes = tuple(int(v.numel()) for v in diag.values())
@@ -274,7 +330,7 @@ class Controller:
         self.law = ca.Function(
             f"{self.name}_law",
             [x, q_r, dq_r, ddq_r, g],
-            [w, diag_vec],
+            [w_law, diag_vec],
             ["x", "q_r", "dq_r", "ddq_r", "gains"],
             ["w", "diagnostics"],
         )
@@ -286,7 +342,7 @@ class Controller:
         T = y[:5] * p.f_mean
         P_r = y[5] * p.P_mean
         theta, dtheta, U = self.actuation_expr(q, dq, P, T, P_r, gains)
-        ins = [x, q_r, dq_r, ddq_r, g]
+        ins = [x, q_r, dq_r, ddq_r, g, d]
         pre = ca.Function(
             f"{self.name}_law_constraints", ins, [ca.cse(ca.vertcat(w, diag_vec)), A, b]
         )
@@ -296,7 +352,7 @@ class Controller:
         qp = closed_form_qp_function(
             prob.weights, prob.y_lo, prob.y_hi, self.allocator.options.tol, f"{self.name}_qp"
         )
-        in_names = ["x", "q_r", "dq_r", "ddq_r", "gains"]
+        in_names = ["x", "q_r", "dq_r", "ddq_r", "gains", "d"]
         ins_m = [ca.MX.sym(n, v.sparsity()) for n, v in zip(in_names, ins)]
         w_diag, Am, bm = pre(*ins_m)
         ym, fm = qp(Am, bm)
@@ -305,9 +361,7 @@ class Controller:
         packed = ca.vertcat(
             act, w_diag[:n_w], ym[5] * p.P_mean, ym[:5] * p.f_mean, fm, w_diag[n_w:]
         )
-        self.step_function = ca.Function(
-            f"{self.name}_step", ins_m, [packed], ["x", "q_r", "dq_r", "ddq_r", "gains"], ["out"]
-        )
+        self.step_function = ca.Function(f"{self.name}_step", ins_m, [packed], in_names, ["out"])
         # actuation from given tensions and pressure (least-violation fallback path)
         Ts, Ps = ca.SX.sym("T", 5), ca.SX.sym("P_r")
         self.actuation = ca.Function(
@@ -368,7 +422,7 @@ class Controller:
         return np.zeros(0)
 
     # -- run
-    def step(self, t: float, x, reference) -> ControlCommand:
+    def step(self, t: float, x, reference, disturbance=None) -> ControlCommand:
         """One control step at time ``t`` from the measured state ``x``.
 
         Parameters
@@ -379,6 +433,12 @@ class Controller:
             Measured state ``[q, dq, P]``.
         reference : Reference or tuple
             A :class:`~cpppms_ocp.references.Reference` or ``(q_r, dq_r, ddq_r)``.
+        disturbance : array (5,), optional
+            Estimated disturbance ``[d (4: N m, N m, N m, N), d_m (N)]`` of
+            :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (e.g.
+            :attr:`mpc.estimators.ExtendedKalmanFilter.disturbance`), low-passed
+            (``disturbance_filter``) and fed forward: the demand allocated is
+            ``w - d - H[:, 5] d_m``. ``None``: zero (the paper's law).
 
         Returns
         -------
@@ -386,13 +446,16 @@ class Controller:
         """
         t0 = time.perf_counter()
         x = self.model.check_x(x)
+        d = _ZERO5
+        if disturbance is not None:
+            d = self.disturbance_filter(t, check_vector("disturbance", disturbance, 5))
         if isinstance(reference, Reference):
             q_r, dq_r, ddq_r = reference(t)
         else:
             q_r, dq_r, ddq_r = (
                 check_vector(n, v, 4) for n, v in zip(("q_r", "dq_r", "ddq_r"), reference)
             )
-        out = self._step(x, q_r, dq_r, ddq_r, self._gains)[0]
+        out = self._step(x, q_r, dq_r, ddq_r, self._gains, d)[0]
         return self._command(x, out, t0)
 
     def _command(self, x, out, t0) -> ControlCommand:

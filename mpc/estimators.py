@@ -71,6 +71,11 @@ class EKFOptions:
     initial_sigma : float
         Initial standard deviation of the disturbances in their units (N m, N) and of
         the state (its own units, times 1e-3).
+    measurement : {"sensors", "state"}
+        What the update reads: the sensors' values (13: load cells, support length,
+        pressure, IMU orientation and body rates), or the full state the ``"ideal"``
+        measurement model gives (9; the filter then estimates the disturbances: a
+        disturbance observer for the offset-free controllers).
     compile : bool or None
         Compile the step with the system C compiler (default: if one is found).
     """
@@ -84,6 +89,7 @@ class EKFOptions:
     muscle_rate_sigma: float = option(50.0, gt=0.0)
     bias_rate_sigma: float = option(1e-3, gt=0.0)
     initial_sigma: float = option(10.0, gt=0.0)
+    measurement: str = option("sensors", kind="choice", choices=("sensors", "state"))
     compile: bool | None = option(None, kind="bool", none_ok=True)
 
 
@@ -103,8 +109,11 @@ class ExtendedKalmanFilter:
     ----------
     step_function : casadi.Function
         ``(xi, Pc, theta, dtheta, U, y) -> (xi+, Pc+)``: predict over ``dt`` with the
-        commanded winch ramp and voltage, then update with ``y`` (13: tensions (5),
-        h1, P, orientation (3), body rates (3)); ``Pc`` the covariance (17 x 17).
+        commanded winch ramp and voltage, then update with ``y``
+        (:meth:`measurement_vector`: 13 or 9 values); ``Pc`` the covariance
+        (17 x 17).
+    n_y : int
+        Size of ``y``.
     update_times : list of float
         Wall time of each :meth:`update` (s).
     """
@@ -140,13 +149,8 @@ class ExtendedKalmanFilter:
         theta0, dtheta, U = ca.SX.sym("theta", 5), ca.SX.sym("dtheta", 5), ca.SX.sym("U")
 
         def f(z, t):
-            q, dq, P = z[:4], z[4:8], z[8]
-            d, d_m = z[9:13], z[13]
-            theta = theta0 + dtheta * t
-            H = m.structure_matrix(q)
-            forces = ca.vertcat(m.tensions_smooth(q, dq, theta), m.support_force(q, P) + d_m)
-            ddq = ca.solve(m.mass_matrix(q), H @ forces - m.bias(q, dq) + d)
-            return ca.vertcat(dq, ddq, m.pressure_rate(q, dq, P, U), ca.DM.zeros(8))
+            dx = m.ode_disturbed(z[:9], ca.vertcat(theta0 + dtheta * t, U), z[9:14])
+            return ca.vertcat(dx, ca.DM.zeros(8))
 
         h = o.dt
         k1 = f(xi, 0.0)
@@ -163,6 +167,8 @@ class ExtendedKalmanFilter:
 
         def measure(z):
             q, dq, P = z[:4], z[4:8], z[8]
+            if o.measurement == "state":
+                return z[:9]
             theta = theta0 + dtheta * h
             rates = m.rotation(q).T @ m.jacobian_r(q) @ dq + z[14:17]
             return ca.vertcat(m.tensions_smooth(q, dq, theta), q[3], P, q[:3], rates)
@@ -178,14 +184,20 @@ class ExtendedKalmanFilter:
             o.muscle_rate_sigma * np.sqrt(h),
             np.full(3, o.bias_rate_sigma * np.sqrt(h)),
         ]
-        r_sd = np.r_[
-            np.full(5, s.load_cell_sigma), s.length_sigma, s.pressure_sigma,
-            np.full(3, s.imu_angle_sigma), np.full(3, s.imu_rate_sigma),
-        ]  # fmt: skip
-        # an ideal sensor still gets a small variance: the update stays well posed
-        floor = np.r_[np.full(5, 1e-3), 1e-6, 1.0, np.full(3, 1e-5), np.full(3, 1e-4)]
+        if o.measurement == "state":
+            # exact: a small variance keeps the update well posed
+            r_sd = np.r_[np.full(4, 1e-7), np.full(4, 1e-5), 1.0]
+        else:
+            r_sd = np.r_[
+                np.full(5, s.load_cell_sigma), s.length_sigma, s.pressure_sigma,
+                np.full(3, s.imu_angle_sigma), np.full(3, s.imu_rate_sigma),
+            ]  # fmt: skip
+            # an ideal sensor still gets a small variance: the update stays well posed
+            floor = np.r_[np.full(5, 1e-3), 1e-6, 1.0, np.full(3, 1e-5), np.full(3, 1e-4)]
+            r_sd = np.maximum(r_sd, floor)
+        self.n_y = ny = len(r_sd)
         Qd = ca.DM(np.diag(q_sd**2))
-        Rm = ca.DM(np.diag(np.maximum(r_sd, floor) ** 2))
+        Rm = ca.DM(np.diag(r_sd**2))
         I17 = ca.DM.eye(NX_AUG)
 
         xm, Pc = ca.MX.sym("xi", NX_AUG), ca.MX.sym("Pc", NX_AUG, NX_AUG)
@@ -193,7 +205,7 @@ class ExtendedKalmanFilter:
             ca.MX.sym("theta", 5),
             ca.MX.sym("dtheta", 5),
             ca.MX.sym("U"),
-            ca.MX.sym("y", 13),
+            ca.MX.sym("y", ny),
         )
         x_pred, J = predict(xm, thm, dthm, Um)
         F = I17 + h * J + (0.5 * h * h) * ca.mtimes(J, J)
@@ -237,10 +249,7 @@ class ExtendedKalmanFilter:
         """One step: predict over ``dt`` with the winch ramp ``theta`` (rad),
         ``dtheta`` (rad/s) and voltage ``U`` (V) applied since the last update, then
         correct with ``measurement``; returns the estimated state (9)."""
-        y = np.r_[
-            measurement.tensions, measurement.h1, measurement.pressure,
-            measurement.orientation, measurement.body_rates,
-        ]  # fmt: skip
+        y = self.measurement_vector(measurement)
         if not np.all(np.isfinite(y)):
             raise OptionError(f"measurement = {y.tolist()} has a value that is not finite")
         t0 = time.perf_counter()
@@ -250,6 +259,22 @@ class ExtendedKalmanFilter:
             raise FloatingPointError("the EKF diverged: its state or covariance is not finite")
         self.xi, self.cov = xi, cov.reshape(NX_AUG, NX_AUG, order="F")
         return xi[:9].copy()
+
+    def measurement_vector(self, measurement: Measurement) -> np.ndarray:
+        """What the update reads of ``measurement``: ``[tensions (5), h1, pressure,
+        orientation (3), body_rates (3)]`` (``measurement = "sensors"``) or the state
+        (9, ``"state"``)."""
+        if self.options.measurement == "state":
+            if measurement.state is None:
+                raise OptionError(
+                    "measurement = 'state' needs the full state: the 'ideal' sensors "
+                    "give it, the 'rig' sensors do not (use measurement = 'sensors')"
+                )
+            return np.asarray(measurement.state, dtype=float)
+        return np.r_[
+            measurement.tensions, measurement.h1, measurement.pressure,
+            measurement.orientation, measurement.body_rates,
+        ]  # fmt: skip
 
     @property
     def state(self) -> np.ndarray:

@@ -89,7 +89,7 @@ def _step_with_fallback(model: CpppmsModel, controller, name: str) -> ca.Functio
         ca.MX.sym(n, k) for n, k in (("x", 9), ("q_r", 4), ("dq_r", 4), ("ddq_r", 4))
     )
     g, prev = ca.MX.sym("gains", ng), ca.MX.sym("prev", n_cmd)
-    out = controller.step_function(x, q_r, dq_r, ddq_r, g)
+    out = controller.step_function(x, q_r, dq_r, ddq_r, g, ca.DM.zeros(5))
     res = select(out[STEP.found] > 0.5, out[: STEP.size], prev, x, g)
     return ca.Function(
         f"{name}_controller_step",

@@ -171,7 +171,7 @@ def linearize_closed_loop(
     # controller Jacobians at the static reference (a small rate offset for the SMC)
     xc = ca.SX.sym("x", 9)
     gains = controller.gain_vector()
-    out = controller.step_function(xc, q0, zero, zero, gains)
+    out = controller.step_function(xc, q0, zero, zero, gains, ca.DM.zeros(5))
     K = ca.Function("K", [xc], [ca.jacobian(out, xc)])
     x_eval = x_lin.copy()
     x_eval[4:8] += rate_offset

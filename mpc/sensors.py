@@ -94,6 +94,9 @@ class Measurement:
         Head orientation alpha, beta, gamma from the IMU (rad).
     body_rates : ndarray (3,)
         Head angular velocity in its own frame from the IMU (rad/s).
+    state : ndarray (9,) or None
+        The whole state ``[q, dq, P]``: what the ``"ideal"`` model delivers besides
+        the sensors' values (full-state feedback); ``None`` from the ``"rig"``.
     """
 
     t: float
@@ -103,6 +106,7 @@ class Measurement:
     pressure: float
     orientation: np.ndarray
     body_rates: np.ndarray
+    state: np.ndarray | None = None
 
     def vector(self) -> np.ndarray:
         """``[theta (5), tensions (5), h1, pressure, orientation (3), body_rates (3)]``
@@ -178,7 +182,7 @@ class Sensors:
         rates = self._rates(x[:4], x[4:8])[0]
         return Measurement(
             t=float(t), theta=theta.copy(), tensions=T, h1=float(x[3]), pressure=float(x[8]),
-            orientation=x[:3].copy(), body_rates=rates,
+            orientation=x[:3].copy(), body_rates=rates, state=x.copy(),
         )  # fmt: skip
 
     def measure(self, t: float, x, theta) -> Measurement:

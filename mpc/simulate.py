@@ -169,6 +169,7 @@ def simulate(
     compile: bool | None = None,
     sensors=None,
     estimator=None,
+    t_settle: float = 0.0,
 ) -> SimulationResult:
     """Run ``controller`` on the flexible plant along ``reference``.
 
@@ -201,8 +202,8 @@ def simulate(
     compile : bool or None
         Compile the plant's step Function (default: if a compiler is found).
     x0 : array (9,), optional
-        Initial state; default the reference at t = 0 with the pressure the
-        controller allocates there.
+        Initial state; default the reference at the start (t = -t_settle) with the
+        pressure the controller allocates there.
     substep : float
         RK4 substep of the plant (s).
     max_alloc_failures : int
@@ -216,7 +217,16 @@ def simulate(
     estimator : mpc.estimators.ExtendedKalmanFilter, optional
         Feed the controller the estimate from ``sensors`` instead of the plant's
         state; its ``dt`` must be ``dt_control``. The estimation errors go into
-        ``metadata["estimation"]``.
+        ``metadata["estimation"]``. A controller with the option ``offset_free``
+        also gets the estimated disturbance (``step(..., disturbance=)``) and
+        needs an estimator.
+    t_settle : float
+        The loop first runs this long (s) on the reference before t = 0, as a rig
+        already moving when the record starts: the estimator converges and the
+        start-up transient of a plant unlike the model dies out. Only t >= 0 is
+        logged (the errors); the tension and pressure envelope, the allocation
+        failures and a divergence count from the start. Default 0 (the paper's
+        study); a whole multiple of ``dt_control``.
 
     Returns
     -------
@@ -228,6 +238,12 @@ def simulate(
     dt_log = p.dt_log if dt_log is None else check_number("dt_log", dt_log, unit="s", gt=0)
     dt_control = check_number("dt_control", dt_control, unit="s", gt=0)
     substep = check_number("substep", substep, unit="s", gt=0)
+    t_settle = check_number("t_settle", t_settle, unit="s", ge=0)
+    n_settle = round(t_settle / dt_control)
+    if abs(n_settle * dt_control - t_settle) > 1e-9 * max(t_settle, 1.0):
+        raise OptionError(
+            f"t_settle = {t_settle} s must be a whole multiple of dt_control = {dt_control} s"
+        )
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise OptionError(f"seed = {seed!r} must be an integer >= 0")
     n_log_every, n_ctrl_every = _check_timing(
@@ -238,7 +254,7 @@ def simulate(
     rng = np.random.default_rng(seed)
     n_steps = round(t_final / dt_control)
     log = _Log(n_steps // n_log_every + 1)
-    x = run.initial_state(x0)
+    x = run.initial_state(x0, -n_settle * dt_control)
     h1_lo, h1_hi = p.h1_range
     step_times = []
     r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
@@ -247,16 +263,25 @@ def simulate(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_steps, desc=getattr(controller, "name", "run"), unit="step", leave=False)
+        bar = tqdm(
+            total=n_steps + n_settle,
+            desc=getattr(controller, "name", "run"),
+            unit="step",
+            leave=False,
+        )
     cmd = None
-    est = _Estimation(plant_model, sensors, estimator, dt_control, x)
+    est = _Estimation(plant_model, sensors, estimator, dt_control, x, -n_settle * dt_control)
+    offset_free = _offset_free(controller, estimator)
     x_ctrl = x
-    for k in range(n_steps + 1):
+    for k in range(-n_settle, n_steps + 1):
         t = k * dt_control
         if k % n_ctrl_every == 0 or cmd is None:
             try:
                 t0 = time.perf_counter()
-                cmd = controller.step(t, x_ctrl, reference)
+                if offset_free:
+                    cmd = controller.step(t, x_ctrl, reference, disturbance=est.disturbance)
+                else:
+                    cmd = controller.step(t, x_ctrl, reference)
                 step_times.append(time.perf_counter() - t0)
             except (ValueError, FloatingPointError, ArithmeticError) as exc:
                 run.stop(t, f"controller failed: {exc}")
@@ -277,7 +302,7 @@ def simulate(
                     break
             else:
                 fails_in_row = 0
-        if k % n_log_every == 0:
+        if k >= 0 and k % n_log_every == 0:
             log.record(t, x, cmd, reference, plant_model.tensions)
         if k == n_steps:
             break
@@ -310,6 +335,7 @@ def simulate(
         "hold": hold,
         "uncertainty": uncertainty,
         "seed": seed,
+        "t_settle": t_settle,
         "substep": plant.substep,
         "cable_law": p.cable_law,
         "params": p.to_dict(),  # the plant's: a saved run can be redrawn (cpppms animate)
@@ -328,6 +354,17 @@ def simulate(
         alloc_failures=run.alloc_failures,
         metadata=meta,
     )
+
+
+def _offset_free(controller, estimator) -> bool:
+    """Whether the loop feeds the controller the estimator's disturbance."""
+    wants = bool(getattr(getattr(controller, "options", None), "offset_free", False))
+    if wants and estimator is None:
+        raise OptionError(
+            "an offset_free controller needs an estimator (estimator=...): it feeds "
+            "the estimated disturbance forward"
+        )
+    return wants
 
 
 def _check_timing(t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller):
@@ -406,16 +443,16 @@ class _Run:
         self.alloc_failures = 0
         self.iteration_limits = 0
 
-    def initial_state(self, x0) -> np.ndarray:
-        """``x0``, or the reference at t = 0 at the pressure the controller allocates."""
+    def initial_state(self, x0, t0: float = 0.0) -> np.ndarray:
+        """``x0``, or the reference at ``t0`` at the pressure the controller allocates."""
         controller = self.controller
         if hasattr(controller, "reset"):
             controller.reset()  # a stateful controller starts every run afresh
         if x0 is not None:
             return self.model.check_x(x0).copy()
-        q_r0, dq_r0, _ = self.reference(0.0)
+        q_r0, dq_r0, _ = self.reference(t0)
         x = np.concatenate([q_r0, dq_r0, [self.model.params.P_mean]])
-        cmd = controller.step(0.0, x, self.reference)
+        cmd = controller.step(t0, x, self.reference)
         x[8] = cmd.pressure_ref  # the static pressure the allocation asks for
         if hasattr(controller, "reset"):
             controller.reset()  # a stateful controller must not keep that trial step
@@ -447,7 +484,7 @@ class _Run:
 class _Estimation:
     """The loop's measurement and estimation (or the plant's state as it is)."""
 
-    def __init__(self, plant_model, sensors, estimator, dt_control, x0):
+    def __init__(self, plant_model, sensors, estimator, dt_control, x0, t0=0.0):
         if sensors is not None and estimator is None:
             raise OptionError("sensors need an estimator: the controllers read a full state")
         self.estimator = estimator
@@ -463,6 +500,7 @@ class _Estimation:
         estimator.reset(x0)
         self.errors: list[np.ndarray] = []
         self.times: list[float] = []
+        self.t0 = t0
 
     def update(self, t, x, cmd, since, feedforward) -> np.ndarray:
         """The state the controller reads at ``t``, after the interval just ended."""
@@ -477,13 +515,18 @@ class _Estimation:
         self.times.append(t)
         return x_hat
 
+    @property
+    def disturbance(self) -> np.ndarray:
+        """The estimator's disturbance estimate (5)."""
+        return self.estimator.disturbance
+
     def summary(self) -> dict[str, Any] | None:
-        """Largest estimation errors after the first second (the filter's start), the
+        """Largest estimation errors from one second after the filter's start, the
         median update time."""
         if self.estimator is None:
             return None
         e = np.abs(np.array(self.errors)) if self.errors else np.zeros((0, 9))
-        late = e[np.array(self.times) >= 1.0] if len(e) else e
+        late = e[np.array(self.times) >= self.t0 + 1.0] if len(e) else e
         late = late if len(late) else e
         worst = late.max(axis=0) if len(late) else np.full(9, np.nan)
         times = getattr(self.estimator, "update_times", [])

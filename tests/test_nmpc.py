@@ -88,19 +88,26 @@ def test_rti_and_ipopt_agree_on_an_easy_reference(model):
 TIGHT = {**{f"qp_tol_{k}": 1e-10 for k in ("stat", "eq", "ineq", "comp")}, "qp_iter_max": 100}
 
 
-@pytest.mark.parametrize("cond", [0, 4])
-def test_rti_step_in_c_matches_the_casadi_plugin(model, cond):
+@pytest.mark.parametrize("cond, offset_free", [(0, False), (4, False), (0, True)])
+def test_rti_step_in_c_matches_the_casadi_plugin(model, cond, offset_free):
     """The RTI step in C (QP data straight into HPIPM's OCP QP, the initial state
     eliminated, one-sided rows masked, optionally partially condensed) solves the
     same QP as CasADi's HPIPM plugin on the full sparse QP: converged tightly, the
-    same step, on a sequence of samples (a stale result would fail)."""
-    gen = NMPCController(model, horizon=8, inner="none", qp_cond_horizon=cond, **TIGHT)
-    plug = NMPCController(model, horizon=8, inner="none", compile=False, **TIGHT)
+    same step, on a sequence of samples (a stale result would fail); offset-free,
+    with a disturbance in every stage's reference."""
+    kw = {"offset_free": offset_free, "disturbance_filter": 0.0, **TIGHT}
+    gen = NMPCController(model, horizon=8, inner="none", qp_cond_horizon=cond, **kw)
+    plug = NMPCController(model, horizon=8, inner="none", compile=False, **kw)
     assert gen.generated and not plug.generated
+    d = np.array([0.4, -0.3, 0.2, 30.0, 10.0]) if offset_free else None
     x = np.concatenate([*NOD(0.0)[:2], [299561.5]])
+    if offset_free:  # the disturbance changes the plan
+        free = NMPCController(model, horizon=8, inner="none", **TIGHT)
+        assert np.abs(free.step(0.0, x, NOD).dtheta - gen.step(0.0, x, NOD, d).dtheta).max() > 1e-3
+        gen.reset()
     for k in range(4):
         t = 0.01 * k
-        a, b = gen.step(t, x, NOD), plug.step(t, x, NOD)
+        a, b = gen.step(t, x, NOD, d), plug.step(t, x, NOD, d)
         np.testing.assert_allclose(a.dtheta, b.dtheta, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-9)
         np.testing.assert_allclose(gen.plan, plug.plan, rtol=1e-7, atol=1e-9)

@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.allocation import Allocator
+from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.codegen import HPIPM_STATUS
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler, quiet_stdout
 from cpppms_ocp.errors import OptionError
@@ -19,7 +20,7 @@ from cpppms_ocp.options import unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Status
 
-from ..controllers import ControlCommand
+from ..controllers import ControlCommand, DisturbanceFilter
 from .native import NativeRTI
 from .ocp import NMPCOcp, shift_plan
 from .options import NMPCOptions
@@ -130,6 +131,7 @@ class NMPCController:
         self.dt = o.dt
         self.mode = o.mode
         self.allocator = Allocator(model, "realtime")
+        self.disturbance_filter = DisturbanceFilter(o.disturbance_filter)
         # the simulator samples a controller with a sample_time and holds it in between;
         # the inner loops instead run every control step and re-solve every dt
         self.sample_time = self.dt if o.inner == "none" else None
@@ -275,8 +277,9 @@ class NMPCController:
         the HPIPM and BLASFEO that CasADi ships."""
         self._native = NativeRTI(self.ocp, self.options)
         nx = self.ocp.nx
-        #: the reference block of the C step's parameter array, (N + 1, 8), a view
-        self._par_ref = self._native.par[nx : nx + 8 * (self.N + 1)].reshape(self.N + 1, 8)
+        #: the reference block of the C step's parameter array, (N + 1, nref), a view
+        nref = self.ocp.nref
+        self._par_ref = self._native.par[nx : nx + nref * (self.N + 1)].reshape(self.N + 1, nref)
         self.generated = True
 
     # ------------------------------------------------------------------ run
@@ -286,6 +289,8 @@ class NMPCController:
         self._lam = None
         self._theta = None
         self._u_prev = np.zeros(6)
+        self._disturbance = np.zeros(5)
+        self.disturbance_filter.reset()
         self._plan = None  # the running plan (its layout depends on `inner`)
         self._t_last = None
         self.stats: list[NMPCStats] = []
@@ -317,8 +322,15 @@ class NMPCController:
             w[k * nst + nx : k * nst + nx + 5] = (thetas[k + 1] - thetas[k]) / self.dt
         return w
 
-    def step(self, t: float, x, reference) -> ControlCommand:
+    def step(self, t: float, x, reference, disturbance=None) -> ControlCommand:
         """Command at ``t`` from the measured plant state ``x`` (9,).
+
+        ``disturbance`` (5, optional): the estimated ``d`` of
+        :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (N m, N m, N m, N; N),
+        which an ``offset_free`` controller predicts with (low-passed by
+        ``disturbance_filter`` at every call, held over the horizon, read at each
+        sample); ``None``: zero. A controller without ``offset_free``
+        ignores it (the paper-faithful study).
 
         ``inner="plan"``: re-solve every ``dt``; at every call, the plan's winch
         trajectory ``theta_k + v_k (t - t_k)`` and valve voltage, through the safety
@@ -328,6 +340,9 @@ class NMPCController:
         that give the planned tension (interpolated between the plan's stages 0 and 1)
         at the measured state, by the inverse cable law, and their rate.
         """
+        if disturbance is not None and self.options.offset_free:
+            d = check_vector("disturbance", disturbance, 5)
+            self._disturbance = self.disturbance_filter(t, d)
         if self.options.inner == "none":
             return self._solve_step(t, x, reference)
         if self.options.inner == "plan":
@@ -407,12 +422,16 @@ class NMPCController:
         N, nx, nu, ns, nst = ocp.layout
         par, w_lin, w_old = nat.par, nat.w_lin, self._w
         horizon = self._horizon_function(reference)
-        if horizon is not None:  # (8, N + 1), column-major: the parameters' layout
+        if horizon is not None and ocp.nref == 8:  # (8, N + 1), column-major: as par
             par[nx : nx + 8 * (N + 1)] = horizon(t + self._sample_offsets)[0]
+        elif horizon is not None:
+            self._par_ref[:, :8] = horizon(t + self._sample_offsets)[0].reshape(N + 1, 8)
         else:
             qr, dqr, _ = sample_reference(reference, t + self._sample_offsets)
             self._par_ref[:, :4] = qr
-            self._par_ref[:, 4:] = dqr
+            self._par_ref[:, 4:8] = dqr
+        if ocp.nref > 8:
+            self._par_ref[:, 8:13] = self._disturbance
         par[:9] = x
         par[9:nx] = self._theta
         par[:nx] /= ocp.scale
@@ -521,7 +540,7 @@ class NMPCController:
         z0 = np.concatenate([x, self._theta]) / self.ocp.scale
         times = t + self.dt * np.arange(N + 1)
         qr, dqr, _ = sample_reference(reference, times)
-        par = self.ocp.parameters(z0, np.vstack([qr.T, dqr.T]), self._u_prev)
+        par = self.ocp.parameters(z0, np.vstack([qr.T, dqr.T]), self._u_prev, self._disturbance)
         if self._w is not None:
             w_lin = shift_plan(self._w, N, nst)
         elif self.options.initial_guess == "reference":

@@ -98,7 +98,7 @@ typedef struct {name}_rti {name}_rti;
 {name}_rti *{name}_rti_create(void);
 
 /* One RTI from the stage-wise plan w_lin[NW] = [z_0, u_0, s_0, ..., z_N] (scaled; z_0
- * is the measured state) with p[NPAR] = [z_0, ref (8 x (N + 1)), u_prev (6)]: the new
+ * is the measured state) with p[NPAR] = [z_0, ref ({ocp.nref} x (N + 1)), u_prev (6)]: the new
  * plan w[NW] (may alias neither input). report[8] (may be NULL): the plan's largest
  * tension (N) and pressure (Pa) bound violations (plant law), its taut-law tensions
  * (N, 5) and pressure (Pa, within its bounds) at stage 1, evaluated after the step's
@@ -228,7 +228,8 @@ def rti_source(
 #define NUH_ {nuh}
 #define NG_ {ng}
 #define NST_ {ocp.nstage}
-#define NREF_ {8 * (N + 1)}
+#define NREFS_ {ocp.nref}
+#define NREF_ {ocp.nref * (N + 1)}
 #define NMEM_ 10
 
 static const double lbu_[NUH_] = {c_array(b["lbu"])};
@@ -327,7 +328,7 @@ int {name}_rti_step({name}_rti *s, const double *w_lin, const double *p, double 
     arg[0] = z;
     arg[1] = z + NX_;
     arg[2] = z + NX_ + NU_;
-    arg[3] = p + NX_ + 8 * k;
+    arg[3] = p + NX_ + NREFS_ * k;
     arg[4] = u_prev;
     arg[5] = &c0;
     if ({name}_stage(arg, res, s->iw, s->w, 0)) return -1;
@@ -354,7 +355,7 @@ int {name}_rti_step({name}_rti *s, const double *w_lin, const double *p, double 
     d_ocp_qp_set_ug(k, s->ug, &s->qp);
   }}
   arg[0] = w_lin + N_ * NST_;
-  arg[1] = p + NX_ + 8 * N_;
+  arg[1] = p + NX_ + NREFS_ * N_;
   res[0] = s->Q;
   res[1] = s->q;
   if ({name}_terminal(arg, res, s->iw, s->w, 0)) return -1;

@@ -89,6 +89,9 @@ class NMPCOcp:
         self.N = int(options.horizon)
         self.dt = float(options.dt)
         self.nx, self.nu = 14, 6
+        #: a stage's reference: [q_r (4), dq_r (4)], and with ``offset_free`` the
+        #: disturbance d (5) of CpppmsModel.ode_disturbed
+        self.nref = 13 if options.offset_free else 8
         self.ns = 1 if options.soft else 0  # one slack per stage: its largest violation
         self.nstage = self.nx + self.nu + self.ns
         self.nw = self.N * self.nstage + self.nx
@@ -105,7 +108,7 @@ class NMPCOcp:
         return self.N, self.nx, self.nu, self.ns, self.nstage
 
     # ------------------------------------------------------------------ stages
-    def _prediction(self, z, u, Dz):
+    def _prediction(self, z, u, Dz, d):
         """The W-method over one stage: ``(z_next, A, B)``.
 
         Linearly implicit trapezoidal rule (J frozen at the stage's start), n steps
@@ -118,17 +121,18 @@ class NMPCOcp:
         """
         m, nx = self.model, self.nx
         xa = Dz * z
-        Fz = ca.vertcat(m.ode_smooth(xa[:9], ca.vertcat(xa[9:], u[5])), u[:5]) / Dz
+        Fz = ca.vertcat(m.ode_disturbed(xa[:9], ca.vertcat(xa[9:], u[5]), d), u[:5]) / Dz
         Jz, Ju = ca.jacobian(Fz, z), ca.jacobian(Fz, u)
         n_sub = self.options.substeps
         hs = self.dt / n_sub
         Mz = ca.DM.eye(nx) - 0.5 * hs * Jz
         sol = ca.solve(Mz, ca.horzcat(Jz, Ju))
         K, Ku = sol[:, :nx], sol[:, nx:]
-        F_of = ca.Function("F", [z, u], [Fz])
+        dd = ca.SX.sym("d", 5)
+        F_of = ca.Function("F", [z, u, dd], [ca.substitute(Fz, d, dd) if d.is_symbolic() else Fz])
         z_next = z
         for _ in range(n_sub):
-            Fi = F_of(z_next, u)
+            Fi = F_of(z_next, u, d)
             z_next = z_next + hs * (Fi + 0.5 * hs * (K @ Fi))
         Ad = ca.DM.eye(nx) + hs * K
         Bd = hs * Ku
@@ -164,14 +168,17 @@ class NMPCOcp:
         z, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
         s = ca.SX.sym("s", ns)
         xa = Dz * z
-        z_next, A, B = self._prediction(z, u, Dz)
+        # a stage's reference: q_r, dq_r, and (offset-free) the disturbance held
+        ref = ca.SX.sym("ref", self.nref)
+        d = ref[8:13] if self.options.offset_free else ca.DM.zeros(5)
+        z_next, A, B = self._prediction(z, u, Dz, d)
         zp, path_expr = self._path(s, Dz)
         path_rows = ca.Function("path_rows", [zp, s], [path_expr])
         Gz = ca.jacobian(path_expr, zp)
         Gs = ca.jacobian(path_expr, s)
 
         # least-squares residuals (Gauss-Newton) and the exact L1 part of the slack cost
-        ref, up, c0 = ca.SX.sym("ref", 8), ca.SX.sym("u_prev", nu), ca.SX.sym("c0")
+        up, c0 = ca.SX.sym("u_prev", nu), ca.SX.sym("c0")
         Tz = m.tensions_taut(xa[:4], xa[4:8], xa[9:]) / p.f_mean
         track = [ca.DM(o.w_q) * (z[:4] - ref[:4]), ca.DM(o.w_dq) * (z[4:8] - ref[4:8])]
         redundancy = [o.w_tension * (Tz - 1.0), o.w_pressure * (z[8] - 1.0)]
@@ -264,7 +271,11 @@ class NMPCOcp:
             )
         )
         # the prediction map, for users and for peers' formulations (benchmarks)
-        self.step_map = ca.Function("nmpc_step", [z, u], [z_next], ["z", "u"], ["z_next"])
+        # (offset-free: with no disturbance)
+        self.step_map = ca.Function(
+            "nmpc_step", [z, u], [ca.substitute(z_next, ref, ca.DM.zeros(self.nref))],
+            ["z", "u"], ["z_next"],
+        )  # fmt: skip
         self.tension_smooth = ca.Function(
             "T_plant", [z], [m.tensions_smooth(xa[:4], xa[4:8], xa[9:])]
         )
@@ -280,7 +291,7 @@ class NMPCOcp:
         U = stages[nx : nx + nu, :]
         S = stages[nx + nu :, :] if ns else ca.MX(0, N)
         x0 = ca.MX.sym("x0", nx)
-        REF = ca.MX.sym("ref", 8, N + 1)
+        REF = ca.MX.sym("ref", self.nref, N + 1)
         u_prev = ca.MX.sym("u_prev", nu)
         self.w, self.X, self.U, self.S, self.REF = w, X, U, S, REF
         self.par = ca.vertcat(x0, ca.vec(REF), u_prev)
@@ -375,10 +386,15 @@ class NMPCOcp:
             "ng": [12] * N + [0],
         }
 
-    def parameters(self, z0, ref, u_prev) -> np.ndarray:
+    def parameters(self, z0, ref, u_prev, disturbance=None) -> np.ndarray:
         """``p = [z_0, vec(ref), u_prev]`` for scaled ``z0`` (14), ``ref`` (8, N + 1)
-        and the last input (6)."""
-        return np.concatenate([z0, np.asarray(ref).ravel(order="F"), u_prev])
+        and the last input (6); with ``offset_free`` each stage's reference also
+        holds ``disturbance`` (5; default zero)."""
+        ref = np.asarray(ref, dtype=float).reshape(8, self.N + 1)
+        if self.nref > 8:
+            d = np.zeros(5) if disturbance is None else np.asarray(disturbance, dtype=float)
+            ref = np.vstack([ref, np.repeat(d.reshape(5, 1), self.N + 1, axis=1)])
+        return np.concatenate([z0, ref.ravel(order="F"), u_prev])
 
 
 def shift_plan(w: np.ndarray, N: int, nstage: int) -> np.ndarray:

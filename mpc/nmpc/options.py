@@ -92,6 +92,17 @@ class NMPCOptions:
         pressure in their bounds. ``"tension"``: a 1 ms cascade on the planned
         tensions (inverse cable law) and pressure (eq. 52 loop). ``"none"``: the plan
         held open loop for ``dt`` (the simulator then samples every ``dt``).
+    offset_free : bool
+        Predict with an estimated disturbance (``step(..., disturbance=)``, the
+        ``d`` of :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed`), held over the
+        horizon: a constant disturbance then leaves no steady error
+        (docs/estimation.md). Each stage's reference gains the 5 values.
+    disturbance_filter : float
+        Time constant (s) of the first-order low-pass the disturbance passes
+        before the prediction uses it, >= 0 (0: none). An estimate follows the
+        cable modes (about 46 Hz, near the 50 Hz Nyquist rate of a 10 ms sample)
+        that a mismatched plant shows; fed back unfiltered they excite those modes
+        (docs/estimation.md).
     """
 
     horizon: int = option(20, kind="int", ge=2)
@@ -128,3 +139,5 @@ class NMPCOptions:
     qp_cond_horizon: int = option(0, kind="int", ge=0)
     initial_guess: str = option("reference", kind="choice", choices=("reference", "state"))
     inner: str = option("plan", kind="choice", choices=INNER_LOOPS)
+    offset_free: bool = option(False, kind="bool")
+    disturbance_filter: float = option(0.05, ge=0.0, unit="s")
