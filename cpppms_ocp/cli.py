@@ -81,6 +81,7 @@ POSITIVE = _number(float, low=0.0, name="positive number")
 FINITE = _number(float, name="number")
 COUNT = _number(int, low=1, strict=False, name="integer >= 1")
 NATURAL = _number(int, low=0, strict=False, name="integer >= 0")
+NONNEGATIVE = _number(float, low=0.0, strict=False, name="number >= 0")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -188,8 +189,15 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     return 0 if r.success else 1
 
 
+def _with_estimator(specs: dict, estimator: str | None) -> dict:
+    """The controller specs with ``--estimator`` applied to every one."""
+    if estimator is None:
+        return specs
+    return {name: {**spec, "estimator": estimator} for name, spec in specs.items()}
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
-    from mpc.study import StudyConfig, run_compare, run_rates
+    from mpc.study import PRESETS, StudyConfig, run_compare, run_rates
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
     check_out(args.out)
@@ -197,15 +205,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise OptionError("--animate needs --out (the animations go to OUT/animations/)")
     if args.controllers:
         names = [n.strip() for n in args.controllers.split(",")]
-        unknown = sorted(set(names) - set(cfg.controllers))
+        known = {**PRESETS, **cfg.controllers}
+        unknown = sorted(set(names) - set(known))
         if unknown:
             raise ValueError(
-                f"unknown controller(s) {unknown}; configured: {', '.join(cfg.controllers)}"
+                f"unknown controller(s) {unknown}; configured or presets: {', '.join(known)}"
             )
-        cfg.controllers = {n: cfg.controllers[n] for n in names}
+        cfg.controllers = {n: known[n] for n in names}
+    cfg.controllers = _with_estimator(cfg.controllers, args.estimator)
     overrides = {
         key: getattr(args, key)
-        for key in ("dt_control", "hold", "uncertainty", "seed", "t_final", "sensors")
+        for key in ("dt_control", "hold", "uncertainty", "seed", "t_final", "sensors", "t_settle")
         if getattr(args, key) is not None
     }
     cfg.study = cfg.study.replace(**overrides)
@@ -333,12 +343,12 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     from mpc.montecarlo import ALIASES, load_perturb, run_montecarlo
-    from mpc.study import DEFAULT_CONTROLLERS, StudyConfig
+    from mpc.study import PRESETS, StudyConfig
 
     from .executor import make_executor
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
-    specs = {**DEFAULT_CONTROLLERS, **cfg.controllers}
+    specs = {**PRESETS, **cfg.controllers}
     chosen = {}
     for name in (n.strip() for n in args.controllers.split(",")):
         full = ALIASES.get(name, name)
@@ -349,11 +359,11 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
                 f"unknown controller {name!r}; valid: {', '.join(ALIASES)} or a configured name"
             )
         chosen[full] = specs[full]
+    chosen = _with_estimator(chosen, args.estimator)
     study = cfg.study
-    if args.t_final is not None:
-        study = study.replace(t_final=args.t_final)
-    if args.sensors is not None:
-        study = study.replace(sensors=args.sensors)
+    for key in ("t_final", "sensors", "t_settle"):
+        if getattr(args, key) is not None:
+            study = study.replace(**{key: getattr(args, key)})
     perturb = load_perturb(args.perturb)
     check_out(args.out)
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
@@ -511,7 +521,11 @@ def _add_compare(sub) -> None:
         default="compare",
         help="'rates': control steps x holds x PD levels (docs/spec.md section 6)",
     )
-    p.add_argument("--controllers", help="comma-separated subset of the configured controllers")
+    p.add_argument(
+        "--controllers",
+        help="comma-separated subset of the configured controllers or presets "
+        "('pd (offset-free)', 'nmpc (offset-free)')",
+    )
     p.add_argument("--dt-control", dest="dt_control", type=POSITIVE)
     p.add_argument("--hold", choices=["feedforward", "zoh"])
     p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
@@ -519,6 +533,19 @@ def _add_compare(sub) -> None:
         "--sensors",
         choices=["ideal", "rig"],
         help="'rig': the controllers read an EKF's estimate from the rig's sensors",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=["ekf", "none"],
+        help="what every controller reads: the EKF's estimate (with --sensors ideal a "
+        "disturbance observer on the state) or the state (default: none on the ideal "
+        "sensors, ekf on the rig, or the controller's own)",
+    )
+    p.add_argument(
+        "--t-settle",
+        dest="t_settle",
+        type=NONNEGATIVE,
+        help="seconds the loop runs before the record starts (default 0)",
     )
     p.add_argument("--seed", type=NATURAL)
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
@@ -628,7 +655,8 @@ def _add_montecarlo(sub) -> None:
     p.add_argument(
         "--controllers",
         default="smc,pd",
-        help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc",
+        help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc, pd-of, nmpc-of "
+        "(the offset-free presets), or a configured name",
     )
     p.add_argument("--runs", type=COUNT, default=20)
     p.add_argument("--out", required=True)
@@ -643,6 +671,19 @@ def _add_montecarlo(sub) -> None:
         "--sensors",
         choices=["ideal", "rig"],
         help="'rig': the controllers read an EKF's estimate from the rig's sensors",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=["ekf", "none"],
+        help="what every controller reads: the EKF's estimate (with --sensors ideal a "
+        "disturbance observer on the state) or the state (default: none on the ideal "
+        "sensors, ekf on the rig, or the controller's own)",
+    )
+    p.add_argument(
+        "--t-settle",
+        dest="t_settle",
+        type=NONNEGATIVE,
+        help="seconds the loop runs before the record starts (default 0)",
     )
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")

@@ -65,6 +65,8 @@ ALIASES = {
     "smc-tuned": "smc (tuned)",
     "pd-tuned": "pd (tuned)",
     "nmpc": "nmpc",
+    "pd-of": "pd (offset-free)",
+    "nmpc-of": "nmpc (offset-free)",
 }
 TABLE_METRICS = (
     ("max_angle_error", "rad"),
@@ -188,7 +190,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     """
     from cpppms_ocp.model import CpppmsModel
 
-    from .study import StudySettings, make_controller, metrics, simulate_settings
+    from .study import StudySettings, make_controller, metrics, simulate_settings, split_spec
 
     if task.get("fail"):  # test hook: a task that raises
         raise RuntimeError(task["fail"])
@@ -204,7 +206,10 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     pk = json.dumps(task["params"], sort_keys=True)
     plant_model = _cached(pk, lambda: CpppmsModel(plant))
     settings = StudySettings(**task["study"])
-    res = simulate_settings(plant_model, controller, settings, seed=int(task["seed"]))
+    res = simulate_settings(
+        plant_model, controller, settings, seed=int(task["seed"]),
+        estimator=split_spec(task["spec"])[1],
+    )  # fmt: skip
     out = metrics(res, plant)
     out["wall_time"] = time.perf_counter() - t0
     out["worker_pid"] = os.getpid()
@@ -447,6 +452,9 @@ def run_montecarlo(
         study = StudySettings()
     elif not isinstance(study, StudySettings):
         study = StudySettings.from_mapping(study, owner="run_montecarlo study")
+    from .study import check_specs
+
+    check_specs(controllers, study)
     s = study.to_dict()
     out = Path(out)
     runs_dir = out / "runs"

@@ -4,6 +4,20 @@ The plant is the exact model (exact cable slack, muscle switch, orifice flow), w
 the model uncertainty of eq. 55 / docs/spec.md section 5 applied to its mass matrix and
 bias terms: ``M_plant = (1 + 0.05 r_M) M``, ``bias_plant = (1 + 0.05 r_b) bias``.
 
+Realism options (off by default; on in the ``"rig"`` study, docs/estimation.md):
+
+- **muscle hysteresis**, the Bouc-Wen model (Bouc 1967, Wen 1976) in the normalised
+  form of Ikhouane and Rodellar (*Systems with Hysteresis*, Wiley 2007): a
+  dimensionless internal state ``z`` in [-1, 1] driven by the support's length rate,
+  ``dz/dt = rho (dh1 - sigma |dh1| z - (1 - sigma) dh1 |z|)``, and the muscle force
+  ``F_m (1 + eta z)``: a loop of half-height ``eta F_m`` (``hysteresis``) that
+  saturates within about ``1 / rho`` of travel (``hysteresis_width``). The muscle then
+  resists the motion more than its static law says in either direction (the loop
+  dissipates). The values (3 %, 1 mm, sigma 0.5) are illustrative, not identified on
+  a rig: the paper names the muscle's hysteresis among its unmodelled effects.
+- **valve dead zone**: commands within ``+-valve_dead_zone`` (V) give no flow, others
+  act as ``U - sign(U) valve_dead_zone`` (a spool overlap).
+
 Between control instants the winch command is applied either as a zero-order hold
 (``theta(t) = theta_k``) or with the rate feed-forward of docs/spec.md section 6
 (``theta(t) = theta_k + dtheta_k (t - t_k)``); the valve command is held. Integration
@@ -22,6 +36,7 @@ import numpy as np
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import check_number
 
 __all__ = ["HOLDS", "Plant", "rk4_stability_margin"]
 
@@ -41,38 +56,79 @@ class Plant:
     compile : bool or None
         Compile the step Function with the system C compiler (cached); ``None``:
         if one is available.
+    hysteresis : float
+        Half-height ``eta`` of the muscle's Bouc-Wen loop as a fraction of its
+        force, in [0, 0.5) (module docstring); 0 (default): none.
+    hysteresis_width : float
+        Travel of the support over which the loop saturates, ``1 / rho`` (m), > 0.
+    valve_dead_zone : float
+        Half-width of the valve's dead zone (V), in [0, U_max); 0 (default): none.
+
+    Attributes
+    ----------
+    n_extra : int
+        Internal states beyond ``x`` (9): 1 (the hysteresis state ``z``) with
+        hysteresis, else 0. The step Functions take and return ``[x, z]``.
     """
 
-    def __init__(self, model: CpppmsModel, substep: float = 1e-4, compile: bool | None = None):
+    def __init__(
+        self,
+        model: CpppmsModel,
+        substep: float = 1e-4,
+        compile: bool | None = None,
+        *,
+        hysteresis: float = 0.0,
+        hysteresis_width: float = 1e-3,
+        valve_dead_zone: float = 0.0,
+    ):
         if not substep > 0:
             raise OptionError(f"substep = {substep} s must be > 0")
+        p = model.params
+        eta = check_number("hysteresis", hysteresis, ge=0.0, lt=0.5)
+        width = check_number("hysteresis_width", hysteresis_width, unit="m", gt=0.0)
+        dead = check_number("valve_dead_zone", valve_dead_zone, unit="V", ge=0.0, lt=p.U_max)
         self.model = model
         self.substep = float(substep)
         self.compile = have_compiler() if compile is None else bool(compile)
-        x = ca.SX.sym("x", 9)
+        self.hysteresis, self.hysteresis_width, self.valve_dead_zone = eta, width, dead
+        self.n_extra = 1 if eta > 0 else 0
+        n = 9 + self.n_extra
+        x = ca.SX.sym("x", n)
         theta = ca.SX.sym("theta", 5)
         U = ca.SX.sym("U")
         r = ca.SX.sym("r", 2)  # uncertainty draws r_M, r_b in (0, 1)
         q, dq, P = x[:4], x[4:8], x[8]
         M = model.mass_matrix(q) * (1 + 0.05 * r[0])
         bias = model.bias(q, dq) * (1 + 0.05 * r[1])
-        f = ca.vertcat(model.tensions(q, dq, theta), model.support_force(q, P))
+        support = model.support_force(q, P)
+        extra = []
+        if eta > 0:  # Bouc-Wen, n = 1, sigma = 0.5 (module docstring)
+            z, dh1, sigma = x[9], dq[3], 0.5
+            support = support - eta * model.muscle_force(q, P) * z
+            dz = (dh1 - sigma * ca.fabs(dh1) * z - (1 - sigma) * dh1 * ca.fabs(z)) / width
+            extra = [dz]
+        U_eff = U
+        if dead > 0:
+            U_eff = ca.if_else(ca.fabs(U) <= dead, 0.0, U - ca.sign(U) * dead)
+        f = ca.vertcat(model.tensions(q, dq, theta), support)
         ddq = ca.solve(M, model.structure_matrix(q) @ f - bias)
-        dx = ca.vertcat(dq, ddq, model.pressure_rate(q, dq, P, U))
+        dx = ca.vertcat(dq, ddq, model.pressure_rate(q, dq, P, U_eff), *extra)
         self.ode = ca.Function(
             "plant_ode", [x, theta, U, r], [dx], ["x", "theta", "U", "r"], ["dx"]
         )
         self._steps: dict[tuple[int, str], BufferedFunction] = {}
 
     def step_function(self, n_sub: int, hold: Hold) -> ca.Function:
-        """``plant_step(x, theta, dtheta, U, r) -> x_next`` over ``n_sub`` substeps."""
+        """``plant_step(x, theta, dtheta, U, r) -> x_next`` over ``n_sub`` substeps
+        (``x``: the 9 states and the :attr:`n_extra` internal ones)."""
         if hold not in HOLDS:
             raise OptionError(f"hold = {hold!r} is not valid; valid holds: {', '.join(HOLDS)}")
         h = self.substep
-        xa = ca.SX.sym("xa", 10)  # [x, tau]
+        n = 9 + self.n_extra
+        xa = ca.SX.sym("xa", n + 1)  # [x, tau]
         theta0, dtheta = ca.SX.sym("theta", 5), ca.SX.sym("dtheta", 5)
         U, r = ca.SX.sym("U"), ca.SX.sym("r", 2)
-        x, tau = xa[:9], xa[9]
+        x, tau = xa[:n], xa[n]
         rate = dtheta if hold == "feedforward" else ca.DM.zeros(5)
 
         def f(x_, t_):
@@ -85,13 +141,14 @@ class Plant:
         x_next = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         sub = ca.Function("rk4", [xa, theta0, dtheta, U, r], [ca.vertcat(x_next, tau + h)])
         acc = sub.mapaccum("rk4_acc", n_sub, [0], [0])
-        xs, th, dth = ca.MX.sym("x", 9), ca.MX.sym("theta", 5), ca.MX.sym("dtheta", 5)
+        xs, th, dth = ca.MX.sym("x", n), ca.MX.sym("theta", 5), ca.MX.sym("dtheta", 5)
         Us, rs = ca.MX.sym("U"), ca.MX.sym("r", 2)
         out = acc(ca.vertcat(xs, 0), th, dth, Us, rs)
+        tag = "" if n == 9 and not self.valve_dead_zone else "_realistic"
         return ca.Function(
-            f"plant_step_{hold}_{n_sub}",
+            f"plant_step{tag}_{hold}_{n_sub}",
             [xs, th, dth, Us, rs],
-            [out[:9, -1]],
+            [out[:n, -1]],
             ["x", "theta", "dtheta", "U", "r"],
             ["x_next"],
         )

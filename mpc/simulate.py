@@ -255,6 +255,8 @@ def simulate(
     n_steps = round(t_final / dt_control)
     log = _Log(n_steps // n_log_every + 1)
     x = run.initial_state(x0, -n_settle * dt_control)
+    # the plant's own state: x and its internal states (the muscle's hysteresis)
+    xp = np.concatenate([x, np.zeros(plant.n_extra)])
     h1_lo, h1_hi = p.h1_range
     step_times = []
     r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
@@ -310,12 +312,13 @@ def simulate(
             r = rng.uniform(0.0, 1.0, 2)
         # advance the held command by the time since the controller's own sample
         since = (k % n_ctrl_every) * dt_control
-        x_next = run.advance(x, cmd, since, dt_control, r)
+        x_next = run.advance(xp, cmd, since, dt_control, r)
         why = _diverging(x_next, h1_lo, h1_hi, p)
         if why:
             run.stop(t + dt_control, why)
             break
-        x = x_next
+        xp = x_next
+        x = xp[:9]
         try:
             x_ctrl = est.update(t + dt_control, x, cmd, since, run.feedforward)
         except (ValueError, FloatingPointError, ArithmeticError) as exc:
@@ -337,6 +340,11 @@ def simulate(
         "seed": seed,
         "t_settle": t_settle,
         "substep": plant.substep,
+        "plant": {
+            "hysteresis": plant.hysteresis,
+            "hysteresis_width": plant.hysteresis_width,
+            "valve_dead_zone": plant.valve_dead_zone,
+        },
         "cable_law": p.cable_law,
         "params": p.to_dict(),  # the plant's: a saved run can be redrawn (cpppms animate)
         # control steps whose solver stopped at its iteration limit (step applied)

@@ -8,8 +8,12 @@ steps, holds and PD gain levels (docs/spec.md section 6).
 Configuration: a TOML file with optional tables
 
     [params]       overrides of cpppms_ocp.Params (the plant and the controllers)
-    [study]        t_final, dt_control, dt_log, hold, uncertainty, seed, reference
-    [controllers.NAME]  kind = "smc" | "pd" | "nmpc" and that controller's options
+    [study]        t_final, dt_control, dt_log, hold, uncertainty, seed, reference,
+                   sensors, t_settle (:class:`StudySettings`)
+    [sensors]      the rig's sensors (:class:`mpc.sensors.RigSensorOptions`, without
+                   ``seed``: the noise is seeded with the run's seed)
+    [controllers.NAME]  kind = "smc" | "pd" | "nmpc", that controller's options, and
+                   estimator = "ekf" | "none" (what the controller reads)
 
 Without ``[controllers]`` the defaults are the paper's SMC and PD plus, because the
 paper's gains diverge or track poorly on this plant (docs/study.md), a tuned SMC and
@@ -39,16 +43,20 @@ from cpppms_ocp.results import Result, Status, save_folder
 
 from .controllers import PDController, SlidingModeController
 from .estimators import ExtendedKalmanFilter
-from .plant import HOLDS
-from .sensors import SENSOR_KINDS, Sensors
+from .plant import HOLDS, Plant
+from .sensors import SENSOR_KINDS, RigSensorOptions, Sensors
 from .simulate import UNCERTAINTIES, SimulationResult, simulate
 
 __all__ = [
     "DEFAULT_CONTROLLERS",
+    "ESTIMATORS",
+    "PRESETS",
     "StudyConfig",
     "StudyResult",
     "StudySettings",
+    "check_specs",
     "simulate_settings",
+    "split_spec",
     "slug",
     "make_controller",
     "metrics",
@@ -75,6 +83,81 @@ DEFAULT_CONTROLLERS: dict[str, dict[str, Any]] = {
 }
 
 _KINDS = ("smc", "pd", "nmpc")
+
+#: the plant's realism in the "rig" study (StudySettings.plant_realism): the muscle's
+#: hysteresis (3 % of its force) and the valve's dead zone (0.3 V, 3 % of U_max)
+RIG_HYSTERESIS, RIG_DEAD_ZONE = 0.03, 0.3
+
+#: what a controller reads besides the plant (the ``estimator`` key of its spec):
+#: the EKF's estimate (state and disturbance) or, ``"none"``, the measurement as it is
+#: (the ideal sensors' state); default "none" on the ideal sensors, "ekf" on the rig
+ESTIMATORS = ("ekf", "none")
+
+#: the study's controllers and the offset-free ones (issue 15), by name: ``compare
+#: --controllers`` and ``montecarlo --controllers`` take any of them. The offset-free
+#: presets read the EKF (on the ideal sensors a disturbance observer on the state) and
+#: feed its disturbance forward; the NMPC's valve and winch-rate efforts are 40x and
+#: 50x the default's: with the paper's weights a 10 % error in the muscle's b or the
+#: cables' E drives the plan into a 20 ms (2-sample) oscillation of the valve or the
+#: cables' internal force (docs/estimation.md)
+PRESETS: dict[str, dict[str, Any]] = {
+    **DEFAULT_CONTROLLERS,
+    "pd (offset-free)": {
+        "kind": "pd", "level": "acceleration", "Kp": 900.0, "Kd": 60.0,
+        "offset_free": True, "estimator": "ekf",
+    },
+    "nmpc (offset-free)": {
+        "kind": "nmpc", "mode": "rti", "horizon": 20, "dt": 0.01, "w_U": 2.0, "w_v": 1.0,
+        "offset_free": True, "estimator": "ekf",
+    },
+}  # fmt: skip
+
+
+def check_specs(controllers: dict[str, dict[str, Any]], settings) -> None:
+    """Refuse, before any run, a controller that cannot run under ``settings``: an
+    unknown kind or estimator, ``estimator = "none"`` on the rig's sensors, an
+    offset-free controller without an estimator.
+
+    Parameters
+    ----------
+    controllers : dict
+        Name to spec.
+    settings : StudySettings
+        The study's settings.
+    """
+    for name, spec in controllers.items():
+        if spec.get("kind") not in _KINDS:
+            raise OptionError(f"controller {name!r} needs kind = one of {', '.join(_KINDS)}")
+        _, est = split_spec(spec)
+        est = est if est is not None else ("none" if settings.sensors == "ideal" else "ekf")
+        if est == "none" and settings.sensors != "ideal":
+            raise OptionError(
+                f"controller {name!r}: estimator = 'none' needs the ideal sensors (it reads "
+                f"a whole state), got sensors = {settings.sensors!r}"
+            )
+        if est == "none" and spec.get("offset_free", False):
+            raise OptionError(
+                f"controller {name!r}: offset_free needs an estimator (estimator = 'ekf')"
+            )
+
+
+def split_spec(spec: dict[str, Any]) -> tuple[dict[str, Any], str | None]:
+    """A controller spec without its ``estimator`` key, and that key (None: unset).
+
+    Parameters
+    ----------
+    spec : dict
+        ``{"kind": ..., "estimator": ..., **options}``.
+
+    Returns
+    -------
+    (dict, str or None)
+    """
+    spec = dict(spec)
+    est = spec.pop("estimator", None)
+    if est is not None and est not in ESTIMATORS:
+        raise OptionError(f"estimator = {est!r} is not valid; valid: {', '.join(ESTIMATORS)}")
+    return spec, est
 
 
 @options_class
@@ -106,6 +189,19 @@ class StudySettings:
         :class:`mpc.estimators.ExtendedKalmanFilter`) from the rig's sensors
         (:class:`mpc.sensors.RigSensorOptions`, seeded with the run's seed); the table
         gains the estimation rows.
+    t_settle : float
+        The loop runs this long (s) before the record starts
+        (:func:`~mpc.simulate.simulate`); 0 (default): the paper's start.
+    sensor_options : dict or None
+        The rig's sensors (the ``[sensors]`` table): noise levels, encoder counts,
+        delay (:class:`mpc.sensors.RigSensorOptions` without ``seed``).
+    hysteresis : float or None
+        The plant muscle's Bouc-Wen hysteresis, half-height as a fraction of its
+        force (:class:`mpc.plant.Plant`); ``None``: 3 % with the rig's sensors, none
+        with the ideal.
+    valve_dead_zone : float or None
+        The plant valve's dead zone (V); ``None``: 0.3 V with the rig's sensors, none
+        with the ideal.
     """
 
     t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
@@ -117,6 +213,19 @@ class StudySettings:
     reference: str = option("circle", kind="choice", choices=REFERENCES)
     substep: float = option(2.5e-4, gt=0.0, unit="s")
     sensors: str = option("ideal", kind="choice", choices=SENSOR_KINDS)
+    t_settle: float = option(0.0, ge=0.0, unit="s")
+    sensor_options: dict | None = option(None, kind="mapping", none_ok=True)
+    hysteresis: float | None = option(None, ge=0.0, lt=0.5, none_ok=True)
+    valve_dead_zone: float | None = option(None, ge=0.0, unit="V", none_ok=True)
+
+    def plant_realism(self) -> dict[str, float]:
+        """The plant's realism options (:class:`mpc.plant.Plant`) of these settings:
+        ``None`` is on (3 %, 0.3 V) with the rig's sensors, off with the ideal."""
+        rig = self.sensors == "rig"
+        eta = self.hysteresis if self.hysteresis is not None else (RIG_HYSTERESIS if rig else 0.0)
+        dead = self.valve_dead_zone
+        dead = dead if dead is not None else (RIG_DEAD_ZONE if rig else 0.0)
+        return {"hysteresis": eta, "valve_dead_zone": dead}
 
 
 @dataclass
@@ -146,15 +255,25 @@ class StudyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> StudyConfig:
-        """Build from a mapping of the three tables; unknown tables and keys raise
+        """Build from a mapping of the tables; unknown tables and keys raise
         :class:`~cpppms_ocp.errors.OptionError` naming ``source``."""
-        unknown = sorted(set(data) - {"params", "study", "controllers"})
+        unknown = sorted(set(data) - {"params", "study", "sensors", "controllers"})
         if unknown:
             raise OptionError(
-                f"{source}: unknown table(s) {unknown}; valid: params, study, controllers"
+                f"{source}: unknown table(s) {unknown}; valid: params, study, sensors, controllers"
             )
         params = Params.from_dict(table(data, "params", source))
         study = StudySettings.from_mapping(table(data, "study", source), owner=f"{source}: [study]")
+        sensors = table(data, "sensors", source)
+        if sensors:
+            if "seed" in sensors:
+                raise OptionError(
+                    f"{source}: [sensors] seed is not an option here: the noise is seeded "
+                    f"with the run's seed ([study] seed)"
+                )
+            rig = RigSensorOptions.from_mapping(sensors, owner=f"{source}: [sensors]")
+            chosen = {k: v for k, v in rig.to_dict().items() if k in sensors}
+            study = study.replace(sensor_options=chosen)
         controllers = table(data, "controllers", source) or copy.deepcopy(DEFAULT_CONTROLLERS)
         for name, c in controllers.items():
             if not isinstance(c, dict):
@@ -162,6 +281,11 @@ class StudyConfig:
             if c.get("kind") not in _KINDS:
                 raise OptionError(
                     f"{source}: controller {name!r} needs kind = one of {', '.join(_KINDS)}"
+                )
+            if c.get("estimator", "none") not in ESTIMATORS:
+                raise OptionError(
+                    f"{source}: controller {name!r}: estimator = {c['estimator']!r} is not "
+                    f"valid; valid: {', '.join(ESTIMATORS)}"
                 )
         return cls(params=params, study=study, controllers=controllers)
 
@@ -180,7 +304,7 @@ def make_controller(model: CpppmsModel, spec: dict[str, Any]):
     -------
     Controller or NMPCController
     """
-    spec = dict(spec)
+    spec, _ = split_spec(spec)
     kind = spec.pop("kind", None)
     if kind == "smc":
         return SlidingModeController(model, **spec)
@@ -236,13 +360,17 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
     Returns
     -------
     dict
-        Errors, extremes, violations, failures, timing, divergence.
+        Errors, extremes, violations, failures, timing, divergence. A run that
+        diverged before its record started (``t_settle``) has NaN errors.
     """
     e, de = res.errors()
+    if not len(e):
+        e = de = np.full((1, 4), np.nan)
     T, P = res.tensions, res.pressure
+    nan2 = (np.nan, np.nan)
     # the plant's extremes over every control interval when the run recorded them
-    T_lo, T_hi = res.metadata.get("tension_range") or (np.min(T), np.max(T))
-    P_lo, P_hi = res.metadata.get("pressure_range") or (np.min(P), np.max(P))
+    T_lo, T_hi = res.metadata.get("tension_range") or ((np.min(T), np.max(T)) if T.size else nan2)
+    P_lo, P_hi = res.metadata.get("pressure_range") or ((np.min(P), np.max(P)) if P.size else nan2)
     # an optimising controller reports its solves; others the wall time of each step
     solves = np.asarray(res.metadata.get("solve_times") or [], dtype=float)
     st = solves * 1e6 if solves.size else res.step_time * 1e6
@@ -412,7 +540,9 @@ def _pairs(names: list[str]) -> list[tuple[str, str]]:
 
 # ----------------------------------------------------------------------------- runs
 @checked_keywords
-def simulate_settings(model, controller, settings: StudySettings, *, seed=None, progress=False):
+def simulate_settings(
+    model, controller, settings: StudySettings, *, seed=None, progress=False, estimator=None
+):
     """:func:`~mpc.simulate.simulate` of ``controller`` on ``model`` with ``settings``.
 
     Parameters
@@ -427,6 +557,10 @@ def simulate_settings(model, controller, settings: StudySettings, *, seed=None, 
         Overrides ``settings.seed``.
     progress : bool
         Show a progress bar.
+    estimator : {"ekf", "none"}, optional
+        What the controller reads (:data:`ESTIMATORS`); default "none" on the ideal
+        sensors, "ekf" on the rig's. The EKF reads the state on the ideal sensors (a
+        disturbance observer) and the sensors' values on the rig.
 
     Returns
     -------
@@ -434,12 +568,31 @@ def simulate_settings(model, controller, settings: StudySettings, *, seed=None, 
     """
     s = settings
     run_seed = s.seed if seed is None else seed
-    extra = {}
-    if s.sensors != "ideal":
-        extra = {
-            "sensors": Sensors(model, s.sensors, seed=run_seed),
-            "estimator": ExtendedKalmanFilter(controller.model, dt=s.dt_control),
-        }
+    kind = estimator if estimator is not None else ("none" if s.sensors == "ideal" else "ekf")
+    if kind not in ESTIMATORS:
+        raise OptionError(f"estimator = {kind!r} is not valid; valid: {', '.join(ESTIMATORS)}")
+    if kind == "none" and s.sensors != "ideal":
+        raise OptionError(
+            f"estimator = 'none' needs the ideal sensors (the controllers read a whole "
+            f"state), got sensors = {s.sensors!r}"
+        )
+    extra: dict[str, Any] = {
+        "t_settle": s.t_settle,
+        "plant": Plant(model, substep=s.substep, **s.plant_realism()),
+    }
+    if kind == "ekf":
+        rig = RigSensorOptions(**(s.sensor_options or {}))
+        ideal = s.sensors == "ideal"
+        sensors = (
+            Sensors(model)
+            if ideal
+            else Sensors(model, s.sensors, **rig.replace(seed=run_seed).to_dict())
+        )
+        extra["sensors"] = sensors
+        extra["estimator"] = ExtendedKalmanFilter(
+            controller.model, sensors=rig, dt=s.dt_control,
+            measurement="state" if ideal else "sensors",
+        )  # fmt: skip
     return simulate(
         model,
         controller,
@@ -459,10 +612,11 @@ def simulate_settings(model, controller, settings: StudySettings, *, seed=None, 
 def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
     model = CpppmsModel(cfg.params)
     s = cfg.study.replace(**overrides)
+    check_specs(cfg.controllers, s)
     runs, mets = {}, {}
     for name, spec in cfg.controllers.items():
         ctrl = make_controller(model, spec)
-        res = simulate_settings(model, ctrl, s, progress=progress)
+        res = simulate_settings(model, ctrl, s, progress=progress, estimator=split_spec(spec)[1])
         res.metadata["label"] = name
         runs[name] = res
         mets[name] = metrics(res, cfg.params)

@@ -145,3 +145,43 @@ def test_t_settle_runs_before_the_record():
         simulate(MODEL, ctrl, circle, 0.2, 1e-3, t_settle=1.5e-3)
     with pytest.raises(OptionError, match="t_settle"):
         simulate(MODEL, ctrl, circle, 0.2, 1e-3, t_settle=-1.0)
+
+
+def test_presets_estimator_and_sensors_table(tmp_path, capsys):
+    """The offset-free presets run by name from the CLI and read the EKF (the table's
+    estimation rows); ``--estimator none`` with one, ``none`` on the rig's sensors, an
+    unknown estimator and a ``[sensors]`` seed end in one line before any run; the
+    ``[sensors]`` table reaches the settings."""
+    import json
+
+    from cpppms_ocp.cli import main
+    from mpc.study import StudyConfig
+
+    out = tmp_path / "of"
+    args = ["compare", "--controllers", "pd (offset-free)", "--t-final", "0.3", "--no-figures"]
+    assert main([*args, "--quiet", "--out", str(out)]) == 0
+    assert "max angle estimation error" in (out / "table.md").read_text()
+    m = json.loads((out / "metrics.json").read_text())["metrics"]["pd (offset-free)"]
+    assert not m["diverged"] and m["max_angle_error"] < 1e-3
+    bad = [
+        [*args, "--estimator", "none"],
+        ["compare", "--sensors", "rig", "--estimator", "none"],
+        ["montecarlo", "--controllers", "nmpc-of", "--estimator", "none", "--out", str(out)],
+    ]
+    for argv in bad:
+        capsys.readouterr()
+        try:
+            code = main(argv)
+        except SystemExit as stop:  # argparse's own errors
+            code = stop.code
+        assert code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("cpppms: error: ") and "\n" not in err
+    cfg = StudyConfig.from_dict({"sensors": {"load_cell_sigma": 1.5, "delay": True}})
+    assert cfg.study.sensor_options == {"load_cell_sigma": 1.5, "delay": True}
+    with pytest.raises(OptionError, match="seed"):
+        StudyConfig.from_dict({"sensors": {"seed": 3}})
+    with pytest.raises(OptionError, match="bogus.*valid"):
+        StudyConfig.from_dict({"sensors": {"bogus": 3}})
+    with pytest.raises(OptionError, match="estimator = 'mhe2'"):
+        StudyConfig.from_dict({"controllers": {"a": {"kind": "pd", "estimator": "mhe2"}}})

@@ -72,7 +72,8 @@ def export_nmpc(
     options : dict, optional
         :class:`~mpc.nmpc.NMPCController` options (horizon, dt, weights, ...). The
         export fixes ``mode="rti"``, ``qp_solver="hpipm"`` and the state-held first
-        plan (``initial_guess="state"``).
+        plan (``initial_guess="state"``); the package has no estimator, so
+        ``offset_free`` must be False.
     prefix : str, optional
         Name prefix of every C symbol; default ``cpppms_nmpc``.
     dt : float
@@ -84,7 +85,7 @@ def export_nmpc(
         The files written.
     """
     options = dict(options or {})
-    for key, fixed in (("mode", "rti"), ("qp_solver", "hpipm")):
+    for key, fixed in (("mode", "rti"), ("qp_solver", "hpipm"), ("offset_free", False)):
         if options.get(key, fixed) != fixed:
             raise OptionError(f"the NMPC C export needs {key} = {fixed!r}, got {options[key]!r}")
     model = model or CpppmsModel()
