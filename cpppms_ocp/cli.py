@@ -197,7 +197,7 @@ def _with_estimator(specs: dict, estimator: str | None) -> dict:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from mpc.study import PRESETS, StudyConfig, run_compare, run_rates
+    from mpc.study import StudyConfig, run_compare, run_rates
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
     check_out(args.out)
@@ -205,13 +205,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise OptionError("--animate needs --out (the animations go to OUT/animations/)")
     if args.controllers:
         names = [n.strip() for n in args.controllers.split(",")]
-        known = {**PRESETS, **cfg.controllers}
-        unknown = sorted(set(names) - set(known))
+        unknown = sorted(set(names) - set(cfg.controllers))
         if unknown:
             raise ValueError(
-                f"unknown controller(s) {unknown}; configured or presets: {', '.join(known)}"
+                f"unknown controller(s) {unknown}; configured: {', '.join(cfg.controllers)}"
             )
-        cfg.controllers = {n: known[n] for n in names}
+        cfg.controllers = {n: cfg.controllers[n] for n in names}
     cfg.controllers = _with_estimator(cfg.controllers, args.estimator)
     overrides = {
         key: getattr(args, key)
@@ -343,12 +342,12 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     from mpc.montecarlo import ALIASES, load_perturb, run_montecarlo
-    from mpc.study import PRESETS, StudyConfig
+    from mpc.study import DEFAULT_CONTROLLERS, StudyConfig
 
     from .executor import make_executor
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
-    specs = {**PRESETS, **cfg.controllers}
+    specs = {**DEFAULT_CONTROLLERS, **cfg.controllers}
     chosen = {}
     for name in (n.strip() for n in args.controllers.split(",")):
         full = ALIASES.get(name, name)
@@ -521,11 +520,7 @@ def _add_compare(sub) -> None:
         default="compare",
         help="'rates': control steps x holds x PD levels (docs/spec.md section 6)",
     )
-    p.add_argument(
-        "--controllers",
-        help="comma-separated subset of the configured controllers or presets "
-        "('pd (offset-free)', 'nmpc (offset-free)')",
-    )
+    p.add_argument("--controllers", help="comma-separated subset of the configured controllers")
     p.add_argument("--dt-control", dest="dt_control", type=POSITIVE)
     p.add_argument("--hold", choices=["feedforward", "zoh"])
     p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
@@ -536,16 +531,17 @@ def _add_compare(sub) -> None:
     )
     p.add_argument(
         "--estimator",
-        choices=["ekf", "none"],
-        help="what every controller reads: the EKF's estimate (with --sensors ideal a "
-        "disturbance observer on the state) or the state (default: none on the ideal "
-        "sensors, ekf on the rig, or the controller's own)",
+        choices=["ekf", "mhe", "none"],
+        help="what every controller reads: the EKF's or the MHE's estimate (with --sensors ideal a "
+        "disturbance observer on the state; the tuned controllers and the NMPC then "
+        "feed its disturbance forward) or the state (default: none on the ideal "
+        "sensors, ekf on the rig)",
     )
     p.add_argument(
         "--t-settle",
         dest="t_settle",
         type=NONNEGATIVE,
-        help="seconds the loop runs before the record starts (default 0)",
+        help="seconds the loop runs before the record starts (default 1 with an estimator, else 0)",
     )
     p.add_argument("--seed", type=NATURAL)
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
@@ -655,8 +651,7 @@ def _add_montecarlo(sub) -> None:
     p.add_argument(
         "--controllers",
         default="smc,pd",
-        help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc, pd-of, nmpc-of "
-        "(the offset-free presets), or a configured name",
+        help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc, or a configured name",
     )
     p.add_argument("--runs", type=COUNT, default=20)
     p.add_argument("--out", required=True)
@@ -674,16 +669,17 @@ def _add_montecarlo(sub) -> None:
     )
     p.add_argument(
         "--estimator",
-        choices=["ekf", "none"],
-        help="what every controller reads: the EKF's estimate (with --sensors ideal a "
-        "disturbance observer on the state) or the state (default: none on the ideal "
-        "sensors, ekf on the rig, or the controller's own)",
+        choices=["ekf", "mhe", "none"],
+        help="what every controller reads: the EKF's or the MHE's estimate (with --sensors ideal a "
+        "disturbance observer on the state; the tuned controllers and the NMPC then "
+        "feed its disturbance forward) or the state (default: none on the ideal "
+        "sensors, ekf on the rig)",
     )
     p.add_argument(
         "--t-settle",
         dest="t_settle",
         type=NONNEGATIVE,
-        help="seconds the loop runs before the record starts (default 0)",
+        help="seconds the loop runs before the record starts (default 1 with an estimator, else 0)",
     )
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")

@@ -65,8 +65,6 @@ ALIASES = {
     "smc-tuned": "smc (tuned)",
     "pd-tuned": "pd (tuned)",
     "nmpc": "nmpc",
-    "pd-of": "pd (offset-free)",
-    "nmpc-of": "nmpc (offset-free)",
 }
 TABLE_METRICS = (
     ("max_angle_error", "rad"),
@@ -452,9 +450,10 @@ def run_montecarlo(
         study = StudySettings()
     elif not isinstance(study, StudySettings):
         study = StudySettings.from_mapping(study, owner="run_montecarlo study")
-    from .study import check_specs
+    from .study import check_specs, resolve_spec
 
     check_specs(controllers, study)
+    controllers = {name: resolve_spec(spec, study) for name, spec in controllers.items()}
     s = study.to_dict()
     out = Path(out)
     runs_dir = out / "runs"

@@ -13,7 +13,7 @@ Configuration: a TOML file with optional tables
     [sensors]      the rig's sensors (:class:`mpc.sensors.RigSensorOptions`, without
                    ``seed``: the noise is seeded with the run's seed)
     [controllers.NAME]  kind = "smc" | "pd" | "nmpc", that controller's options, and
-                   estimator = "ekf" | "none" (what the controller reads)
+                   estimator = "ekf" | "mhe" | "none" (what the controller reads)
 
 Without ``[controllers]`` the defaults are the paper's SMC and PD plus, because the
 paper's gains diverge or track poorly on this plant (docs/study.md), a tuned SMC and
@@ -42,7 +42,7 @@ from cpppms_ocp.references import REFERENCES, make_reference
 from cpppms_ocp.results import Result, Status, save_folder
 
 from .controllers import PDController, SlidingModeController
-from .estimators import ExtendedKalmanFilter
+from .estimators import ExtendedKalmanFilter, MovingHorizonEstimator
 from .plant import HOLDS, Plant
 from .sensors import SENSOR_KINDS, RigSensorOptions, Sensors
 from .simulate import UNCERTAINTIES, SimulationResult, simulate
@@ -50,7 +50,8 @@ from .simulate import UNCERTAINTIES, SimulationResult, simulate
 __all__ = [
     "DEFAULT_CONTROLLERS",
     "ESTIMATORS",
-    "PRESETS",
+    "OFFSET_FREE_NMPC",
+    "resolve_spec",
     "StudyConfig",
     "StudyResult",
     "StudySettings",
@@ -66,8 +67,9 @@ __all__ = [
 
 #: The paper's controllers and the tuned configurations (see docs/study.md).
 DEFAULT_CONTROLLERS: dict[str, dict[str, Any]] = {
-    "smc (paper)": {"kind": "smc"},
-    "pd (paper)": {"kind": "pd"},
+    # the paper's: never offset-free, also when they read an estimator
+    "smc (paper)": {"kind": "smc", "offset_free": False},
+    "pd (paper)": {"kind": "pd", "offset_free": False},
     # boundary-layer NTSM: inside the layer eps'' + 63 eps' + 900 eps = 0 (30 rad/s, zeta 1.05)
     "smc (tuned)": {
         "kind": "smc",
@@ -89,28 +91,49 @@ _KINDS = ("smc", "pd", "nmpc")
 RIG_HYSTERESIS, RIG_DEAD_ZONE = 0.03, 0.3
 
 #: what a controller reads besides the plant (the ``estimator`` key of its spec):
-#: the EKF's estimate (state and disturbance) or, ``"none"``, the measurement as it is
-#: (the ideal sensors' state); default "none" on the ideal sensors, "ekf" on the rig
-ESTIMATORS = ("ekf", "none")
+#: the EKF's or the MHE's (RTI, 10 samples) estimate of the state and the
+#: disturbance, or, ``"none"``, the measurement as it is (the ideal sensors' state);
+#: default "none" on the ideal sensors, "ekf" on the rig
+ESTIMATORS = ("ekf", "mhe", "none")
 
-#: the study's controllers and the offset-free ones (issue 15), by name: ``compare
-#: --controllers`` and ``montecarlo --controllers`` take any of them. The offset-free
-#: presets read the EKF (on the ideal sensors a disturbance observer on the state) and
-#: feed its disturbance forward; the NMPC's valve and winch-rate efforts are 40x and
-#: 50x the default's: with the paper's weights a 10 % error in the muscle's b or the
-#: cables' E drives the plan into a 20 ms (2-sample) oscillation of the valve or the
+#: the offset-free NMPC's valve and winch-rate efforts (resolve_spec): with the
+#: default's (0.05, 0.02) a 10 % error in the muscle's b or the cables' E drives the
+#: offset-free plan into a 20 ms (2-sample) oscillation of the valve or of the
 #: cables' internal force (docs/estimation.md)
-PRESETS: dict[str, dict[str, Any]] = {
-    **DEFAULT_CONTROLLERS,
-    "pd (offset-free)": {
-        "kind": "pd", "level": "acceleration", "Kp": 900.0, "Kd": 60.0,
-        "offset_free": True, "estimator": "ekf",
-    },
-    "nmpc (offset-free)": {
-        "kind": "nmpc", "mode": "rti", "horizon": 20, "dt": 0.01, "w_U": 2.0, "w_v": 1.0,
-        "offset_free": True, "estimator": "ekf",
-    },
-}  # fmt: skip
+OFFSET_FREE_NMPC = {"w_U": 2.0, "w_v": 1.0}
+
+#: how long the loop runs before the record starts when a controller reads an
+#: estimator and the settings leave t_settle unset (the estimator converges)
+ESTIMATOR_SETTLE = 1.0
+
+
+def resolve_spec(spec: dict[str, Any], settings) -> dict[str, Any]:
+    """A controller spec as it runs under ``settings``: its ``estimator`` (default
+    "none" on the ideal sensors, "ekf" on the rig), ``offset_free`` (default: True
+    when it reads an estimator; the paper's controllers set False) and, for an
+    offset-free NMPC, its efforts (:data:`OFFSET_FREE_NMPC`) unless given.
+
+    Parameters
+    ----------
+    spec : dict
+        ``{"kind": ..., **options}``.
+    settings : StudySettings
+        The study's settings.
+
+    Returns
+    -------
+    dict
+        A new spec with ``estimator`` and ``offset_free`` set.
+    """
+    spec = dict(spec)
+    est = spec.get("estimator")
+    if est is None:
+        est = "none" if settings.sensors == "ideal" else "ekf"
+    spec["estimator"] = est
+    spec.setdefault("offset_free", est != "none")
+    if spec.get("kind") == "nmpc" and spec["offset_free"]:
+        spec = {**OFFSET_FREE_NMPC, **spec}
+    return spec
 
 
 def check_specs(controllers: dict[str, dict[str, Any]], settings) -> None:
@@ -128,8 +151,9 @@ def check_specs(controllers: dict[str, dict[str, Any]], settings) -> None:
     for name, spec in controllers.items():
         if spec.get("kind") not in _KINDS:
             raise OptionError(f"controller {name!r} needs kind = one of {', '.join(_KINDS)}")
-        _, est = split_spec(spec)
-        est = est if est is not None else ("none" if settings.sensors == "ideal" else "ekf")
+        split_spec(spec)  # a valid estimator
+        spec = resolve_spec(spec, settings)
+        est = spec["estimator"]
         if est == "none" and settings.sensors != "ideal":
             raise OptionError(
                 f"controller {name!r}: estimator = 'none' needs the ideal sensors (it reads "
@@ -189,9 +213,11 @@ class StudySettings:
         :class:`mpc.estimators.ExtendedKalmanFilter`) from the rig's sensors
         (:class:`mpc.sensors.RigSensorOptions`, seeded with the run's seed); the table
         gains the estimation rows.
-    t_settle : float
+    t_settle : float or None
         The loop runs this long (s) before the record starts
-        (:func:`~mpc.simulate.simulate`); 0 (default): the paper's start.
+        (:func:`~mpc.simulate.simulate`); ``None`` (default): 1 s for a controller
+        that reads an estimator (it converges first, as on a rig), else 0 (the
+        paper's start).
     sensor_options : dict or None
         The rig's sensors (the ``[sensors]`` table): noise levels, encoder counts,
         delay (:class:`mpc.sensors.RigSensorOptions` without ``seed``).
@@ -213,7 +239,7 @@ class StudySettings:
     reference: str = option("circle", kind="choice", choices=REFERENCES)
     substep: float = option(2.5e-4, gt=0.0, unit="s")
     sensors: str = option("ideal", kind="choice", choices=SENSOR_KINDS)
-    t_settle: float = option(0.0, ge=0.0, unit="s")
+    t_settle: float | None = option(None, ge=0.0, unit="s", none_ok=True)
     sensor_options: dict | None = option(None, kind="mapping", none_ok=True)
     hysteresis: float | None = option(None, ge=0.0, lt=0.5, none_ok=True)
     valve_dead_zone: float | None = option(None, ge=0.0, unit="V", none_ok=True)
@@ -557,10 +583,10 @@ def simulate_settings(
         Overrides ``settings.seed``.
     progress : bool
         Show a progress bar.
-    estimator : {"ekf", "none"}, optional
+    estimator : {"ekf", "mhe", "none"}, optional
         What the controller reads (:data:`ESTIMATORS`); default "none" on the ideal
-        sensors, "ekf" on the rig's. The EKF reads the state on the ideal sensors (a
-        disturbance observer) and the sensors' values on the rig.
+        sensors, "ekf" on the rig's. The estimator reads the state on the ideal
+        sensors (a disturbance observer) and the sensors' values on the rig.
 
     Returns
     -------
@@ -576,11 +602,12 @@ def simulate_settings(
             f"estimator = 'none' needs the ideal sensors (the controllers read a whole "
             f"state), got sensors = {s.sensors!r}"
         )
+    settle = s.t_settle if s.t_settle is not None else (ESTIMATOR_SETTLE if kind != "none" else 0.0)
     extra: dict[str, Any] = {
-        "t_settle": s.t_settle,
+        "t_settle": settle,
         "plant": Plant(model, substep=s.substep, **s.plant_realism()),
     }
-    if kind == "ekf":
+    if kind in ("ekf", "mhe"):
         rig = RigSensorOptions(**(s.sensor_options or {}))
         ideal = s.sensors == "ideal"
         sensors = (
@@ -589,7 +616,8 @@ def simulate_settings(
             else Sensors(model, s.sensors, **rig.replace(seed=run_seed).to_dict())
         )
         extra["sensors"] = sensors
-        extra["estimator"] = ExtendedKalmanFilter(
+        estimator_class = ExtendedKalmanFilter if kind == "ekf" else MovingHorizonEstimator
+        extra["estimator"] = estimator_class(
             controller.model, sensors=rig, dt=s.dt_control,
             measurement="state" if ideal else "sensors",
         )  # fmt: skip
@@ -615,6 +643,7 @@ def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
     check_specs(cfg.controllers, s)
     runs, mets = {}, {}
     for name, spec in cfg.controllers.items():
+        spec = resolve_spec(spec, s)
         ctrl = make_controller(model, spec)
         res = simulate_settings(model, ctrl, s, progress=progress, estimator=split_spec(spec)[1])
         res.metadata["label"] = name

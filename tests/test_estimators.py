@@ -72,7 +72,7 @@ def test_bad_input(ekf):
         ExtendedKalmanFilter("model")
     with pytest.raises(ModelInputError):
         ekf.reset(np.r_[MODEL.home, np.zeros(4), np.nan])
-    with pytest.raises(OptionError, match="17 finite values"):
+    with pytest.raises(OptionError, match="18 finite values"):
         ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5], sigma=np.zeros(NX_AUG))
     ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5])
     y = Sensors(MODEL).measure(0.0, np.r_[MODEL.home, np.zeros(4), 3e5], np.full(5, 20.8))
@@ -153,3 +153,86 @@ def test_compare_and_montecarlo_on_rig_sensors(tmp_path, capsys):
         assert main([*args, "--sensors", sensors, "--quiet", "--out", str(mc)]) == 0
         headers.append((mc / "runs.csv").read_text().splitlines()[0])
     assert headers[0] == headers[1]
+
+
+def _rig_window(estimator, steps=200, seed=1):
+    """Feed ``estimator`` the open-loop scenario of examples/ekf_rig.py (a 10 %
+    stiffer spring, the rig's sensors) for ``steps`` samples; returns the last
+    plant state and the errors of the last 100 samples."""
+    import dataclasses
+
+    p = MODEL.params
+    plant_model = CpppmsModel(dataclasses.replace(p, k_s=1.1 * p.k_s))
+    q0 = MODEL.home
+    hold = Allocator(MODEL).solve(q0, np.zeros(4), static_demand(MODEL, q0))
+    x = np.r_[q0, np.zeros(4), hold.pressure]
+    step = Plant(plant_model).stepper(1e-3, "feedforward")
+    sensors = Sensors(plant_model, "rig", seed=seed)
+    estimator.reset(x)
+    shape = np.array([1.0, -1.0, 0.5, -0.5, 0.2])
+    errors = []
+    for k in range(steps):
+        t = k * 1e-3
+        theta = hold.theta + 0.16 * np.sin(np.pi * t) * shape
+        dtheta = 0.5 * np.cos(np.pi * t) * shape
+        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
+        y = sensors.measure(t + 1e-3, x, theta + dtheta * 1e-3)
+        errors.append(x - estimator.update(theta, dtheta, 0.0, y))
+    return x, np.abs(np.array(errors[-100:]))
+
+
+def test_mhe_gauss_newton_reaches_the_nlp_optimum():
+    """On one full window of rig data, the exact Gauss-Newton iteration
+    (``"converged"``) reaches IPOPT's optimum of the window's NLP (built
+    independently from :attr:`nlp`); the RTI's inexact-Jacobian fixed point lies
+    within 1e-5 of its cost and well inside the noise in the state."""
+    import casadi as ca
+
+    from mpc.estimators import MovingHorizonEstimator
+
+    M = 5
+    mhe = MovingHorizonEstimator(MODEL, horizon=M)
+    _rig_window(mhe, steps=50)
+    shaped = (mhe._TH.T, mhe._DTH.T, mhe._U.reshape(1, M), mhe._Y.T, mhe._xbar,
+              mhe._arrival_weight())  # fmt: skip
+    flat = np.concatenate([np.asarray(a, dtype=float).ravel(order="F") for a in shaped])
+    ipopt = ca.nlpsol("s", "ipopt", mhe.nlp, {"ipopt.print_level": 0, "print_time": False,
+                                              "ipopt.sb": "yes", "ipopt.tol": 1e-12})  # fmt: skip
+    sol = ipopt(x0=mhe.window.ravel(order="F"), p=flat)
+    best = float(sol["f"])
+    X_ipopt = np.array(sol["x"].full()).reshape(NX_AUG, M + 1, order="F")
+
+    def iterate(fn, n):
+        X = mhe.window
+        for _ in range(n):
+            X, cost, _ = fn(X, *shaped)
+            X = np.array(X.full())
+        return X, float(cost)
+
+    X_gn, cost_gn = iterate(mhe.gn_function, 10)
+    assert cost_gn == pytest.approx(best, rel=1e-9)
+    np.testing.assert_allclose(X_gn[:4], X_ipopt[:4], atol=1e-9)
+    np.testing.assert_allclose(X_gn[9:14], X_ipopt[9:14], atol=1e-4)
+    X_rti, cost_rti = iterate(mhe.rti_function, 30)
+    assert best <= cost_rti <= best * (1 + 1e-5)
+    assert np.abs(X_rti[:4] - X_ipopt[:4]).max() < 1e-7  # against 2e-3 rad of IMU noise
+    assert np.abs(X_rti[9:14] - X_ipopt[9:14]).max() < 0.1  # N m, N
+
+
+@pytest.mark.parametrize("mode", ["rti", "converged"])
+def test_mhe_on_the_rig_scenario(mode):
+    """The MHE (10 samples) on the open-loop rig scenario: the state to the sensors'
+    accuracy, as the EKF does, and the support-axis offset."""
+    from mpc.estimators import MovingHorizonEstimator
+
+    mhe = MovingHorizonEstimator(MODEL, mode=mode)
+    x, err = _rig_window(mhe, steps=600 if mode == "rti" else 150)
+    assert err[:, :3].max() < 5e-4 and err[:, 3].max() < 2e-4 and err[:, 8].max() < 1500.0
+    if mode == "rti":
+        H = np.array(MODEL.structure_matrix(x[:4]).full())
+        d = mhe.offsets
+        assert 40.0 < d[3] + H[3, 5] * d[4] < 90.0  # true 65 N, converging
+    else:
+        assert 1 <= min(mhe.iterations) and max(mhe.iterations) <= mhe.options.max_iter
+    with pytest.raises(OptionError, match="bogus.*valid options"):
+        MovingHorizonEstimator(MODEL, bogus=1)

@@ -148,25 +148,44 @@ def test_t_settle_runs_before_the_record():
 
 
 def test_presets_estimator_and_sensors_table(tmp_path, capsys):
-    """The offset-free presets run by name from the CLI and read the EKF (the table's
-    estimation rows); ``--estimator none`` with one, ``none`` on the rig's sensors, an
-    unknown estimator and a ``[sensors]`` seed end in one line before any run; the
-    ``[sensors]`` table reaches the settings."""
+    """``--estimator ekf``: the tuned PD reads the EKF (the table's estimation rows) and
+    feeds its disturbance forward (resolve_spec); an offset-free controller with
+    ``estimator = "none"``, ``none`` on the rig's sensors, an unknown estimator and a
+    ``[sensors]`` seed end in one line before any run; the ``[sensors]`` table
+    reaches the settings."""
     import json
 
     from cpppms_ocp.cli import main
-    from mpc.study import StudyConfig
+    from mpc.study import DEFAULT_CONTROLLERS, StudyConfig, StudySettings, resolve_spec
+
+    cfg_file = tmp_path / "of.toml"
+    cfg_file.write_text('[controllers.of]\nkind = "pd"\noffset_free = true\nestimator = "none"\n')
 
     out = tmp_path / "of"
-    args = ["compare", "--controllers", "pd (offset-free)", "--t-final", "0.3", "--no-figures"]
-    assert main([*args, "--quiet", "--out", str(out)]) == 0
+    args = ["compare", "--controllers", "pd (tuned)", "--t-final", "0.3", "--no-figures"]
+    assert main([*args, "--estimator", "ekf", "--quiet", "--out", str(out)]) == 0
     assert "max angle estimation error" in (out / "table.md").read_text()
-    m = json.loads((out / "metrics.json").read_text())["metrics"]["pd (offset-free)"]
+    m = json.loads((out / "metrics.json").read_text())["metrics"]["pd (tuned)"]
     assert not m["diverged"] and m["max_angle_error"] < 1e-3
+    spec = resolve_spec({"kind": "nmpc"}, StudySettings(sensors="rig"))
+    assert spec["offset_free"] and spec["estimator"] == "ekf" and spec["w_U"] == 2.0
+    paper = resolve_spec(DEFAULT_CONTROLLERS["pd (paper)"], StudySettings(sensors="rig"))
+    assert paper["offset_free"] is False and paper["estimator"] == "ekf"
+    assert resolve_spec({"kind": "pd"}, StudySettings())["offset_free"] is False
     bad = [
-        [*args, "--estimator", "none"],
+        [*args, "--config", str(cfg_file), "--controllers", "of"],
         ["compare", "--sensors", "rig", "--estimator", "none"],
-        ["montecarlo", "--controllers", "nmpc-of", "--estimator", "none", "--out", str(out)],
+        [
+            "montecarlo",
+            "--controllers",
+            "nmpc",
+            "--sensors",
+            "rig",
+            "--estimator",
+            "none",
+            "--out",
+            str(out),
+        ],
     ]
     for argv in bad:
         capsys.readouterr()
