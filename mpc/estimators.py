@@ -220,11 +220,19 @@ class _Estimate:
     def _init_estimate(self, model: CpppmsModel) -> None:
         self.xi = np.zeros(NX_AUG)
         self._theta = None  # the winch angles at the last update
-        xs, th = ca.SX.sym("x", 9), ca.SX.sym("theta", 5)
-        H_c = model.structure_matrix(xs[:4])[:, :5]
-        self._cable_force = BufferedFunction(
-            ca.Function("cable_force", [xs, th], [H_c @ model.tensions_smooth(xs[:4], xs[4:8], th)])
+        xi, th = ca.SX.sym("xi", NX_AUG), ca.SX.sym("theta", 5)
+        H_c = model.structure_matrix(xi[:4])[:, :5]
+        force = H_c @ model.tensions_smooth(xi[:4], xi[4:8], th)
+        #: ``(xi, theta) -> d`` (5): the disturbance an offset-free controller reads
+        #: (:attr:`disturbance`) at an estimate and the winch angles
+        self.disturbance_function = ca.Function(
+            "estimate_disturbance",
+            [xi, th],
+            [ca.vertcat(xi[9:13] + xi[17] * force, xi[13])],
+            ["xi", "theta"],
+            ["d"],
         )
+        self._disturbance = BufferedFunction(self.disturbance_function)
 
     @property
     def state(self) -> np.ndarray:
@@ -238,10 +246,9 @@ class _Estimate:
         generalised-force offsets plus the force of the cables' stiffness error at
         the estimate and the last winch angles, ``d + kappa H_c T``, and the
         muscle-force offset (N m, N m, N m, N; N)."""
-        out = self.xi[9:14].copy()
-        if self._theta is not None and self.xi[17] != 0.0:
-            out[:4] += self._cable_force(self.xi[:9], self._theta)[0] * self.xi[17]
-        return out
+        if self._theta is None or self.xi[17] == 0.0:
+            return self.xi[9:14].copy()
+        return self._disturbance(self.xi, self._theta)[0].copy()
 
     @property
     def offsets(self) -> np.ndarray:
@@ -344,20 +351,22 @@ class ExtendedKalmanFilter(_Estimate):
         )
 
     # ------------------------------------------------------------------ run
+    def initial_sigma(self) -> np.ndarray:
+        """The default initial standard deviations (18) of :meth:`reset`."""
+        o = self.options
+        scale = np.r_[np.full(4, 1e-3), np.full(4, 1e-2), 1e3, np.full(5, 1.0), np.full(3, 1e-3)]
+        sigma = scale * np.r_[np.ones(9), np.full(5, o.initial_sigma), np.ones(3)]
+        # with the state measured kappa is held (a tiny variance, no random walk)
+        return np.r_[sigma, 1e-9 if o.measurement == "state" else o.stiffness_sigma]
+
     def reset(self, x0, *, sigma=None) -> None:
         """Start from the state ``x0`` (9), zero disturbances and bias, with the
         initial covariance of :class:`EKFOptions` (or ``sigma``, 18 standard
         deviations)."""
         x0 = self.model.check_x(x0)
         self.xi = np.r_[x0, np.zeros(NX_AUG - 9)]
-        o = self.options
         if sigma is None:
-            scale = np.r_[
-                np.full(4, 1e-3), np.full(4, 1e-2), 1e3, np.full(5, 1.0), np.full(3, 1e-3)
-            ]
-            sigma = scale * np.r_[np.ones(9), np.full(5, o.initial_sigma), np.ones(3)]
-            # with the state measured kappa is held (a tiny variance, no random walk)
-            sigma = np.r_[sigma, 1e-9 if o.measurement == "state" else o.stiffness_sigma]
+            sigma = self.initial_sigma()
         sigma = np.asarray(sigma, dtype=float).reshape(NX_AUG)
         if not (np.all(np.isfinite(sigma)) and np.all(sigma > 0)):
             raise OptionError(f"sigma = {sigma.tolist()} must be 18 finite values > 0")

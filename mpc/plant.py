@@ -36,7 +36,7 @@ import numpy as np
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
-from cpppms_ocp.options import check_number
+from cpppms_ocp.options import check_number, checked_keywords
 
 __all__ = ["HOLDS", "Plant", "rk4_stability_margin"]
 
@@ -71,6 +71,7 @@ class Plant:
         hysteresis, else 0. The step Functions take and return ``[x, z]``.
     """
 
+    @checked_keywords
     def __init__(
         self,
         model: CpppmsModel,
