@@ -50,6 +50,55 @@ def recorded_inputs(model, ctrl, ref, t_final=0.6):
     return np.array(rows)
 
 
+def check_ekf(out, model):
+    """The package's EKF (``ekf_harness``) against the Python EKF, interpreted, on
+    the rig's sensors along an open-loop winch motion of a 10 % stiffer spring, with
+    a reset half-way: equal to 1e-10 (relative, the state and the disturbance)."""
+    import dataclasses
+
+    from cpppms_ocp.allocation import Allocator, static_demand
+    from mpc.estimators import ExtendedKalmanFilter
+    from mpc.plant import Plant
+    from mpc.sensors import Sensors
+
+    plant_model = CpppmsModel(dataclasses.replace(model.params, k_s=1.1 * model.params.k_s))
+    q0 = model.home
+    hold = Allocator(model).solve(q0, np.zeros(4), static_demand(model, q0))
+    x = np.r_[q0, np.zeros(4), hold.pressure]
+    step = Plant(plant_model).stepper(1e-3, "feedforward")
+    sensors = Sensors(plant_model, "rig", seed=2)
+    ekf = ExtendedKalmanFilter(model, compile=False)
+    shape = np.array([1.0, -1.0, 0.5, -0.5, 0.2])
+    rows, expected = [], []
+    for k in range(300):
+        t = k * 1e-3
+        theta = hold.theta + 0.16 * np.sin(np.pi * t) * shape
+        dtheta = 0.5 * np.cos(np.pi * t) * shape
+        x0 = x + np.r_[2e-3, -2e-3, 1e-3, 1e-3, np.zeros(4), 1e3]
+        reset = k in (0, 150)
+        if reset:
+            ekf.reset(x0)
+        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
+        m = sensors.measure(t + 1e-3, x, theta + dtheta * 1e-3)
+        y = ekf.measurement_vector(m)
+        rows.append(np.r_[float(reset), x0, theta, dtheta, 0.0, y])
+        expected.append(np.r_[ekf.update(theta, dtheta, 0.0, m), ekf.disturbance])
+    np.savetxt(out / "ekf_in.csv", np.array(rows), delimiter=",", header="in", comments="",
+               fmt="%.17g")  # fmt: skip
+    proc = subprocess.run(
+        [str(out / "ekf_harness"), str(out / "ekf_in.csv"), str(out / "ekf_out.csv")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    c_out = np.loadtxt(out / "ekf_out.csv", delimiter=",", skiprows=1, ndmin=2)
+    expected = np.array(expected)
+    assert c_out.shape == expected.shape == (300, 14)
+    scale = np.maximum(np.abs(expected).max(axis=0), 1e-12)  # per column
+    worst = float((np.abs(c_out - expected) / scale).max())
+    assert worst < 1e-10, f"C and Python EKF differ by {worst:.2e} of each column's scale"
+    assert np.abs(expected[-1, 3 + 9] + expected[-1, 4 + 9]) > 40.0  # the offset was seen
+
+
 @pytest.mark.parametrize("kind", ["smc", "pd"])
 def test_generated_step_matches_python(tmp_path, kind):
     model = CpppmsModel()
@@ -77,8 +126,10 @@ def test_generated_step_matches_python(tmp_path, kind):
     demo = subprocess.run([str(out / "demo")], capture_output=True, text=True, timeout=120)
     assert demo.returncode == 0, demo.stdout + demo.stderr
     assert "closed loop in C" in demo.stdout and "non-optimal allocations 0" in demo.stdout
+    check_ekf(out, model)
     bench = subprocess.run([str(out / "bench"), "2000"], capture_output=True, text=True)
     assert bench.returncode == 0 and "step_status 0" in bench.stdout
+    assert "ekf_status 0" in bench.stdout
 
 
 def test_generated_nmpc_matches_python(tmp_path):
