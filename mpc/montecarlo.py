@@ -74,6 +74,14 @@ TABLE_METRICS = (
     ("tension_violation", "N"),
     ("pressure_violation", "Pa"),
 )
+#: the summary's further columns when the runs read an estimator (runs.csv keeps its
+#: columns)
+ESTIMATION_METRICS = (
+    ("estimation_angle_error", "rad"),
+    ("estimation_length_error", "m"),
+    ("estimation_pressure_error", "Pa"),
+    ("estimator_time_median", "µs"),
+)
 
 
 #: fields that are not perturbed (vectors and the cable law)
@@ -286,8 +294,8 @@ class MonteCarloResult(Result):
                 f"{100 * len(div) / max(len(ok), 1):.0f} %",
                 f"{100 * len(alloc) / max(len(ok), 1):.0f} %",
             ]
-            for key, _unit in TABLE_METRICS:
-                vals = np.array([r["metrics"][key] for r in ran], dtype=float)
+            for key, _unit in self._metrics():
+                vals = np.array([r["metrics"].get(key, np.nan) for r in ran], dtype=float)
                 if vals.size:
                     row.append(
                         f"{np.median(vals):.3g} / {np.percentile(vals, 95):.3g} / "
@@ -298,9 +306,16 @@ class MonteCarloResult(Result):
             rows.append(row)
         return rows
 
+    def _metrics(self) -> tuple[tuple[str, str], ...]:
+        """The summary's metric columns: the estimation ones when a run has them."""
+        est = any(
+            (r.get("metrics") or {}).get("estimation_angle_error") is not None for r in self.records
+        )
+        return TABLE_METRICS + (ESTIMATION_METRICS if est else ())
+
     def markdown(self) -> str:
         header = ["controller", "runs", "failed", "diverged", "alloc. failures"] + [
-            f"{k.replace('_', ' ')} ({u}) median / p95 / max" for k, u in TABLE_METRICS
+            f"{k.replace('_', ' ')} ({u}) median / p95 / max" for k, u in self._metrics()
         ]
         lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in self.summary_rows()]

@@ -68,7 +68,7 @@ def test_shell_command_exists(doc, cmd):
     elif head == "make":
         assert words[1] == "-C", cmd
     elif head.startswith("./"):
-        assert head.startswith(("./build/", "./demo", "./harness", "./bench")), cmd
+        assert head.startswith(("./build/", "./demo", "./harness", "./bench", "./ekf_harness")), cmd
     elif head == "pip":
         assert words[1] == "install", cmd
     else:

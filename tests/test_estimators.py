@@ -152,6 +152,8 @@ def test_compare_and_montecarlo_on_rig_sensors(tmp_path, capsys):
         args = ["montecarlo", "--controllers", "nmpc", "--runs", "1", "--t-final", "0.3"]
         assert main([*args, "--sensors", sensors, "--quiet", "--out", str(mc)]) == 0
         headers.append((mc / "runs.csv").read_text().splitlines()[0])
+        summary = (mc / "summary.md").read_text()
+        assert ("estimation angle error" in summary) == (sensors == "rig")
     assert headers[0] == headers[1]
 
 
