@@ -8,8 +8,9 @@ Feeds each estimator the open-loop rig scenario of examples/ekf_rig.py (the rig'
 sensors, a 10 % stiffer spring) for ``--steps`` samples and prints the median update
 time over the steps after the first 100, best of ``--repeats`` runs: the EKF
 (compiled), the MHE in its real-time mode (10 samples) and to convergence (the
-latter over a tenth of the steps), and the EKF of the exported PD package timed in C
-by its own ``bench``; ratios to the EKF from Python, measured in the same run.
+latter over a tenth of the steps), the EKF of the exported PD package timed in C by
+its own ``bench``, and the EKF's model parts alone; ratios to the EKF from Python,
+measured in the same run.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from common import emit, machine_line, markdown_table
+from common import emit, machine_line, markdown_table, time_calls
 
 from cpppms_ocp import CpppmsModel
 from cpppms_ocp.allocation import Allocator, static_demand
@@ -63,6 +64,27 @@ def median_update(estimator, x0, data, repeats: int) -> float:
     return best * 1e6
 
 
+def _parts(model: CpppmsModel, x0, data) -> list[tuple[str, float]]:
+    """The EKF's model parts alone (compiled, called as the step calls them): the
+    prediction with its Jacobian, the measurement with its Jacobian (µs)."""
+    from cpppms_ocp.compiled import BufferedFunction, compile_function
+    from mpc.estimators import NX_AUG, augmented_model
+
+    ekf = ExtendedKalmanFilter(model)
+    am = augmented_model(model, ekf.options, ekf.sensors)
+    xi = np.r_[x0, np.zeros(NX_AUG - 9)]
+    theta, dtheta, _ = data[0]
+    out = []
+    for name, fn, args in (
+        ("prediction (RK4, Jacobian)", am.predict, (xi, theta, dtheta, 0.0)),
+        ("measurement (and Jacobian)", am.measure, (xi, theta, dtheta)),
+    ):
+        f = BufferedFunction(compile_function(fn))
+        times = time_calls(lambda f=f, a=args: f(*a), 5000)
+        out.append((name, float(np.median(times)) * 1e6))
+    return out
+
+
 def c_ekf(model: CpppmsModel) -> float:
     """The EKF update of the exported PD package, timed by its bench (µs)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,11 +110,13 @@ def main(argv=None) -> int:
     short = data[: max(200, args.steps // 10)]
     conv = median_update(MovingHorizonEstimator(model, mode="converged"), x0, short, 1)
     c = c_ekf(model)
+    parts = _parts(model, x0, data)
     rows = [
         ["EKF, generated C (package bench)", f"{c:.1f}", f"{c / ekf:.2f}"],
         ["EKF from Python", f"{ekf:.1f}", "1.00"],
         ["MHE RTI (10 samples) from Python", f"{rti:.1f}", f"{rti / ekf:.2f}"],
         ["MHE converged (10 samples) from Python", f"{conv:.1f}", f"{conv / ekf:.2f}"],
+        *[[f"  of the EKF: {k}, from Python", f"{v:.1f}", f"{v / ekf:.2f}"] for k, v in parts],
     ]
     table = markdown_table(["estimator", "median update µs", "x EKF from Python"], rows)
     emit(

@@ -545,6 +545,8 @@ def _cell(key: str, v) -> str:
         return "-"
     if isinstance(v, int):
         return str(v)
+    if not np.isfinite(v):
+        return "n/a (no record)"  # the run diverged before its record started
     if key.endswith("pressure") or key in ("pressure_violation", "estimation_pressure_error"):
         return f"{v:.0f}"
     if key.startswith(("step_time", "estimator_time")):

@@ -54,7 +54,7 @@ def test_converges_on_ideal_sensors(ekf):
 def test_rig_scenario_estimates_state_bias_and_offset():
     """A 10 % stiffer spring (65 N on the support axis) and the rig's sensors: the
     state to the sensors' accuracy, the support-axis offset to 10 %, the IMU bias
-    to 1.5e-3 rad/s (seeded; measured: 1.2e-4 rad, 2.9e-5 m, 63.0 of 65.2 N)."""
+    to 1.5e-3 rad/s (seeded; measured: 1.2e-4 rad, 2.9e-5 m, 62.6 of 65.2 N)."""
     out = load_example().run()
     assert out["angle_error"] < 5e-4 and out["length_error"] < 1e-4
     assert out["rate_error"] < 0.1 and out["pressure_error"] < 1500.0
@@ -85,7 +85,7 @@ def test_nmpc_closes_the_loop_on_rig_sensors_through_the_ekf():
     """The NMPC reads the EKF's estimate from the rig's sensors (noise, quantised
     encoders, IMU bias) for 3 s of the circle: no divergence, the plant's tensions and
     pressure in their bounds, tracking within 1e-3 rad and 5e-4 m after the first
-    second (measured: 4.8e-4 rad, 2.3e-4 m; 2.0e-5 rad on the exact state)."""
+    second (measured: 4.9e-4 rad, 2.4e-4 m; 2.0e-5 rad on the exact state)."""
     from cpppms_ocp import make_reference
     from mpc import simulate
     from mpc.nmpc import NMPCController
