@@ -117,7 +117,11 @@ def test_simulate_refuses_sensors_without_an_estimator():
         simulate(MODEL, ctrl, make_reference("nod"), 0.1, sensors=Sensors(MODEL, "rig"))
     with pytest.raises(OptionError, match="must equal dt_control"):
         simulate(
-            MODEL, ctrl, make_reference("nod"), 0.1, estimator=ExtendedKalmanFilter(MODEL, dt=2e-3)
+            MODEL,
+            ctrl,
+            make_reference("nod"),
+            0.1,
+            estimator=ExtendedKalmanFilter(MODEL, dt=2e-3, compile=False),
         )
 
 
@@ -130,7 +134,8 @@ def test_compare_and_montecarlo_on_rig_sensors(tmp_path, capsys):
     from cpppms_ocp.cli import main
 
     out = tmp_path / "rig"
-    args = ["compare", "--sensors", "rig", "--controllers", "nmpc (rti)", "--t-final", "1.5"]
+    args = ["compare", "--sensors", "rig", "--controllers", "nmpc (rti)", "--t-final", "1.5",
+            "--t-settle", "0.2"]  # fmt: skip
     assert main([*args, "--no-figures", "--quiet", "--out", str(out)]) == 0
     table = (out / "table.md").read_text()
     assert "max angle estimation error" in table and "estimator update time median" in table
@@ -149,7 +154,8 @@ def test_compare_and_montecarlo_on_rig_sensors(tmp_path, capsys):
     headers = []
     for sensors in ("ideal", "rig"):
         mc = tmp_path / f"mc_{sensors}"
-        args = ["montecarlo", "--controllers", "nmpc", "--runs", "1", "--t-final", "0.3"]
+        args = ["montecarlo", "--controllers", "nmpc", "--runs", "1", "--t-final", "0.3",
+                "--t-settle", "0.1"]  # fmt: skip
         assert main([*args, "--sensors", sensors, "--quiet", "--out", str(mc)]) == 0
         headers.append((mc / "runs.csv").read_text().splitlines()[0])
         summary = (mc / "summary.md").read_text()
@@ -193,7 +199,7 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     from mpc.estimators import MovingHorizonEstimator
 
     M = 5
-    mhe = MovingHorizonEstimator(MODEL, horizon=M)
+    mhe = MovingHorizonEstimator(MODEL, horizon=M, compile=False)  # interpreted: no build
     _rig_window(mhe, steps=50)
     shaped = (mhe._TH.T, mhe._DTH.T, mhe._U.reshape(1, M), mhe._Y.T, mhe._xbar,
               mhe._arrival_weight())  # fmt: skip
@@ -223,12 +229,15 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
 
 @pytest.mark.parametrize("mode", ["rti", "converged"])
 def test_mhe_on_the_rig_scenario(mode):
-    """The MHE (10 samples) on the open-loop rig scenario: the state to the sensors'
-    accuracy, as the EKF does, and the support-axis offset."""
+    """The MHE on the open-loop rig scenario: the state to the sensors' accuracy, as
+    the EKF does, and the support-axis offset (RTI, 10 samples)."""
     from mpc.estimators import MovingHorizonEstimator
 
-    mhe = MovingHorizonEstimator(MODEL, mode=mode)
-    x, err = _rig_window(mhe, steps=600 if mode == "rti" else 150)
+    # the converged mode interpreted on a 4-sample window (its exact derivatives take
+    # over a minute to compile; the RTI runs compiled, as in the study)
+    kw = {} if mode == "rti" else {"horizon": 4, "compile": False}
+    mhe = MovingHorizonEstimator(MODEL, mode=mode, **kw)
+    x, err = _rig_window(mhe, steps=600 if mode == "rti" else 120)
     assert err[:, :3].max() < 5e-4 and err[:, 3].max() < 2e-4 and err[:, 8].max() < 1500.0
     if mode == "rti":
         H = np.array(MODEL.structure_matrix(x[:4]).full())
