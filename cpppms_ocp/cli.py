@@ -509,6 +509,29 @@ def _add_allocate(sub) -> None:
     p.set_defaults(func=cmd_allocate)
 
 
+def _estimation_args(p) -> None:
+    """``--sensors``, ``--estimator``, ``--t-settle`` of ``compare`` and ``montecarlo``."""
+    p.add_argument(
+        "--sensors",
+        choices=["ideal", "rig"],
+        help="'rig': the controllers read an EKF's estimate from the rig's sensors",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=["ekf", "mhe", "none"],
+        help="what every controller reads: the EKF's or the MHE's estimate (with --sensors "
+        "ideal a disturbance observer on the state; the tuned controllers and the NMPC "
+        "then feed its disturbance forward) or the state (default: none on the ideal "
+        "sensors, ekf on the rig)",
+    )
+    p.add_argument(
+        "--t-settle",
+        dest="t_settle",
+        type=NONNEGATIVE,
+        help="seconds the loop runs before the record starts (default 1 with an estimator, else 0)",
+    )
+
+
 def _add_compare(sub) -> None:
     """The ``compare`` subcommand."""
     p = sub.add_parser("compare", help="the comparison study (Table III, Figs. 11-18)")
@@ -524,25 +547,7 @@ def _add_compare(sub) -> None:
     p.add_argument("--dt-control", dest="dt_control", type=POSITIVE)
     p.add_argument("--hold", choices=["feedforward", "zoh"])
     p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
-    p.add_argument(
-        "--sensors",
-        choices=["ideal", "rig"],
-        help="'rig': the controllers read an EKF's estimate from the rig's sensors",
-    )
-    p.add_argument(
-        "--estimator",
-        choices=["ekf", "mhe", "none"],
-        help="what every controller reads: the EKF's or the MHE's estimate (with --sensors ideal a "
-        "disturbance observer on the state; the tuned controllers and the NMPC then "
-        "feed its disturbance forward) or the state (default: none on the ideal "
-        "sensors, ekf on the rig)",
-    )
-    p.add_argument(
-        "--t-settle",
-        dest="t_settle",
-        type=NONNEGATIVE,
-        help="seconds the loop runs before the record starts (default 1 with an estimator, else 0)",
-    )
+    _estimation_args(p)
     p.add_argument("--seed", type=NATURAL)
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
     p.add_argument("--no-figures", action="store_true")
@@ -662,25 +667,7 @@ def _add_montecarlo(sub) -> None:
     _executor_args(p)
     p.add_argument("--seed", type=NATURAL, default=0, help="first uncertainty seed")
     p.add_argument("--t-final", dest="t_final", type=POSITIVE)
-    p.add_argument(
-        "--sensors",
-        choices=["ideal", "rig"],
-        help="'rig': the controllers read an EKF's estimate from the rig's sensors",
-    )
-    p.add_argument(
-        "--estimator",
-        choices=["ekf", "mhe", "none"],
-        help="what every controller reads: the EKF's or the MHE's estimate (with --sensors ideal a "
-        "disturbance observer on the state; the tuned controllers and the NMPC then "
-        "feed its disturbance forward) or the state (default: none on the ideal "
-        "sensors, ekf on the rig)",
-    )
-    p.add_argument(
-        "--t-settle",
-        dest="t_settle",
-        type=NONNEGATIVE,
-        help="seconds the loop runs before the record starts (default 1 with an estimator, else 0)",
-    )
+    _estimation_args(p)
     p.add_argument("--config")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_montecarlo)

@@ -217,6 +217,21 @@ class _Estimate:
     xi: np.ndarray
     _theta: np.ndarray | None
 
+    def _configure(self, model, sensors, options_class, options: dict):
+        """Check the model and the option names; set the model and the sensors;
+        return the options."""
+        if not isinstance(model, CpppmsModel):
+            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
+        unknown = set(options) - set(options_class.names())
+        if unknown:
+            raise OptionError(
+                f"unknown option(s) {sorted(unknown)} for {type(self).__name__}; valid "
+                f"options: {', '.join(options_class.names())}"
+            )
+        self.model = model
+        self.sensors = sensors if sensors is not None else RigSensorOptions()
+        return options_class(**options)
+
     def _init_estimate(self, model: CpppmsModel) -> None:
         self.xi = np.zeros(NX_AUG)
         self._theta = None  # the winch angles at the last update
@@ -292,17 +307,7 @@ class ExtendedKalmanFilter(_Estimate):
     """
 
     def __init__(self, model: CpppmsModel, sensors: RigSensorOptions | None = None, **options):
-        if not isinstance(model, CpppmsModel):
-            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
-        unknown = set(options) - set(EKFOptions.names())
-        if unknown:
-            raise OptionError(
-                f"unknown option(s) {sorted(unknown)} for ExtendedKalmanFilter; valid "
-                f"options: {', '.join(EKFOptions.names())}"
-            )
-        self.model = model
-        self.options = o = EKFOptions(**options)
-        self.sensors = sensors if sensors is not None else RigSensorOptions()
+        self.options = o = self._configure(model, sensors, EKFOptions, options)
         self.step_function = self._build()
         compiled = have_compiler() if o.compile is None else o.compile
         self._step = BufferedFunction(
@@ -484,17 +489,7 @@ class MovingHorizonEstimator(_Estimate):
     """
 
     def __init__(self, model: CpppmsModel, sensors: RigSensorOptions | None = None, **options):
-        if not isinstance(model, CpppmsModel):
-            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
-        unknown = set(options) - set(MHEOptions.names())
-        if unknown:
-            raise OptionError(
-                f"unknown option(s) {sorted(unknown)} for MovingHorizonEstimator; valid "
-                f"options: {', '.join(MHEOptions.names())}"
-            )
-        self.model = model
-        self.options = o = MHEOptions(**options)
-        self.sensors = sensors if sensors is not None else RigSensorOptions()
+        self.options = o = self._configure(model, sensors, MHEOptions, options)
         ekf_options = {k: getattr(o, k) for k in EKFOptions.names()}
         #: the EKF of the arrival cost and of the first samples
         self.ekf = ExtendedKalmanFilter(model, self.sensors, **ekf_options)
