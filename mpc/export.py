@@ -376,13 +376,14 @@ void {name}_get_gains(double gains[{N}_N_GAINS]) {{
   for (int i = 0; i < {N}_N_GAINS; ++i) gains[i] = gains_[i];
 }}
 
-int {name}_step(const double x[9], const double q_r[4], const double dq_r[4],
-                const double ddq_r[4], const double prev[11], double cmd[11],
-                double w[4], double *P_r) {{
+/* the generated step with the disturbance d[5] fed forward */
+static int run_step_(const double x[9], const double q_r[4], const double dq_r[4],
+                     const double ddq_r[4], const double prev[11], const double d[5],
+                     double cmd[11], double w[4], double *P_r) {{
   double status = 2.0, w_buf[4], p_buf;
   arg_controller_step[0] = x; arg_controller_step[1] = q_r; arg_controller_step[2] = dq_r;
   arg_controller_step[3] = ddq_r; arg_controller_step[4] = gains_; arg_controller_step[5] = prev;
-  arg_controller_step[6] = zero5_;
+  arg_controller_step[6] = d;
   res_controller_step[0] = cmd; res_controller_step[1] = &status;
   res_controller_step[2] = w ? w : w_buf; res_controller_step[3] = P_r ? P_r : &p_buf;
   if ({name}_controller_step(arg_controller_step, res_controller_step, iw_controller_step,
@@ -390,11 +391,17 @@ int {name}_step(const double x[9], const double q_r[4], const double dq_r[4],
   return (int)(status + 0.5);
 }}
 
+int {name}_step(const double x[9], const double q_r[4], const double dq_r[4],
+                const double ddq_r[4], const double prev[11], double cmd[11],
+                double w[4], double *P_r) {{
+  return run_step_(x, q_r, dq_r, ddq_r, prev, zero5_, cmd, w, P_r);
+}}
+
 int {name}_step_measured(const double theta[5], const double dtheta[5], double U,
                          const double y[13], const double q_r[4], const double dq_r[4],
                          const double ddq_r[4], const double prev[11], double cmd[11],
                          double w[4], double *P_r) {{
-  double x_hat[9], d[5], status = 2.0, w_buf[4], p_buf;
+  double x_hat[9], d[5];
   int code = {name}_ekf_update(theta, dtheta, U, y, x_hat, d);
   if (code) return code < 0 ? -1 : 3;
   for (int i = 0; i < 5; ++i) {{
@@ -402,14 +409,7 @@ int {name}_step_measured(const double theta[5], const double dtheta[5], double U
     d_filt_[i] = d_fresh_ ? v : d_filt_[i] + alpha_ * (v - d_filt_[i]);
   }}
   d_fresh_ = 0;
-  arg_controller_step[0] = x_hat; arg_controller_step[1] = q_r; arg_controller_step[2] = dq_r;
-  arg_controller_step[3] = ddq_r; arg_controller_step[4] = gains_; arg_controller_step[5] = prev;
-  arg_controller_step[6] = d_filt_;
-  res_controller_step[0] = cmd; res_controller_step[1] = &status;
-  res_controller_step[2] = w ? w : w_buf; res_controller_step[3] = P_r ? P_r : &p_buf;
-  if ({name}_controller_step(arg_controller_step, res_controller_step, iw_controller_step,
-                             w_controller_step, 0)) return -1;
-  return (int)(status + 0.5);
+  return run_step_(x_hat, q_r, dq_r, ddq_r, prev, d_filt_, cmd, w, P_r);
 }}
 
 int {name}_allocate(const double q[4], const double dq[4], const double w[4],
