@@ -79,6 +79,8 @@ def save_figure(fig, path: Path, formats=("png",)) -> list[str]:
 
 
 def _label(name, res):
+    if len(res.t) == 0:  # diverged before the record started (t_settle)
+        return f"{name} (no record: diverged at {res.diverged_at:.2f} s)"
     return f"{name} (diverged at {res.diverged_at:.2f} s)" if res.diverged else name
 
 
@@ -103,7 +105,12 @@ def study_figures(runs: dict, out: Path) -> list[str]:
     # Fig. 11: end-effector path (x-y projection of r_OE), reference and actual
     fig, ax = new_figure(figsize=(5.5, 5))
     first = True
+    # one colour per run in every figure and axis (a run without a record draws nothing)
+    colours = {name: f"C{j % 10}" for j, name in enumerate(runs)}
     for name, res in runs.items():
+        if len(res.t) == 0:  # named in the legend, nothing to draw
+            ax.plot([], [], lw=1, color=colours[name], label=_label(name, res))
+            continue
         if model is None:
             model = CpppmsModel()
         f = model.end_effector.map(len(res.t))
@@ -112,7 +119,7 @@ def study_figures(runs: dict, out: Path) -> list[str]:
             rR = np.array(f(res.q_r.T).full())
             ax.plot(rR[0], rR[1], "k--", lw=1.5, label="reference")
             first = False
-        ax.plot(rE[0], rE[1], lw=1, label=_label(name, res))
+        ax.plot(rE[0], rE[1], lw=1, color=colours[name], label=_label(name, res))
     ax.set_xlabel("x_E (m)")
     ax.set_ylabel("y_E (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -124,10 +131,17 @@ def study_figures(runs: dict, out: Path) -> list[str]:
         n = len(ylabels)
         fig, axes = new_figure(n, 1, figsize=(8.5, 1.9 * n + 0.6), sharex=True, squeeze=False)
         for name, res in runs.items():
+            if len(res.t) == 0:
+                axes[0, 0].plot([], [], lw=0.9, color=colours[name], label=_label(name, res))
+                continue
             data = getter(res)
             for i in range(n):
                 axes[i, 0].plot(
-                    res.t, data[:, i] if data.ndim > 1 else data, lw=0.9, label=_label(name, res)
+                    res.t,
+                    data[:, i] if data.ndim > 1 else data,
+                    lw=0.9,
+                    color=colours[name],
+                    label=_label(name, res),
                 )
         for i, yl in enumerate(ylabels):
             axes[i, 0].set_ylabel(yl)

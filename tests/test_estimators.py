@@ -247,3 +247,30 @@ def test_mhe_on_the_rig_scenario(mode):
         assert 1 <= min(mhe.iterations) and max(mhe.iterations) <= mhe.options.max_iter
     with pytest.raises(OptionError, match="bogus.*valid options"):
         MovingHorizonEstimator(MODEL, bogus=1)
+
+
+def test_figures_name_a_run_without_a_record(tmp_path):
+    """A run that diverged during the settle (before t = 0, as the paper's SMC on the
+    rig's sensors) has no record: the study figures name it in the legend and draw
+    the others (they raised on the empty record)."""
+    import dataclasses
+
+    from analysis.plots import study_figures
+    from cpppms_ocp import make_reference
+    from mpc import PDController, simulate
+
+    res = simulate(MODEL, PDController(MODEL), make_reference("circle"), 0.05, 1e-3)
+    n = len(res.t)
+    empty = dataclasses.replace(
+        res,
+        **{
+            f.name: getattr(res, f.name)[:0]
+            for f in dataclasses.fields(res)
+            if isinstance(getattr(res, f.name), np.ndarray) and len(getattr(res, f.name)) == n
+        },
+        diverged=True,
+        diverged_at=-0.948,
+    )
+    assert len(empty.t) == 0
+    files = study_figures({"smc (paper)": empty, "pd (paper)": res}, tmp_path)
+    assert len(files) == 8 and all(pathlib.Path(f).stat().st_size > 0 for f in files)
