@@ -30,8 +30,11 @@ Tuning (:class:`EKFOptions`): the measurement covariance is the sensors' own
 acceleration on each DOF and a white pressure rate (the model's error between two
 samples), and random-walk rates of the disturbances and of the bias. The covariance
 is propagated with ``exp(dt J)`` to second order (``J`` the model's Jacobian at the
-step's start) and updated in the Joseph form, so it stays symmetric positive
-definite.
+step's start, by the model's structure) and updated one measurement at a time (the
+measurement covariance is diagonal, so in exact arithmetic this is the batch
+update): each a rank-one downdate of the lower triangle, mirrored, so the covariance
+stays symmetric. The whole step is one SX Function whose generated code skips the
+model's structural zeros.
 """
 
 from __future__ import annotations
@@ -53,6 +56,14 @@ __all__ = ["EKFOptions", "ExtendedKalmanFilter", "MHEOptions", "MovingHorizonEst
 
 #: size of the augmented state [x (9), d (4), d_m, b (3), kappa]
 NX_AUG = 18
+
+
+def _sum(terms) -> ca.SX:
+    """The sum of SX ``terms`` (0 for none)."""
+    total = ca.SX(0)
+    for t in terms:
+        total = total + t
+    return total
 
 
 @options_class
@@ -120,6 +131,9 @@ class AugmentedModel:
     measure : casadi.Function
         ``(xi, theta, dtheta) -> (y, C)``: the measurement at the step's end and its
         Jacobian.
+    ode : casadi.Function
+        ``(xi, theta, U) -> dxi``: the augmented ODE (the winch angles at
+        ``theta``), whose Jacobian ``predict`` gives.
     q_sd, r_sd : ndarray
         One-step process and measurement standard deviations (18, n_y).
     n_y : int
@@ -129,6 +143,7 @@ class AugmentedModel:
     step: ca.Function
     predict: ca.Function
     measure: ca.Function
+    ode: ca.Function
     q_sd: np.ndarray
     r_sd: np.ndarray
     n_y: int
@@ -154,15 +169,41 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
     xi = ca.SX.sym("xi", NX_AUG)
     theta0, dtheta, U = ca.SX.sym("theta", 5), ca.SX.sym("dtheta", 5), ca.SX.sym("U")
 
-    def f(z, t):
+    def dynamics(z, t):
+        """The ODE at ``z`` and time ``t`` into the step, and its parts."""
         q, dq, P = z[:4], z[4:8], z[8]
-        T = (1 + z[17]) * m.tensions_smooth(q, dq, theta0 + dtheta * t)
-        forces = ca.vertcat(T, m.support_force(q, P) + z[13])
-        ddq = ca.solve(m.mass_matrix(q), m.structure_matrix(q) @ forces - m.bias(q, dq) + z[9:13])
-        return ca.vertcat(dq, ddq, m.pressure_rate(q, dq, P, U), ca.DM.zeros(NX_AUG - 9))
+        T = m.tensions_smooth(q, dq, theta0 + dtheta * t)
+        H = m.structure_matrix(q)
+        forces = ca.vertcat((1 + z[17]) * T, m.support_force(q, P) + z[13])
+        r = H @ forces - m.bias(q, dq) + z[9:13]
+        M = m.mass_matrix(q)
+        ddq = ca.solve(M, r)
+        rhs = ca.vertcat(dq, ddq, m.pressure_rate(q, dq, P, U), ca.DM.zeros(NX_AUG - 9))
+        return rhs, (q, T, H, r, M, ddq)
+
+    def jacobian(z, k, parts):
+        """The Jacobian of the ODE ``k`` at ``z`` by the model's structure: with
+        ``M ddq = r``, ``d ddq = M^-1 (dr - d(M a)/dq|_(a = ddq) dq)``, and ``r``
+        linear in ``d``, ``d_m`` and ``kappa`` (columns ``M^-1``, ``M^-1 H[:, 5]``,
+        ``M^-1 H_c T``). The same matrix as ``ca.jacobian(k, z)`` (test) at two
+        thirds of its operations: no derivative runs through the solve."""
+        q, T, H, r, M, ddq = parts
+        a = ca.SX.sym("a", 4)
+        dMa = ca.substitute(ca.jacobian(M @ a, q), a, ddq)
+        dr = ca.jacobian(r, z[:9]) - ca.horzcat(dMa, ca.SX(4, 5))
+        dd = ca.solve(M, ca.horzcat(dr, ca.SX.eye(4), H[:, 5], H[:, :5] @ T))
+        J = ca.SX(NX_AUG, NX_AUG)
+        J[0:4, 4:8] = ca.SX.eye(4)
+        J[4:8, 0:14] = dd[:, :14]
+        J[4:8, 17] = dd[:, 14]
+        J[8, 0:9] = ca.jacobian(k[8], z[:9])
+        return J
+
+    def f(z, t):
+        return dynamics(z, t)[0]
 
     h = o.dt
-    k1 = f(xi, 0.0)
+    k1, parts = dynamics(xi, 0.0)
     k2 = f(xi + 0.5 * h * k1, 0.5 * h)
     k3 = f(xi + 0.5 * h * k2, 0.5 * h)
     k4 = f(xi + h * k3, h)
@@ -172,8 +213,9 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
     # at the step's start (the step is short against the model's time constants:
     # |lambda| h is about 0.3 for the fastest cable mode at 1 ms)
     predict = ca.Function(
-        "ekf_predict", [xi, theta0, dtheta, U], [xi_pred, ca.jacobian(f(xi, 0.0), xi)]
+        "ekf_predict", [xi, theta0, dtheta, U], [xi_pred, jacobian(xi, k1, parts)]
     )
+    ode = ca.Function("est_ode", [xi, theta0, U], [k1], ["xi", "theta", "U"], ["dxi"])
 
     def measure(z):
         q, dq, P = z[:4], z[4:8], z[8]
@@ -207,7 +249,7 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
         # an ideal sensor still gets a small variance: the update stays well posed
         floor = np.r_[np.full(5, 1e-3), 1e-6, 1.0, np.full(3, 1e-5), np.full(3, 1e-4)]
         r_sd = np.maximum(r_sd, floor)
-    return AugmentedModel(step, predict, meas, q_sd, r_sd, len(r_sd))
+    return AugmentedModel(step, predict, meas, ode, q_sd, r_sd, len(r_sd))
 
 
 class _Estimate:
@@ -319,38 +361,53 @@ class ExtendedKalmanFilter(_Estimate):
 
     # ------------------------------------------------------------------ model
     def _build(self) -> ca.Function:
-        """The model parts as SX Functions (prediction and its Jacobian, the
-        measurement and its Jacobian), the covariance algebra as dense MX operations
-        around them: compact generated code (loops, not 18^3 unrolled products)."""
+        """The step as one SX Function, straight-line code that skips the model's
+        structural zeros: the prediction ``F P F^T + Q`` with ``F = I + A``, ``A``
+        nonzero in 9 rows only, and the update one measurement at a time (``R`` is
+        diagonal; in exact arithmetic the batch update, to 1e-9 in the test), each a
+        rank-one downdate of the lower triangle. About a third of the time of dense
+        18 x 18 products in the Joseph form (docs/estimation.md, "Speed")."""
         parts = augmented_model(self.model, self.options, self.sensors)
-        predict, meas, h = parts.predict, parts.measure, self.options.dt
+        h, n = self.options.dt, NX_AUG
         self.n_y = ny = parts.n_y
-        Qd = ca.DM(np.diag(parts.q_sd**2))
-        Rm = ca.DM(np.diag(parts.r_sd**2))
-        I_n = ca.DM.eye(NX_AUG)
-
-        xm, Pc = ca.MX.sym("xi", NX_AUG), ca.MX.sym("Pc", NX_AUG, NX_AUG)
-        thm, dthm, Um, y = (
-            ca.MX.sym("theta", 5),
-            ca.MX.sym("dtheta", 5),
-            ca.MX.sym("U"),
-            ca.MX.sym("y", ny),
+        q_var, r_var = parts.q_sd**2, parts.r_sd**2
+        xi, Pc, theta, dtheta, U, y = (
+            ca.SX.sym("xi", n),
+            ca.SX.sym("Pc", n, n),
+            ca.SX.sym("theta", 5),
+            ca.SX.sym("dtheta", 5),
+            ca.SX.sym("U"),
+            ca.SX.sym("y", ny),
         )
-        x_pred, J = predict(xm, thm, dthm, Um)
-        F = I_n + h * J + (0.5 * h * h) * ca.mtimes(J, J)
-        P_pred = ca.mtimes([F, Pc, F.T]) + Qd
-        y_pred, Hm = meas(x_pred, thm, dthm)
-        PHt = ca.mtimes(P_pred, Hm.T)
-        S = ca.mtimes(Hm, PHt) + Rm
-        K = ca.solve(S, PHt.T).T  # P H^T S^-1 (S, P symmetric)
-        xi_new = x_pred + ca.mtimes(K, y - y_pred)
-        IKH = I_n - ca.mtimes(K, Hm)
-        P_new = ca.mtimes([IKH, P_pred, IKH.T]) + ca.mtimes([K, Rm, K.T])
-        P_new = 0.5 * (P_new + P_new.T)
+        x_pred, J = parts.predict(xi, theta, dtheta, U)
+        A = h * J + (0.5 * h * h) * ca.mtimes(J, J)
+        # only the lower triangle of Pc is read
+        P = ca.SX(n, n)
+        for i in range(n):
+            for j in range(i + 1):
+                P[i, j] = P[j, i] = Pc[i, j]
+        B = ca.mtimes(A, P)
+        P_full = P + B + B.T + ca.mtimes(B, A.T)
+        Pp = [[P_full[max(i, j), min(i, j)] for j in range(n)] for i in range(n)]
+        for i in range(n):
+            Pp[i][i] = Pp[i][i] + q_var[i]
+        y_pred, C = parts.measure(x_pred, theta, dtheta)
+        dx = [ca.SX(0)] * n  # the correction so far, xi - x_pred
+        for k in range(ny):
+            cols = [j for j in range(n) if C.sparsity().has_nz(k, j)]
+            ph = [_sum(Pp[i][j] * C[k, j] for j in cols) for i in range(n)]
+            s = _sum(C[k, j] * ph[j] for j in cols) + r_var[k]
+            innovation = y[k] - y_pred[k] - _sum(C[k, j] * dx[j] for j in cols)
+            gain = [ph[i] / s for i in range(n)]
+            dx = [dx[i] + gain[i] * innovation for i in range(n)]
+            for i in range(n):
+                for j in range(i + 1):
+                    Pp[i][j] = Pp[i][j] - gain[i] * ph[j]
+                    Pp[j][i] = Pp[i][j]
         return ca.Function(
             "ekf_step",
-            [xm, Pc, thm, dthm, Um, y],
-            [xi_new, P_new],
+            [xi, Pc, theta, dtheta, U, y],
+            [x_pred + ca.vertcat(*dx), ca.blockcat(Pp)],
             ["xi", "Pc", "theta", "dtheta", "U", "y"],
             ["xi_next", "Pc_next"],
         )

@@ -9,7 +9,7 @@ import pytest
 
 from cpppms_ocp import CpppmsModel, ModelInputError, OptionError
 from cpppms_ocp.allocation import Allocator, static_demand
-from mpc.estimators import NX_AUG, ExtendedKalmanFilter
+from mpc.estimators import NX_AUG, ExtendedKalmanFilter, augmented_model
 from mpc.plant import Plant
 from mpc.sensors import Sensors
 
@@ -48,7 +48,7 @@ def test_converges_on_ideal_sensors(ekf):
     assert np.all(err[:4] < 1e-2 * first[:4])  # 100x better than the start
     assert err[:3].max() < 2e-5 and err[3] < 1e-5 and err[8] < 50.0
     assert np.all(np.abs(ekf.disturbance) < 2.0) and np.all(np.abs(ekf.rate_bias) < 1e-3)
-    assert np.all(np.linalg.eigvalsh(ekf.cov) > 0)  # Joseph form: positive definite
+    assert np.all(np.linalg.eigvalsh(ekf.cov) > 0)  # positive definite
 
 
 def test_rig_scenario_estimates_state_bias_and_offset():
@@ -61,6 +61,68 @@ def test_rig_scenario_estimates_state_bias_and_offset():
     true, est = out["support_offset_true"], out["support_offset_estimated"]
     assert 50.0 < true < 80.0 and abs(est - true) < 0.1 * true
     np.testing.assert_allclose(out["bias_estimated"], out["bias_true"], atol=1.5e-3)
+
+
+def _random_point(rng):
+    """A point of the augmented state near home, winch angles, voltage."""
+    q0 = MODEL.home
+    hold = Allocator(MODEL).solve(q0, np.zeros(4), static_demand(MODEL, q0))
+    xi = np.r_[
+        q0 + rng.normal(0, [0.02, 0.02, 0.02, 0.005]), rng.normal(0, 0.1, 4),
+        hold.pressure + 1e4 * rng.normal(), rng.normal(0, 5.0, 5),
+        rng.normal(0, 1e-3, 3), 0.05 * rng.normal(),
+    ]  # fmt: skip
+    return xi, hold.theta + rng.normal(0, 0.01, 5), rng.normal(0, 0.5, 5), rng.normal()
+
+
+def test_prediction_jacobian_matches_finite_differences(ekf):
+    """The structured Jacobian of the augmented ODE (predict's second output)
+    against central differences of the ODE itself, at seeded random points."""
+    am = augmented_model(MODEL, ekf.options, ekf.sensors)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        xi, theta, dtheta, U = _random_point(rng)
+        J = np.asarray(am.predict(xi, theta, dtheta, U)[1])
+        scale = np.r_[np.full(4, 1e-3), np.full(4, 1e-2), 1e3, np.full(5, 1.0), np.full(4, 1e-3)]
+        fd = np.empty((NX_AUG, NX_AUG))
+        for j in range(NX_AUG):
+            e = np.zeros(NX_AUG)
+            e[j] = 1e-4 * scale[j]
+            plus = np.asarray(am.ode(xi + e, theta, U)).ravel()
+            minus = np.asarray(am.ode(xi - e, theta, U)).ravel()
+            fd[:, j] = (plus - minus) / (2 * e[j])
+        # column by column, against the column's size
+        err = np.abs(J - fd).max(axis=0) / (np.abs(fd).max(axis=0) + 1e-12)
+        assert err.max() < 1e-6, err
+
+
+def test_sequential_update_equals_the_joseph_batch_update(ekf):
+    """The step's one-measurement-at-a-time update against the textbook batch EKF
+    (NumPy, Joseph form) on the same prediction and linearisation."""
+    am = augmented_model(MODEL, ekf.options, ekf.sensors)
+    rng = np.random.default_rng(3)
+    h = ekf.options.dt
+    for _ in range(3):
+        xi, theta, dtheta, U = _random_point(rng)
+        L = np.diag(ekf.initial_sigma()) @ (np.eye(NX_AUG) + 0.3 * rng.normal(size=(NX_AUG,) * 2))
+        Pc = L @ L.T
+        x_pred, J = (np.asarray(v) for v in am.predict(xi, theta, dtheta, U))
+        x_pred = x_pred.ravel()
+        F = np.eye(NX_AUG) + h * J + 0.5 * h * h * J @ J
+        P = F @ Pc @ F.T + np.diag(am.q_sd**2)
+        y_pred, C = (np.asarray(v) for v in am.measure(x_pred, theta, dtheta))
+        y = y_pred.ravel() + am.r_sd * rng.normal(size=am.n_y)
+        R = np.diag(am.r_sd**2)
+        K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        IKC = np.eye(NX_AUG) - K @ C
+        x_ref = x_pred + K @ (y - y_pred.ravel())
+        P_ref = IKC @ P @ IKC.T + K @ R @ K.T
+        x_new, P_new = (np.asarray(v) for v in ekf.step_function(xi, Pc, theta, dtheta, U, y))
+        sd = np.sqrt(np.diag(P_ref))
+        np.testing.assert_allclose(x_new.ravel(), x_ref, rtol=0, atol=1e-9 * np.abs(x_ref).max())
+        assert np.abs((x_new.ravel() - x_ref) / sd).max() < 1e-6
+        assert np.abs((P_new - P_ref) / np.outer(sd, sd)).max() < 1e-9
+        np.testing.assert_array_equal(P_new, P_new.T)
 
 
 def test_bad_input(ekf):
