@@ -333,8 +333,15 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
     model = CpppmsModel(_load_params(args.config))
     check_out(args.out)
+    options = None
+    if args.offset_free:
+        from mpc.study import OFFSET_FREE_NMPC
+
+        options = {"offset_free": True}
+        if args.controller == "nmpc":
+            options.update(OFFSET_FREE_NMPC)
     files = export_controller(
-        args.controller, args.out, model=model, prefix=args.prefix, dt=args.dt
+        args.controller, args.out, model=model, options=options, prefix=args.prefix, dt=args.dt
     )
     print(f"wrote {len(files)} files to {args.out}; build with: make -C {args.out}")
     return 0
@@ -616,6 +623,12 @@ def _add_codegen(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--prefix", help="C symbol prefix (default cpppms_<controller>)")
     p.add_argument("--dt", type=POSITIVE, default=1e-3, help="control step of the demo (s)")
+    p.add_argument(
+        "--offset-free",
+        action="store_true",
+        help="the controller uses the EKF's disturbance: fed forward (smc, pd), predicted "
+        "with (nmpc, with the study's offset-free weights)",
+    )
     p.add_argument("--config")
     p.set_defaults(func=cmd_codegen)
 

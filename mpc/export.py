@@ -48,7 +48,8 @@ from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
 from .controllers import STEP, PDController, SlidingModeController
-from .estimators import NX_AUG, ExtendedKalmanFilter
+from .ekf_c import ekf_declarations, ekf_definitions, ekf_functions, ekf_harness, ekf_state
+from .estimators import ExtendedKalmanFilter
 from .plant import Plant
 
 __all__ = ["CONTROLLERS", "export_controller"]
@@ -177,8 +178,7 @@ def export_controller(
         name,
         {
             "controller_step": _step_with_fallback(model, ctrl, name),
-            "ekf_step": ekf.step_function,
-            "ekf_disturbance": ekf.disturbance_function,
+            **ekf_functions(ekf),
             "allocator": _allocate_fn(ctrl, name),
             "forward_dynamics": model.forward_dynamics,
             "structure_matrix": dense_function(model.structure_matrix),
@@ -192,7 +192,7 @@ def export_controller(
         f"{name}.h": _api_header(pkg, controller, ctrl, dt, reference.description),
         f"{name}.c": _api_source(pkg, ctrl, ekf, dt),
         "main.c": _harness(name),
-        "ekf_main.c": _ekf_harness(name),
+        "ekf_main.c": ekf_harness(name),
         "demo.c": _demo(name, dt),
         "bench.c": _bench(name, model),
         "Makefile": makefile(name, programs=(("ekf_harness", "ekf_main"),)),
@@ -251,21 +251,7 @@ int {name}_step(const double x[9], const double q_r[4], const double dq_r[4],
                 const double ddq_r[4], const double prev[11], double cmd[11],
                 double w[4], double *P_r);
 
-/* The EKF (mpc.estimators.ExtendedKalmanFilter, the rig's sensors, step {dt!r} s):
- * the state, the disturbance, the IMU's rate bias and the cables' stiffness error
- * from raw measurements.
- *   reset: start from the state x0[9], zero disturbances, the default covariance.
- *   update: predict over one step with the winch ramp theta[5] (rad) + dtheta[5]
- *     (rad/s) t and the valve voltage U (V) applied since the last update, correct
- *     with y[13] = [load-cell tensions (5, N), support length (m), pressure (Pa),
- *     IMU orientation (3, rad), IMU body rates (3, rad/s)] sampled at the step's
- *     end; outputs the estimated state x_hat[9] and the disturbance d[5] (N m, N m,
- *     N m, N; N), either may be NULL. Returns 0, -1 on an evaluation error, 3 if the
- *     estimate is not finite (the filter keeps its last finite estimate). */
-int {name}_ekf_reset(const double x0[9]);
-int {name}_ekf_update(const double theta[5], const double dtheta[5], double U,
-                      const double y[13], double x_hat[9], double d[5]);
-
+{ekf_declarations(name, dt)}
 /* The loop from raw measurements: {name}_ekf_update, then {name}_step on the
  * estimate{of_note}. Arguments as above; returns the step's status, or -1/3 from
  * the estimator. */
@@ -313,7 +299,6 @@ def _api_source(pkg: CPackage, ctrl, ekf: ExtendedKalmanFilter, dt: float) -> st
     N = name.upper()
     gains = ctrl.gain_vector()
     o = ctrl.options
-    sigma2 = ", ".join(repr(float(v) ** 2) for v in ekf.initial_sigma())
     tau = float(o.disturbance_filter)
     alpha = 1.0 if tau == 0.0 else float(-np.expm1(-dt / tau))
     feed = "1" if o.offset_free else "0"
@@ -326,49 +311,13 @@ def _api_source(pkg: CPackage, ctrl, ekf: ExtendedKalmanFilter, dt: float) -> st
 
 static double gains_[{N}_N_GAINS] = {{{", ".join(repr(float(v)) for v in gains)}}};
 static const double zero5_[5] = {{0.0, 0.0, 0.0, 0.0, 0.0}};
-/* the EKF: augmented state, covariance (column-major), its next values */
-#define NXI_ {NX_AUG}
-static double xi_[NXI_], cov_[NXI_ * NXI_], xi_next_[NXI_], cov_next_[NXI_ * NXI_];
-static const double sigma2_[NXI_] = {{{sigma2}}};
-static const double dt_ = {dt!r};
-/* the disturbance fed forward: first-order low-pass, tau {tau!r} s */
+{ekf_state(ekf, dt)}/* the disturbance fed forward: first-order low-pass, tau {tau!r} s */
 static const int feed_ = {feed};
 static const double alpha_ = {alpha!r};
 static double d_filt_[5];
 static int d_fresh_ = 1;
 
-{pkg.buffers()}int {name}_ekf_reset(const double x0[9]) {{
-  memset(xi_, 0, sizeof xi_);
-  memset(cov_, 0, sizeof cov_);
-  for (int i = 0; i < 9; ++i) xi_[i] = x0[i];
-  for (int i = 0; i < NXI_; ++i) cov_[i * (NXI_ + 1)] = sigma2_[i];
-  d_fresh_ = 1;
-  return 0;
-}}
-
-int {name}_ekf_update(const double theta[5], const double dtheta[5], double U,
-                      const double y[13], double x_hat[9], double d[5]) {{
-  arg_ekf_step[0] = xi_; arg_ekf_step[1] = cov_; arg_ekf_step[2] = theta;
-  arg_ekf_step[3] = dtheta; arg_ekf_step[4] = &U; arg_ekf_step[5] = y;
-  res_ekf_step[0] = xi_next_; res_ekf_step[1] = cov_next_;
-  if ({name}_ekf_step(arg_ekf_step, res_ekf_step, iw_ekf_step, w_ekf_step, 0)) return -1;
-  for (int i = 0; i < NXI_; ++i) if (!isfinite(xi_next_[i])) return 3;
-  for (int i = 0; i < NXI_ * NXI_; ++i) if (!isfinite(cov_next_[i])) return 3;
-  memcpy(xi_, xi_next_, sizeof xi_);
-  memcpy(cov_, cov_next_, sizeof cov_);
-  if (x_hat) for (int i = 0; i < 9; ++i) x_hat[i] = xi_[i];
-  if (d) {{
-    double theta_end[5];
-    for (int i = 0; i < 5; ++i) theta_end[i] = theta[i] + dt_ * dtheta[i];
-    arg_ekf_disturbance[0] = xi_; arg_ekf_disturbance[1] = theta_end;
-    res_ekf_disturbance[0] = d;
-    if ({name}_ekf_disturbance(arg_ekf_disturbance, res_ekf_disturbance, iw_ekf_disturbance,
-                               w_ekf_disturbance, 0)) return -1;
-  }}
-  return 0;
-}}
-
-void {name}_set_gains(const double gains[{N}_N_GAINS]) {{
+{pkg.buffers()}{ekf_definitions(name)}void {name}_set_gains(const double gains[{N}_N_GAINS]) {{
   for (int i = 0; i < {N}_N_GAINS; ++i) gains_[i] = gains[i];
 }}
 
@@ -461,24 +410,6 @@ def _harness(name: str) -> str:
         body,
         defines="static double prev[11];",
     )
-
-
-def _ekf_harness(name: str) -> str:
-    body = f"""    double x_hat[9], d[5];
-    if (v[0] > 0.5) {name}_ekf_reset(v + 1);
-    int code = {name}_ekf_update(v + 10, v + 15, v[20], v + 21, x_hat, d);
-    if (code) {{ fprintf(stderr, "row %ld: estimator status %d\\n", rows + 1, code); return 1; }}
-    for (int i = 0; i < 9; ++i) fprintf(out, i ? ",%.17g" : "%.17g", x_hat[i]);
-    for (int i = 0; i < 5; ++i) fprintf(out, ",%.17g", d[i]);
-    fprintf(out, "\\n");"""
-    title = (
-        " * ekf_harness: the EKF on recorded commands and measurements.\n"
-        " * in.csv:  header line, then rows reset (1: reset to x0 first), x0[9], theta[5],\n"
-        " *          dtheta[5], U, y[13]                                           (34 columns)\n"
-        " * out.csv: x_hat[9], d[5]                                                 (14 columns)"
-    )
-    header = ",".join([f"x{i}" for i in range(9)] + [f"d{i}" for i in range(5)])
-    return harness_c(name, title, "34", header, body).replace("main.c: CSV", "ekf_main.c: CSV")
 
 
 def _demo(name: str, dt: float) -> str:

@@ -1,5 +1,6 @@
 """Generated C: compiles with -Wall -Wextra -Werror, reproduces Python (issue 7)."""
 
+import os
 import pathlib
 import shutil
 import subprocess
@@ -38,6 +39,19 @@ def run_harness(out, rows):
     )
     assert proc.returncode == 0, proc.stderr
     return np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+
+
+def clean_but_generated(path):
+    """``make clean``, but keep the object of the CasADi-generated functions: it
+    includes nothing of HPIPM or BLASFEO and takes most of the build's time (the
+    relocation checks rebuild everything that does)."""
+    keep = path / "cpppms_nmpc_casadi.o"
+    saved = keep.read_bytes()
+    subprocess.run(["make", "-C", str(path), "clean"], check=True, capture_output=True)
+    keep.write_bytes(saved)
+    # not older than its source: make keeps it
+    src = path / "cpppms_nmpc_casadi.c"
+    os.utime(keep, (src.stat().st_atime, src.stat().st_mtime + 1))
 
 
 def recorded_inputs(model, ctrl, ref, t_final=0.6):
@@ -183,7 +197,7 @@ def test_generated_nmpc_matches_python(tmp_path):
     moved = tmp_path / "elsewhere" / "pkg"
     shutil.copytree(out, moved, symlinks=True)
     shutil.rmtree(out)
-    subprocess.run(["make", "-C", str(moved), "clean"], check=True, capture_output=True)
+    clean_but_generated(moved)
     build(moved)
     demo = subprocess.run([str(moved / "demo")], capture_output=True, text=True, timeout=300)
     assert demo.returncode == 0 and "QPs not optimal 0" in demo.stdout, demo.stderr
@@ -200,7 +214,7 @@ def test_generated_nmpc_matches_python(tmp_path):
             kind = "hpipm" if header.name.startswith("hpipm") else "blasfeo"
             shutil.copy(header, user / "include" / kind / "include" / header.name)
     (moved / "lib" / "libhpipm.so").unlink()  # the package's own copy is replaced
-    subprocess.run(["make", "-C", str(moved), "clean"], check=True, capture_output=True)
+    clean_but_generated(moved)
     subprocess.run(["make", "-C", str(moved), f"HPIPM_DIR={user}"], check=True, capture_output=True)
     assert (moved / "lib" / "libhpipm.so").exists()
     assert (moved / "lib" / ".user-hpipm").read_text().strip() == str(user)
@@ -212,6 +226,74 @@ def test_generated_nmpc_matches_python(tmp_path):
     for f in texts:
         text = f.read_text(errors="ignore")
         assert casadi_dir not in text and str(tmp_path) not in text, f.name
+
+
+def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
+    """The offset-free NMPC package runs the loop from raw measurements as Python
+    does: step by step on the rig's sensors and a 10 % stiffer spring, the EKF's
+    estimate, its disturbance low-passed into the samples, the safety filter's
+    command, equal to the Python loop (NMPCController with inner="plan" and the
+    EKF); its EKF equals the Python EKF to 1e-10."""
+    import dataclasses
+
+    from mpc.estimators import ExtendedKalmanFilter
+    from mpc.nmpc import NMPCController
+    from mpc.nmpc import sample_reference as _sample
+    from mpc.plant import Plant
+    from mpc.sensors import Sensors
+    from mpc.study import OFFSET_FREE_NMPC
+
+    model = CpppmsModel()
+    p = model.params
+    options = {"offset_free": True, **OFFSET_FREE_NMPC}
+    out = tmp_path / "nmpc_of"
+    export_controller("nmpc", out, options=options)
+    header = (out / "cpppms_nmpc.h").read_text()
+    assert "cpppms_nmpc_step_measured" in header and "offset_free is off" not in header
+    build(out)
+    check_ekf(out, model)
+    py = NMPCController(model, inner="plan", initial_guess="state", **options)
+    ekf = ExtendedKalmanFilter(model, compile=False)
+    plant_model = CpppmsModel(dataclasses.replace(p, k_s=1.1 * p.k_s))
+    step = Plant(plant_model).stepper(1e-3, "feedforward")
+    sensors = Sensors(plant_model, "rig", seed=3)
+    ref = make_reference("circle")
+    q, dq, _ = ref(0.0)
+    x = np.r_[q, dq, p.P_mean]
+    theta0 = np.array(model.winch_angles(q, dq, np.full(5, p.f_mean)).full()).ravel()
+    py.set_winch_state(theta0)
+    ekf.reset(x)
+    x0, x_hat, d, y = x.copy(), x.copy(), np.zeros(5), np.zeros(13)
+    rows, expected = [], []
+    for k in range(400):  # 40 samples
+        t = k * 1e-3
+        qr, dqr, _ = _sample(ref, t + py.dt * np.arange(py.N + 1))
+        rows.append(np.r_[float(k == 0), x0, theta0, y, np.column_stack([qr, dqr]).ravel()])
+        cmd = py.step(t, x_hat, ref, disturbance=d)
+        assert cmd.status.value == "optimal", k
+        expected.append(np.r_[cmd.theta, cmd.dtheta, cmd.U, x_hat])
+        x = step(x, cmd.theta, cmd.dtheta, cmd.U, np.zeros(2))[0]
+        m = sensors.measure(t + 1e-3, x, cmd.theta + 1e-3 * cmd.dtheta)
+        y = ekf.measurement_vector(m)
+        x_hat = ekf.update(cmd.theta, cmd.dtheta, cmd.U, m)
+        d = ekf.disturbance
+    assert d[3] + d[4] > 20.0  # the spring's error is seen, and fed into the samples
+    np.savetxt(out / "loop_in.csv", np.array(rows), delimiter=",", header="in", comments="",
+               fmt="%.17g")  # fmt: skip
+    proc = subprocess.run(
+        [str(out / "loop_harness"), str(out / "loop_in.csv"), str(out / "loop_out.csv")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    c_out = np.loadtxt(out / "loop_out.csv", delimiter=",", skiprows=1, ndmin=2)
+    expected = np.array(expected)
+    assert c_out.shape == (400, 21) and np.all(c_out[:, 0] == 0)
+    scale = np.maximum(np.abs(expected).max(axis=0), 1e-9)
+    worst = np.abs(c_out[:, 1:] - expected) / scale
+    assert worst.max() < 1e-7, (
+        f"C and Python loops differ by {worst.max():.2e} (row, column "
+        f"{np.unravel_index(worst.argmax(), worst.shape)})"
+    )
 
 
 def test_codegen_cli_and_bad_options(tmp_path, capsys):
@@ -229,6 +311,15 @@ def test_codegen_cli_and_bad_options(tmp_path, capsys):
     )
     assert (tmp_path / "pd" / "rig.h").exists()
     assert "make -C" in capsys.readouterr().out
+    assert "not fed forward: offset_free is off" in (tmp_path / "pd" / "rig.h").read_text()
+    # --offset-free: the disturbance fed forward, or predicted with (NMPC)
+    args = ["codegen", "--offset-free", "--out"]
+    assert main([*args, str(tmp_path / "pd_of"), "--controller", "pd"]) == 0
+    assert "low-passed (tau 0.05 s) and fed forward" in (tmp_path / "pd_of/cpppms_pd.h").read_text()
+    assert main([*args, str(tmp_path / "nmpc_of"), "--controller", "nmpc"]) == 0
+    header = (tmp_path / "nmpc_of" / "cpppms_nmpc.h").read_text()
+    assert "offset_free is off" not in header and "low-passed (tau 0.05 s)" in header
+    assert "memcpy(par_ + 14 + 13 * k + 8, d_" in (tmp_path / "nmpc_of/cpppms_nmpc.c").read_text()
 
 
 def test_a_user_written_allocation_nlp_as_c(tmp_path):

@@ -6,15 +6,22 @@
     CasADi-generated functions: ``<prefix>_stage`` and ``<prefix>_terminal`` (one
     stage's QP data in HPIPM's layout), ``<prefix>_plan_filter`` (the safety
     filter of ``inner="plan"``), ``<prefix>_plant_step`` (the flexible plant over one
-    control step, for the demo) and ``<prefix>_tensions`` (exact cable law).
+    control step, for the demo), ``<prefix>_tensions`` (exact cable law) and the
+    EKF's ``<prefix>_ekf_step`` and ``<prefix>_ekf_disturbance``
+    (:class:`~mpc.estimators.ExtendedKalmanFilter`, the rig's sensors).
 ``<prefix>_rti.c/.h``
     The RTI step on HPIPM's OCP QP (:mod:`mpc.nmpc.native`), the same source the
     Python controller compiles.
 ``<prefix>.h``, ``<prefix>.c``
     The API: ``<prefix>_reset``, ``<prefix>_sample`` (one 10 ms sample: shift the
-    plan, one RTI step), ``<prefix>_filter`` (every control step), the plant.
-``main.c``, ``demo.c``, ``bench.c``, ``Makefile``, ``README.md``
-    CSV harness, closed loop in C, timing; ``make`` builds them with
+    plan, one RTI step), ``<prefix>_filter`` (every control step), the EKF
+    (``<prefix>_ekf_reset``, ``<prefix>_ekf_update``), the loop as the Python
+    controller runs it (``<prefix>_loop_reset``, ``<prefix>_loop_step`` on a state,
+    ``<prefix>_step_measured`` from raw measurements: the EKF, its disturbance
+    low-passed into the prediction when ``offset_free``), the plant.
+``main.c``, ``loop_main.c``, ``ekf_main.c``, ``demo.c``, ``bench.c``, ``Makefile``, ``README.md``
+    CSV harnesses (samples, the loop from raw measurements, the EKF), closed loop in
+    C, timing; ``make`` builds them with
     ``gcc -std=c99 -O2 -Wall -Wextra -Werror`` against HPIPM and BLASFEO.
 ``lib/``, ``include/``
     The HPIPM and BLASFEO that CasADi ships, copied into the package
@@ -28,6 +35,7 @@ first ``<prefix>_reset`` (``<prefix>_rti_create``), and no call allocates after 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from cpppms_ocp.codegen import (
@@ -45,6 +53,8 @@ from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
+from ..ekf_c import ekf_declarations, ekf_definitions, ekf_functions, ekf_harness, ekf_state
+from ..estimators import ExtendedKalmanFilter
 from ..plant import Plant
 from .controller import NMPCController
 from .native import rti_header, rti_source
@@ -72,8 +82,9 @@ def export_nmpc(
     options : dict, optional
         :class:`~mpc.nmpc.NMPCController` options (horizon, dt, weights, ...). The
         export fixes ``mode="rti"``, ``qp_solver="hpipm"`` and the state-held first
-        plan (``initial_guess="state"``); the package has no estimator, so
-        ``offset_free`` must be False.
+        plan (``initial_guess="state"``). With ``offset_free`` the samples predict
+        with the disturbance of ``<prefix>_set_disturbance`` (or of the EKF, in
+        ``<prefix>_step_measured``).
     prefix : str, optional
         Name prefix of every C symbol; default ``cpppms_nmpc``.
     dt : float
@@ -85,7 +96,7 @@ def export_nmpc(
         The files written.
     """
     options = dict(options or {})
-    for key, fixed in (("mode", "rti"), ("qp_solver", "hpipm"), ("offset_free", False)):
+    for key, fixed in (("mode", "rti"), ("qp_solver", "hpipm")):
         if options.get(key, fixed) != fixed:
             raise OptionError(f"the NMPC C export needs {key} = {fixed!r}, got {options[key]!r}")
     model = model or CpppmsModel()
@@ -98,6 +109,7 @@ def export_nmpc(
     plant = Plant(model, substep=2.5e-4, compile=False)
     reference = make_reference("circle", h1=model.params.h1_nominal)
     ocp = ctrl.ocp
+    ekf = ExtendedKalmanFilter(model, dt=dt, compile=False)
     pkg = CPackage(
         name,
         {
@@ -109,6 +121,7 @@ def export_nmpc(
             "tensions_fn": model.tensions,
             "winch_angles_fn": model.winch_angles,
             "reference_fn": dense_function(reference.function),
+            **ekf_functions(ekf),
         },
     )
     dims = {
@@ -119,16 +132,24 @@ def export_nmpc(
         "NG": len(ocp.lbg),
         "NPAR": ocp.n_par,
         "NREF": 8 * (ocp.N + 1),
+        "SAMPLE_EVERY": round(ctrl.dt / dt),
     }
     texts = {
         f"{name}_rti.h": rti_header(name, ocp),
         f"{name}_rti.c": rti_source(name, ocp, ctrl.options, pkg.sizes, (f"{name}_casadi.h",)),
         f"{name}.h": _header(pkg, dims, ctrl, dt, reference.description),
-        f"{name}.c": _source(pkg, dims, ctrl),
+        f"{name}.c": _source(pkg, dims, ctrl, ekf, dt),
         "main.c": _harness(name),
+        "loop_main.c": _loop_harness(name),
+        "ekf_main.c": ekf_harness(name),
         "demo.c": _demo(name, ctrl, dt),
         "bench.c": _bench(name, model.params),
-        "Makefile": makefile(name, hpipm=True, objects=(f"{name}_rti",)),
+        "Makefile": makefile(
+            name,
+            hpipm=True,
+            objects=(f"{name}_rti",),
+            programs=(("loop_harness", "loop_main"), ("ekf_harness", "ekf_main")),
+        ),
         "README.md": _readme(name, ctrl, dt),
     }
     return pkg.write(out, texts) + bundle_hpipm(out)
@@ -138,6 +159,13 @@ def export_nmpc(
 def _header(pkg: CPackage, dims: dict, ctrl: NMPCController, dt: float, ref_doc: str) -> str:
     name = pkg.name
     N = name.upper()
+    o = ctrl.options
+    of_note = (
+        f", low-passed (tau {o.disturbance_filter!r} s) at every call"
+        if o.offset_free
+        else " (offset_free is off: the OCP has no disturbance and d is ignored)"
+    )
+    ignored = "" if o.offset_free else " (offset_free is off: ignored)"
     defines = "\n".join(f"#define {N}_{k} {v}" for k, v in dims.items())
     return f"""/* {name}.h: real-time iteration NMPC of the CPPPMS (generated by cpppms-ocp; do
  * not edit). C99. The API's memory is static; HPIPM's is allocated once, at the first
@@ -167,7 +195,8 @@ enum {N.lower()}_status {{
   {N}_OPTIMAL = 0,   /* the QP converged */
   {N}_MAX_ITER = 1,  /* the QP stopped at its iteration limit: the step is still used */
   {N}_MIN_STEP = 2,  /* the QP's step length fell below its minimum: still used */
-  {N}_NAN = 3        /* the QP produced NaN: the plan is kept, the command held */
+  {N}_NAN = 3,       /* the QP produced NaN: the plan is kept, the command held */
+  {N}_ESTIMATE = 4   /* the EKF's estimate is not finite: no command */
 }};
 
 /* Forget the plan; theta[5] are the winch angles now (rad). The first call creates
@@ -194,6 +223,37 @@ int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11]
 int {name}_filter(const double x[9], const double plan[11], double t_since, double delta,
                   double cmd[11], double T[5]);
 
+/* The disturbance d[5] (N m, N m, N m, N; N: the d of CpppmsModel.ode_disturbed)
+ * the next samples predict with, held over the horizon{ignored}. Zero after a
+ * reset. */
+void {name}_set_disturbance(const double d[5]);
+
+{ekf_declarations(name, dt)}
+
+/* The loop as the Python controller runs it (inner = "plan"), one call per control
+ * step of {N}_DT_CONTROL s:
+ *   loop_reset: {name}_reset(theta0) (winch angles now, rad) and
+ *     {name}_ekf_reset(x0); the next call is the loop's first step.
+ *   loop_step: one control step on the state x[9]. Every {N}_SAMPLE_EVERY calls,
+ *     the first included: the winch angles the running plan commands now to
+ *     {name}_set_winch, then one {name}_sample with ref (read only then). At every
+ *     call: {name}_filter on x with the control interval since the last call
+ *     (none at the first). d[5] (may be NULL: zero) is the disturbance estimate,
+ *     given to the samples{of_note}.
+ *     Writes cmd[11] and T[5] (as {name}_filter; T may be NULL).
+ *   step_measured: {name}_ekf_update with the command cmd_prev[11] applied over the
+ *     last step and the measurement y[13] at its end, then loop_step on the
+ *     estimate and its disturbance; x_hat[9] (may be NULL) gets the estimate.
+ * Return the status of the plan in use (enum above), -1 on an evaluation error or
+ * when no reset created the solver, {N}_ESTIMATE from step_measured when the
+ * estimate is not finite. */
+int {name}_loop_reset(const double x0[9], const double theta0[5]);
+int {name}_loop_step(const double x[9], const double d[5], const double ref[{N}_NREF],
+                     double cmd[11], double T[5]);
+int {name}_step_measured(const double cmd_prev[11], const double y[13],
+                         const double ref[{N}_NREF], double cmd[11], double T[5],
+                         double x_hat[9]);
+
 {pkg.plant_declaration(dt)}
 {pkg.reference_declaration(ref_doc)}
 
@@ -211,7 +271,9 @@ int {name}_winch_angles(const double x[9], const double T[5], double theta[5]);
 """
 
 
-def _source(pkg: CPackage, dims: dict, ctrl: NMPCController) -> str:
+def _source(
+    pkg: CPackage, dims: dict, ctrl: NMPCController, ekf: ExtendedKalmanFilter, dt: float
+) -> str:
     filter_call = pkg.call(
         "plan_filter",
         ["x", "theta_plan", "plan + 5", "plan + 10", "&delta"],
@@ -220,6 +282,17 @@ def _source(pkg: CPackage, dims: dict, ctrl: NMPCController) -> str:
     name, ocp = pkg.name, ctrl.ocp
     N = name.upper()
     nx, nst, nw = dims["NX"], dims["NST"], dims["NW"]
+    nref = ocp.nref
+    tau = float(ctrl.options.disturbance_filter)
+    alpha = 1.0 if tau == 0.0 else float(-math.expm1(-dt / tau))
+    if nref == 8:
+        fill_ref = f"  memcpy(par_ + {nx}, ref, {N}_NREF * sizeof(double));\n"
+    else:  # offset-free: each stage's reference block is [q_r, dq_r, d]
+        fill_ref = (
+            f"  for (int k = 0; k <= {N}_N; ++k) {{\n"
+            f"    memcpy(par_ + {nx} + {nref} * k, ref + 8 * k, 8 * sizeof(double));\n"
+            f"    memcpy(par_ + {nx} + {nref} * k + 8, d_, sizeof d_);\n  }}\n"
+        )
     parts = [
         f"/* {name}.c: API over the generated functions (generated; do not edit). */\n"
         f'#include "{name}.h"\n#include "{name}_casadi.h"\n#include "{name}_rti.h"\n'
@@ -227,19 +300,32 @@ def _source(pkg: CPackage, dims: dict, ctrl: NMPCController) -> str:
         f"static const double scale_[{nx}] = {c_array(ocp.scale)};\n"
         f"static double w_[{nw}], w_new_[{nw}];\n"
         f"static double par_[{N}_NPAR], theta_[5], u_prev_[6];\n"
+        f"static double d_[5]; /* the disturbance the samples predict with */\n"
         f"static int have_plan_ = 0;\n"
+        f"/* the loop: calls since its reset, that of the plan in use, the plan, its status; the\n"
+        f" * disturbance estimate's low-pass (tau {tau!r} s) */\n"
+        f"static long k_loop_ = 0, k_plan_ = 0;\n"
+        f"static double plan_[11];\n"
+        f"static int plan_status_ = 0;\n"
+        f"static const double alpha_ = {alpha!r};\n"
+        f"static double d_filt_[5];\n"
+        f"static int d_fresh_ = 1;\n" + ekf_state(ekf, dt) + "\n"
         f"static {name}_rti *rti_ = NULL; /* HPIPM's memory, created once */\n\n"
     ]
     parts.append(pkg.buffers(exclude=("stage", "terminal", "report")))
+    parts.append(ekf_definitions(name))
     parts.append(f"""int {name}_reset(const double theta[5]) {{
   have_plan_ = 0;
   memcpy(theta_, theta, sizeof theta_);
   memset(u_prev_, 0, sizeof u_prev_);
+  memset(d_, 0, sizeof d_);
   if (!rti_) rti_ = {name}_rti_create();
   return rti_ ? 0 : -1;
 }}
 
 void {name}_set_winch(const double theta[5]) {{ memcpy(theta_, theta, sizeof theta_); }}
+
+void {name}_set_disturbance(const double d[5]) {{ memcpy(d_, d, sizeof d_); }}
 
 int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11],
                   int *iterations) {{
@@ -247,8 +333,7 @@ int {name}_sample(const double x[9], const double ref[{N}_NREF], double plan[11]
   for (int i = 0; i < 9; ++i) z0[i] = x[i] / scale_[i];
   for (int i = 0; i < 5; ++i) z0[9 + i] = theta_[i] / scale_[9 + i];
   memcpy(par_, z0, sizeof z0);
-  memcpy(par_ + {nx}, ref, {N}_NREF * sizeof(double));
-  memcpy(par_ + {nx} + {N}_NREF, u_prev_, sizeof u_prev_);
+{fill_ref}  memcpy(par_ + {nx} + {nref * (ocp.N + 1)}, u_prev_, sizeof u_prev_);
   if (have_plan_) {{ /* shift by one stage; the last stage starts from the old z_N */
     memmove(w_, w_ + {nst}, ({N}_N - 1) * {nst} * sizeof(double));
     memcpy(w_ + ({N}_N - 1) * {nst}, w_ + {N}_N * {nst}, {nx} * sizeof(double));
@@ -280,6 +365,52 @@ int {name}_filter(const double x[9], const double plan[11], double t_since, doub
   double theta_plan[5], T_buf[5];
   for (int i = 0; i < 5; ++i) theta_plan[i] = plan[i] + plan[5 + i] * t_since;
 {filter_call}
+}}
+
+int {name}_loop_reset(const double x0[9], const double theta0[5]) {{
+  k_loop_ = 0;
+  k_plan_ = 0;
+  plan_status_ = 0;
+  d_fresh_ = 1;
+  memset(d_filt_, 0, sizeof d_filt_);
+  {name}_ekf_reset(x0);
+  return {name}_reset(theta0);
+}}
+
+int {name}_loop_step(const double x[9], const double d[5], const double ref[{N}_NREF],
+                     double cmd[11], double T[5]) {{
+  for (int i = 0; i < 5; ++i) {{
+    double v = d ? d[i] : 0.0;
+    d_filt_[i] = d_fresh_ ? v : d_filt_[i] + alpha_ * (v - d_filt_[i]);
+  }}
+  d_fresh_ = 0;
+  if (k_loop_ % {N}_SAMPLE_EVERY == 0) {{
+    if (k_loop_ > 0) {{ /* the winch state now, from the running plan */
+      double now_cmd[11];
+      if ({name}_filter(x, plan_, (k_loop_ - k_plan_) * {N}_DT_CONTROL, 0.0, now_cmd, NULL))
+        return -1;
+      {name}_set_winch(now_cmd);
+    }}
+    {name}_set_disturbance(d_filt_);
+    int status = {name}_sample(x, ref, plan_, NULL);
+    if (status < 0) return -1;
+    plan_status_ = status;
+    if (status != {N}_NAN) k_plan_ = k_loop_; /* NaN: the running plan is kept */
+  }}
+  double delta = k_loop_ > 0 ? {N}_DT_CONTROL : 0.0;
+  if ({name}_filter(x, plan_, (k_loop_ - k_plan_) * {N}_DT_CONTROL, delta, cmd, T)) return -1;
+  ++k_loop_;
+  return plan_status_;
+}}
+
+int {name}_step_measured(const double cmd_prev[11], const double y[13],
+                         const double ref[{N}_NREF], double cmd[11], double T[5],
+                         double x_hat[9]) {{
+  double x[9], d[5];
+  int code = {name}_ekf_update(cmd_prev, cmd_prev + 5, cmd_prev[10], y, x, d);
+  if (code) return code < 0 ? -1 : {N}_ESTIMATE;
+  if (x_hat) memcpy(x_hat, x, sizeof x);
+  return {name}_loop_step(x, d, ref, cmd, T);
 }}
 
 int {name}_tensions(const double x[9], const double theta[5], double T[5]) {{
@@ -320,6 +451,38 @@ def _harness(name: str) -> str:
         "status,iterations,theta1,theta2,theta3,theta4,theta5,v1,v2,v3,v4,v5,U",
         body,
     )
+
+
+def _loop_harness(name: str) -> str:
+    N = name.upper()
+    body = f"""    double cmd[11], x_hat[9];
+    int status;
+    if (v[0] > 0.5) {{ /* reset, then the first step on x0 (no estimator update) */
+      if ({name}_loop_reset(v + 1, v + 10)) {{ fprintf(stderr, "out of memory\\n"); return 1; }}
+      status = {name}_loop_step(v + 1, NULL, v + 28, cmd, NULL);
+      memcpy(x_hat, v + 1, sizeof x_hat);
+    }} else {{
+      status = {name}_step_measured(prev, v + 15, v + 28, cmd, NULL, x_hat);
+    }}
+    if (status < 0) {{ fprintf(stderr, "row %ld: evaluation error\\n", rows + 1); return 1; }}
+    memcpy(prev, cmd, sizeof prev);
+    fprintf(out, "%d", status);
+    for (int i = 0; i < 11; ++i) fprintf(out, ",%.17g", cmd[i]);
+    for (int i = 0; i < 9; ++i) fprintf(out, ",%.17g", x_hat[i]);
+    fprintf(out, "\\n");"""
+    title = (
+        " * loop_harness: the loop from raw measurements, one row per control step.\n"
+        " * in.csv:  header line, then rows reset (1: loop_reset to x0, theta0 and a\n"
+        f" *          loop_step on x0), x0[9], theta0[5], y[13], ref[{N}_NREF] (read at samples)\n"
+        " * out.csv: status, cmd[11], x_hat[9]"
+    )
+    header = ",".join(
+        ["status"] + [f"theta{i}" for i in range(1, 6)] + [f"dtheta{i}" for i in range(1, 6)]
+        + ["U"] + [f"x_hat{i}" for i in range(9)]
+    )  # fmt: skip
+    return harness_c(
+        name, title, f"28 + {N}_NREF", header, body, defines="static double prev[11];"
+    ).replace("main.c: CSV", "loop_main.c: CSV")
 
 
 def _loop_c(name: str, p) -> str:
@@ -466,12 +629,22 @@ Generated by `cpppms codegen --controller nmpc`. Build with `make` (C99,
 - `./harness in.csv out.csv`: run the samples on recorded states and references.
 - `./demo`: closed loop on the generated flexible plant (eq. 54 circle, 10 s).
 - `./bench [samples]`: time `{name}_sample` in C along that closed loop.
+- `./loop_harness in.csv out.csv`: the loop from raw measurements on recorded
+  measurements and references.
+- `./ekf_harness in.csv out.csv`: the EKF on recorded commands and measurements.
 
-To put it in a loop:
-- every {ctrl.dt} s, call `{name}_sample` with the measured state and the reference
-  over the horizon (N = {ctrl.N});
-- every {dt} s, call `{name}_filter` and apply its command: the pulley angles
-  `theta + dtheta * (t - t_k)` and the valve voltage;
+To put it in a loop from raw measurements: `{name}_loop_reset(x0, theta0)`, then
+every {dt} s `{name}_loop_step` on the first step (on x0) and `{name}_step_measured`
+on every later one: the EKF update with the last command and the new measurement,
+then, every {round(ctrl.dt / dt)} steps, one sample on the estimate (with its
+disturbance{", low-passed" if ctrl.options.offset_free else ": ignored, offset_free is off"}),
+and the safety filter's command: apply the pulley angles `theta + dtheta * (t - t_k)`
+and the valve voltage.
+
+Or call the parts yourself, on a state you estimate:
+- every {ctrl.dt} s, call `{name}_sample` with the state and the reference over the
+  horizon (N = {ctrl.N});
+- every {dt} s, call `{name}_filter` and apply its command;
 - before each sample, pass the angles the filter commands at that instant to
   `{name}_set_winch`.
 
