@@ -582,8 +582,8 @@ class MovingHorizonEstimator(_Estimate):
         xa_next, J = parts.predict(xa, th, dth, U)
         r = ca.vertcat(W_q * (xb - xa_next), W_r * (y - h_b))
         # the step's sensitivity as the EKF's transition, exp(dt J) to second order
-        # (an inexact-Jacobian RTI, as the NMPC's: 16 us a stage against 122 us for
-        # the exact derivative of the RK4 map; "converged" solves the exact NLP)
+        # (an inexact-Jacobian RTI, as the NMPC's: the exact derivative of the RK4 map
+        # runs through its four stages; "converged" solves the exact NLP)
         F = ca.DM.eye(n) + o.dt * J + (0.5 * o.dt**2) * ca.mtimes(J, J)
         Ja = ca.vertcat(-ca.diag(W_q) @ F, ca.DM(ny, n))
         Jb = ca.vertcat(ca.diag(W_q), -ca.diag(W_r) @ C_b)
