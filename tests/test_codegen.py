@@ -294,6 +294,22 @@ def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
         f"C and Python loops differ by {worst.max():.2e} (row, column "
         f"{np.unravel_index(worst.argmax(), worst.shape)})"
     )
+    # a first sample on a state that is not finite gives no plan: status NaN, no
+    # command written (the harness leaves it NaN); the EKF started there is not
+    # finite (status 4, no command); the next reset recovers
+    bad = np.array(rows[:2])
+    bad[0, 1] = np.nan
+    bad = np.vstack([bad, rows[0]])
+    np.savetxt(out / "loop_in.csv", bad, delimiter=",", header="in", comments="", fmt="%.17g")
+    proc = subprocess.run(
+        [str(out / "loop_harness"), str(out / "loop_in.csv"), str(out / "loop_out.csv")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    c_bad = np.loadtxt(out / "loop_out.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert c_bad[0, 0] == 3 and np.all(np.isnan(c_bad[0, 1:12]))
+    assert c_bad[1, 0] == 4 and np.all(np.isnan(c_bad[1, 1:12]))  # the EKF's estimate
+    np.testing.assert_allclose(c_bad[2, 1:], c_out[0, 1:], rtol=1e-12, atol=1e-12)
 
 
 def test_codegen_cli_and_bad_options(tmp_path, capsys):

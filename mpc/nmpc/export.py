@@ -246,7 +246,8 @@ void {name}_set_disturbance(const double d[5]);
  *     estimate and its disturbance; x_hat[9] (may be NULL) gets the estimate.
  * Return the status of the plan in use (enum above), -1 on an evaluation error or
  * when no reset created the solver, {N}_ESTIMATE from step_measured when the
- * estimate is not finite. */
+ * estimate is not finite. On -1, {N}_ESTIMATE, or {N}_NAN before any sample gave a
+ * plan, cmd is not written: hold the winches and the valve. */
 int {name}_loop_reset(const double x0[9], const double theta0[5]);
 int {name}_loop_step(const double x[9], const double d[5], const double ref[{N}_NREF],
                      double cmd[11], double T[5]);
@@ -306,7 +307,7 @@ def _source(
         f" * disturbance estimate's low-pass (tau {tau!r} s) */\n"
         f"static long k_loop_ = 0, k_plan_ = 0;\n"
         f"static double plan_[11];\n"
-        f"static int plan_status_ = 0;\n"
+        f"static int plan_status_ = 0, plan_valid_ = 0;\n"
         f"static const double alpha_ = {alpha!r};\n"
         f"static double d_filt_[5];\n"
         f"static int d_fresh_ = 1;\n" + ekf_state(ekf, dt) + "\n"
@@ -371,6 +372,7 @@ int {name}_loop_reset(const double x0[9], const double theta0[5]) {{
   k_loop_ = 0;
   k_plan_ = 0;
   plan_status_ = 0;
+  plan_valid_ = 0;
   d_fresh_ = 1;
   memset(d_filt_, 0, sizeof d_filt_);
   {name}_ekf_reset(x0);
@@ -385,7 +387,7 @@ int {name}_loop_step(const double x[9], const double d[5], const double ref[{N}_
   }}
   d_fresh_ = 0;
   if (k_loop_ % {N}_SAMPLE_EVERY == 0) {{
-    if (k_loop_ > 0) {{ /* the winch state now, from the running plan */
+    if (plan_valid_) {{ /* the winch state now, from the running plan */
       double now_cmd[11];
       if ({name}_filter(x, plan_, (k_loop_ - k_plan_) * {N}_DT_CONTROL, 0.0, now_cmd, NULL))
         return -1;
@@ -395,7 +397,14 @@ int {name}_loop_step(const double x[9], const double d[5], const double ref[{N}_
     int status = {name}_sample(x, ref, plan_, NULL);
     if (status < 0) return -1;
     plan_status_ = status;
-    if (status != {N}_NAN) k_plan_ = k_loop_; /* NaN: the running plan is kept */
+    if (status != {N}_NAN) {{ /* NaN: the running plan is kept */
+      k_plan_ = k_loop_;
+      plan_valid_ = 1;
+    }}
+  }}
+  if (!plan_valid_) {{ /* no plan yet: no command */
+    ++k_loop_;
+    return {N}_NAN;
   }}
   double delta = k_loop_ > 0 ? {N}_DT_CONTROL : 0.0;
   if ({name}_filter(x, plan_, (k_loop_ - k_plan_) * {N}_DT_CONTROL, delta, cmd, T)) return -1;
@@ -457,6 +466,7 @@ def _loop_harness(name: str) -> str:
     N = name.upper()
     body = f"""    double cmd[11], x_hat[9];
     int status;
+    for (int i = 0; i < 11; ++i) cmd[i] = NAN; /* a command not written stays NaN */
     if (v[0] > 0.5) {{ /* reset, then the first step on x0 (no estimator update) */
       if ({name}_loop_reset(v + 1, v + 10)) {{ fprintf(stderr, "out of memory\\n"); return 1; }}
       status = {name}_loop_step(v + 1, NULL, v + 28, cmd, NULL);
@@ -480,9 +490,11 @@ def _loop_harness(name: str) -> str:
         ["status"] + [f"theta{i}" for i in range(1, 6)] + [f"dtheta{i}" for i in range(1, 6)]
         + ["U"] + [f"x_hat{i}" for i in range(9)]
     )  # fmt: skip
-    return harness_c(
-        name, title, f"28 + {N}_NREF", header, body, defines="static double prev[11];"
-    ).replace("main.c: CSV", "loop_main.c: CSV")
+    return (
+        harness_c(name, title, f"28 + {N}_NREF", header, body, defines="static double prev[11];")
+        .replace("main.c: CSV", "loop_main.c: CSV")
+        .replace("#include <stdio.h>", "#include <math.h>\n#include <stdio.h>", 1)
+    )
 
 
 def _loop_c(name: str, p) -> str:
