@@ -18,7 +18,6 @@ the same run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import re
 import subprocess
 import tempfile
@@ -29,32 +28,15 @@ import numpy as np
 from common import emit, machine_line, markdown_table, time_calls
 
 from cpppms_ocp import CpppmsModel
-from cpppms_ocp.allocation import Allocator, static_demand
 from mpc.estimators import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.export import export_controller
-from mpc.plant import Plant
-from mpc.sensors import Sensors
-
-SHAPE = np.array([1.0, -1.0, 0.5, -0.5, 0.2])
+from mpc.scenarios import open_loop_rig
 
 
 def scenario(model: CpppmsModel, steps: int, seed: int = 1):
     """Commands and measurements of the open-loop rig scenario."""
-    p = model.params
-    plant_model = CpppmsModel(dataclasses.replace(p, k_s=1.1 * p.k_s))
-    q0 = model.home
-    hold = Allocator(model).solve(q0, np.zeros(4), static_demand(model, q0))
-    x = np.r_[q0, np.zeros(4), hold.pressure]
-    step = Plant(plant_model).stepper(1e-3, "feedforward")
-    sensors = Sensors(plant_model, "rig", seed=seed)
-    x0, data = x.copy(), []
-    for k in range(steps):
-        t = k * 1e-3
-        theta = hold.theta + 0.16 * np.sin(np.pi * t) * SHAPE
-        dtheta = 0.5 * np.cos(np.pi * t) * SHAPE
-        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
-        data.append((theta, dtheta, sensors.measure(t + 1e-3, x, theta + dtheta * 1e-3)))
-    return x0, data
+    run = open_loop_rig(model, steps, seed=seed)
+    return run.x0, [(r.theta, r.dtheta, r.measurement) for r in run.samples]
 
 
 def median_update(estimator, x0, data, repeats: int) -> float:

@@ -11,41 +11,26 @@ estimate from the rig's sensors; prints its tracking and estimation errors after
 the first second, against the same run on the exact state.
 """
 
-import dataclasses
-
 import numpy as np
 
 from cpppms_ocp import CpppmsModel, make_reference
-from cpppms_ocp.allocation import Allocator, static_demand
 from mpc import simulate
 from mpc.estimators import ExtendedKalmanFilter
 from mpc.nmpc import NMPCController
-from mpc.plant import Plant
+from mpc.scenarios import open_loop_rig
 from mpc.sensors import Sensors
-
-SHAPE = np.array([1.0, -1.0, 0.5, -0.5, 0.2])  # the winches' relative motion
 
 
 def run(t_final: float = 3.0, dt: float = 1e-3, seed: int = 1) -> dict:
     nominal = CpppmsModel()
-    p = nominal.params
-    plant_model = CpppmsModel(dataclasses.replace(p, k_s=1.1 * p.k_s))
-    q0 = nominal.home
-    hold = Allocator(nominal).solve(q0, np.zeros(4), static_demand(nominal, q0))
-    x = np.r_[q0, np.zeros(4), hold.pressure]
-    step = Plant(plant_model).stepper(dt, "feedforward")
-    sensors = Sensors(plant_model, "rig", seed=seed)
+    rig = open_loop_rig(nominal, round(t_final / dt), dt=dt, seed=seed)  # 10 % stiffer spring
+    plant_model, sensors = rig.plant_model, rig.sensors
     ekf = ExtendedKalmanFilter(nominal, dt=dt)
-    ekf.reset(x + np.r_[5e-3, -5e-3, 3e-3, 2e-3, np.zeros(4), 2e3])  # a wrong start
+    ekf.reset(rig.x0 + np.r_[5e-3, -5e-3, 3e-3, 2e-3, np.zeros(4), 2e3])  # a wrong start
     errors = []
-    n = round(t_final / dt)
-    for k in range(n):
-        t = k * dt
-        theta = hold.theta + 0.16 * np.sin(np.pi * t) * SHAPE
-        dtheta = 0.5 * np.cos(np.pi * t) * SHAPE
-        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
-        y = sensors.measure(t + dt, x, theta + dtheta * dt)
-        errors.append(x - ekf.update(theta, dtheta, 0.0, y))
+    for r in rig.samples:
+        errors.append(r.x - ekf.update(r.theta, r.dtheta, 0.0, r.measurement))
+    x = rig.samples[-1].x
     last = np.abs(np.array(errors[-round(1.0 / dt) :]))
     H = np.array(nominal.structure_matrix(x[:4]).full())
     offset = H[:, 5] * float(

@@ -82,6 +82,7 @@ SAMPLES = {
     "controller": "pd",
     "reference": make_reference("nod"),
     "controllers": {},
+    "steps": 2,
     "runs": 1,
     "out": "/nonexistent/never-written",
     "q": MODEL.home,

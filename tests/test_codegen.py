@@ -28,17 +28,18 @@ def build(path):
     assert "warning" not in proc.stderr.lower(), proc.stderr
 
 
-def run_harness(out, rows):
-    """Write ``rows`` as ``in.csv`` (with a header line), run the package's harness,
-    return ``out.csv`` without its header."""
-    np.savetxt(out / "in.csv", rows, delimiter=",", header="inputs", comments="", fmt="%.17g")
+def run_harness(out, rows, program="harness"):
+    """Write ``rows`` as ``<program>_in.csv`` (with a header line), run the package's
+    ``program``, return its output CSV without the header."""
+    src, dst = out / f"{program}_in.csv", out / f"{program}_out.csv"
+    np.savetxt(src, np.asarray(rows), delimiter=",", header="inputs", comments="", fmt="%.17g")
     proc = subprocess.run(
-        [str(out / "harness"), str(out / "in.csv"), str(out / "out.csv")],
+        [str(out / program), str(src), str(dst)],
         capture_output=True,
         text=True,
     )
     assert proc.returncode == 0, proc.stderr
-    return np.loadtxt(out / "out.csv", delimiter=",", skiprows=1, ndmin=2)
+    return np.loadtxt(dst, delimiter=",", skiprows=1, ndmin=2)
 
 
 def clean_but_generated(path):
@@ -68,43 +69,22 @@ def check_ekf(out, model):
     """The package's EKF (``ekf_harness``) against the Python EKF, interpreted, on
     the rig's sensors along an open-loop winch motion of a 10 % stiffer spring, with
     a reset half-way: equal to 1e-10 (relative, the state and the disturbance)."""
-    import dataclasses
-
-    from cpppms_ocp.allocation import Allocator, static_demand
     from mpc.estimators import ExtendedKalmanFilter
-    from mpc.plant import Plant
-    from mpc.sensors import Sensors
+    from mpc.scenarios import open_loop_rig
 
-    plant_model = CpppmsModel(dataclasses.replace(model.params, k_s=1.1 * model.params.k_s))
-    q0 = model.home
-    hold = Allocator(model).solve(q0, np.zeros(4), static_demand(model, q0))
-    x = np.r_[q0, np.zeros(4), hold.pressure]
-    step = Plant(plant_model).stepper(1e-3, "feedforward")
-    sensors = Sensors(plant_model, "rig", seed=2)
+    rig = open_loop_rig(model, 300, seed=2)
     ekf = ExtendedKalmanFilter(model, compile=False)
-    shape = np.array([1.0, -1.0, 0.5, -0.5, 0.2])
-    rows, expected = [], []
-    for k in range(300):
-        t = k * 1e-3
-        theta = hold.theta + 0.16 * np.sin(np.pi * t) * shape
-        dtheta = 0.5 * np.cos(np.pi * t) * shape
+    rows, expected, x = [], [], rig.x0
+    for k, r in enumerate(rig.samples):
         x0 = x + np.r_[2e-3, -2e-3, 1e-3, 1e-3, np.zeros(4), 1e3]
         reset = k in (0, 150)
         if reset:
             ekf.reset(x0)
-        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
-        m = sensors.measure(t + 1e-3, x, theta + dtheta * 1e-3)
-        y = ekf.measurement_vector(m)
-        rows.append(np.r_[float(reset), x0, theta, dtheta, 0.0, y])
-        expected.append(np.r_[ekf.update(theta, dtheta, 0.0, m), ekf.disturbance])
-    np.savetxt(out / "ekf_in.csv", np.array(rows), delimiter=",", header="in", comments="",
-               fmt="%.17g")  # fmt: skip
-    proc = subprocess.run(
-        [str(out / "ekf_harness"), str(out / "ekf_in.csv"), str(out / "ekf_out.csv")],
-        capture_output=True, text=True,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    c_out = np.loadtxt(out / "ekf_out.csv", delimiter=",", skiprows=1, ndmin=2)
+        y = ekf.measurement_vector(r.measurement)
+        rows.append(np.r_[float(reset), x0, r.theta, r.dtheta, 0.0, y])
+        expected.append(np.r_[ekf.update(r.theta, r.dtheta, 0.0, r.measurement), ekf.disturbance])
+        x = r.x
+    c_out = run_harness(out, rows, "ekf_harness")
     expected = np.array(expected)
     assert c_out.shape == expected.shape == (300, 14)
     scale = np.maximum(np.abs(expected).max(axis=0), 1e-12)  # per column
@@ -278,14 +258,7 @@ def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
         x_hat = ekf.update(cmd.theta, cmd.dtheta, cmd.U, m)
         d = ekf.disturbance
     assert d[3] + d[4] > 20.0  # the spring's error is seen, and fed into the samples
-    np.savetxt(out / "loop_in.csv", np.array(rows), delimiter=",", header="in", comments="",
-               fmt="%.17g")  # fmt: skip
-    proc = subprocess.run(
-        [str(out / "loop_harness"), str(out / "loop_in.csv"), str(out / "loop_out.csv")],
-        capture_output=True, text=True,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    c_out = np.loadtxt(out / "loop_out.csv", delimiter=",", skiprows=1, ndmin=2)
+    c_out = run_harness(out, rows, "loop_harness")
     expected = np.array(expected)
     assert c_out.shape == (400, 21) and np.all(c_out[:, 0] == 0)
     scale = np.maximum(np.abs(expected).max(axis=0), 1e-9)
@@ -300,13 +273,7 @@ def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
     bad = np.array(rows[:2])
     bad[0, 1] = np.nan
     bad = np.vstack([bad, rows[0]])
-    np.savetxt(out / "loop_in.csv", bad, delimiter=",", header="in", comments="", fmt="%.17g")
-    proc = subprocess.run(
-        [str(out / "loop_harness"), str(out / "loop_in.csv"), str(out / "loop_out.csv")],
-        capture_output=True, text=True,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    c_bad = np.loadtxt(out / "loop_out.csv", delimiter=",", skiprows=1, ndmin=2)
+    c_bad = run_harness(out, bad, "loop_harness")
     assert c_bad[0, 0] == 3 and np.all(np.isnan(c_bad[0, 1:12]))
     assert c_bad[1, 0] == 4 and np.all(np.isnan(c_bad[1, 1:12]))  # the EKF's estimate
     np.testing.assert_allclose(c_bad[2, 1:], c_out[0, 1:], rtol=1e-12, atol=1e-12)

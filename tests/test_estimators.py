@@ -142,6 +142,13 @@ def test_bad_input(ekf):
     with pytest.raises(OptionError, match="not finite"):
         ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, bad)
 
+    from mpc.scenarios import open_loop_rig
+
+    with pytest.raises(OptionError, match="steps = 0"):
+        open_loop_rig(MODEL, 0)
+    with pytest.raises(OptionError, match="spring_scale"):
+        open_loop_rig(MODEL, 10, spring_scale=-1.0)
+
 
 def test_nmpc_closes_the_loop_on_rig_sensors_through_the_ekf():
     """The NMPC reads the EKF's estimate from the rig's sensors (noise, quantised
@@ -229,25 +236,12 @@ def _rig_window(estimator, steps=200, seed=1):
     """Feed ``estimator`` the open-loop scenario of examples/ekf_rig.py (a 10 %
     stiffer spring, the rig's sensors) for ``steps`` samples; returns the last
     plant state and the errors of the last 100 samples."""
-    import dataclasses
+    from mpc.scenarios import open_loop_rig
 
-    p = MODEL.params
-    plant_model = CpppmsModel(dataclasses.replace(p, k_s=1.1 * p.k_s))
-    q0 = MODEL.home
-    hold = Allocator(MODEL).solve(q0, np.zeros(4), static_demand(MODEL, q0))
-    x = np.r_[q0, np.zeros(4), hold.pressure]
-    step = Plant(plant_model).stepper(1e-3, "feedforward")
-    sensors = Sensors(plant_model, "rig", seed=seed)
-    estimator.reset(x)
-    shape = np.array([1.0, -1.0, 0.5, -0.5, 0.2])
-    errors = []
-    for k in range(steps):
-        t = k * 1e-3
-        theta = hold.theta + 0.16 * np.sin(np.pi * t) * shape
-        dtheta = 0.5 * np.cos(np.pi * t) * shape
-        x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
-        y = sensors.measure(t + 1e-3, x, theta + dtheta * 1e-3)
-        errors.append(x - estimator.update(theta, dtheta, 0.0, y))
+    rig = open_loop_rig(MODEL, steps, seed=seed)
+    estimator.reset(rig.x0)
+    errors = [r.x - estimator.update(r.theta, r.dtheta, 0.0, r.measurement) for r in rig.samples]
+    x = rig.samples[-1].x
     return x, np.abs(np.array(errors[-100:]))
 
 
