@@ -185,8 +185,9 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
         """The Jacobian of the ODE ``k`` at ``z`` by the model's structure: with
         ``M ddq = r``, ``d ddq = M^-1 (dr - d(M a)/dq|_(a = ddq) dq)``, and ``r``
         linear in ``d``, ``d_m`` and ``kappa`` (columns ``M^-1``, ``M^-1 H[:, 5]``,
-        ``M^-1 H_c T``). The same matrix as ``ca.jacobian(k, z)`` (test) at two
-        thirds of its operations: no derivative runs through the solve."""
+        ``M^-1 H_c T``). The same matrix as ``ca.jacobian(k, z)`` (tested against
+        finite differences) with fewer operations: no derivative runs through the
+        solve."""
         q, T, H, r, M, ddq = parts
         a = ca.SX.sym("a", 4)
         dMa = ca.substitute(ca.jacobian(M @ a, q), a, ddq)
