@@ -12,12 +12,21 @@ The API (static memory, no malloc): ``<prefix>_ekf_reset(x0)`` and
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from cpppms_ocp.codegen import harness_c
+from cpppms_ocp.model import CpppmsModel
 
 from .estimators import NX_AUG, ExtendedKalmanFilter
 
-__all__ = ["ekf_declarations", "ekf_definitions", "ekf_functions", "ekf_harness", "ekf_state"]
+__all__ = [
+    "ekf_bench",
+    "ekf_declarations",
+    "ekf_definitions",
+    "ekf_functions",
+    "ekf_harness",
+    "ekf_state",
+]
 
 
 def ekf_functions(ekf: ExtendedKalmanFilter) -> dict[str, ca.Function]:
@@ -167,3 +176,70 @@ def ekf_harness(name: str) -> str:
     )
     header = ",".join([f"x{i}" for i in range(9)] + [f"d{i}" for i in range(5)])
     return harness_c(name, title, "34", header, body).replace("main.c: CSV", "ekf_main.c: CSV")
+
+
+def bench_measurement(model: CpppmsModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The benches' EKF input: a tracking state, the winch angles of taut cables and
+    their exact measurement (13).
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The package's model.
+
+    Returns
+    -------
+    x : ndarray (9,)
+    theta : ndarray (5,)
+    y : ndarray (13,)
+    """
+    from .sensors import Sensors
+
+    x = np.array([0.001, 0.211, -0.109, 0.4005, 0.001, 0.051, 0.011, 0.0, 3.0e5])
+    S = np.array(model.cable_lengths(x[:4]).full()).ravel()
+    theta = (S - 4e-3) / model.params.R_p  # taut cables
+    m = Sensors(model).exact(0.0, x, theta)
+    y = np.r_[m.tensions, m.h1, m.pressure, m.orientation, m.body_rates]
+    return x, theta, y
+
+
+def ekf_bench(name: str, model: CpppmsModel, calls: str) -> str:
+    """C statements for a bench's ``main``: time ``<name>_ekf_update`` on the exact
+    measurement of a taut state, the winches still (:func:`bench_measurement`).
+
+    They define ``t_ekf`` (s per update) and ``ekf_status`` (the first update's),
+    call the bench's ``now()`` and add to its ``double sink``.
+
+    Parameters
+    ----------
+    name : str
+        Package prefix.
+    model : CpppmsModel
+        The package's model.
+    calls : str
+        C expression of the number of timed updates.
+
+    Returns
+    -------
+    str
+    """
+    x, theta, y = bench_measurement(model)
+
+    def arr(v):
+        return ", ".join(repr(float(a)) for a in v)
+
+    return f"""  /* the EKF on the exact measurement of a taut state, the winches still */
+  const double ekf_x0[9] = {{{arr(x)}}};
+  const double ekf_theta[5] = {{{arr(theta)}}}, ekf_dtheta[5] = {{0}};
+  const double ekf_y[13] = {{{arr(y)}}};
+  double ekf_x_hat[9], ekf_d[5];
+  long n_ekf = {calls};
+  {name}_ekf_reset(ekf_x0);
+  int ekf_status = {name}_ekf_update(ekf_theta, ekf_dtheta, 0.0, ekf_y, ekf_x_hat, ekf_d);
+  double t0_ekf = now();
+  for (long i = 0; i < n_ekf; ++i) {{
+    {name}_ekf_update(ekf_theta, ekf_dtheta, 0.0, ekf_y, ekf_x_hat, ekf_d);
+    sink += ekf_x_hat[0];
+  }}
+  double t_ekf = (now() - t0_ekf) / n_ekf;
+"""

@@ -170,6 +170,7 @@ def test_generated_nmpc_matches_python(tmp_path):
     assert p.f_min <= T_lo and T_hi <= p.f_max
     bench = subprocess.run([str(out / "bench"), "50"], capture_output=True, text=True)
     assert bench.returncode == 0 and "sample_ms_median" in bench.stdout
+    assert "ekf_status 0" in bench.stdout and "ekf_update_us" in bench.stdout
     # the package carries the libraries it links: copied elsewhere (the original
     # folder gone), it builds and runs, and no path of this machine is in it
     import casadi

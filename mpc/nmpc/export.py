@@ -53,7 +53,14 @@ from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
-from ..ekf_c import ekf_declarations, ekf_definitions, ekf_functions, ekf_harness, ekf_state
+from ..ekf_c import (
+    ekf_bench,
+    ekf_declarations,
+    ekf_definitions,
+    ekf_functions,
+    ekf_harness,
+    ekf_state,
+)
 from ..estimators import ExtendedKalmanFilter
 from ..plant import Plant
 from .controller import NMPCController
@@ -143,7 +150,7 @@ def export_nmpc(
         "loop_main.c": _loop_harness(name),
         "ekf_main.c": ekf_harness(name),
         "demo.c": _demo(name, ctrl, dt),
-        "bench.c": _bench(name, model.params),
+        "bench.c": _bench(name, model),
         "Makefile": makefile(
             name,
             hpipm=True,
@@ -580,9 +587,11 @@ int main(void) {{
 """
 
 
-def _bench(name: str, p) -> str:
+def _bench(name: str, model: CpppmsModel) -> str:
     N = name.upper()
-    return f"""/* bench.c: time the NMPC sample in C along the closed loop (by cpppms-ocp).
+    p = model.params
+    return f"""/* bench.c: time the NMPC sample in C along the closed loop, and the EKF update
+ * (by cpppms-ocp).
  * usage: bench [samples] */
 #define _POSIX_C_SOURCE 199309L
 #include <math.h>
@@ -623,9 +632,12 @@ int main(int argc, char **argv) {{
     {name}_set_winch(cmd);
   }}
   qsort(times, n, sizeof(double), cmp);
+  double sink = 0.0;
+{ekf_bench(name, model, "2000")}
   printf("sample_ms_median %.4f\\nsample_ms_p99 %.4f\\nsamples %ld\\nlast_status %d\\n"
-         "last_iterations %d\\n", 1e3 * times[n / 2], 1e3 * times[(long)(0.99 * (n - 1))], n,
-         status, iterations);
+         "last_iterations %d\\nekf_update_us %.4f\\nekf_status %d\\nsink %g\\n",
+         1e3 * times[n / 2], 1e3 * times[(long)(0.99 * (n - 1))], n, status, iterations,
+         1e6 * t_ekf, ekf_status, sink);
   free(times);
   return 0;
 }}
