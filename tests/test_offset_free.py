@@ -66,6 +66,11 @@ def test_ekf_on_the_full_state_estimates_a_constant_force():
     assert abs(estimated[3] - true[3]) < 0.01 * true[3]
     assert np.all(np.abs(estimated[:3]) < 0.05)
     assert np.abs(ekf.state - x).max() < 1e-6 * max(1.0, np.abs(x).max())
+    # the one-measurement-at-a-time update on near-exact readings (variances down to
+    # 1e-14) keeps the covariance symmetric positive definite
+    sd = np.sqrt(np.diag(ekf.cov))
+    np.testing.assert_array_equal(ekf.cov, ekf.cov.T)
+    assert np.linalg.eigvalsh(ekf.cov / np.outer(sd, sd)).min() > 1e-6
 
 
 def test_the_state_measurement_needs_the_ideal_sensors():
