@@ -77,27 +77,38 @@ int {name}_ekf_update(const double theta[5], const double dtheta[5], double U,
                       const double y[13], double x_hat[9], double d[5]);"""
 
 
-def ekf_state(ekf: ExtendedKalmanFilter, dt: float) -> str:
-    """The EKF's static state in the API source (after the includes).
+def ekf_state(ekf: ExtendedKalmanFilter, dt: float, tau: float) -> str:
+    """The EKF's static state in the API source (after the includes), and that of
+    the low-pass its disturbance goes through before a controller reads it
+    (``lowpass_`` of :func:`ekf_definitions`; the Python controllers'
+    :class:`~mpc.controllers.DisturbanceFilter`).
 
     Parameters
     ----------
     ekf : ExtendedKalmanFilter
         The filter (its initial covariance).
     dt : float
-        Its step (s): the winch angles at the step's end for the disturbance.
+        Its step (s): the winch angles at the step's end for the disturbance, and
+        the low-pass's interval.
+    tau : float
+        The low-pass's time constant (s), >= 0 (0 passes the estimate through).
 
     Returns
     -------
     str
-        C definitions (the state, the covariance, ``dt_``).
+        C definitions (the state, the covariance, ``dt_``, the low-pass's state).
     """
     sigma2 = ", ".join(repr(float(v) ** 2) for v in ekf.initial_sigma())
+    alpha = 1.0 if tau == 0.0 else float(-np.expm1(-dt / tau))
     return f"""/* the EKF: augmented state, covariance (column-major), its next values */
 #define NXI_ {NX_AUG}
 static double xi_[NXI_], cov_[NXI_ * NXI_], xi_next_[NXI_], cov_next_[NXI_ * NXI_];
 static const double sigma2_[NXI_] = {{{sigma2}}};
 static const double dt_ = {dt!r};
+/* the disturbance low-pass (first order, tau {tau!r} s): its gain per step, state */
+static const double alpha_ = {alpha!r};
+static double d_filt_[5];
+static int d_fresh_ = 1;
 """
 
 
@@ -112,9 +123,21 @@ def ekf_definitions(name: str) -> str:
     Returns
     -------
     str
-        C definitions of ``<name>_ekf_reset`` and ``<name>_ekf_update``.
+        C definitions of ``<name>_ekf_reset``, ``<name>_ekf_update`` and the
+        static ``lowpass_(d)``: one step of the disturbance low-pass on ``d[5]``
+        (NULL: zero) into ``d_filt_``, the first after a reset passing ``d``.
     """
-    return f"""int {name}_ekf_reset(const double x0[9]) {{
+    return f"""/* one step of the disturbance low-pass into d_filt_ (d NULL: zero); the first
+ * after a reset passes d through */
+static void lowpass_(const double d[5]) {{
+  for (int i = 0; i < 5; ++i) {{
+    double v = d ? d[i] : 0.0;
+    d_filt_[i] = d_fresh_ ? v : d_filt_[i] + alpha_ * (v - d_filt_[i]);
+  }}
+  d_fresh_ = 0;
+}}
+
+int {name}_ekf_reset(const double x0[9]) {{
   memset(xi_, 0, sizeof xi_);
   memset(cov_, 0, sizeof cov_);
   for (int i = 0; i < 9; ++i) xi_[i] = x0[i];

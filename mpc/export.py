@@ -30,7 +30,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import casadi as ca
-import numpy as np
 
 from cpppms_ocp.allocation import RECOVERY, closed_form_qp_function, least_violation_pdas
 from cpppms_ocp.codegen import (
@@ -306,8 +305,6 @@ def _api_source(pkg: CPackage, ctrl, ekf: ExtendedKalmanFilter, dt: float) -> st
     N = name.upper()
     gains = ctrl.gain_vector()
     o = ctrl.options
-    tau = float(o.disturbance_filter)
-    alpha = 1.0 if tau == 0.0 else float(-np.expm1(-dt / tau))
     feed = "1" if o.offset_free else "0"
     return f"""/* {name}.c: API over the generated functions (generated; do not edit). */
 #include "{name}.h"
@@ -318,11 +315,8 @@ def _api_source(pkg: CPackage, ctrl, ekf: ExtendedKalmanFilter, dt: float) -> st
 
 static double gains_[{N}_N_GAINS] = {{{", ".join(repr(float(v)) for v in gains)}}};
 static const double zero5_[5] = {{0.0, 0.0, 0.0, 0.0, 0.0}};
-{ekf_state(ekf, dt)}/* the disturbance fed forward: first-order low-pass, tau {tau!r} s */
+{ekf_state(ekf, dt, o.disturbance_filter)}/* whether the disturbance is fed forward */
 static const int feed_ = {feed};
-static const double alpha_ = {alpha!r};
-static double d_filt_[5];
-static int d_fresh_ = 1;
 
 {pkg.buffers()}{ekf_definitions(name)}void {name}_set_gains(const double gains[{N}_N_GAINS]) {{
   for (int i = 0; i < {N}_N_GAINS; ++i) gains_[i] = gains[i];
@@ -360,11 +354,7 @@ int {name}_step_measured(const double theta[5], const double dtheta[5], double U
   double x_hat[9], d[5];
   int code = {name}_ekf_update(theta, dtheta, U, y, x_hat, d);
   if (code) return code < 0 ? -1 : 3;
-  for (int i = 0; i < 5; ++i) {{
-    double v = feed_ ? d[i] : 0.0;
-    d_filt_[i] = d_fresh_ ? v : d_filt_[i] + alpha_ * (v - d_filt_[i]);
-  }}
-  d_fresh_ = 0;
+  lowpass_(feed_ ? d : NULL);
   return run_step_(x_hat, q_r, dq_r, ddq_r, prev, d_filt_, cmd, w, P_r);
 }}
 

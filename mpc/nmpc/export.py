@@ -35,7 +35,6 @@ first ``<prefix>_reset`` (``<prefix>_rti_create``), and no call allocates after 
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from cpppms_ocp.codegen import (
@@ -291,8 +290,6 @@ def _source(
     N = name.upper()
     nx, nst, nw = dims["NX"], dims["NST"], dims["NW"]
     nref = ocp.nref
-    tau = float(ctrl.options.disturbance_filter)
-    alpha = 1.0 if tau == 0.0 else float(-math.expm1(-dt / tau))
     if nref == 8:
         fill_ref = f"  memcpy(par_ + {nx}, ref, {N}_NREF * sizeof(double));\n"
     else:  # offset-free: each stage's reference block is [q_r, dq_r, d]
@@ -310,14 +307,12 @@ def _source(
         f"static double par_[{N}_NPAR], theta_[5], u_prev_[6];\n"
         f"static double d_[5]; /* the disturbance the samples predict with */\n"
         f"static int have_plan_ = 0;\n"
-        f"/* the loop: calls since its reset, that of the plan in use, the plan, its status; the\n"
-        f" * disturbance estimate's low-pass (tau {tau!r} s) */\n"
+        f"/* the loop: calls since its reset, that of the plan in use, the plan, its status */\n"
         f"static long k_loop_ = 0, k_plan_ = 0;\n"
         f"static double plan_[11];\n"
         f"static int plan_status_ = 0, plan_valid_ = 0;\n"
-        f"static const double alpha_ = {alpha!r};\n"
-        f"static double d_filt_[5];\n"
-        f"static int d_fresh_ = 1;\n" + ekf_state(ekf, dt) + "\n"
+        + ekf_state(ekf, dt, ctrl.options.disturbance_filter)
+        + "\n"
         f"static {name}_rti *rti_ = NULL; /* HPIPM's memory, created once */\n\n"
     ]
     parts.append(pkg.buffers(exclude=("stage", "terminal", "report")))
@@ -380,19 +375,13 @@ int {name}_loop_reset(const double x0[9], const double theta0[5]) {{
   k_plan_ = 0;
   plan_status_ = 0;
   plan_valid_ = 0;
-  d_fresh_ = 1;
-  memset(d_filt_, 0, sizeof d_filt_);
-  {name}_ekf_reset(x0);
+  {name}_ekf_reset(x0); /* and the disturbance low-pass */
   return {name}_reset(theta0);
 }}
 
 int {name}_loop_step(const double x[9], const double d[5], const double ref[{N}_NREF],
                      double cmd[11], double T[5]) {{
-  for (int i = 0; i < 5; ++i) {{
-    double v = d ? d[i] : 0.0;
-    d_filt_[i] = d_fresh_ ? v : d_filt_[i] + alpha_ * (v - d_filt_[i]);
-  }}
-  d_fresh_ = 0;
+  lowpass_(d);
   if (k_loop_ % {N}_SAMPLE_EVERY == 0) {{
     if (plan_valid_) {{ /* the winch state now, from the running plan */
       double now_cmd[11];
