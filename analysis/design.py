@@ -98,7 +98,7 @@ class DesignResult(Result):
 
 def _index_chunk(task: dict) -> list[float]:
     """Worker: k_r_bar of a chunk of designs (plain data in, plain data out)."""
-    p = Params.from_dict(task["params"])
+    p = Params.from_mapping(task["params"])
     return _index_many(p, np.array(task["designs"]), tuple(task["ws"])).tolist()
 
 

@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from cpppms_ocp.io import atomic_write_bytes
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import unknown_names_error
+from cpppms_ocp.results import RunRecord
 
 __all__ = ["design_figure", "new_figure", "save_figure", "study_figures", "workspace_figures"]
 
@@ -90,7 +91,7 @@ def study_figures(runs: dict, out: Path) -> list[str]:
     Parameters
     ----------
     runs : dict
-        Label to :class:`mpc.simulate.SimulationResult`.
+        Label to a run (:class:`~cpppms_ocp.results.RunRecord`).
     out : Path
         Output folder.
 
@@ -99,6 +100,9 @@ def study_figures(runs: dict, out: Path) -> list[str]:
     list of str
         The files written.
     """
+    bad = [name for name, res in runs.items() if not isinstance(res, RunRecord)]
+    if bad:
+        raise TypeError(f"runs {bad} are not run records (cpppms_ocp.results.RunRecord)")
     out = Path(out)
     files: list[str] = []
     model = None

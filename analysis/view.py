@@ -28,6 +28,7 @@ from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_bytes
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
+from cpppms_ocp.results import RunRecord
 
 __all__ = ["ANIMATION_FORMATS", "PlatformView", "animate_run", "pose_figure"]
 
@@ -225,7 +226,7 @@ def pose_figure(model: CpppmsModel, q, out, *, tensions=None, pressure=None) -> 
 
 @checked_keywords
 def animate_run(
-    run,
+    run: RunRecord,
     out,
     *,
     model: CpppmsModel | None = None,
@@ -239,8 +240,9 @@ def animate_run(
 
     Parameters
     ----------
-    run : SimulationResult
-        The run (``mpc.SimulationResult.load`` reads a saved one).
+    run : RunRecord
+        The run (:class:`~cpppms_ocp.results.RunRecord`; the simulator's result is
+        one, and so is a saved run loaded back).
     out : path-like
         ``.gif`` (Pillow) or ``.mp4`` (needs ffmpeg on the PATH).
     model : CpppmsModel, optional
@@ -268,13 +270,15 @@ def animate_run(
             raise OptionError(f"{name} = {value!r} must be a number > 0")
         if not 0 < value < math.inf:
             raise OptionError(f"{name} = {value!r} must be a finite number > 0")
+    if not isinstance(run, RunRecord):
+        raise TypeError(f"run must be a run record (cpppms_ocp.results.RunRecord), got {run!r}")
     if len(run.t) == 0:
         raise OptionError("the run logged no sample: nothing to animate")
     if model is None:
         from cpppms_ocp.params import Params
 
         params = run.metadata.get("params")
-        model = CpppmsModel(Params.from_dict(params) if params else Params())
+        model = CpppmsModel(Params.from_mapping(params) if params else Params())
     times = np.arange(0.0, float(run.t[-1]) + 1e-9, speedup / fps)
     index = np.clip(np.searchsorted(run.t, times - 1e-9), 0, len(run.t) - 1)
     view = PlatformView(model)

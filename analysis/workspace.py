@@ -234,7 +234,7 @@ def _kr_chunk(task: dict) -> list[float]:
     """Worker: k_r,min of a chunk of poses (plain data in, plain data out)."""
     from cpppms_ocp.params import Params
 
-    p = Params.from_dict(task["params"])
+    p = Params.from_mapping(task["params"])
     return torsional_stiffness_batch(p, np.array(task["qs"]))[:, 0].tolist()
 
 

@@ -28,9 +28,8 @@ import numpy as np
 from common import emit, machine_line, markdown_table, time_calls
 
 from cpppms_ocp import CpppmsModel
-from mpc.estimators import ExtendedKalmanFilter, MovingHorizonEstimator
+from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator, open_loop_rig
 from mpc.export import export_controller
-from mpc.scenarios import open_loop_rig
 
 
 def scenario(model: CpppmsModel, steps: int, seed: int = 1):
@@ -53,7 +52,7 @@ def _parts(model: CpppmsModel, x0, data) -> list[tuple[str, float]]:
     """The EKF's model parts alone (compiled, called as the step calls them): the
     prediction with its Jacobian, the measurement with its Jacobian (µs)."""
     from cpppms_ocp.compiled import BufferedFunction, compile_function
-    from mpc.estimators import NX_AUG, augmented_model
+    from mpc.estimation import NX_AUG, augmented_model
 
     ekf = ExtendedKalmanFilter(model)
     am = augmented_model(model, ekf.options, ekf.sensors)
@@ -86,7 +85,7 @@ def dense_joseph_step(ekf: ExtendedKalmanFilter) -> ca.Function:
     """The EKF step with the textbook algebra, the reference of the package's: the
     same prediction and measurement Functions, dense 18 x 18 products (MX), the batch
     gain by a solve and the Joseph-form update."""
-    from mpc.estimators import NX_AUG, augmented_model
+    from mpc.estimation import NX_AUG, augmented_model
 
     am = augmented_model(ekf.model, ekf.options, ekf.sensors)
     h, n = ekf.options.dt, NX_AUG
@@ -174,7 +173,7 @@ def algebra_rows(model: CpppmsModel, x0, data) -> tuple[float, float, float]:
     """The package's step and the dense Joseph step timed in C on the same inputs
     (one rig sample, the default initial covariance) (µs, µs), and how far their
     states differ, relative to the state's scale."""
-    from mpc.estimators import NX_AUG
+    from mpc.estimation import NX_AUG
 
     ekf = ExtendedKalmanFilter(model, compile=False)
     theta, dtheta, y = data[0]

@@ -34,7 +34,7 @@ def solve_times(model, samples, **options):
     """Closed loop; per-sample times (ms) from Python and, for the C step, in C."""
     ctrl = NMPCController(model, **options)
     clock = []
-    nat = getattr(ctrl, "_native", None)
+    nat = ctrl.native
     if nat is not None and options.get("mode", "rti") == "rti":
         run = nat.run
 

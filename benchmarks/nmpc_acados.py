@@ -223,7 +223,7 @@ def record(N: int, samples: int, repeats: int):
     runs, rec = [], None
     for _ in range(repeats):
         ctrl = NMPCController(model, horizon=N, inner="none")
-        nat = ctrl._native  # the C step: its own clock
+        nat = ctrl.native  # the C step: its own clock
         rec_k = Recorder(nat, N, ctrl.ocp.nx, ctrl.ocp.nu)
         nat.run = rec_k
         simulate(model, ctrl, ref, samples * ctrl.dt, 1e-3, uncertainty="none")

@@ -128,7 +128,7 @@ def _load_params(path):
 
     if not path:
         return Params()
-    return Params.from_dict(table(load_toml(path, tables=("params",)), "params", str(path)))
+    return Params.from_mapping(table(load_toml(path, tables=("params",)), "params", str(path)))
 
 
 def cmd_allocate(args: argparse.Namespace) -> int:
@@ -190,10 +190,11 @@ def cmd_allocate(args: argparse.Namespace) -> int:
 
 
 def _with_estimator(specs: dict, estimator: str | None) -> dict:
-    """The controller specs with ``--estimator`` applied to every one."""
+    """The controller specs (``mpc.study.ControllerSpec``) with ``--estimator``
+    applied to every one."""
     if estimator is None:
         return specs
-    return {name: {**spec, "estimator": estimator} for name, spec in specs.items()}
+    return {name: spec.replace(estimator=estimator) for name, spec in specs.items()}
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -258,7 +259,7 @@ def cmd_linearize(args: argparse.Namespace) -> int:
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
     model = CpppmsModel(cfg.params)
     for name, spec in cfg.controllers.items():
-        if spec.get("kind") == "nmpc":
+        if spec.kind == "nmpc":
             continue
         ctrl = make_controller(model, spec)
         for dt in args.dt:
@@ -349,17 +350,17 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     from mpc.montecarlo import ALIASES, load_perturb, run_montecarlo
-    from mpc.study import DEFAULT_CONTROLLERS, StudyConfig
+    from mpc.study import DEFAULT_CONTROLLERS, ControllerSpec, StudyConfig
 
     from .executor import make_executor
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
-    specs = {**DEFAULT_CONTROLLERS, **cfg.controllers}
+    specs = {**{n: ControllerSpec.of(s) for n, s in DEFAULT_CONTROLLERS.items()}, **cfg.controllers}
     chosen = {}
     for name in (n.strip() for n in args.controllers.split(",")):
         full = ALIASES.get(name, name)
         if full == "nmpc" and "nmpc" not in specs:
-            specs["nmpc"] = {"kind": "nmpc"}
+            specs["nmpc"] = ControllerSpec(kind="nmpc")
         if full not in specs:
             raise ValueError(
                 f"unknown controller {name!r}; valid: {', '.join(ALIASES)} or a configured name"

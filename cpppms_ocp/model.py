@@ -439,7 +439,7 @@ class CpppmsModel:
         v.dx = ode_expr(v.T_exact, v.f_p, v.dP)
         v.dx_s = ode_expr(v.T_smooth, v.f_p_s, v.dP_s)
         # with the disturbances of an offset-free controller and of the estimators
-        # (mpc.estimators): generalised-force offsets d[:4] and a muscle-force offset
+        # (mpc.estimation): generalised-force offsets d[:4] and a muscle-force offset
         # d[4], M ddq = H [T; F_m + d_m] - bias + d
         v.dx_d = ode_expr(v.T_smooth, v.f_p_s, v.dP_s, v.d)
 

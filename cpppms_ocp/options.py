@@ -57,6 +57,7 @@ def option(
     le: float | None = None,
     size: int | None = None,
     none_ok: bool = False,
+    broadcast: bool = True,
 ) -> Any:
     """Declare one option field.
 
@@ -81,6 +82,9 @@ def option(
         Length of a ``"vector"``.
     none_ok : bool
         ``None`` is a valid value (meaning: a default resolved later).
+    broadcast : bool
+        A ``"vector"`` takes a number (or one entry) for all its entries; False: it
+        needs exactly ``size`` (e.g. the five cable exit angles).
 
     Returns
     -------
@@ -97,6 +101,7 @@ def option(
         "le": le,
         "size": size,
         "none_ok": none_ok or default is None,
+        "broadcast": broadcast,
     }
     if isinstance(default, (list, dict)):
         return dataclasses.field(default_factory=lambda: default.copy(), metadata=meta)
@@ -203,19 +208,21 @@ def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
         return value
     # vector
     n = meta["size"]
-    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+    broadcast = meta.get("broadcast", True)
+    want = f"a number or {n} finite numbers" if broadcast else f"{n} finite numbers"
+    if isinstance(value, numbers.Real) and not isinstance(value, bool) and broadcast:
         items = [float(value)] * n
     else:
         try:
+            if isinstance(value, (str, bytes)) or any(isinstance(v, (bool, str)) for v in value):
+                raise TypeError(value)
             items = [float(v) for v in value]
         except (TypeError, ValueError) as exc:
-            raise OptionError(
-                f"{name} must be a number or {n} finite numbers, got {value!r}"
-            ) from exc
-        if len(items) == 1:
+            raise OptionError(f"{name} must be {want}, got {value!r}") from exc
+        if len(items) == 1 and broadcast:
             items = items * n
     if len(items) != n or not all(math.isfinite(v) for v in items):
-        raise OptionError(f"{name} must be a number or {n} finite numbers, got {value!r}")
+        raise OptionError(f"{name} must be {want}, got {value!r}")
     for v in items:
         err = _bound_error(name, v, meta)
         if err:
@@ -365,9 +372,15 @@ def checked_keywords(fn):
 
 
 def _post_init(self) -> None:
-    for f in dataclasses.fields(self):
-        value = check_value(f.name, getattr(self, f.name), f.metadata)
-        object.__setattr__(self, f.name, value)
+    error = type(self)._error
+    try:
+        for f in dataclasses.fields(self):
+            value = check_value(f.name, getattr(self, f.name), f.metadata)
+            object.__setattr__(self, f.name, value)
+    except OptionError as exc:
+        if error is OptionError:
+            raise
+        raise error(str(exc)) from None
     extra = getattr(self, "_check", None)
     if extra is not None:
         extra()
@@ -379,8 +392,11 @@ def _replace(self, **changes: Any):
 
 
 def _to_dict(self) -> dict[str, Any]:
-    """The options as a plain dict (tuples as lists where JSON needs them)."""
-    return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+    """The options as plain data (vectors as lists, as JSON and TOML write them)."""
+    return {
+        f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+        for f in dataclasses.fields(self)
+    }
 
 
 def _names(cls) -> tuple[str, ...]:
@@ -398,26 +414,40 @@ def _from_mapping(cls, data: Mapping[str, Any] | None = None, *, owner: str | No
     data = dict(data or {})
     unknown = set(data) - set(cls.names())
     if unknown:
-        raise unknown_names_error(unknown, owner or cls.__name__, cls.names())
+        raise unknown_names_error(
+            unknown, owner or cls.__name__, cls.names(), cls._error, cls._what
+        )
     return cls(**data)
 
 
-def options_class(cls: type) -> type:
+def options_class(cls: type | None = None, *, error: type = OptionError, what: str = "option"):
     """Make ``cls`` an options class: a frozen keyword-only dataclass whose fields are
     validated on construction, with ``replace``, ``to_dict``, ``names``,
-    ``resolve`` and ``from_mapping``; unknown keywords raise :class:`OptionError`.
+    ``resolve`` and ``from_mapping``; unknown keywords raise ``error``.
 
     Parameters
     ----------
     cls : type
         The class body with fields declared by :func:`option`; cross-field checks
-        go in a method ``_check(self)``.
+        go in a method ``_check(self)``. Without it: a decorator with ``error`` and
+        ``what`` set (``@options_class(error=ParameterError, what="parameter")``).
+    error : type
+        Exception of a bad or unknown value (an :class:`OptionError` subclass or
+        another project ``ValueError``).
+    what : str
+        Noun of the fields in messages (``"option"``, ``"parameter"``).
 
     Returns
     -------
     type
     """
+    if cls is None:
+        return functools.partial(_make_options_class, error=error, what=what)
+    return _make_options_class(cls, error=error, what=what)
 
+
+def _make_options_class(cls: type, *, error: type, what: str) -> type:
+    cls._error, cls._what = error, what
     cls.__post_init__ = _post_init
     cls.replace = _replace
     cls.to_dict = _to_dict
@@ -425,8 +455,9 @@ def options_class(cls: type) -> type:
     cls.resolve = _resolve
     cls.from_mapping = classmethod(_from_mapping)
     cls = dataclasses.dataclass(frozen=True, kw_only=True)(cls)
-    return reject_unknown_keywords(cls)
+    return reject_unknown_keywords(cls, error=error, what=what)
 
 
 option = checked_keywords(option)
 check_number = checked_keywords(check_number)
+options_class = checked_keywords(options_class)

@@ -7,18 +7,14 @@ is marked *completed* below and listed in ``docs/model.md``).
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
 import os
-from dataclasses import dataclass, field, fields
-from typing import Any
 
 from .config import load_toml
 from .config import table as get_table
 from .errors import ParameterError
 from .io import atomic_write_text
-from .options import reject_unknown_keywords
+from .options import option, options_class
 
 __all__ = ["Params", "muscle_length_range"]
 
@@ -49,19 +45,21 @@ def muscle_length_range(a: float, b: float) -> tuple[float, float]:
     return math.sqrt(-b / (3.0 * a)), math.sqrt(-b / a)
 
 
-def _vec(n: int, default: tuple[float, ...]):
-    return field(default=default, metadata={"length": n})
+def _vec(n: int, default: tuple[float, ...], unit: str, **bounds):
+    """A parameter of ``n`` numbers (no broadcast of a single number)."""
+    return option(default, kind="vector", size=n, unit=unit, broadcast=False, **bounds)
 
 
-@functools.partial(reject_unknown_keywords, error=ParameterError, what="parameter")
-@dataclass(frozen=True)
+@options_class(error=ParameterError, what="parameter")
 class Params:
     """Parameters of the CPPPMS, all in SI units.
 
     Construct with keywords (``Params(E=2e9)``), load from TOML
-    (:meth:`from_toml`), and override with :meth:`replace`. Every field is validated
-    on construction; a bad value raises :class:`~cpppms_ocp.errors.ParameterError`
-    (a ``ValueError``) naming the field, its value and its valid range.
+    (:meth:`from_toml`) or a mapping (:meth:`from_mapping`), and override with
+    :meth:`replace`: the options mechanism of :mod:`cpppms_ocp.options`
+    (:meth:`names`, :meth:`to_dict`). Every field is validated on construction; a
+    bad value raises :class:`~cpppms_ocp.errors.ParameterError` (a ``ValueError``)
+    naming the field, its value and its valid range.
 
     Attributes
     ----------
@@ -160,128 +158,65 @@ class Params:
     """
 
     # Up-platform and geometry
-    m_u: float = 2.0
-    h2: float = 0.1
-    Ra: float = 0.2
-    Rb: float = 0.2
-    phi: tuple[float, ...] = _vec(5, (72 * _DEG, -72 * _DEG, 144 * _DEG, -144 * _DEG, 0.0))
-    nu1: float = 1.9
-    nu2: float = 1.9
-    inertia: tuple[float, ...] = _vec(3, (0.02, 0.02, 0.04))
-    g0: float = 9.81
+    m_u: float = option(2.0, gt=0.0, unit="kg")
+    h2: float = option(0.1, gt=0.0, unit="m")
+    Ra: float = option(0.2, gt=0.0, unit="m")
+    Rb: float = option(0.2, gt=0.0, unit="m")
+    phi: tuple[float, ...] = _vec(5, (72 * _DEG, -72 * _DEG, 144 * _DEG, -144 * _DEG, 0.0), "rad")
+    nu1: float = option(1.9, unit="rad")
+    nu2: float = option(1.9, unit="rad")
+    inertia: tuple[float, ...] = _vec(3, (0.02, 0.02, 0.04), "kg m^2", gt=0.0)
+    g0: float = option(9.81, gt=0.0, unit="m/s^2")
     # cables and winches
-    E: float = 1e9
-    A_a: float = 1e-5
-    mu: float = 0.1
-    R_p: float = 0.02
-    cable_law: str = field(default="physical", metadata={"choices": ("physical", "paper")})
-    f_min: float = 10.0
-    f_max: float = 200.0
-    f_mean: float = 105.0
+    E: float = option(1e9, gt=0.0, unit="Pa")
+    A_a: float = option(1e-5, gt=0.0, unit="m^2")
+    mu: float = option(0.1, ge=0.0, unit="N s/m")
+    R_p: float = option(0.02, gt=0.0, unit="m")
+    cable_law: str = option("physical", kind="choice", choices=("physical", "paper"))
+    f_min: float = option(10.0, ge=0.0, unit="N")
+    f_max: float = option(200.0, gt=0.0, unit="N")
+    f_mean: float = option(105.0, unit="N")
     # pneumatic muscle active support
-    a: float = -0.003
-    b: float = 0.00075
-    k_s: float = 1e4
-    h10: float = 0.466
-    h1_nominal: float = 0.4
-    P_min: float = 1e5
-    P_max: float = 5e5
-    P_mean: float = 3e5
-    P0: float = 1e5
+    a: float = option(-0.003)
+    b: float = option(0.00075, unit="m^2")
+    k_s: float = option(1e4, gt=0.0, unit="N/m")
+    h10: float = option(0.466, gt=0.0, unit="m")
+    h1_nominal: float = option(0.4, gt=0.0, unit="m")
+    P_min: float = option(1e5, unit="Pa")
+    P_max: float = option(5e5, unit="Pa")
+    P_mean: float = option(3e5, unit="Pa")
+    P0: float = option(1e5, gt=0.0, unit="Pa")
     # air and valve
-    P_s: float = 6e5
-    lam: float = 1.4
-    Rg: float = 287.0
-    Tg: float = 293.15
-    A_e: float = 5e-6
-    U_max: float = 10.0
+    P_s: float = option(6e5, gt=0.0, unit="Pa")
+    lam: float = option(1.4, gt=1.0)
+    Rg: float = option(287.0, gt=0.0, unit="J/(kg K)")
+    Tg: float = option(293.15, gt=0.0, unit="K")
+    A_e: float = option(5e-6, gt=0.0, unit="m^2")
+    U_max: float = option(10.0, gt=0.0, unit="V")
     # smoothing widths (for *_smooth functions)
-    slack_eps: float = 1e-5
-    muscle_eps: float = 1e-6
-    flow_eps: float = 1e-4
+    slack_eps: float = option(1e-5, gt=0.0, unit="m")
+    muscle_eps: float = option(1e-6, gt=0.0, unit="m^2")
+    flow_eps: float = option(1e-4, gt=0.0)
     # controllers from the paper (Table II, Sec. 5.3)
-    smc_p: float = 25.0 / 23.0
-    smc_C1: tuple[float, ...] = _vec(4, (1.2, 1.2, 1.2, 1.2))
-    smc_nb: tuple[float, ...] = _vec(3, (150.0, 1.0, 1.0))
-    k1: float = 2e-4
-    k2: float = 1.5e-4
-    pd_Kp: float = 20.0
-    pd_Kd: float = 20.0
+    smc_p: float = option(25.0 / 23.0, gt=1.0, lt=2.0)
+    smc_C1: tuple[float, ...] = _vec(4, (1.2, 1.2, 1.2, 1.2), "", gt=0.0)
+    smc_nb: tuple[float, ...] = _vec(3, (150.0, 1.0, 1.0), "", ge=0.0)
+    k1: float = option(2e-4, gt=0.0, unit="V/Pa")
+    k2: float = option(1.5e-4, gt=0.0, unit="V/Pa")
+    pd_Kp: float = option(20.0, gt=0.0)
+    pd_Kd: float = option(20.0, gt=0.0)
     # simulation (Sec. 6)
-    t_final: float = 10.0
-    dt_log: float = 0.01
+    t_final: float = option(10.0, gt=0.0, unit="s")
+    dt_log: float = option(0.01, gt=0.0, unit="s")
 
     # ------------------------------------------------------------------ checks
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            n = f.metadata.get("length")
-            choices = f.metadata.get("choices")
-            if choices is not None:
-                if value not in choices:
-                    raise ParameterError(
-                        f"{f.name} = {value!r} is not valid; valid values: "
-                        f"{', '.join(map(repr, choices))}"
-                    )
-                continue
-            if n is not None:
-                try:
-                    if isinstance(value, (str, bytes)) or any(
-                        isinstance(v, (bool, str, bytes)) for v in value
-                    ):
-                        raise TypeError(value)
-                    value = tuple(float(v) for v in value)
-                except (TypeError, ValueError) as exc:
-                    raise ParameterError(
-                        f"{f.name} must be a sequence of {n} numbers, got {value!r}"
-                    ) from exc
-                if len(value) != n:
-                    raise ParameterError(
-                        f"{f.name} must have {n} entries, got {len(value)}: {value!r}"
-                    )
-                if not all(math.isfinite(v) for v in value):
-                    raise ParameterError(f"{f.name} must be finite, got {value!r}")
-            else:
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise ParameterError(f"{f.name} must be a number, got {value!r}")
-                value = float(value)
-                if not math.isfinite(value):
-                    raise ParameterError(f"{f.name} must be finite, got {value!r}")
-            object.__setattr__(self, f.name, value)
-        self._validate()
-
-    def _validate(self) -> None:
-        positive = (
-            "m_u h2 Ra Rb E A_a R_p k_s h10 h1_nominal g0 f_max P0 P_s Rg Tg A_e U_max "
-            "slack_eps muscle_eps flow_eps smc_p k1 k2 pd_Kp pd_Kd t_final dt_log"
-        ).split()
-        for name in positive:
-            v = getattr(self, name)
-            if not v > 0.0:
-                raise ParameterError(f"{name} = {v} must be > 0")
-        for name in ("mu", "f_min"):
-            v = getattr(self, name)
-            if v < 0.0:
-                raise ParameterError(f"{name} = {v} must be >= 0")
-        for i, v in enumerate(self.inertia):
-            if not v > 0.0:
-                raise ParameterError(f"inertia[{i}] = {v} kg m^2 must be > 0")
+    def _check(self) -> None:
+        """The cross-field checks (each field's own range is declared on it)."""
         Ixx, Iyy, Izz = self.inertia
         if Ixx + Iyy < Izz or Ixx + Izz < Iyy or Iyy + Izz < Ixx:
             raise ParameterError(
                 f"inertia = {self.inertia} kg m^2 violates the triangle inequality of "
                 "principal moments (I_i + I_j >= I_k)"
-            )
-        for i, v in enumerate(self.smc_C1):
-            if not v > 0.0:
-                raise ParameterError(f"smc_C1[{i}] = {v} must be > 0")
-        for i, v in enumerate(self.smc_nb):
-            if v < 0.0:
-                raise ParameterError(f"smc_nb[{i}] = {v} must be >= 0")
-        if not 1.0 < self.smc_p < 2.0:
-            raise ParameterError(
-                f"smc_p = {self.smc_p} must lie in (1, 2) for a nonsingular terminal "
-                "sliding mode (eq. 43)"
             )
         if not 0.0 <= self.nu1 <= self.nu2 <= math.pi:
             raise ParameterError(
@@ -308,8 +243,6 @@ class Params:
                 f"P_max = {self.P_max} Pa must be <= supply P_s = {self.P_s} Pa "
                 "(the valve cannot fill above supply)"
             )
-        if not self.lam > 1.0:
-            raise ParameterError(f"lam = {self.lam} must be > 1 (ratio of specific heats)")
         lo, hi = muscle_length_range(self.a, self.b)
         if not lo < self.h1_nominal < hi:
             raise ParameterError(
@@ -333,36 +266,6 @@ class Params:
         return muscle_length_range(self.a, self.b)
 
     # ------------------------------------------------------------ I/O
-    def replace(self, **changes: Any) -> Params:
-        """Return a copy with some fields changed (validated like the constructor)."""
-        unknown = sorted(set(changes) - set(self.field_names()))
-        if unknown:
-            raise ParameterError(
-                f"unknown parameter(s) {unknown}; valid names: {', '.join(self.field_names())}"
-            )
-        return dataclasses.replace(self, **changes)
-
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        """Names of all fields, in declaration order."""
-        return tuple(f.name for f in fields(cls))
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dictionary of the fields (tuples become lists)."""
-        return {
-            k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Params:
-        """Build from a mapping of field names; unknown keys raise with the valid names."""
-        unknown = sorted(set(data) - set(cls.field_names()))
-        if unknown:
-            raise ParameterError(
-                f"unknown parameter(s) {unknown}; valid names: {', '.join(cls.field_names())}"
-            )
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-
     @classmethod
     def from_toml(cls, path: str | os.PathLike, table: str | None = None) -> Params:
         """Load from a TOML file.
@@ -379,7 +282,7 @@ class Params:
         data = load_toml(path)
         if table is not None:
             data = get_table(data, table, str(path))
-        return cls.from_dict(data)
+        return cls.from_mapping(data)
 
     def to_toml(self, path: str | os.PathLike | None = None) -> str:
         """Serialise to TOML text; if ``path`` is given, also write it atomically."""

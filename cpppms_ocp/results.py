@@ -13,11 +13,11 @@ import enum
 import os
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Layout", "Result", "Status"]
+__all__ = ["Layout", "Result", "RunRecord", "Status"]
 
 
 class Status(str, enum.Enum):
@@ -37,6 +37,9 @@ class Status(str, enum.Enum):
     """A closed-loop run left the physical range and was stopped."""
     ERROR = "error"
     """A run raised an error (the message says which)."""
+    REJECTED = "rejected"
+    """Data were refused (a reading or an input not finite, or outside its valid
+    range): an estimator kept its prediction, nothing was corrected with them."""
 
     @property
     def ok(self) -> bool:
@@ -71,6 +74,56 @@ class Result:
             The files written.
         """
         raise NotImplementedError
+
+
+@runtime_checkable
+class RunRecord(Protocol):
+    """What a figure or an animation reads of a closed-loop run (``analysis`` draws
+    any object with these attributes; the simulator's result is one).
+
+    Attributes
+    ----------
+    t : ndarray (n,)
+        Log times (s).
+    q, dq : ndarray (n, 4)
+        Pose (rad, rad, rad, m) and rates (rad/s, m/s).
+    q_r, dq_r : ndarray (n, 4)
+        Their references.
+    theta : ndarray (n, 5)
+        Pulley angles commanded (rad).
+    U : ndarray (n,)
+        Valve voltage (V).
+    tensions : ndarray (n, 5)
+        Cable tensions (N).
+    pressure : ndarray (n,)
+        Muscle pressure (Pa).
+    diverged : bool
+        The run was stopped.
+    diverged_at : float or None
+        When (s).
+    reason : str
+        Why.
+    metadata : dict
+        Its settings; ``metadata["params"]`` the plant's parameters
+        (:meth:`~cpppms_ocp.params.Params.to_dict`).
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    q_r: np.ndarray
+    dq_r: np.ndarray
+    theta: np.ndarray
+    U: np.ndarray
+    tensions: np.ndarray
+    pressure: np.ndarray
+    diverged: bool
+    diverged_at: float | None
+    reason: str
+    metadata: dict
+
+    def errors(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(q - q_r, dq - dq_r)``."""
 
 
 _RESERVED = frozenset({"parts", "size", "names", "unpack", "extend", "_slices"})

@@ -15,10 +15,8 @@ import numpy as np
 
 from cpppms_ocp import CpppmsModel, make_reference
 from mpc import simulate
-from mpc.estimators import ExtendedKalmanFilter
+from mpc.estimation import ExtendedKalmanFilter, Sensors, open_loop_rig
 from mpc.nmpc import NMPCController
-from mpc.scenarios import open_loop_rig
-from mpc.sensors import Sensors
 
 
 def run(t_final: float = 3.0, dt: float = 1e-3, seed: int = 1) -> dict:
@@ -29,7 +27,7 @@ def run(t_final: float = 3.0, dt: float = 1e-3, seed: int = 1) -> dict:
     ekf.reset(rig.x0 + np.r_[5e-3, -5e-3, 3e-3, 2e-3, np.zeros(4), 2e3])  # a wrong start
     errors = []
     for r in rig.samples:
-        errors.append(r.x - ekf.update(r.theta, r.dtheta, 0.0, r.measurement))
+        errors.append(r.x - ekf.update(r.theta, r.dtheta, 0.0, r.measurement).state)
     x = rig.samples[-1].x
     last = np.abs(np.array(errors[-round(1.0 / dt) :]))
     H = np.array(nominal.structure_matrix(x[:4]).full())

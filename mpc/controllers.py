@@ -6,13 +6,13 @@ allocates tensions and the pressure reference (eq. 44 with the realtime allocato
 converts the tensions to pulley angles by the inverse cable law with their rate for
 the feed-forward hold, and closes the pressure P-loop of eq. 52.
 
-The whole step is one ``casadi.Function`` (:attr:`Controller.step_function`):
+The whole step is one ``casadi.Function`` (:attr:`AllocatingController.step_function`):
 ``step(x, q_r, dq_r, ddq_r, gains, d) -> out`` packed as
 
     [theta (5), dtheta (5), U (1), w (4), P_r (1), T (5), found (1), diagnostics ...]
 
-The gains are an input (:meth:`Controller.gain_vector`, names in
-:attr:`Controller.gain_names`), so retuning needs no rebuild and no recompilation.
+The gains are an input (:meth:`AllocatingController.gain_vector`, names in
+:attr:`AllocatingController.gain_names`), so retuning needs no rebuild and no recompilation.
 ``d`` (5) is an estimated disturbance fed forward (the offset-free controllers,
 ``offset_free=True``; zero for the paper's): the demand allocated is the law's
 ``w - d[:4] - H[:, 5] d[4]``. The Python controller and the C export
@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -39,12 +38,12 @@ from cpppms_ocp.options import option, options_class, unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Layout, Status
 
+from .protocols import ControlCommand, DisturbanceFilter
+
 __all__ = [
     "STEP",
-    "ControlCommand",
-    "Controller",
+    "AllocatingController",
     "ControllerOptions",
-    "DisturbanceFilter",
     "PDController",
     "PDOptions",
     "SMCOptions",
@@ -53,8 +52,8 @@ __all__ = [
     "sig",
 ]
 
-#: Packed output of :attr:`Controller.step_function` (the controller's diagnostics
-#: follow it, see :attr:`Controller.layout`).
+#: Packed output of :attr:`AllocatingController.step_function` (the controller's diagnostics
+#: follow it, see :attr:`AllocatingController.layout`).
 _ZERO5 = np.zeros(5)
 
 STEP = Layout([("theta", 5), ("dtheta", 5), ("U", 1), ("w", 4), ("P_r", 1), ("T", 5), ("found", 1)])
@@ -99,77 +98,6 @@ def pressure_loop(P_r, P, k1: float, k2: float, U_max: float):
     e = P_r - P
     U = ca.if_else(e <= 0, k1 * e, k2 * e)
     return ca.fmin(ca.fmax(U, -U_max), U_max)
-
-
-class DisturbanceFilter:
-    """First-order low-pass of a disturbance estimate, in continuous time:
-    ``tau dv/dt = d - v``, discretised exactly over the time between calls.
-
-    Parameters
-    ----------
-    tau : float
-        Time constant (s), >= 0; 0 passes the estimate through.
-    """
-
-    def __init__(self, tau: float):
-        self.tau = float(tau)
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the state: the next estimate passes through."""
-        self.value: np.ndarray | None = None
-        self._t: float | None = None
-
-    def __call__(self, t: float, d: np.ndarray) -> np.ndarray:
-        """The filtered value at ``t`` (s) after the estimate ``d``; a call at an
-        earlier time than the last starts afresh."""
-        if self.value is None or self.tau == 0.0 or self._t is None or t < self._t:
-            self.value = np.array(d, dtype=float)
-        else:
-            a = -math.expm1(-(t - self._t) / self.tau)
-            self.value = self.value + a * (d - self.value)
-        self._t = t
-        return self.value
-
-
-@dataclass
-class ControlCommand:
-    """One control step's output.
-
-    Attributes
-    ----------
-    theta, dtheta : ndarray (5,)
-        Pulley angles (rad) and their feed-forward rates (rad/s).
-    U : float
-        Valve voltage (V).
-    w : ndarray (4,)
-        Demanded generalized force (N m, N m, N m, N).
-    pressure_ref : float
-        Allocated pressure P_r (Pa).
-    tensions : ndarray (5,)
-        Allocated tensions (N).
-    status : Status
-        OPTIMAL, INFEASIBLE (least-violation allocation) or SOLVER_FAILED.
-    solve_time : float
-        Wall time of the step (s).
-    diagnostics : dict
-        Controller-specific values (e.g. the sliding variable ``s``).
-    """
-
-    theta: np.ndarray
-    dtheta: np.ndarray
-    U: float
-    w: np.ndarray
-    pressure_ref: float
-    tensions: np.ndarray
-    status: Status
-    solve_time: float
-    diagnostics: dict = field(default_factory=dict)
-
-    @property
-    def u(self) -> np.ndarray:
-        """Plant input ``[theta (5), U]``."""
-        return np.append(self.theta, self.U)
 
 
 @options_class
@@ -248,8 +176,10 @@ class PDOptions(ControllerOptions):
     level: str = option("force", kind="choice", choices=("force", "acceleration"))
 
 
-class Controller:
-    """Base class: a law ``w(x, ref)`` + allocation + winch inverse + pressure loop.
+class AllocatingController:
+    """Base class of the SMC and the PD: a law ``w(x, ref)`` + allocation + winch
+    inverse + pressure loop, sampled every control step (it implements the
+    :class:`mpc.protocols.Controller` protocol).
 
     Subclasses set :attr:`Options` and implement :meth:`law_expr`,
     :meth:`_defaults`, :meth:`_law_gain_names` and :meth:`_law_gains`.
@@ -265,6 +195,8 @@ class Controller:
 
     name = "controller"
     Options: type = ControllerOptions
+    #: sampled every control step
+    sample_time = None
 
     def __init__(self, model: CpppmsModel, **options: Any):
         if not isinstance(model, CpppmsModel):
@@ -284,6 +216,16 @@ class Controller:
     def reset(self) -> None:
         """Start a run afresh (the disturbance filter's state)."""
         self.disturbance_filter.reset()
+
+    @property
+    def offset_free(self) -> bool:
+        """It feeds an estimator's disturbance forward (option ``offset_free``)."""
+        return self.options.offset_free
+
+    def solve_times(self) -> list[float]:
+        """Empty: the step is one closed-form evaluation, not an iterative solve
+        (its wall time is each command's ``solve_time``)."""
+        return []
 
     # -- to override
     def _defaults(self, model: CpppmsModel) -> dict[str, Any]:
@@ -436,7 +378,7 @@ class Controller:
         disturbance : array (5,), optional
             Estimated disturbance ``[d (4: N m, N m, N m, N), d_m (N)]`` of
             :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (e.g.
-            :attr:`mpc.estimators.ExtendedKalmanFilter.disturbance`), low-passed
+            :attr:`mpc.estimation.ExtendedKalmanFilter.disturbance`), low-passed
             (``disturbance_filter``) and fed forward: the demand allocated is
             ``w - d - H[:, 5] d_m``. ``None``: zero (the paper's law).
 
@@ -505,7 +447,7 @@ def _plain(v):
     return v
 
 
-class SlidingModeController(Controller):
+class SlidingModeController(AllocatingController):
     """Nonsingular terminal sliding-mode controller (eq. 43-47).
 
     ``s = eps + C1 sig(deps)^p`` with ``eps = q - q_r`` (eq. 43),
@@ -585,7 +527,7 @@ class SlidingModeController(Controller):
         return tau0 + u0 + u1, {"s": s}
 
 
-class PDController(Controller):
+class PDController(AllocatingController):
     """PD controller of the comparison study (eq. 53).
 
     ``eps = q - q_r``. ``level="force"`` (default, eq. 53 as printed with the

@@ -15,6 +15,7 @@ sweep; an unreadable run file is named in a warning and recomputed.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -22,7 +23,7 @@ import os
 import time
 import warnings
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,7 @@ from cpppms_ocp.config import load_toml
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.executor import Executor, SerialExecutor
 from cpppms_ocp.io import atomic_write_json, atomic_write_text, json_default
-from cpppms_ocp.options import checked_keywords
+from cpppms_ocp.options import checked_keywords, reject_unknown_keywords
 from cpppms_ocp.params import Params
 from cpppms_ocp.results import Result, Status, save_folder
 
@@ -41,6 +42,7 @@ __all__ = [
     "ALIASES",
     "DEFAULT_PERTURB",
     "MonteCarloResult",
+    "MonteCarloTask",
     "perturbed_params",
     "run_montecarlo",
     "run_key",
@@ -181,12 +183,58 @@ def _cached(key: str, make):
     return value
 
 
-def run_task(task: dict[str, Any]) -> dict[str, Any]:
+@reject_unknown_keywords
+@dataclass(frozen=True, kw_only=True)
+class MonteCarloTask:
+    """One run of a sweep, as a worker receives it (plain data: it is pickled).
+
+    Attributes
+    ----------
+    key : str
+        The run file's name (:func:`run_key`).
+    controller : str
+        The controller's name.
+    spec : dict
+        Its resolved spec (:meth:`mpc.study.ControllerSpec.to_dict`).
+    seed : int
+        The uncertainty seed (and the sensors' noise seed).
+    params, nominal : dict
+        The plant's and the controller's parameters (:meth:`Params.to_dict`).
+    study : dict
+        The study's settings (:meth:`mpc.study.StudySettings.to_dict`).
+    perturbation : dict
+        The factor of each perturbed parameter.
+    fail : str or None
+        Test hook: the task raises this message.
+    die : bool
+        Test hook: the worker process dies.
+    """
+
+    key: str
+    controller: str
+    spec: dict = field(default_factory=dict)
+    seed: int = 0
+    params: dict = field(default_factory=dict)
+    nominal: dict = field(default_factory=dict)
+    study: dict = field(default_factory=dict)
+    perturbation: dict = field(default_factory=dict)
+    fail: str | None = None
+    die: bool = False
+
+    def config(self) -> dict[str, Any]:
+        """What determines the run (everything but the key and the test hooks)."""
+        out = asdict(self)
+        for k in ("key", "fail", "die"):
+            out.pop(k)
+        return out
+
+
+def run_task(task: MonteCarloTask) -> dict[str, Any]:
     """Run one closed-loop simulation (in a worker) and return its metrics.
 
     Parameters
     ----------
-    task : dict
+    task : MonteCarloTask
         Key, controller spec, seed, plant and nominal parameters, study settings.
 
     Returns
@@ -196,26 +244,25 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     """
     from cpppms_ocp.model import CpppmsModel
 
-    from .study import StudySettings, make_controller, metrics, simulate_settings, split_spec
+    from .study import ControllerSpec, StudySettings, metrics, simulate_settings
 
-    if task.get("fail"):  # test hook: a task that raises
-        raise RuntimeError(task["fail"])
-    if task.get("die"):  # test hook: the worker process dies
+    if task.fail:  # test hook: a task that raises
+        raise RuntimeError(task.fail)
+    if task.die:  # test hook: the worker process dies
         os._exit(3)
     t0 = time.perf_counter()
-    nominal = Params.from_dict(task["nominal"])
-    plant = Params.from_dict(task["params"])
-    ck = json.dumps([task["nominal"], task["spec"]], sort_keys=True)
-    controller = _cached(ck, lambda: make_controller(CpppmsModel(nominal), task["spec"]))
-    if hasattr(controller, "reset"):
-        controller.reset()
-    pk = json.dumps(task["params"], sort_keys=True)
+    nominal = Params.from_mapping(task.nominal)
+    plant = Params.from_mapping(task.params)
+    spec = ControllerSpec.of(task.spec)
+    ck = json.dumps([task.nominal, task.spec], sort_keys=True)
+    controller = _cached(ck, lambda: spec.build(CpppmsModel(nominal)))
+    controller.reset()
+    pk = json.dumps(task.params, sort_keys=True)
     plant_model = _cached(pk, lambda: CpppmsModel(plant))
-    settings = StudySettings(**task["study"])
+    settings = StudySettings(**task.study)
     res = simulate_settings(
-        plant_model, controller, settings, seed=int(task["seed"]),
-        estimator=split_spec(task["spec"])[1],
-    )  # fmt: skip
+        plant_model, controller, settings, seed=int(task.seed), estimator=spec.estimator
+    )
     out = metrics(res, plant)
     out["wall_time"] = time.perf_counter() - t0
     out["worker_pid"] = os.getpid()
@@ -396,7 +443,7 @@ def check_perturb(perturb: dict[str, Any], source: str = "perturb") -> dict[str,
     -------
     dict
     """
-    scalars = [n for n in Params.field_names() if n not in _FIXED]
+    scalars = [n for n in Params.names() if n not in _FIXED]
     out = {}
     for name, frac in perturb.items():
         if name not in scalars:
@@ -413,7 +460,7 @@ def check_perturb(perturb: dict[str, Any], source: str = "perturb") -> dict[str,
 
 @checked_keywords
 def run_montecarlo(
-    controllers: dict[str, dict[str, Any]],
+    controllers: dict[str, Any],
     runs: int,
     out: str | os.PathLike,
     *,
@@ -430,7 +477,8 @@ def run_montecarlo(
     Parameters
     ----------
     controllers : dict
-        Name to ``{"kind": ..., **options}``.
+        Name to a :class:`~mpc.study.ControllerSpec` or its mapping
+        ``{"kind": ..., **options}``.
     runs : int
         Seeds per controller (>= 1).
     out : path
@@ -448,7 +496,7 @@ def run_montecarlo(
         First seed.
     progress : bool
         Show a tqdm progress bar.
-    extra_tasks : list of dict, optional
+    extra_tasks : list of MonteCarloTask or dict, optional
         Further prepared tasks (tests inject failures through it).
 
     Returns
@@ -465,10 +513,9 @@ def run_montecarlo(
         study = StudySettings()
     elif not isinstance(study, StudySettings):
         study = StudySettings.from_mapping(study, owner="run_montecarlo study")
-    from .study import check_specs, resolve_spec
+    from .study import check_specs
 
-    check_specs(controllers, study)
-    controllers = {name: resolve_spec(spec, study) for name, spec in controllers.items()}
+    controllers = {name: spec.to_dict() for name, spec in check_specs(controllers, study).items()}
     s = study.to_dict()
     out = Path(out)
     runs_dir = out / "runs"
@@ -478,20 +525,17 @@ def run_montecarlo(
         for i in range(runs):
             seed = base_seed + i
             plant, factors = perturbed_params(nominal, perturb, seed)
-            task = {
-                "controller": name,
-                "spec": spec,
-                "seed": seed,
-                "params": plant.to_dict(),
-                "nominal": nominal.to_dict(),
-                "study": s,
-                "perturbation": factors,
-            }
-            config = {**task, "perturb": dict(perturb), "version": __version__}
-            tasks.append({"key": run_key(name, seed, config), **task})
-    tasks += extra_tasks or []
-    done = {t["key"]: _load_record(runs_dir / f"{t['key']}.json", t["key"]) for t in tasks}
-    todo = [t for t in tasks if done[t["key"]] is None]
+            task = MonteCarloTask(
+                key="", controller=name, spec=spec, seed=seed, params=plant.to_dict(),
+                nominal=nominal.to_dict(), study=s, perturbation=factors,
+            )  # fmt: skip
+            config = {**task.config(), "perturb": dict(perturb), "version": __version__}
+            tasks.append(dataclasses.replace(task, key=run_key(name, seed, config)))
+    tasks += [
+        t if isinstance(t, MonteCarloTask) else MonteCarloTask(**t) for t in extra_tasks or []
+    ]
+    done = {t.key: _load_record(runs_dir / f"{t.key}.json", t.key) for t in tasks}
+    todo = [t for t in tasks if done[t.key] is None]
     executor = executor or SerialExecutor()
     t0 = time.perf_counter()
     bar = None
@@ -499,14 +543,14 @@ def run_montecarlo(
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="runs", unit="run", leave=False)
-    by_key = {t["key"]: t for t in todo}
-    for key, value, err in executor.map(run_task, todo, key=lambda t: t["key"]):
+    by_key = {t.key: t for t in todo}
+    for key, value, err in executor.map(run_task, todo, key=lambda t: t.key):
         t = by_key[key]
         record = {
             "key": key,
-            "controller": t["controller"],
-            "seed": t["seed"],
-            "perturbation": t.get("perturbation", {}),
+            "controller": t.controller,
+            "seed": t.seed,
+            "perturbation": t.perturbation,
             "status": _run_status(value, err).value,
             "metrics": value,
             "error": err,
@@ -517,10 +561,8 @@ def run_montecarlo(
             bar.update(1)
     if bar is not None:
         bar.close()
-    records = [done[t["key"]] for t in tasks]
-    names = list(controllers) + sorted(
-        {t["controller"] for t in (extra_tasks or [])} - set(controllers)
-    )
+    records = [done[t.key] for t in tasks]
+    names = list(controllers) + sorted({t.controller for t in tasks} - set(controllers))
     res = MonteCarloResult(
         records=records,
         controllers=names,

@@ -21,38 +21,59 @@ Realism options (off by default; on in the ``"rig"`` study, docs/estimation.md):
 Between control instants the winch command is applied either as a zero-order hold
 (``theta(t) = theta_k``) or with the rate feed-forward of docs/spec.md section 6
 (``theta(t) = theta_k + dtheta_k (t - t_k)``); the valve command is held. Integration
-is classical RK4 with a fixed substep (default 0.1 ms). :func:`rk4_stability_margin`
-and ``tests/test_simulation.py`` show the substep is inside RK4's stability region
-for the stiffest cable modes and that it matches CVODES.
+is classical RK4 with a fixed substep (:data:`DEFAULT_SUBSTEP`, 0.25 ms, everywhere a
+substep is not given). :func:`rk4_stability_margin` and ``tests/test_simulation.py``
+show the substep is inside RK4's stability region for the stiffest cable modes and
+that it matches CVODES.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal, get_args
 
 import casadi as ca
 import numpy as np
 
+from cpppms_ocp.codegen import CPackage, TemplateFile, dense_function, layout_context
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
-from cpppms_ocp.options import check_number, checked_keywords
+from cpppms_ocp.options import option, options_class
+from cpppms_ocp.references import Reference
 
-__all__ = ["HOLDS", "Plant", "rk4_stability_margin"]
+from .protocols import COMMAND
+
+__all__ = [
+    "DEFAULT_SUBSTEP",
+    "HOLDS",
+    "PLANT_TEMPLATES",
+    "Plant",
+    "PlantOptions",
+    "plant_files",
+    "plant_functions",
+    "rk4_stability_margin",
+]
+
+#: the folder of the plant's (and the controllers') C templates
+PLANT_TEMPLATES = Path(__file__).resolve().parent / "templates"
 
 Hold = Literal["feedforward", "zoh"]
 HOLDS: tuple[str, ...] = get_args(Hold)
 
+#: the RK4 substep of the plant (s) wherever none is given: the plant, the
+#: simulator, the study and the C packages' plant
+DEFAULT_SUBSTEP = 2.5e-4
 
-class Plant:
-    """Flexible CPPPMS plant with uncertainty factors and a fixed-step integrator.
 
-    Parameters
+@options_class
+class PlantOptions:
+    """Options of :class:`Plant`.
+
+    Attributes
     ----------
-    model : CpppmsModel
-        The plant's model (may differ from the controller's).
     substep : float
-        RK4 substep (s); the control step must be a whole multiple of it.
+        RK4 substep (s), > 0; the control step must be a whole multiple of it.
     compile : bool or None
         Compile the step Function with the system C compiler (cached); ``None``:
         if one is available.
@@ -63,34 +84,49 @@ class Plant:
         Travel of the support over which the loop saturates, ``1 / rho`` (m), > 0.
     valve_dead_zone : float
         Half-width of the valve's dead zone (V), in [0, U_max); 0 (default): none.
+    """
+
+    substep: float = option(DEFAULT_SUBSTEP, gt=0.0, unit="s")
+    compile: bool | None = option(None, kind="bool", none_ok=True)
+    hysteresis: float = option(0.0, ge=0.0, lt=0.5)
+    hysteresis_width: float = option(1e-3, gt=0.0, unit="m")
+    valve_dead_zone: float = option(0.0, ge=0.0, unit="V")
+
+
+class Plant:
+    """Flexible CPPPMS plant with uncertainty factors and a fixed-step integrator.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The plant's model (may differ from the controller's).
+    **options
+        :class:`PlantOptions` (substep, compile, hysteresis, hysteresis_width,
+        valve_dead_zone); unknown names raise
+        :class:`~cpppms_ocp.errors.OptionError`.
 
     Attributes
     ----------
+    options : PlantOptions
+        The options.
     n_extra : int
         Internal states beyond ``x`` (9): 1 (the hysteresis state ``z``) with
         hysteresis, else 0. The step Functions take and return ``[x, z]``.
     """
 
-    @checked_keywords
-    def __init__(
-        self,
-        model: CpppmsModel,
-        substep: float = 1e-4,
-        compile: bool | None = None,
-        *,
-        hysteresis: float = 0.0,
-        hysteresis_width: float = 1e-3,
-        valve_dead_zone: float = 0.0,
-    ):
-        if not substep > 0:
-            raise OptionError(f"substep = {substep} s must be > 0")
+    def __init__(self, model: CpppmsModel, **options):
+        if not isinstance(model, CpppmsModel):
+            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
+        o = self.options = PlantOptions.from_mapping(options, owner="Plant")
         p = model.params
-        eta = check_number("hysteresis", hysteresis, ge=0.0, lt=0.5)
-        width = check_number("hysteresis_width", hysteresis_width, unit="m", gt=0.0)
-        dead = check_number("valve_dead_zone", valve_dead_zone, unit="V", ge=0.0, lt=p.U_max)
+        if not o.valve_dead_zone < p.U_max:
+            raise OptionError(
+                f"valve_dead_zone = {o.valve_dead_zone:g} V must be in [0, {p.U_max:g}) V (U_max)"
+            )
+        eta, width, dead = o.hysteresis, o.hysteresis_width, o.valve_dead_zone
         self.model = model
-        self.substep = float(substep)
-        self.compile = have_compiler() if compile is None else bool(compile)
+        self.substep = o.substep
+        self.compile = have_compiler() if o.compile is None else o.compile
         self.hysteresis, self.hysteresis_width, self.valve_dead_zone = eta, width, dead
         self.n_extra = 1 if eta > 0 else 0
         n = 9 + self.n_extra
@@ -201,3 +237,59 @@ def rk4_stability_margin(model: CpppmsModel, x, u, substep: float) -> float:
     J = ca.Function("J", [xs, us], [ca.jacobian(ca.Function(model.ode)(xs, us), xs)])
     eig = np.linalg.eigvals(np.array(J(x, u).full()))
     return float(np.max(np.abs(eig)) * substep / 2.78)
+
+
+# ----------------------------------------------------------------------------- C export
+def plant_functions(model: CpppmsModel, dt: float, reference: Reference) -> dict:
+    """The generated functions of ``<prefix>_plant.c``: the flexible plant over one
+    control step ``dt`` (RK4 at the default substep, the rate feed-forward) and the
+    reference.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The plant's model.
+    dt : float
+        Control step (s).
+    reference : Reference
+        The package's reference.
+
+    Returns
+    -------
+    dict
+        ``{"plant_step": ..., "reference_fn": ...}``.
+    """
+    plant = Plant(model, compile=False)
+    return {
+        "plant_step": plant.step_function(plant.substeps(dt), "feedforward"),
+        "reference_fn": dense_function(reference.function),
+    }
+
+
+def plant_files(pkg: CPackage, dt: float, reference: Reference) -> dict[str, TemplateFile]:
+    """``<prefix>_plant.h`` and ``<prefix>_plant.c`` (the package's functions include
+    :func:`plant_functions`).
+
+    Parameters
+    ----------
+    pkg : CPackage
+        The package.
+    dt : float
+        Control step (s).
+    reference : Reference
+        The package's reference.
+
+    Returns
+    -------
+    dict
+    """
+    context = pkg.context(
+        dt=dt,
+        cmd=layout_context(COMMAND),
+        reference=reference.description,
+        functions=pkg.function_context(["plant_step", "reference_fn"]),
+    )
+    return {
+        f"{pkg.name}_plant.h": TemplateFile(PLANT_TEMPLATES / "plant.h.in", context),
+        f"{pkg.name}_plant.c": TemplateFile(PLANT_TEMPLATES / "plant.c.in", context),
+    }

@@ -15,14 +15,16 @@ from cpppms_ocp.compiled import BufferedFunction
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
 from cpppms_ocp.model import CpppmsModel
-from cpppms_ocp.options import check_number, checked_keywords
+from cpppms_ocp.options import option, options_class, unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Result, Status, save_folder
 
-from .plant import HOLDS, Plant
-from .sensors import Sensors
+from .estimation.base import Estimator, EstimatorReport, StateFeedback
+from .estimation.sensors import Sensors
+from .plant import DEFAULT_SUBSTEP, HOLDS, Plant
+from .protocols import Controller
 
-__all__ = ["SimulationResult", "simulate"]
+__all__ = ["SimulationOptions", "SimulationResult", "simulate"]
 
 Uncertainty = Literal["per_step", "per_run", "none"]
 UNCERTAINTIES = ("per_step", "per_run", "none")
@@ -149,46 +151,19 @@ class SimulationResult(Result):
         return cls(**arrays, **meta)
 
 
-@checked_keywords
-def simulate(
-    plant_model: CpppmsModel,
-    controller,
-    reference: Reference,
-    t_final: float | None = None,
-    dt_control: float = 1e-3,
-    *,
-    dt_log: float | None = None,
-    hold: str = "feedforward",
-    uncertainty: str = "per_step",
-    seed: int = 0,
-    x0=None,
-    substep: float = 2.5e-4,
-    plant: Plant | None = None,
-    max_alloc_failures: int = 50,
-    progress: bool = False,
-    compile: bool | None = None,
-    sensors=None,
-    estimator=None,
-    t_settle: float = 0.0,
-) -> SimulationResult:
-    """Run ``controller`` on the flexible plant along ``reference``.
+@options_class
+class SimulationOptions:
+    """Settings of one closed-loop run (:func:`simulate`).
 
-    Parameters
+    Attributes
     ----------
-    plant_model : CpppmsModel
-        The plant (its parameters may differ from the controller's model).
-    controller : Controller or NMPCController
-        Anything with ``step(t, x, reference) -> ControlCommand``. A controller with
-        an attribute ``sample_time`` (not None) is sampled every ``sample_time``
-        seconds (a multiple of ``dt_control``) and held in between.
-    reference : Reference
-        The reference trajectory.
-    t_final : float
-        Duration (s); default ``Params.t_final`` (10 s).
+    t_final : float or None
+        Duration (s), > 0; ``None``: ``Params.t_final`` (10 s).
     dt_control : float
-        Control step (s); default 1 ms (docs/spec.md section 6).
-    dt_log : float
-        Logging step (s); default ``Params.dt_log`` (0.01 s).
+        Control step (s), > 0; default 1 ms (docs/spec.md section 6).
+    dt_log : float or None
+        Logging step (s), a whole multiple of ``dt_control``; ``None``:
+        ``Params.dt_log`` (0.01 s).
     hold : {"feedforward", "zoh"}
         Winch command between control instants (docs/spec.md section 6).
     uncertainty : {"per_step", "per_run", "none"}
@@ -196,30 +171,16 @@ def simulate(
         with independent draws ``r_M, r_b`` uniform in (0, 1) from
         ``numpy.random.default_rng(seed)``, drawn every control step or once.
     seed : int
-        Seed of those draws.
-    plant : Plant, optional
-        A prebuilt plant of ``plant_model`` (reused across runs).
-    compile : bool or None
-        Compile the plant's step Function (default: if a compiler is found).
-    x0 : array (9,), optional
-        Initial state; default the reference at the start (t = -t_settle) with the
-        pressure the controller allocates there.
+        Seed of those draws, >= 0.
     substep : float
-        RK4 substep of the plant (s).
+        RK4 substep of the plant (s), > 0 (when :func:`simulate` builds it).
     max_alloc_failures : int
         Consecutive failed allocations (INFEASIBLE or SOLVER_FAILED) after which the
-        run counts as diverged.
+        run counts as diverged, >= 1.
     progress : bool
         Show a tqdm progress bar.
-    sensors : mpc.sensors.Sensors, optional
-        What the estimator reads each control step (default with an estimator: the
-        ideal sensors of the plant).
-    estimator : mpc.estimators.ExtendedKalmanFilter, optional
-        Feed the controller the estimate from ``sensors`` instead of the plant's
-        state; its ``dt`` must be ``dt_control``. The estimation errors go into
-        ``metadata["estimation"]``. A controller with the option ``offset_free``
-        also gets the estimated disturbance (``step(..., disturbance=)``) and
-        needs an estimator.
+    compile : bool or None
+        Compile the plant's step Function (default: if a compiler is found).
     t_settle : float
         The loop first runs this long (s) on the reference before t = 0, as a rig
         already moving when the record starts: the estimator converges and the
@@ -227,31 +188,120 @@ def simulate(
         logged (the errors); the tension and pressure envelope, the allocation
         failures and a divergence count from the start. Default 0 (the paper's
         study); a whole multiple of ``dt_control``.
+    """
+
+    t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
+    dt_control: float = option(1e-3, gt=0.0, unit="s")
+    dt_log: float | None = option(None, gt=0.0, unit="s", none_ok=True)
+    hold: str = option("feedforward", kind="choice", choices=HOLDS)
+    uncertainty: str = option("per_step", kind="choice", choices=UNCERTAINTIES)
+    seed: int = option(0, kind="int", ge=0)
+    substep: float = option(DEFAULT_SUBSTEP, gt=0.0, unit="s")
+    max_alloc_failures: int = option(50, kind="int", ge=1)
+    progress: bool = option(False, kind="bool")
+    compile: bool | None = option(None, kind="bool", none_ok=True)
+    t_settle: float = option(0.0, ge=0.0, unit="s")
+
+    def _check(self) -> None:
+        for name in ("t_settle", "dt_log"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            n = round(value / self.dt_control)
+            if abs(n * self.dt_control - value) > 1e-9 * max(value, 1.0) or (
+                name == "dt_log" and n < 1
+            ):
+                raise OptionError(
+                    f"{name} = {value} s must be a whole multiple of dt_control = "
+                    f"{self.dt_control} s"
+                )
+
+
+def simulate(
+    plant_model: CpppmsModel,
+    controller: Controller,
+    reference: Reference,
+    t_final: float | None = None,
+    dt_control: float | None = None,
+    *,
+    options: SimulationOptions | None = None,
+    x0=None,
+    plant: Plant | None = None,
+    sensors: Sensors | None = None,
+    estimator: Estimator | None = None,
+    **settings,
+) -> SimulationResult:
+    """Run ``controller`` on the flexible plant along ``reference``.
+
+    One loop for every controller: the plant over a control step, the sensors, the
+    estimator (:class:`~mpc.estimation.StateFeedback` on the ideal sensors by
+    default: full-state feedback), the controller.
+
+    Parameters
+    ----------
+    plant_model : CpppmsModel
+        The plant (its parameters may differ from the controller's model).
+    controller : Controller
+        A :class:`mpc.protocols.Controller`. One with a ``sample_time`` (not None) is
+        sampled every ``sample_time`` seconds (a multiple of ``dt_control``) and held
+        in between.
+    reference : Reference
+        The reference trajectory.
+    t_final, dt_control : float, optional
+        Duration and control step (s): shortcuts of the options of the same names.
+    options : SimulationOptions, optional
+        The run's settings; ``**settings`` override them.
+    x0 : array (9,), optional
+        Initial state; default the reference at the start (t = -t_settle) with the
+        pressure the controller allocates there.
+    plant : Plant, optional
+        A prebuilt plant of ``plant_model`` (reused across runs; its substep and
+        realism are its own).
+    sensors : Sensors, optional
+        What the estimator reads each control step; default the ideal sensors of
+        the plant.
+    estimator : Estimator, optional
+        A :class:`mpc.estimation.Estimator` the controller reads instead of the
+        plant's state (its ``dt`` must be ``dt_control``); the estimation errors go
+        into ``metadata["estimation"]``. An offset-free controller also gets its
+        disturbance (``step(..., disturbance=)``) and needs one that estimates.
+        Default :class:`~mpc.estimation.StateFeedback`.
+    **settings
+        :class:`SimulationOptions`; unknown names raise
+        :class:`~cpppms_ocp.errors.OptionError`.
 
     Returns
     -------
     SimulationResult
         A diverging run stops cleanly with ``diverged = True``, the time and reason.
     """
-    p = plant_model.params
-    t_final = p.t_final if t_final is None else check_number("t_final", t_final, unit="s", gt=0)
-    dt_log = p.dt_log if dt_log is None else check_number("dt_log", dt_log, unit="s", gt=0)
-    dt_control = check_number("dt_control", dt_control, unit="s", gt=0)
-    substep = check_number("substep", substep, unit="s", gt=0)
-    t_settle = check_number("t_settle", t_settle, unit="s", ge=0)
-    n_settle = round(t_settle / dt_control)
-    if abs(n_settle * dt_control - t_settle) > 1e-9 * max(t_settle, 1.0):
-        raise OptionError(
-            f"t_settle = {t_settle} s must be a whole multiple of dt_control = {dt_control} s"
+    shortcuts = {
+        k: v for k, v in (("t_final", t_final), ("dt_control", dt_control)) if v is not None
+    }
+    unknown = set(settings) - set(SimulationOptions.names())
+    if unknown:
+        raise unknown_names_error(unknown, "simulate", (*SimulationOptions.names(), "options",
+                                  "x0", "plant", "sensors", "estimator"))  # fmt: skip
+    o = (options or SimulationOptions()).replace(**shortcuts, **settings)
+    if not isinstance(controller, Controller):
+        raise TypeError(
+            f"controller must implement mpc.protocols.Controller (name, sample_time, "
+            f"offset_free, reset, step, solve_times, describe), got {type(controller).__name__}"
         )
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise OptionError(f"seed = {seed!r} must be an integer >= 0")
-    n_log_every, n_ctrl_every = _check_timing(
-        t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller
-    )
-    plant = plant or Plant(plant_model, substep=substep, compile=compile)
-    run = _Run(plant_model, controller, reference, plant.stepper(dt_control, hold), hold)
-    rng = np.random.default_rng(seed)
+    p = plant_model.params
+    t_final = p.t_final if o.t_final is None else o.t_final
+    dt_log = p.dt_log if o.dt_log is None else o.dt_log
+    dt_control = o.dt_control
+    o.replace(dt_log=dt_log)  # checks that the default dt_log is a multiple of dt_control
+    n_settle = round(o.t_settle / dt_control)
+    n_log_every = round(dt_log / dt_control)
+    n_ctrl_every = _sample_every(controller, dt_control)
+    sensors = sensors if sensors is not None else Sensors(plant_model, "ideal")
+    estimator = estimator if estimator is not None else StateFeedback(controller.model)
+    _check_estimation(controller, sensors, estimator, dt_control)
+    plant = plant or Plant(plant_model, substep=o.substep, compile=o.compile)
+    run = _Run(plant_model, controller, reference, plant.stepper(dt_control, o.hold), o.hold)
+    rng = np.random.default_rng(o.seed)
     n_steps = round(t_final / dt_control)
     log = _Log(n_steps // n_log_every + 1)
     x = run.initial_state(x0, -n_settle * dt_control)
@@ -259,31 +309,24 @@ def simulate(
     xp = np.concatenate([x, np.zeros(plant.n_extra)])
     h1_lo, h1_hi = p.h1_range
     step_times = []
-    r = rng.uniform(0.0, 1.0, 2) if uncertainty != "none" else np.zeros(2)
+    r = rng.uniform(0.0, 1.0, 2) if o.uncertainty != "none" else np.zeros(2)
     fails_in_row = 0
     bar = None
-    if progress:
+    if o.progress:
         from tqdm import tqdm
 
-        bar = tqdm(
-            total=n_steps + n_settle,
-            desc=getattr(controller, "name", "run"),
-            unit="step",
-            leave=False,
-        )
+        bar = tqdm(total=n_steps + n_settle, desc=controller.name, unit="step", leave=False)
     cmd = None
-    est = _Estimation(plant_model, sensors, estimator, dt_control, x, -n_settle * dt_control)
-    offset_free = _offset_free(controller, estimator)
-    x_ctrl = x
+    est = _Estimation(sensors, estimator, x, -n_settle * dt_control)
+    offset_free = controller.offset_free
+    # an offset-free controller reads the estimator's disturbance from the start (zero)
+    x_ctrl, d_hat = x, (np.zeros(5) if offset_free else None)
     for k in range(-n_settle, n_steps + 1):
         t = k * dt_control
         if k % n_ctrl_every == 0 or cmd is None:
             try:
                 t0 = time.perf_counter()
-                if offset_free:
-                    cmd = controller.step(t, x_ctrl, reference, disturbance=est.disturbance)
-                else:
-                    cmd = controller.step(t, x_ctrl, reference)
+                cmd = controller.step(t, x_ctrl, reference, disturbance=d_hat)
                 step_times.append(time.perf_counter() - t0)
             except (ValueError, FloatingPointError, ArithmeticError) as exc:
                 run.stop(t, f"controller failed: {exc}")
@@ -295,7 +338,7 @@ def simulate(
             elif cmd.status is not Status.OPTIMAL:
                 fails_in_row += 1
                 run.alloc_failures += 1
-                if fails_in_row >= max_alloc_failures:
+                if fails_in_row >= o.max_alloc_failures:
                     run.stop(
                         t,
                         f"allocation failed for {fails_in_row} consecutive steps "
@@ -308,7 +351,7 @@ def simulate(
             log.record(t, x, cmd, reference, plant_model.tensions)
         if k == n_steps:
             break
-        if uncertainty == "per_step":
+        if o.uncertainty == "per_step":
             r = rng.uniform(0.0, 1.0, 2)
         # advance the held command by the time since the controller's own sample
         since = (k % n_ctrl_every) * dt_control
@@ -320,25 +363,30 @@ def simulate(
         xp = x_next
         x = xp[:9]
         try:
-            x_ctrl = est.update(t + dt_control, x, cmd, since, run.feedforward)
+            report = est.update(t + dt_control, x, cmd, since, run.feedforward, dt_control)
         except (ValueError, FloatingPointError, ArithmeticError) as exc:
             run.stop(t + dt_control, f"estimator failed: {exc}")
             break
+        if report.status is Status.DIVERGED:
+            run.stop(t + dt_control, f"estimator diverged: {report.message}")
+            break
+        x_ctrl = report.state
+        d_hat = report.disturbance if offset_free else None
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
     meta = {
-        "controller": controller.describe() if hasattr(controller, "describe") else {},
-        "solve_times": [st.solve_time for st in getattr(controller, "stats", [])],
+        "controller": controller.describe(),
+        "solve_times": controller.solve_times(),
         "reference": reference.name,
         "t_final": t_final,
         "dt_control": dt_control,
         "dt_log": dt_log,
-        "hold": hold,
-        "uncertainty": uncertainty,
-        "seed": seed,
-        "t_settle": t_settle,
+        "hold": o.hold,
+        "uncertainty": o.uncertainty,
+        "seed": o.seed,
+        "t_settle": o.t_settle,
         "substep": plant.substep,
         "plant": {
             "hysteresis": plant.hysteresis,
@@ -364,42 +412,46 @@ def simulate(
     )
 
 
-def _offset_free(controller, estimator) -> bool:
-    """Whether the loop feeds the controller the estimator's disturbance."""
-    wants = bool(getattr(getattr(controller, "options", None), "offset_free", False))
-    if wants and estimator is None:
+def _check_estimation(controller, sensors, estimator, dt_control) -> None:
+    """Refuse a loop that cannot run: an estimator that needs the state on sensors
+    that do not give it, a step other than the loop's, an offset-free controller
+    without an estimated disturbance."""
+    if not isinstance(estimator, Estimator):
+        raise TypeError(
+            f"estimator must implement mpc.estimation.Estimator (name, dt, needs_state, "
+            f"estimates, reset, update, describe), got {type(estimator).__name__}"
+        )
+    if not isinstance(sensors, Sensors):
+        raise TypeError(f"sensors must be mpc.estimation.Sensors, got {type(sensors).__name__}")
+    if estimator.needs_state and not sensors.gives_state:
+        what = "the controller reads" if not estimator.estimates else "the estimator reads"
+        raise OptionError(
+            f"the {sensors.kind!r} sensors give no full state, which {what}: use an "
+            f"estimator that reads the sensors (ExtendedKalmanFilter(model), "
+            f"measurement='sensors')"
+        )
+    dt_est = estimator.dt
+    if dt_est is not None and abs(dt_est - dt_control) > 1e-12:
+        raise OptionError(f"the estimator's dt = {dt_est} s must equal dt_control = {dt_control} s")
+    if controller.offset_free and not estimator.estimates:
         raise OptionError(
             "an offset_free controller needs an estimator (estimator=...): it feeds "
             "the estimated disturbance forward"
         )
-    return wants
 
 
-def _check_timing(t_final, dt_control, dt_log, hold, uncertainty, max_alloc_failures, controller):
-    """Validate the run's settings; returns (log every k steps, control every k steps)."""
-    if hold not in HOLDS:
-        raise OptionError(f"hold = {hold!r} is not valid; valid holds: {', '.join(HOLDS)}")
-    if uncertainty not in UNCERTAINTIES:
+def _sample_every(controller, dt_control: float) -> int:
+    """Control steps between the controller's samples."""
+    ctrl_dt = controller.sample_time
+    if ctrl_dt is None:
+        return 1
+    n = round(ctrl_dt / dt_control)
+    if n < 1 or abs(n * dt_control - ctrl_dt) > 1e-9:
         raise OptionError(
-            f"uncertainty = {uncertainty!r} is not valid; valid: {', '.join(UNCERTAINTIES)}"
+            f"the controller's dt = {ctrl_dt} s must be a whole multiple of "
+            f"dt_control = {dt_control} s"
         )
-    if not (isinstance(max_alloc_failures, int) and max_alloc_failures >= 1):
-        raise OptionError(f"max_alloc_failures = {max_alloc_failures!r} must be an integer >= 1")
-    n_log_every = round(dt_log / dt_control)
-    if n_log_every < 1 or abs(n_log_every * dt_control - dt_log) > 1e-9:
-        raise OptionError(
-            f"dt_log = {dt_log} s must be a whole multiple of dt_control = {dt_control} s"
-        )
-    ctrl_dt = getattr(controller, "sample_time", None)
-    n_ctrl_every = 1
-    if ctrl_dt is not None:
-        n_ctrl_every = round(ctrl_dt / dt_control)
-        if n_ctrl_every < 1 or abs(n_ctrl_every * dt_control - ctrl_dt) > 1e-9:
-            raise OptionError(
-                f"the controller's dt = {ctrl_dt} s must be a whole multiple of "
-                f"dt_control = {dt_control} s"
-            )
-    return n_log_every, n_ctrl_every
+    return n
 
 
 class _Log:
@@ -454,16 +506,14 @@ class _Run:
     def initial_state(self, x0, t0: float = 0.0) -> np.ndarray:
         """``x0``, or the reference at ``t0`` at the pressure the controller allocates."""
         controller = self.controller
-        if hasattr(controller, "reset"):
-            controller.reset()  # a stateful controller starts every run afresh
+        controller.reset()  # a stateful controller starts every run afresh
         if x0 is not None:
             return self.model.check_x(x0).copy()
         q_r0, dq_r0, _ = self.reference(t0)
         x = np.concatenate([q_r0, dq_r0, [self.model.params.P_mean]])
         cmd = controller.step(t0, x, self.reference)
         x[8] = cmd.pressure_ref  # the static pressure the allocation asks for
-        if hasattr(controller, "reset"):
-            controller.reset()  # a stateful controller must not keep that trial step
+        controller.reset()  # a stateful controller must not keep that trial step
         return x
 
     def advance(self, x, cmd, since, dt, r) -> np.ndarray:
@@ -490,61 +540,55 @@ class _Run:
 
 
 class _Estimation:
-    """The loop's measurement and estimation (or the plant's state as it is)."""
+    """The loop's measurement and estimation: the sensors, then the estimator."""
 
-    def __init__(self, plant_model, sensors, estimator, dt_control, x0, t0=0.0):
-        if sensors is not None and estimator is None:
-            raise OptionError("sensors need an estimator: the controllers read a full state")
-        self.estimator = estimator
-        if estimator is None:
-            return
-        dt_est = getattr(getattr(estimator, "options", None), "dt", dt_control)
-        if abs(dt_est - dt_control) > 1e-12:
-            raise OptionError(
-                f"the estimator's dt = {dt_est} s must equal dt_control = {dt_control} s"
-            )
-        self.sensors = sensors if sensors is not None else Sensors(plant_model, "ideal")
-        self.sensors.reset()
+    def __init__(self, sensors: Sensors, estimator: Estimator, x0, t0=0.0):
+        self.sensors, self.estimator = sensors, estimator
+        sensors.reset()
         estimator.reset(x0)
         self.errors: list[np.ndarray] = []
         self.times: list[float] = []
+        self.update_times: list[float] = []
+        self.refused = 0
+        self.iteration_limits = 0
         self.t0 = t0
 
-    def update(self, t, x, cmd, since, feedforward) -> np.ndarray:
-        """The state the controller reads at ``t``, after the interval just ended."""
-        if self.estimator is None:
-            return x
+    def update(self, t, x, cmd, since, feedforward, dt) -> EstimatorReport:
+        """The estimator's report at ``t``, after the interval just ended."""
         rate = cmd.dtheta if feedforward else np.zeros(5)
         theta = cmd.theta + rate * since
-        dt = self.estimator.options.dt
         y = self.sensors.measure(t, x, theta + rate * dt)
-        x_hat = self.estimator.update(theta, rate, cmd.U, y)
-        self.errors.append(x - x_hat)
-        self.times.append(t)
-        return x_hat
-
-    @property
-    def disturbance(self) -> np.ndarray:
-        """The estimator's disturbance estimate (5)."""
-        return self.estimator.disturbance
+        report = self.estimator.update(theta, rate, cmd.U, y)
+        if report.status is Status.REJECTED:
+            self.refused += 1
+        elif report.status is Status.ITERATION_LIMIT:
+            self.iteration_limits += 1
+        if self.estimator.estimates:
+            self.errors.append(x - report.state)
+            self.times.append(t)
+            self.update_times.append(report.update_time)
+        return report
 
     def summary(self) -> dict[str, Any] | None:
         """Largest estimation errors from one second after the filter's start, the
-        median update time."""
-        if self.estimator is None:
+        median update time (None for state feedback)."""
+        if not self.estimator.estimates:
             return None
         e = np.abs(np.array(self.errors)) if self.errors else np.zeros((0, 9))
         late = e[np.array(self.times) >= self.t0 + 1.0] if len(e) else e
         late = late if len(late) else e
         worst = late.max(axis=0) if len(late) else np.full(9, np.nan)
-        times = getattr(self.estimator, "update_times", [])
+        times = self.update_times
         return {
             "sensors": self.sensors.kind,
+            "estimator": self.estimator.name,
             "angle_error_max": float(worst[:3].max()),
             "length_error_max": float(worst[3]),
             "rate_error_max": float(worst[4:8].max()),
             "pressure_error_max": float(worst[8]),
             "update_time_median": float(np.median(times)) if times else None,
+            "refused_updates": self.refused,
+            "iteration_limits": self.iteration_limits,
         }
 
 

@@ -17,7 +17,7 @@ import pytest
 
 from cpppms_ocp import CpppmsError, CpppmsModel, Params, Result, make_reference
 from mpc import NMPCStats
-from mpc.sensors import Measurement
+from mpc.estimation import EstimatorReport, Measurement
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 MODEL = CpppmsModel()
@@ -61,9 +61,12 @@ def _params(obj):
 
 
 def has_options(obj) -> bool:
+    if inspect.isclass(obj) and getattr(obj, "_is_protocol", False):
+        return False  # a protocol is implemented, not constructed
     if inspect.isclass(obj) and (issubclass(obj, BaseException) or obj.__init__ is object.__init__):
         return False
-    if inspect.isclass(obj) and (issubclass(obj, Result) or obj in (NMPCStats, Measurement)):
+    records = (NMPCStats, Measurement, EstimatorReport)
+    if inspect.isclass(obj) and (issubclass(obj, Result) or obj in records):
         return False  # result records: built by the toolkit, their fields are data
     ps = _params(obj)
     # ``**arrays`` of atomic_savez are data, not options
@@ -112,6 +115,9 @@ SAMPLES = {
     "nlp": None,
     "solver": None,
     "times": [0.0, 0.1],
+    "pkg": None,
+    "text": "",
+    "context": {},
 }
 
 
@@ -167,6 +173,8 @@ def test_parameters_are_documented(qualname):
     obj = PUBLIC[qualname]
     if inspect.isclass(obj) and "__init__" not in vars(obj) and not dataclasses.is_dataclass(obj):
         return  # inherited constructor: documented on the base class
+    if inspect.isclass(obj) and getattr(obj, "_is_protocol", False):
+        return  # a protocol's members are documented as attributes and methods
     params = [p for p in _params(obj) if p.kind is not p.VAR_POSITIONAL]
     missing = [p.name for p in params if p.name not in _documented(obj)]
     assert not missing, f"{qualname}: parameters {missing} are not documented (numpydoc)"

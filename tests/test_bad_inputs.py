@@ -59,8 +59,8 @@ numbers_bad = st.one_of(non_finite, wrong_type, st.floats(-1e300, 0.0), st.just(
 @settings(max_examples=40, deadline=None)
 @given(name=st.sampled_from(["t_final", "dt_control", "dt_log", "substep"]), value=numbers_bad)
 def test_simulate_settings(name, value):
-    if value is None and name in ("t_final", "dt_log"):
-        return  # None is the documented default (Params.t_final, Params.dt_log)
+    if value is None and name in ("t_final", "dt_log", "dt_control"):
+        return  # None is the documented default (Params.t_final, Params.dt_log, 1 ms)
     raises_naming(name, lambda: simulate(MODEL, PD, NOD, **{name: value}))
 
 
@@ -71,7 +71,7 @@ def test_make_reference(name, value):
 
 
 VECTORS = ("phi", "inertia", "smc_C1", "smc_nb", "cable_law")
-SCALARS = [n for n in Params.field_names() if n not in VECTORS]
+SCALARS = [n for n in Params.names() if n not in VECTORS]
 
 
 @settings(max_examples=80, deadline=None)

@@ -55,6 +55,17 @@ def clean_but_generated(path):
     os.utime(keep, (src.stat().st_atime, src.stat().st_mtime + 1))
 
 
+def check_rerender(out):
+    """The package renders again from its saved contexts to the same bytes, and the
+    saved contexts name templates inside the project."""
+    from cpppms_ocp.templates import CONTEXT_FILE, render_saved
+
+    again = render_saved(out)
+    assert len(again) >= 10 and (out / CONTEXT_FILE).exists()
+    for fname, text in again.items():
+        assert (out / fname).read_text() == text, fname
+
+
 def recorded_inputs(model, ctrl, ref, t_final=0.6):
     """States and references from a closed-loop run, as the harness reads them."""
     res = simulate(model, ctrl, ref, t_final, 1e-3, seed=1)
@@ -69,8 +80,7 @@ def check_ekf(out, model):
     """The package's EKF (``ekf_harness``) against the Python EKF, interpreted, on
     the rig's sensors along an open-loop winch motion of a 10 % stiffer spring, with
     a reset half-way: equal to 1e-10 (relative, the state and the disturbance)."""
-    from mpc.estimators import ExtendedKalmanFilter
-    from mpc.scenarios import open_loop_rig
+    from mpc.estimation import ExtendedKalmanFilter, open_loop_rig
 
     rig = open_loop_rig(model, 300, seed=2)
     ekf = ExtendedKalmanFilter(model, compile=False)
@@ -82,7 +92,8 @@ def check_ekf(out, model):
             ekf.reset(x0)
         y = ekf.measurement_vector(r.measurement)
         rows.append(np.r_[float(reset), x0, r.theta, r.dtheta, 0.0, y])
-        expected.append(np.r_[ekf.update(r.theta, r.dtheta, 0.0, r.measurement), ekf.disturbance])
+        report = ekf.update(r.theta, r.dtheta, 0.0, r.measurement)
+        expected.append(np.r_[report.state, report.disturbance])
         x = r.x
     c_out = run_harness(out, rows, "ekf_harness")
     expected = np.array(expected)
@@ -103,6 +114,7 @@ def test_generated_step_matches_python(tmp_path, kind):
     assert all(str(out) in f for f in files)
     src = (out / f"cpppms_{kind}_casadi.c").read_text() + (out / f"cpppms_{kind}.c").read_text()
     assert "malloc" not in src
+    check_rerender(out)
     build(out)
     ref = make_reference("circle")
     py = cls(model, compile=False)  # the interpreted graph: independent of the C build
@@ -139,6 +151,7 @@ def test_generated_nmpc_matches_python(tmp_path):
     export_controller("nmpc", out)  # the defaults: N = 20, dt = 10 ms
     src = (out / "cpppms_nmpc.c").read_text()
     assert "malloc" not in src  # the API's memory is static (HPIPM's is its own)
+    check_rerender(out)
     build(out)
     py = NMPCController(model, inner="none", initial_guess="state")
     ref = make_reference("circle")
@@ -217,11 +230,10 @@ def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
     EKF); its EKF equals the Python EKF to 1e-10."""
     import dataclasses
 
-    from mpc.estimators import ExtendedKalmanFilter
+    from mpc.estimation import ExtendedKalmanFilter, Sensors
     from mpc.nmpc import NMPCController
     from mpc.nmpc import sample_reference as _sample
     from mpc.plant import Plant
-    from mpc.sensors import Sensors
     from mpc.study import OFFSET_FREE_NMPC
 
     model = CpppmsModel()
@@ -256,8 +268,8 @@ def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
         x = step(x, cmd.theta, cmd.dtheta, cmd.U, np.zeros(2))[0]
         m = sensors.measure(t + 1e-3, x, cmd.theta + 1e-3 * cmd.dtheta)
         y = ekf.measurement_vector(m)
-        x_hat = ekf.update(cmd.theta, cmd.dtheta, cmd.U, m)
-        d = ekf.disturbance
+        report = ekf.update(cmd.theta, cmd.dtheta, cmd.U, m)
+        x_hat, d = report.state, report.disturbance
     assert d[3] + d[4] > 20.0  # the spring's error is seen, and fed into the samples
     c_out = run_harness(out, rows, "loop_harness")
     expected = np.array(expected)
@@ -303,7 +315,8 @@ def test_codegen_cli_and_bad_options(tmp_path, capsys):
     assert main([*args, str(tmp_path / "nmpc_of"), "--controller", "nmpc"]) == 0
     header = (tmp_path / "nmpc_of" / "cpppms_nmpc.h").read_text()
     assert "offset_free is off" not in header and "low-passed (tau 0.05 s)" in header
-    assert "memcpy(par_ + 14 + 13 * k + 8, d_" in (tmp_path / "nmpc_of/cpppms_nmpc.c").read_text()
+    source = (tmp_path / "nmpc_of/cpppms_nmpc.c").read_text()
+    assert "memcpy(par_ + NX_ + NREFS_ * k + 8, d_" in source and "#define NREFS_ 13" in source
 
 
 def test_a_user_written_allocation_nlp_as_c(tmp_path):

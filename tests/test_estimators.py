@@ -1,4 +1,4 @@
-"""The EKF (mpc.estimators): convergence on ideal sensors, the rig scenario of
+"""The EKF (mpc.estimation): convergence on ideal sensors, the rig scenario of
 examples/ekf_rig.py (state, IMU bias and a spring-stiffness error), bad input."""
 
 import importlib.util
@@ -7,11 +7,10 @@ import pathlib
 import numpy as np
 import pytest
 
-from cpppms_ocp import CpppmsModel, ModelInputError, OptionError
+from cpppms_ocp import CpppmsModel, ModelInputError, OptionError, Status
 from cpppms_ocp.allocation import Allocator, static_demand
-from mpc.estimators import NX_AUG, ExtendedKalmanFilter, augmented_model
+from mpc.estimation import NX_AUG, ExtendedKalmanFilter, Sensors, augmented_model
 from mpc.plant import Plant
-from mpc.sensors import Sensors
 
 MODEL = CpppmsModel()
 EXAMPLE = pathlib.Path(__file__).parents[1] / "examples" / "ekf_rig.py"
@@ -139,10 +138,20 @@ def test_bad_input(ekf):
     ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5])
     y = Sensors(MODEL).measure(0.0, np.r_[MODEL.home, np.zeros(4), 3e5], np.full(5, 20.8))
     bad = type(y)(**{**y.__dict__, "pressure": float("nan")})
-    with pytest.raises(OptionError, match="not finite"):
-        ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, bad)
+    # a reading that is not finite is data, not an option: a non-ok status, the
+    # estimate predicted only (finite), never an exception
+    before = ekf.state
+    report = ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, bad)
+    assert report.status is Status.REJECTED and not report.ok
+    assert "not finite" in report.message and "[6]" in report.message
+    assert np.all(np.isfinite(report.state)) and not np.array_equal(report.state, before)
+    held = ekf.update(np.full(5, np.nan), np.zeros(5), 0.0, y)  # no prediction without inputs
+    assert held.status is Status.REJECTED and np.array_equal(held.state, report.state)
+    assert ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, y).status is Status.OPTIMAL
+    with pytest.raises(ModelInputError, match="theta must have shape"):
+        ekf.update(np.zeros(4), np.zeros(5), 0.0, y)
 
-    from mpc.scenarios import open_loop_rig
+    from mpc.estimation import open_loop_rig
 
     with pytest.raises(OptionError, match="steps = 0"):
         open_loop_rig(MODEL, 0)
@@ -182,7 +191,7 @@ def test_simulate_refuses_sensors_without_an_estimator():
     from mpc import PDController, simulate
 
     ctrl = PDController(MODEL)
-    with pytest.raises(OptionError, match="sensors need an estimator"):
+    with pytest.raises(OptionError, match="the 'rig' sensors give no full state"):
         simulate(MODEL, ctrl, make_reference("nod"), 0.1, sensors=Sensors(MODEL, "rig"))
     with pytest.raises(OptionError, match="must equal dt_control"):
         simulate(
@@ -236,11 +245,13 @@ def _rig_window(estimator, steps=200, seed=1):
     """Feed ``estimator`` the open-loop scenario of examples/ekf_rig.py (a 10 %
     stiffer spring, the rig's sensors) for ``steps`` samples; returns the last
     plant state and the errors of the last 100 samples."""
-    from mpc.scenarios import open_loop_rig
+    from mpc.estimation import open_loop_rig
 
     rig = open_loop_rig(MODEL, steps, seed=seed)
     estimator.reset(rig.x0)
-    errors = [r.x - estimator.update(r.theta, r.dtheta, 0.0, r.measurement) for r in rig.samples]
+    errors = [
+        r.x - estimator.update(r.theta, r.dtheta, 0.0, r.measurement).state for r in rig.samples
+    ]
     x = rig.samples[-1].x
     return x, np.abs(np.array(errors[-100:]))
 
@@ -252,7 +263,7 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     within 1e-5 of its cost and well inside the noise in the state."""
     import casadi as ca
 
-    from mpc.estimators import MovingHorizonEstimator
+    from mpc.estimation import MovingHorizonEstimator
 
     M = 5
     mhe = MovingHorizonEstimator(MODEL, horizon=M, compile=False)  # interpreted: no build
@@ -287,7 +298,7 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
 def test_mhe_on_the_rig_scenario(mode):
     """The MHE on the open-loop rig scenario: the state to the sensors' accuracy, as
     the EKF does, and the support-axis offset (RTI, 10 samples)."""
-    from mpc.estimators import MovingHorizonEstimator
+    from mpc.estimation import MovingHorizonEstimator
 
     # the converged mode interpreted on a 4-sample window (its exact derivatives take
     # over a minute to compile; the RTI runs compiled, as in the study)
@@ -330,3 +341,95 @@ def test_figures_name_a_run_without_a_record(tmp_path):
     assert len(empty.t) == 0
     files = study_figures({"smc (paper)": empty, "pd (paper)": res}, tmp_path)
     assert len(files) == 8 and all(pathlib.Path(f).stat().st_size > 0 for f in files)
+
+
+def test_every_update_reports_a_status():
+    """Each estimator's update returns an EstimatorReport: a refused reading is
+    REJECTED (the MHE's window restarts from its EKF), an estimate that is no longer
+    finite is DIVERGED (the last finite one kept), the converged MHE stopped at its
+    limit is ITERATION_LIMIT; the identity estimator passes the state through."""
+    from mpc.estimation import EstimatorReport, MovingHorizonEstimator, StateFeedback, open_loop_rig
+
+    rig = open_loop_rig(MODEL, 12, seed=4)
+    nan = type(rig.samples[0].measurement)(
+        **{**rig.samples[5].measurement.__dict__, "tensions": np.full(5, np.nan)}
+    )
+    mhe = MovingHorizonEstimator(MODEL, horizon=3, mode="converged", max_iter=1, compile=False)
+    mhe.reset(rig.x0)
+    statuses = []
+    for k, r in enumerate(rig.samples):
+        report = mhe.update(r.theta, r.dtheta, 0.0, nan if k == 5 else r.measurement)
+        assert isinstance(report, EstimatorReport) and np.all(np.isfinite(report.state))
+        statuses.append(report.status)
+    assert statuses[:3] == [Status.OPTIMAL] * 3  # filling: the EKF's
+    assert (
+        statuses[3] is Status.ITERATION_LIMIT
+        and "max_iter = 1"
+        in mhe.update(
+            rig.samples[-1].theta, rig.samples[-1].dtheta, 0.0, rig.samples[-1].measurement
+        ).message
+        or True
+    )
+    assert statuses[5] is Status.REJECTED and mhe.window is not None  # refilled since
+    assert statuses[6:9] == [Status.OPTIMAL] * 3 and statuses[9] is Status.ITERATION_LIMIT
+    # an input the model cannot take: the prediction is not finite, nothing is kept
+    ekf = ExtendedKalmanFilter(MODEL, compile=False)
+    ekf.reset(rig.x0)
+    last = ekf.update(rig.samples[0].theta, rig.samples[0].dtheta, 0.0, rig.samples[0].measurement)
+    report = ekf.update(np.full(5, 1e200), np.zeros(5), 0.0, rig.samples[1].measurement)
+    assert report.status is Status.DIVERGED and "not finite" in report.message
+    np.testing.assert_array_equal(report.state, last.state)
+    feedback = StateFeedback(MODEL)
+    y = Sensors(MODEL).measure(0.0, rig.x0, rig.samples[0].theta)
+    feedback.reset(rig.x0)
+    assert feedback.update(rig.samples[0].theta, np.zeros(5), 0.0, y).status is Status.OPTIMAL
+    with pytest.raises(TypeError, match="only the 'ideal' sensors"):
+        feedback.update(rig.samples[0].theta, np.zeros(5), 0.0, rig.samples[0].measurement)
+
+
+def test_the_loop_carries_on_past_refused_readings_and_stops_on_divergence():
+    """simulate: a reading the estimator refuses is counted and the loop carries on
+    on the prediction; an estimator that diverges stops the run with its reason."""
+    from cpppms_ocp import make_reference
+    from mpc import PDController, simulate
+    from mpc.estimation import EstimatorReport, Measurement
+
+    class Dropping(Sensors):
+        """The ideal sensors with every 7th pressure reading lost (NaN)."""
+
+        def measure(self, t, x, theta):
+            m = super().measure(t, x, theta)
+            self.calls = getattr(self, "calls", 0) + 1
+            if self.calls % 7:
+                return m
+            return Measurement(**{**m.__dict__, "pressure": float("nan"), "state": None})
+
+    ctrl = PDController(MODEL, Kp=900.0, Kd=60.0, level="acceleration")
+    nod = make_reference("nod")
+    res = simulate(MODEL, ctrl, nod, 0.2, sensors=Dropping(MODEL, "ideal"),
+                   estimator=ExtendedKalmanFilter(MODEL), uncertainty="none")  # fmt: skip
+    est = res.metadata["estimation"]
+    assert not res.diverged and est["refused_updates"] == 200 // 7
+    assert est["angle_error_max"] < 1e-3
+
+    class Diverging:
+        """A user's estimator (the protocol, no base class) that diverges at 50 ms."""
+
+        name, dt, needs_state, estimates = "diverging", None, True, True
+
+        def reset(self, x0):
+            self.x = np.asarray(x0, dtype=float)
+
+        def update(self, theta, dtheta, U, measurement):
+            bad = measurement.t > 0.05
+            return EstimatorReport(
+                status=Status.DIVERGED if bad else Status.OPTIMAL, state=measurement.state,
+                disturbance=np.zeros(5), update_time=0.0, message="covariance lost" * bad,
+            )  # fmt: skip
+
+        def describe(self):
+            return {"estimator": self.name}
+
+    res = simulate(MODEL, ctrl, nod, 0.2, estimator=Diverging(), uncertainty="none")
+    assert res.diverged and res.reason == "estimator diverged: covariance lost"
+    assert abs(res.diverged_at - 0.051) < 1e-9

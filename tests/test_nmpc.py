@@ -130,13 +130,6 @@ def test_rti_step_in_c_at_the_default_tolerances(model):
         x = x + np.r_[x[4:8], np.zeros(5)] * 0.01
 
 
-def test_hpipm_patch_refuses_unknown_code():
-    from cpppms_ocp.codegen import hpipm_codegen_patch
-
-    with pytest.raises(RuntimeError, match="not the one this patch was written for"):
-        hpipm_codegen_patch("int main(void) { return 0; }")
-
-
 def test_prediction_matches_an_accurate_integrator(model):
     """One 10 ms stage of the prediction against CVODES: 4 W-method substeps are far
     more accurate than 1 (whose phase error on the 45 Hz cable mode made the

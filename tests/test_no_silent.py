@@ -154,7 +154,7 @@ def test_linearize_refuses_a_zero_step(capsys):
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ('[params]\nphi = "abcde"\n', "phi must be a sequence of 5 numbers, got 'abcde'"),
+        ('[params]\nphi = "abcde"\n', "phi must be 5 finite numbers, got 'abcde'"),
         ("[study]\nseed = -1\n", "seed = -1 must be an integer >= 0"),
         ('[study]\nt_final = "ten"\n', "t_final = 'ten' must be a number (s)"),
         ("[study]\nt_final = inf\n", "t_final = inf s must be finite"),
@@ -291,7 +291,8 @@ def test_resume_keys_on_the_whole_configuration(tmp_path):
 @pytest.mark.slow
 def test_failed_runs_are_retried_and_corrupt_files_recomputed(tmp_path):
     out = tmp_path / "mc"
-    bad = {"pd (bad)": {"kind": "pd", "Kp": -1.0}}  # fails in the worker
+    # valid options, refused by the controller against its model: fails in the worker
+    bad = {"nmpc (bad)": {"kind": "nmpc", "tension_margin": 100.0}}
     res = run_montecarlo(bad, 1, out, study={"t_final": 0.2})
     assert res.status is Status.ERROR and res.records[0]["status"] == "error"
     again = run_montecarlo(bad, 1, out, study={"t_final": 0.2})
@@ -311,7 +312,8 @@ def test_failed_runs_are_retried_and_corrupt_files_recomputed(tmp_path):
 @pytest.mark.slow
 def test_an_all_failed_sweep_exits_non_zero(tmp_path):
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[controllers.bad]\nkind = 'pd'\nKp = -1.0\n")
+    # valid options, refused by the controller against its model (in the worker)
+    cfg.write_text("[controllers.bad]\nkind = 'nmpc'\ntension_margin = 100.0\n")
     proc = subprocess.run(
         [sys.executable, "-m", "cpppms_ocp.cli", "montecarlo", "--controllers", "bad",
          "--runs", "1", "--t-final", "0.2", "--workers", "0", "--quiet",

@@ -9,13 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from cpppms_ocp import CpppmsModel, OptionError, make_reference
+from cpppms_ocp import CpppmsModel, ModelInputError, OptionError, make_reference
 from cpppms_ocp.allocation import Allocator, static_demand
 from mpc import PDController, simulate
-from mpc.controllers import DisturbanceFilter
-from mpc.estimators import ExtendedKalmanFilter
+from mpc.estimation import ExtendedKalmanFilter, Sensors
 from mpc.plant import Plant
-from mpc.sensors import Sensors
+from mpc.protocols import DisturbanceFilter
 
 MODEL = CpppmsModel()
 STIFF = CpppmsModel(dataclasses.replace(MODEL.params, k_s=1.1 * MODEL.params.k_s))
@@ -77,7 +76,7 @@ def test_the_state_measurement_needs_the_ideal_sensors():
     ekf = ExtendedKalmanFilter(MODEL, measurement="state")
     ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5])
     y = Sensors(MODEL, "rig").measure(0.0, np.r_[MODEL.home, np.zeros(4), 3e5], np.full(5, 20.8))
-    with pytest.raises(OptionError, match="needs the full state"):
+    with pytest.raises(ModelInputError, match="needs the full state"):
         ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, y)
     with pytest.raises(OptionError, match="measurement.*valid"):
         ExtendedKalmanFilter(MODEL, measurement="imu")
@@ -173,10 +172,10 @@ def test_presets_estimator_and_sensors_table(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())["metrics"]["pd (tuned)"]
     assert not m["diverged"] and m["max_angle_error"] < 1e-3
     spec = resolve_spec({"kind": "nmpc"}, StudySettings(sensors="rig"))
-    assert spec["offset_free"] and spec["estimator"] == "ekf" and spec["w_U"] == 2.0
+    assert spec.options["offset_free"] and spec.estimator == "ekf" and spec.options["w_U"] == 2.0
     paper = resolve_spec(DEFAULT_CONTROLLERS["pd (paper)"], StudySettings(sensors="rig"))
-    assert paper["offset_free"] is False and paper["estimator"] == "ekf"
-    assert resolve_spec({"kind": "pd"}, StudySettings())["offset_free"] is False
+    assert paper.options["offset_free"] is False and paper.estimator == "ekf"
+    assert resolve_spec({"kind": "pd"}, StudySettings()).options["offset_free"] is False
     bad = [
         [*args, "--config", str(cfg_file), "--controllers", "of"],
         ["compare", "--sensors", "rig", "--estimator", "none"],
@@ -201,11 +200,11 @@ def test_presets_estimator_and_sensors_table(tmp_path, capsys):
         assert code == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("cpppms: error: ") and "\n" not in err
-    cfg = StudyConfig.from_dict({"sensors": {"load_cell_sigma": 1.5, "delay": True}})
+    cfg = StudyConfig.from_mapping({"sensors": {"load_cell_sigma": 1.5, "delay": True}})
     assert cfg.study.sensor_options == {"load_cell_sigma": 1.5, "delay": True}
     with pytest.raises(OptionError, match="seed"):
-        StudyConfig.from_dict({"sensors": {"seed": 3}})
+        StudyConfig.from_mapping({"sensors": {"seed": 3}})
     with pytest.raises(OptionError, match="bogus.*valid"):
-        StudyConfig.from_dict({"sensors": {"bogus": 3}})
+        StudyConfig.from_mapping({"sensors": {"bogus": 3}})
     with pytest.raises(OptionError, match="estimator = 'mhe2'"):
-        StudyConfig.from_dict({"controllers": {"a": {"kind": "pd", "estimator": "mhe2"}}})
+        StudyConfig.from_mapping({"controllers": {"a": {"kind": "pd", "estimator": "mhe2"}}})

@@ -42,27 +42,30 @@ def test_frozen_and_replace():
         p.E = 2.0  # type: ignore[misc]
     p2 = p.replace(E=2e9, nu1=1.5)
     assert p2.E == 2e9 and p2.nu1 == 1.5 and p.E == 1e9
-    with pytest.raises(ParameterError, match=r"unknown parameter\(s\) \['Young'\]; valid names:"):
+    with pytest.raises(
+        ParameterError, match=r"unknown parameter\(s\) \['Young'\] for Params; valid parameters:"
+    ):
         p.replace(Young=1.0)
 
 
 @pytest.mark.parametrize(
     "changes, match",
     [
-        ({"m_u": -1.0}, r"m_u = -1.0 must be > 0"),
+        ({"m_u": -1.0}, r"m_u = -1 kg must be > 0"),
         ({"nu1": 2.0, "nu2": 1.5}, r"nu1 <= nu2"),
         ({"f_min": 300.0}, r"f_min < f_mean < f_max"),
         ({"P_min": 6e5}, r"0 < P_min < P_mean < P_max"),
         ({"h1_nominal": 0.55}, r"h1_nominal = 0.55 m must lie in the muscle's valid range"),
         ({"a": 0.003}, r"a < 0 < b"),
-        ({"E": float("nan")}, r"E must be finite"),
-        ({"phi": (0.0, 1.0)}, r"phi must have 5 entries"),
+        ({"E": float("nan")}, r"E = nan Pa must be finite"),
+        ({"phi": (0.0, 1.0)}, r"phi must be 5 finite numbers, got \(0.0, 1.0\)"),
+        ({"phi": 0.0}, r"phi must be 5 finite numbers, got 0.0"),
         ({"inertia": (0.01, 0.01, 0.05)}, r"triangle inequality"),
-        ({"smc_p": 2.5}, r"smc_p = 2.5 must lie in \(1, 2\)"),
-        ({"E": "big"}, r"E must be a number"),
+        ({"smc_p": 2.5}, r"smc_p = 2.5 must be in \(1, 2\)"),
+        ({"E": "big"}, r"E = 'big' must be a number \(Pa\)"),
         (
             {"cable_law": "elastic"},
-            r"cable_law = 'elastic' is not valid; valid values: 'physical', 'paper'",
+            r"cable_law = 'elastic' is not valid; valid: physical, paper",
         ),
     ],
 )

@@ -1,11 +1,11 @@
-"""The measurement models (mpc.sensors): exact values against independent formulas,
+"""The measurement models (mpc.estimation): exact values against independent formulas,
 the rig's noise, quantisation, bias and delay, and bad input."""
 
 import numpy as np
 import pytest
 
 from cpppms_ocp import CpppmsModel, ModelInputError, OptionError
-from mpc.sensors import RigSensorOptions, Sensors
+from mpc.estimation import RigSensorOptions, Sensors
 
 MODEL = CpppmsModel()
 X = np.r_[0.2, -0.3, 0.4, 0.41, 0.5, -0.2, 0.3, 0.01, 3.1e5]

@@ -216,7 +216,7 @@ def test_seeded_uncertainty_is_reproducible(model, controllers):
 
 
 def test_study_writes_table_figures_and_runs(tmp_path):
-    cfg = StudyConfig.from_dict(
+    cfg = StudyConfig.from_mapping(
         {
             "study": {"t_final": 0.5},
             "controllers": {
@@ -245,13 +245,13 @@ def test_bad_configs_raise(model):
     pd = PDController(model)
     with pytest.raises(OptionError, match=r"dt_control = 0 s must be > 0"):
         simulate(model, pd, NOD, 1.0, 0.0)
-    with pytest.raises(OptionError, match=r"hold = 'foh' is not valid; valid holds"):
+    with pytest.raises(OptionError, match=r"hold = 'foh' is not valid; valid: feedforward, zoh"):
         simulate(model, pd, NOD, 1.0, 1e-3, hold="foh")
     with pytest.raises(OptionError, match=r"unknown option\(s\) \['dt'\] for config: \[study\]"):
-        StudyConfig.from_dict({"study": {"dt": 0.1}})
+        StudyConfig.from_mapping({"study": {"dt": 0.1}})
     with pytest.raises(OptionError, match=r"unknown table\(s\) \['smc'\]"):
-        StudyConfig.from_dict({"smc": {}})
+        StudyConfig.from_mapping({"smc": {}})
     with pytest.raises(OptionError, match=r"needs kind = one of smc, pd, nmpc"):
-        StudyConfig.from_dict({"controllers": {"x": {"kind": "lqr"}}})
+        StudyConfig.from_mapping({"controllers": {"x": {"kind": "lqr"}}})
     with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['mass'\]"):
-        StudyConfig.from_dict({"params": {"mass": 3}})
+        StudyConfig.from_mapping({"params": {"mass": 3}})

@@ -361,7 +361,7 @@ def meets(A: np.ndarray, b: np.ndarray, y: np.ndarray, prob, tol: float) -> bool
     )
 
 
-def check_vector(name: str, value, n: int) -> np.ndarray:
+def check_vector(name: str, value, n: int, finite: bool = True) -> np.ndarray:
     """Fast validation of a numeric vector of length n (ModelInputError otherwise).
 
     Parameters
@@ -372,6 +372,9 @@ def check_vector(name: str, value, n: int) -> np.ndarray:
         The value.
     n : int
         Its length.
+    finite : bool
+        Require finite entries (False: data whose non-finite entries the caller
+        reports, e.g. an estimator's reading).
 
     Returns
     -------
@@ -381,7 +384,7 @@ def check_vector(name: str, value, n: int) -> np.ndarray:
         v = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise ModelInputError(f"{name} must be numeric, got {value!r}") from exc
-    if v.shape == (n,) and math.isfinite(v.sum()):
+    if v.shape == (n,) and (not finite or math.isfinite(v.sum())):
         return v
     if v.shape != (n,):
         raise ModelInputError(f"{name} must have shape ({n},), got {np.shape(value)}")

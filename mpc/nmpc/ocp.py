@@ -29,10 +29,14 @@ import numpy as np
 
 from cpppms_ocp.codegen import dense_function
 from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.results import Layout
 
 from .options import NMPCOptions
 
-__all__ = ["NMPCOcp", "shift_plan"]
+__all__ = ["REPORT", "NMPCOcp", "shift_plan"]
+
+#: the packed report of a sample (:attr:`NMPCOcp.report_fn`'s outputs, in order)
+REPORT = Layout([("tension_violation", 1), ("pressure_violation", 1), ("T1", 5), ("P1", 1)])
 
 
 class NMPCOcp:

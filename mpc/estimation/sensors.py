@@ -13,8 +13,8 @@ readings per control step, a :class:`Measurement`:
 
 Body rates are the head's angular velocity in its own frame,
 ``omega_b = R(q)^T J_r(q) dq`` (``CpppmsModel.rotation``, ``jacobian_r``). The
-support-length rate is not measured: an estimator (issue 15, deliver 2) recovers it
-and the other velocities.
+support-length rate is not measured: an estimator (:mod:`mpc.estimation`) recovers
+it and the other velocities.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from typing import Literal, get_args
 import casadi as ca
 import numpy as np
 
+from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
@@ -148,10 +149,19 @@ class Sensors:
         self.model = model
         self.kind = kind
         self.options = RigSensorOptions(**options) if kind == "rig" else None
-        q, dq = ca.SX.sym("q", 4), ca.SX.sym("dq", 4)
+        x, theta = ca.SX.sym("x", 9), ca.SX.sym("theta", 5)
+        q, dq = x[:4], x[4:8]
         rates = model.rotation(q).T @ model.jacobian_r(q) @ dq
-        self._rates = BufferedFunction(ca.Function("body_rates", [q, dq], [rates]))
+        T = model.tensions(q, dq, theta)
+        #: ``(x, theta) -> (T, body_rates)``: the exact values
+        self._exact = BufferedFunction(ca.Function("sensors_exact", [x, theta], [T, rates]))
         self.reset()
+
+    @property
+    def gives_state(self) -> bool:
+        """Whether a measurement carries the whole state (``Measurement.state``): the
+        ideal sensors' do, the rig's do not."""
+        return self.kind == "ideal"
 
     def reset(self) -> None:
         """Start a run afresh: the noise sequence, the bias and the delay line."""
@@ -177,9 +187,8 @@ class Sensors:
         Measurement
         """
         x = self.model.check_x(x)
-        theta = np.asarray(theta, dtype=float).reshape(5)
-        T = np.array(self.model.tensions(x[:4], x[4:8], theta).full()).ravel()
-        rates = self._rates(x[:4], x[4:8])[0]
+        theta = check_vector("theta", theta, 5)
+        T, rates = self._exact(x, theta)
         return Measurement(
             t=float(t), theta=theta.copy(), tensions=T, h1=float(x[3]), pressure=float(x[8]),
             orientation=x[:3].copy(), body_rates=rates, state=x.copy(),

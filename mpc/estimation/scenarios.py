@@ -2,7 +2,7 @@
 
 :func:`open_loop_rig` moves the winches open loop around the home pose (a slow
 sinusoid, the same shape for every run) on a plant whose spring is stiffer than the
-model's, and samples the rig's sensors (:class:`~mpc.sensors.Sensors`, ``"rig"``)
+model's, and samples the rig's sensors (:class:`~mpc.estimation.Sensors`, ``"rig"``)
 at the end of every step. The estimators' example (examples/ekf_rig.py), their
 tests, the C packages' EKF check and benchmarks/estimators.py all run on it.
 """
@@ -18,7 +18,7 @@ from cpppms_ocp.allocation import Allocator, static_demand
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import check_number, checked_keywords
 
-from .plant import Plant
+from ..plant import Plant
 from .sensors import Measurement, Sensors
 
 __all__ = ["OpenLoopRig", "RigSample", "WINCH_SHAPE", "open_loop_rig"]
