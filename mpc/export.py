@@ -78,7 +78,8 @@ HARNESS_OUT = Layout(
 
 def _step_with_fallback(model: CpppmsModel, controller, name: str) -> ca.Function:
     """``controller_step(x, q_r, dq_r, ddq_r, gains, prev, d) -> (cmd, status, w, P_r)``
-    (``d`` the disturbance fed forward, :attr:`mpc.controllers.AllocatingController.step_function`)."""
+    (``d`` the disturbance fed forward,
+    :attr:`mpc.controllers.AllocatingController.step_function`)."""
     p = model.params
     prob = controller.allocator.problem
     ng = len(controller.gain_names)
