@@ -52,6 +52,7 @@ def lp(model, q, w, kind):
     return res.fun
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["max-tension", "margin"])
 def test_lp_objectives_equal_an_independent_lp(model, demands, kind):
     alloc = Allocator(model, "nlp", objective=kind)
@@ -159,6 +160,7 @@ def test_stiffness_aware_allocation_is_stiffer(model, demands):
         assert np.prod(ka) >= np.prod(kb) * (1 - 1e-9)  # it maximises the determinant
 
 
+@pytest.mark.slow
 def test_trajectory_allocation_limits_rates_and_follows_the_valve(model):
     from cpppms_ocp.allocation.trajectory import allocate_trajectory
 

@@ -18,6 +18,7 @@ def test_there_are_benchmarks():
     assert len(BENCHMARKS) >= 8
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", BENCHMARKS, ids=lambda p: p.name)
 def test_benchmark_help_runs(script):
     proc = subprocess.run(

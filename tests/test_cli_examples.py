@@ -39,6 +39,7 @@ def test_cli_bad_input_is_a_clear_error(capsys):
         main(["allocate", "--method", "simplex"])
 
 
+@pytest.mark.slow
 def test_analysis_commands(capsys, tmp_path):
     assert main(["stiffness", "--grid", "5", "4", "4"]) == 0
     assert "torsional eigen-stiffness" in capsys.readouterr().out
@@ -60,6 +61,7 @@ def test_analysis_commands(capsys, tmp_path):
     assert "statically feasible" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_run(path):
     assert run_example(path) is not None

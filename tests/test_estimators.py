@@ -203,6 +203,7 @@ def test_simulate_refuses_sensors_without_an_estimator():
         )
 
 
+@pytest.mark.slow
 def test_compare_and_montecarlo_on_rig_sensors(tmp_path, capsys):
     """``--sensors rig``: the controllers read the EKF's estimate; the table gains the
     estimation rows (absent from the ideal study), the Monte-Carlo's runs.csv keeps
@@ -256,6 +257,7 @@ def _rig_window(estimator, steps=200, seed=1):
     return x, np.abs(np.array(errors[-100:]))
 
 
+@pytest.mark.slow
 def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     """On one full window of rig data, the exact Gauss-Newton iteration
     (``"converged"``) reaches IPOPT's optimum of the window's NLP (built
@@ -294,6 +296,7 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     assert np.abs(X_rti[9:14] - X_ipopt[9:14]).max() < 0.1  # N m, N
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["rti", "converged"])
 def test_mhe_on_the_rig_scenario(mode):
     """The MHE on the open-loop rig scenario: the state to the sensors' accuracy, as
@@ -316,6 +319,7 @@ def test_mhe_on_the_rig_scenario(mode):
         MovingHorizonEstimator(MODEL, bogus=1)
 
 
+@pytest.mark.slow
 def test_figures_name_a_run_without_a_record(tmp_path):
     """A run that diverged during the settle (before t = 0, as the paper's SMC on the
     rig's sensors) has no record: the study figures name it in the legend and draw

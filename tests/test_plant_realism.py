@@ -26,6 +26,7 @@ def test_off_is_the_plain_plant():
     np.testing.assert_array_equal(step_a(*args).full(), step_b(*args).full())
 
 
+@pytest.mark.slow
 def test_hysteresis_loop_dissipates_its_defined_energy():
     """Drive the support length through +-A = +-5 mm (5x the saturation travel): z
     stays in [-1, 1] and saturates, and the work of the hysteretic support force

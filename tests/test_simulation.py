@@ -215,6 +215,7 @@ def test_seeded_uncertainty_is_reproducible(model, controllers):
     assert np.max(np.abs(a.x - c.x)) > 0
 
 
+@pytest.mark.slow
 def test_study_writes_table_figures_and_runs(tmp_path):
     cfg = StudyConfig.from_mapping(
         {

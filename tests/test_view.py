@@ -49,6 +49,7 @@ def short_run(model, tmp_path_factory):
     return folder / "pd"
 
 
+@pytest.mark.slow
 def test_an_animation_has_the_expected_frames(short_run, tmp_path):
     run = SimulationResult.load(short_run)
     files = animate_run(run, tmp_path / "a.gif", fps=20)
@@ -66,6 +67,7 @@ def test_an_animation_has_the_expected_frames(short_run, tmp_path):
             animate_run(run, tmp_path / "a.mp4")
 
 
+@pytest.mark.slow
 def test_cli_pose_and_animate(short_run, tmp_path, capsys):
     assert (
         main(["pose", "--q", "0.1", "0.3", "-0.2", "0.42", "--out", str(tmp_path / "p.png")]) == 0
