@@ -85,8 +85,9 @@ def _label(name, res):
     return f"{name} (diverged at {res.diverged_at:.2f} s)" if res.diverged else name
 
 
-def study_figures(runs: dict, out: Path) -> list[str]:
-    """Figs. 11-18 of the paper for every run, overlaid.
+def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
+    """Figs. 11-18 of the paper for every run, overlaid, and Fig. 19, the poses at
+    ``instants`` (:func:`analysis.view.poses_figure`).
 
     Parameters
     ----------
@@ -94,6 +95,8 @@ def study_figures(runs: dict, out: Path) -> list[str]:
         Label to a run (:class:`~cpppms_ocp.results.RunRecord`).
     out : Path
         Output folder.
+    instants : sequence of float, optional
+        The instants of Fig. 19 (s); default the paper's.
 
     Returns
     -------
@@ -193,6 +196,11 @@ def study_figures(runs: dict, out: Path) -> list[str]:
     )
     files += series(17, "muscle pressure", lambda r: r.pressure, ["P (Pa)"], "fig17_pressure")
     files += series(18, "valve voltage", lambda r: r.U, ["U_p (V)"], "fig18_valve_voltage")
+    from .view import PAPER_INSTANTS, poses_figure
+
+    files += poses_figure(
+        runs, out / "fig19_poses.png", instants=PAPER_INSTANTS if instants is None else instants
+    )
     return files
 
 

@@ -15,11 +15,12 @@ import math
 import os
 import shutil
 import subprocess
+import textwrap
 from pathlib import Path
 
 import matplotlib
 import numpy as np
-from matplotlib import cm, colors
+from matplotlib import cm, colors, ticker
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -30,7 +31,14 @@ from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.results import RunRecord
 
-__all__ = ["ANIMATION_FORMATS", "PlatformView", "animate_run", "pose_figure"]
+__all__ = [
+    "ANIMATION_FORMATS",
+    "PAPER_INSTANTS",
+    "PlatformView",
+    "animate_run",
+    "pose_figure",
+    "poses_figure",
+]
 
 #: file suffixes :func:`animate_run` writes (mp4 needs ffmpeg on the PATH)
 ANIMATION_FORMATS = (".gif", ".mp4")
@@ -48,18 +56,25 @@ class PlatformView:
         Figure size in inches.
     dpi : int
         Resolution of the rendered frames.
+    ax : Axes3D, optional
+        Draw into these axes of an existing figure (a panel of a grid) instead of a
+        figure of its own; the figure then carries the colour bars.
     """
 
-    def __init__(self, model: CpppmsModel, figsize=(6.4, 5.2), dpi: int = 90):
+    def __init__(self, model: CpppmsModel, figsize=(6.4, 5.2), dpi: int = 90, *, ax=None):
         if not isinstance(model, CpppmsModel):
             raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
         self.model = model
         p = model.params
         self.tension_norm = colors.Normalize(p.f_min, p.f_max)
         self.pressure_norm = colors.Normalize(p.P_min, p.P_max)
-        self.fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
-        self.canvas = FigureCanvasAgg(self.fig)
-        self.ax = self.fig.add_subplot(projection="3d")
+        if ax is None:
+            self.fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
+            self.canvas = FigureCanvasAgg(self.fig)
+            self.ax = self.fig.add_subplot(projection="3d")
+        else:
+            self.fig, self.ax, self.canvas = ax.figure, ax, None
+        self._colorbars = ax is None
         # polygon orders: the exits by phi, the attachments by psi
         self._order_A = np.argsort(np.mod(np.array(p.phi), 2 * math.pi))
         self._order = np.argsort(np.mod(np.array(p.psi), 2 * math.pi))
@@ -117,10 +132,18 @@ class PlatformView:
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
+        if self._colorbars:
+            self.colorbars(ax)
+
+    def colorbars(self, ax, shrink: float = 0.55, location: str = "right") -> None:
+        """The tension and pressure colour bars beside ``ax`` (one axes or a list)."""
         sm_T = cm.ScalarMappable(self.tension_norm, TENSION_CMAP)
         sm_P = cm.ScalarMappable(self.pressure_norm, PRESSURE_CMAP)
-        self.fig.colorbar(sm_T, ax=ax, shrink=0.55, pad=0.02, label="cable tension (N)")
-        self.fig.colorbar(sm_P, ax=ax, shrink=0.55, pad=0.08, label="muscle pressure (Pa)")
+        kw = {"ax": ax, "shrink": shrink, "location": location}
+        self.fig.colorbar(sm_T, pad=0.02, label="cable tension (N)", **kw)
+        bar = self.fig.colorbar(sm_P, pad=0.08, label="muscle pressure (kPa)", **kw)
+        bar.formatter = ticker.FuncFormatter(lambda v, _: f"{v / 1e3:.0f}")
+        bar.update_ticks()
 
     def draw(self, q, tensions=None, pressure=None, q_ref=None, text: str = "") -> None:
         """Put the platform at ``q``.
@@ -164,7 +187,10 @@ class PlatformView:
         return np.array([np.array(line.get_data_3d()).T for line in self.cables])
 
     def render(self) -> np.ndarray:
-        """The current drawing as an RGB image (H, W, 3) of uint8."""
+        """The current drawing as an RGB image (H, W, 3) of uint8 (a view with a
+        figure of its own)."""
+        if self.canvas is None:
+            raise TypeError("a view drawn into another figure's axes renders with that figure")
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 
@@ -222,6 +248,106 @@ def pose_figure(model: CpppmsModel, q, out, *, tensions=None, pressure=None) -> 
     view.fig.savefig(buf, format=out.suffix[1:])
     atomic_write_bytes(out, buf.getvalue())
     return [str(out)]
+
+
+#: the paper's Fig. 19: the instants its poses are drawn at (s)
+PAPER_INSTANTS = (1.6, 3.3, 6.6, 8.3)
+
+
+@checked_keywords
+def poses_figure(
+    runs: dict, out, *, instants=PAPER_INSTANTS, model: CpppmsModel | None = None
+) -> list[str]:
+    """Fig. 19 of the paper: the platform's poses at a few instants of each run, one
+    row per run and one column per instant, each panel as the 3-D view draws it
+    (cables coloured by tension, the support by pressure, the reference as a grey
+    ghost). A run that diverged before an instant, or whose record ends before it,
+    is named in that panel, not drawn.
+
+    The PNG carries the instants drawn in its ``Description`` text chunk
+    (``"instants (s): 1.6, 3.3, 6.6, 8.3"``).
+
+    Parameters
+    ----------
+    runs : dict
+        Label to a run (:class:`~cpppms_ocp.results.RunRecord`).
+    out : path-like
+        ``.png`` file.
+    instants : sequence of float
+        Times of the columns (s), >= 0, increasing; default the paper's.
+    model : CpppmsModel, optional
+        The platform; default the first run's plant parameters.
+
+    Returns
+    -------
+    list of str
+        The file written.
+    """
+    out = Path(out)
+    if out.suffix != ".png":
+        raise OptionError(f"out = {str(out)!r} must end in .png")
+    bad = [name for name, run in runs.items() if not isinstance(run, RunRecord)]
+    if bad or not runs:
+        raise TypeError(f"runs must map names to run records (RunRecord); not records: {bad}")
+    times = np.asarray(instants, dtype=float).reshape(-1)
+    if times.size == 0 or not np.all(np.isfinite(times)) or np.any(times < 0):
+        raise OptionError(f"instants = {list(instants)} s must be finite times >= 0")
+    if np.any(np.diff(times) <= 0):
+        raise OptionError(f"instants = {times.tolist()} s must increase")
+    if model is None:
+        from cpppms_ocp.params import Params
+
+        params = next(iter(runs.values())).metadata.get("params")
+        model = CpppmsModel(Params.from_mapping(params) if params else Params())
+    nr, nc = len(runs), len(times)
+    fig = Figure(figsize=(3.3 * nc, 3.0 * nr + 1.2), dpi=100, layout="constrained")
+    canvas = FigureCanvasAgg(fig)
+    axes = [[fig.add_subplot(nr, nc, i * nc + j + 1, projection="3d") for j in range(nc)]
+            for i in range(nr)]  # fmt: skip
+    view = None
+    for i, (name, run) in enumerate(runs.items()):
+        for j, t in enumerate(times):
+            ax = axes[i][j]
+            title = f"{name}, t = {t:g} s"
+            note = _pose_note(run, t)
+            if note:
+                ax.set_axis_off()
+                ax.text2D(0.5, 0.5, f"{name}:\n{note}", transform=ax.transAxes, ha="center",
+                          va="center", fontsize=9, color="firebrick", wrap=True)  # fmt: skip
+                ax.set_title(title, fontsize=9)
+                continue
+            k = int(np.argmin(np.abs(run.t - t)))
+            view = PlatformView(model, ax=ax)
+            view.draw(run.q[k], run.tensions[k], float(run.pressure[k]), q_ref=run.q_r[k])
+            err = float(np.max(np.abs(run.q[k, :3] - run.q_r[k, :3])))
+            ax.set_title(f"{title}\nangle error {err:.1e} rad", fontsize=9)
+            ax.view_init(elev=20, azim=-60)
+            ax.set_xticklabels([])
+            ax.set_yticklabels([])
+            ax.set_zticklabels([])
+            ax.set_xlabel("")
+            ax.set_ylabel("")
+            ax.set_zlabel("")
+    if view is not None:
+        view.colorbars([a for row in axes for a in row], shrink=0.35, location="bottom")
+    fig.suptitle("Fig. 19: poses at the instants (grey dashes: the reference)", fontsize=10)
+    buf = io.BytesIO()
+    canvas.print_png(
+        buf, metadata={"Description": "instants (s): " + ", ".join(f"{t:g}" for t in times)}
+    )
+    atomic_write_bytes(out, buf.getvalue())
+    return [str(out)]
+
+
+def _pose_note(run, t: float) -> str:
+    """Why ``run`` has no pose at ``t`` ('' if it has one)."""
+    if run.diverged and run.diverged_at is not None and run.diverged_at <= t:
+        reason = textwrap.fill(run.reason, 34)
+        return f"diverged at t = {run.diverged_at:.2f} s\n{reason}"
+    if len(run.t) == 0 or t > run.t[-1] + 1e-9:
+        end = f"{run.t[-1]:g} s" if len(run.t) else "no record"
+        return f"no pose: the record ends at {end}" if len(run.t) else "no record"
+    return ""
 
 
 @checked_keywords

@@ -301,8 +301,10 @@ class CPackage:
     patch : callable, optional
         Applied to the generated source after :func:`patch_generated_c`.
     file : str, optional
-        Stem of the generated files; default ``<name>_casadi`` (a package may
-        generate its functions into several files).
+        Stem of the generated files; default ``<name>_casadi``.
+    groups : mapping of str to sequence of str, optional
+        Further generated files: stem to the roles generated into it (the others go
+        to ``file``). Separate files compile in parallel (``make -j``).
     """
 
     @checked_keywords
@@ -314,12 +316,22 @@ class CPackage:
         casadi_int: str | None = None,
         patch: Callable[[str], str] | None = None,
         file: str | None = None,
+        groups: Mapping[str, Sequence[str]] | None = None,
     ):
         self.name = check_prefix(name)
         self.file = check_prefix(file or f"{name}_casadi")
         self.functions = {
             role: renamed_function(f, f"{name}_{role}") for role, f in functions.items()
         }
+        #: the stem of the generated file of each role
+        self.file_of = dict.fromkeys(self.functions, self.file)
+        for stem, roles in (groups or {}).items():
+            unknown = [r for r in roles if r not in self.functions]
+            if unknown:
+                raise KeyError(f"groups: no function(s) {unknown} to put in {stem}")
+            self.file_of.update(dict.fromkeys(roles, check_prefix(stem)))
+        #: the generated files' stems, the default first
+        self.files = tuple(dict.fromkeys([self.file, *self.file_of.values()]))
         self.sizes = {
             role: (f.sz_arg(), f.sz_res(), f.sz_iw(), f.sz_w())
             for role, f in self.functions.items()
@@ -354,41 +366,48 @@ class CPackage:
             for r in roles
         ]
 
-    def context(self, **extra) -> dict:
+    def context(self, *, roles: Sequence[str] = (), **extra) -> dict:
         """The context every file of the package starts from: ``prefix``, ``PREFIX``
-        (upper case), ``casadi_header`` and ``cflags``, and ``extra``."""
+        (upper case), ``casadi_header`` (the header of the generated file of
+        ``roles``, default the main one) and ``cflags``, and ``extra``."""
+        stems = {self.file_of[r] for r in roles} or {self.file}
+        if len(stems) > 1:
+            raise ValueError(f"roles {list(roles)} are generated into several files {stems}")
         return {
             "prefix": self.name,
             "PREFIX": self.name.upper(),
-            "casadi_header": f"{self.file}.h",
+            "casadi_header": f"{stems.pop()}.h",
             "cflags": CFLAGS,
             **extra,
         }
 
     def generate(self, out: Path) -> list[str]:
-        """Write ``<file>.c`` and ``.h`` into ``out``; returns the files."""
+        """Write every generated file (``<stem>.c`` and ``.h``) into ``out``; returns
+        the files."""
         opts = {"with_header": True}
         if self._casadi_int:
             opts["casadi_int"] = self._casadi_int
-        cg = ca.CodeGenerator(f"{self.file}.c", opts)
-        for f in self.functions.values():
-            cg.add(f)
-        tmp = out / ".gen"
-        tmp.mkdir(exist_ok=True)
-        try:
-            cg.generate(str(tmp) + "/")
-            src = (tmp / f"{self.file}.c").read_text()
-            header = (tmp / f"{self.file}.h").read_text()
-        finally:
-            shutil.rmtree(tmp)
-        if self._patch is not None:
-            src = self._patch(src)
-        src = patch_generated_c(src)
         files = []
-        for suffix, text in (("c", src), ("h", header)):
-            path = out / f"{self.file}.{suffix}"
-            atomic_write_text(path, text)
-            files.append(str(path))
+        for stem in self.files:
+            cg = ca.CodeGenerator(f"{stem}.c", opts)
+            for role, f in self.functions.items():
+                if self.file_of[role] == stem:
+                    cg.add(f)
+            tmp = out / ".gen"
+            tmp.mkdir(exist_ok=True)
+            try:
+                cg.generate(str(tmp) + "/")
+                src = (tmp / f"{stem}.c").read_text()
+                header = (tmp / f"{stem}.h").read_text()
+            finally:
+                shutil.rmtree(tmp)
+            if self._patch is not None:
+                src = self._patch(src)
+            src = patch_generated_c(src)
+            for suffix, text in (("c", src), ("h", header)):
+                path = out / f"{stem}.{suffix}"
+                atomic_write_text(path, text)
+                files.append(str(path))
         return files
 
     @staticmethod
@@ -425,8 +444,8 @@ class CPackage:
 def makefile_context(pkg: CPackage, *, programs: Sequence[tuple[str, str]],
                      objects: Sequence[str] = (), hpipm: bool = False) -> dict:  # fmt: skip
     """The context of ``Makefile.in``: ``make`` builds ``programs`` (``(program,
-    source stem)``) from the package's library objects (``<name>``,
-    ``<name>_casadi`` and ``objects``) with warnings as errors; ``hpipm`` links
+    source stem)``) from the package's library objects (``<name>``, its generated
+    files and ``objects``) with warnings as errors; ``hpipm`` links
     HPIPM and BLASFEO (the copies of :func:`bundle_hpipm` in ``lib/`` and
     ``include/``, found at run time through ``$ORIGIN/lib``; ``make HPIPM_DIR=/path``
     takes a user's build instead, copied in first).
@@ -446,7 +465,7 @@ def makefile_context(pkg: CPackage, *, programs: Sequence[tuple[str, str]],
     -------
     dict
     """
-    stems = (pkg.name, pkg.file, *objects)
+    stems = (pkg.name, *pkg.files, *objects)
     return pkg.context(
         hpipm=hpipm,
         objects=" ".join(f"{s}.o" for s in stems),

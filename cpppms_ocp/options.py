@@ -79,7 +79,7 @@ def option(
     gt, ge, lt, le : float, optional
         Bounds of a numeric option (each element of a vector).
     size : int, optional
-        Length of a ``"vector"``.
+        Length of a ``"vector"`` (None: any length >= 1, no broadcast).
     none_ok : bool
         ``None`` is a valid value (meaning: a default resolved later).
     broadcast : bool
@@ -208,10 +208,13 @@ def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
         return value
     # vector
     n = meta["size"]
-    broadcast = meta.get("broadcast", True)
-    want = f"a number or {n} finite numbers" if broadcast else f"{n} finite numbers"
-    if isinstance(value, numbers.Real) and not isinstance(value, bool) and broadcast:
-        items = [float(value)] * n
+    broadcast = meta.get("broadcast", True) and n is not None
+    if n is None:
+        want = "one or more finite numbers"
+    else:
+        want = f"a number or {n} finite numbers" if broadcast else f"{n} finite numbers"
+    if isinstance(value, numbers.Real) and not isinstance(value, bool) and (broadcast or n is None):
+        items = [float(value)] * (n or 1)
     else:
         try:
             if isinstance(value, (str, bytes)) or any(isinstance(v, (bool, str)) for v in value):
@@ -221,7 +224,9 @@ def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
             raise OptionError(f"{name} must be {want}, got {value!r}") from exc
         if len(items) == 1 and broadcast:
             items = items * n
-    if len(items) != n or not all(math.isfinite(v) for v in items):
+    if (len(items) != n if n is not None else not items) or not all(
+        math.isfinite(v) for v in items
+    ):
         raise OptionError(f"{name} must be {want}, got {value!r}")
     for v in items:
         err = _bound_error(name, v, meta)

@@ -57,8 +57,8 @@ from cpppms_ocp.results import Layout
 
 from .controllers import STEP, PDController, SlidingModeController
 from .estimation.ekf import ExtendedKalmanFilter
-from .estimation.export import ekf_bench_context, ekf_files, ekf_functions
-from .plant import PLANT_TEMPLATES, plant_files, plant_functions
+from .estimation.export import ekf_bench_context, ekf_files, ekf_functions, ekf_group
+from .plant import PLANT_TEMPLATES, plant_files, plant_functions, plant_group
 from .protocols import COMMAND
 from .registry import CONTROLLER_KINDS
 
@@ -207,6 +207,7 @@ def export_controller(
             **plant_functions(model, dt, reference),
         },
         casadi_int="long long int",
+        groups={**ekf_group(name), **plant_group(name)},
     )
     o = ctrl.options
     note = (
@@ -226,6 +227,9 @@ def export_controller(
         offset_free=o.offset_free,
         offset_free_note=note,
         reference=reference.description,
+        library=", ".join(
+            f"`{s}.c`" for s in (name, f"{name}_ekf", *pkg.files) if not s.endswith("_plant_casadi")
+        ),  # fmt: skip
         P_mean=model.params.P_mean,
         functions=pkg.function_context(roles),
     )

@@ -52,6 +52,7 @@ __all__ = [
     "PlantOptions",
     "plant_files",
     "plant_functions",
+    "plant_group",
     "rk4_stability_margin",
 ]
 
@@ -266,6 +267,23 @@ def plant_functions(model: CpppmsModel, dt: float, reference: Reference) -> dict
     }
 
 
+def plant_group(prefix: str) -> dict[str, tuple[str, ...]]:
+    """The generated file of the plant's and the reference's functions
+    (``CPackage(groups=...)``).
+
+    Parameters
+    ----------
+    prefix : str
+        The package's prefix.
+
+    Returns
+    -------
+    dict
+        ``{"<prefix>_plant_casadi": ("plant_step", "reference_fn")}``.
+    """
+    return {f"{prefix}_plant_casadi": ("plant_step", "reference_fn")}
+
+
 def plant_files(pkg: CPackage, dt: float, reference: Reference) -> dict[str, TemplateFile]:
     """``<prefix>_plant.h`` and ``<prefix>_plant.c`` (the package's functions include
     :func:`plant_functions`).
@@ -284,6 +302,7 @@ def plant_files(pkg: CPackage, dt: float, reference: Reference) -> dict[str, Tem
     dict
     """
     context = pkg.context(
+        roles=("plant_step", "reference_fn"),
         dt=dt,
         cmd=layout_context(COMMAND),
         reference=reference.description,

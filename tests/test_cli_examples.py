@@ -65,3 +65,24 @@ def test_analysis_commands(capsys, tmp_path):
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_run(path):
     assert run_example(path) is not None
+
+
+def test_the_cli_offers_what_the_registries_hold():
+    """The parser's choices (literal, so that ``cpppms --help`` imports no controller)
+    are the registries' keys: the controller kinds, the estimators, the sensors."""
+    from cpppms_ocp.cli import build_parser
+    from mpc.estimation import SENSOR_KINDS
+    from mpc.registry import CONTROLLER_KINDS
+    from mpc.study import ESTIMATORS
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices
+    choices = {
+        (cmd, a.dest): tuple(a.choices)
+        for cmd, p in sub.items()
+        for a in p._actions
+        if a.choices is not None
+    }
+    assert choices[("codegen", "controller")] == tuple(CONTROLLER_KINDS)
+    for cmd in ("compare", "montecarlo"):
+        assert choices[(cmd, "estimator")] == ESTIMATORS
+        assert choices[(cmd, "sensors")] == SENSOR_KINDS

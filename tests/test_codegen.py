@@ -22,7 +22,7 @@ pytestmark = [
 
 
 def build(path):
-    proc = subprocess.run(["make", "-C", str(path)], capture_output=True, text=True)
+    proc = subprocess.run(["make", "-j2", "-C", str(path)], capture_output=True, text=True)
     if proc.returncode != 0:
         pytest.fail(f"generated C failed to compile:\n{proc.stdout}\n{proc.stderr}")
     assert "warning" not in proc.stderr.lower(), proc.stderr
@@ -46,13 +46,14 @@ def clean_but_generated(path):
     """``make clean``, but keep the object of the CasADi-generated functions: it
     includes nothing of HPIPM or BLASFEO and takes most of the build's time (the
     relocation checks rebuild everything that does)."""
-    keep = path / "cpppms_nmpc_casadi.o"
-    saved = keep.read_bytes()
+    saved = {o: o.read_bytes() for o in path.glob("*_casadi.o")}
+    assert len(saved) == 3  # the NMPC's, the EKF's and the plant's generated files
     subprocess.run(["make", "-C", str(path), "clean"], check=True, capture_output=True)
-    keep.write_bytes(saved)
-    # not older than its source: make keeps it
-    src = path / "cpppms_nmpc_casadi.c"
-    os.utime(keep, (src.stat().st_atime, src.stat().st_mtime + 1))
+    for keep, data in saved.items():
+        keep.write_bytes(data)
+        # not older than its source: make keeps it
+        src = keep.with_suffix(".c")
+        os.utime(keep, (src.stat().st_atime, src.stat().st_mtime + 1))
 
 
 def check_rerender(out):
@@ -112,8 +113,9 @@ def test_generated_step_matches_python(tmp_path, kind):
     files = export_controller(kind, out)
     assert (out / "Makefile").exists() and (out / f"cpppms_{kind}.h").exists()
     assert all(str(out) in f for f in files)
-    src = (out / f"cpppms_{kind}_casadi.c").read_text() + (out / f"cpppms_{kind}.c").read_text()
-    assert "malloc" not in src
+    # static memory: nothing but the benchmark's timing allocates
+    src = "".join(f.read_text() for f in out.glob("*.c") if f.name != "bench.c")
+    assert "malloc" not in src and len(list(out.glob("*_casadi.c"))) == 3
     check_rerender(out)
     build(out)
     ref = make_reference("circle")
@@ -209,7 +211,9 @@ def test_generated_nmpc_matches_python(tmp_path):
             shutil.copy(header, user / "include" / kind / "include" / header.name)
     (moved / "lib" / "libhpipm.so").unlink()  # the package's own copy is replaced
     clean_but_generated(moved)
-    subprocess.run(["make", "-C", str(moved), f"HPIPM_DIR={user}"], check=True, capture_output=True)
+    subprocess.run(
+        ["make", "-j2", "-C", str(moved), f"HPIPM_DIR={user}"], check=True, capture_output=True
+    )
     assert (moved / "lib" / "libhpipm.so").exists()
     assert (moved / "lib" / ".user-hpipm").read_text().strip() == str(user)
     bench = subprocess.run([str(moved / "bench"), "20"], capture_output=True, text=True)

@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cpppms_ocp import OptionError
+from cpppms_ocp import CpppmsModel, OptionError
 from cpppms_ocp.references import make_reference
 from mpc import (
     PDController,
@@ -219,7 +219,7 @@ def test_seeded_uncertainty_is_reproducible(model, controllers):
 def test_study_writes_table_figures_and_runs(tmp_path):
     cfg = StudyConfig.from_mapping(
         {
-            "study": {"t_final": 0.5},
+            "study": {"t_final": 0.5, "pose_instants": [0.1, 0.25, 0.4, 0.45]},
             "controllers": {
                 "smc (tuned)": DEFAULT_CONTROLLERS["smc (tuned)"],
                 "pd (tuned)": DEFAULT_CONTROLLERS["pd (tuned)"],
@@ -231,6 +231,45 @@ def test_study_writes_table_figures_and_runs(tmp_path):
     assert (tmp_path / "fig12_angle_errors.png").stat().st_size > 1000
     assert len(list((tmp_path / "runs").glob("*.npz"))) == 2
     assert "(e_s - e_p)/e_p" in res.markdown()
+    # Fig. 19: the poses at the configured instants, in the files the study lists
+    from PIL import Image
+
+    fig19 = tmp_path / "fig19_poses.png"
+    assert str(fig19) in res.files
+    with Image.open(fig19) as image:
+        assert image.size[0] > 1000 and image.text["Description"] == (
+            "instants (s): 0.1, 0.25, 0.4, 0.45"
+        )
+
+
+def test_fig19_draws_the_instants_and_names_a_diverged_run(tmp_path):
+    """Fig. 19 (analysis.view.poses_figure): one panel per run and instant; a run
+    that diverged before an instant, or whose record ended, is named there, not
+    drawn; bad instants are refused."""
+    import dataclasses
+
+    from PIL import Image
+
+    from analysis.view import PAPER_INSTANTS, poses_figure
+
+    run = simulate(model := CpppmsModel(), PDController(model), NOD, 0.2, 1e-2)
+    stopped = dataclasses.replace(run, diverged=True, diverged_at=0.1, reason="test")
+    out = tmp_path / "f19.png"
+    assert poses_figure({"pd": run, "stopped": stopped}, out, instants=(0.05, 0.15, 1.0)) == [
+        str(out)
+    ]
+    with Image.open(out) as image:
+        assert image.text["Description"] == "instants (s): 0.05, 0.15, 1"
+    assert PAPER_INSTANTS == (1.6, 3.3, 6.6, 8.3)  # the paper's Fig. 19
+    for bad, match in (([], "finite times"), ([0.2, 0.1], "must increase"), ([-1.0], ">= 0")):
+        with pytest.raises(OptionError, match=match):
+            poses_figure({"pd": run}, out, instants=bad)
+    with pytest.raises(OptionError, match="must end in .png"):
+        poses_figure({"pd": run}, tmp_path / "f.gif")
+    with pytest.raises(TypeError, match="run records"):
+        poses_figure({"pd": "not a run"}, out)
+    with pytest.raises(OptionError, match="pose_instants = \\[0.2, 0.1\\] s must increase"):
+        StudyConfig.from_mapping({"study": {"pose_instants": [0.2, 0.1]}})
 
 
 # ------------------------------------------------------------------ bad configs

@@ -29,7 +29,7 @@ from .model import NX_AUG
 from .sensors import Sensors
 
 __all__ = ["EKF_ROW", "TEMPLATES", "bench_measurement", "ekf_bench_context", "ekf_files",
-           "ekf_functions"]  # fmt: skip
+           "ekf_functions", "ekf_group"]  # fmt: skip
 
 #: the folder of the EKF's templates
 TEMPLATES = Path(__file__).resolve().parent / "templates"
@@ -58,6 +58,23 @@ def ekf_functions(ekf: ExtendedKalmanFilter) -> dict[str, ca.Function]:
     return {"ekf_step": ekf.step_function, "ekf_disturbance": ekf.disturbance_function}
 
 
+def ekf_group(prefix: str) -> dict[str, tuple[str, ...]]:
+    """The generated file of the EKF's functions (``CPackage(groups=...)``): they
+    compile apart from the controller's, in parallel with ``make -j``.
+
+    Parameters
+    ----------
+    prefix : str
+        The package's prefix.
+
+    Returns
+    -------
+    dict
+        ``{"<prefix>_ekf_casadi": ("ekf_step", "ekf_disturbance")}``.
+    """
+    return {f"{prefix}_ekf_casadi": ("ekf_step", "ekf_disturbance")}
+
+
 def ekf_files(pkg: CPackage, ekf: ExtendedKalmanFilter, tau: float) -> dict[str, TemplateFile]:
     """The EKF's files of a package: ``<prefix>_ekf.h``, ``<prefix>_ekf.c`` and the
     harness ``ekf_main.c``.
@@ -79,6 +96,7 @@ def ekf_files(pkg: CPackage, ekf: ExtendedKalmanFilter, tau: float) -> dict[str,
     """
     dt = ekf.options.dt
     context = pkg.context(
+        roles=("ekf_step", "ekf_disturbance"),
         nxi=NX_AUG,
         ny=ekf.n_y,
         dt=dt,

@@ -58,8 +58,8 @@ from cpppms_ocp.references import make_reference
 from cpppms_ocp.results import Layout
 
 from ..estimation.ekf import ExtendedKalmanFilter
-from ..estimation.export import ekf_bench_context, ekf_files, ekf_functions
-from ..plant import plant_files, plant_functions
+from ..estimation.export import ekf_bench_context, ekf_files, ekf_functions, ekf_group
+from ..plant import plant_files, plant_functions, plant_group
 from ..protocols import COMMAND
 from .controller import NMPCController
 from .native import TEMPLATES, rti_files, rti_functions
@@ -128,6 +128,7 @@ def export_nmpc(
             **plant_functions(model, dt, reference),
             **ekf_functions(ekf),
         },
+        groups={**ekf_group(name), **plant_group(name)},
     )
     o, p = ctrl.options, model.params
     api = pkg.context(

@@ -282,7 +282,7 @@ def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[st
     if figures:
         from analysis.plots import study_figures
 
-        files += study_figures(result.runs, out)
+        files += study_figures(result.runs, out, instants=result.config.study.pose_instants)
     return files
 
 

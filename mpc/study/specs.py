@@ -289,6 +289,9 @@ class StudySettings:
     valve_dead_zone : float or None
         The plant valve's dead zone (V); ``None``: 0.3 V with the rig's sensors, none
         with the ideal.
+    pose_instants : floats
+        The instants of Fig. 19, the platform's poses (s, >= 0, increasing); default
+        the paper's 1.6, 3.3, 6.6 and 8.3 s.
     """
 
     t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
@@ -304,6 +307,14 @@ class StudySettings:
     sensor_options: dict | None = option(None, kind="mapping", none_ok=True)
     hysteresis: float | None = option(None, ge=0.0, lt=0.5, none_ok=True)
     valve_dead_zone: float | None = option(None, ge=0.0, unit="V", none_ok=True)
+    pose_instants: tuple[float, ...] = option(
+        (1.6, 3.3, 6.6, 8.3), kind="vector", size=None, ge=0.0, unit="s"
+    )
+
+    def _check(self) -> None:
+        t = self.pose_instants
+        if any(b <= a for a, b in zip(t, t[1:])):
+            raise OptionError(f"pose_instants = {list(t)} s must increase")
 
     def plant_realism(self) -> dict[str, float]:
         """The plant's realism options (:class:`mpc.plant.Plant`) of these settings:
