@@ -11,13 +11,45 @@ from matplotlib.figure import Figure
 
 from cpppms_ocp.io import atomic_write_bytes
 from cpppms_ocp.model import CpppmsModel
-from cpppms_ocp.options import unknown_names_error
+from cpppms_ocp.options import checked_keywords, unknown_names_error
 from cpppms_ocp.results import RunRecord
 
-__all__ = ["design_figure", "new_figure", "save_figure", "study_figures", "workspace_figures"]
+__all__ = [
+    "DESIGN_FIGURE_FILES",
+    "STUDY_FIGURE_FILES",
+    "WORKSPACE_FIGURE_FILES",
+    "design_figure",
+    "new_figure",
+    "save_figure",
+    "study_figures",
+    "workspace_figures",
+]
+
+#: the files :func:`study_figures` writes (Figs. 11-19)
+STUDY_FIGURE_FILES = (
+    "fig11_end_effector.png",
+    "fig12_angle_errors.png",
+    "fig13_angle_rate_errors.png",
+    "fig14_length_error.png",
+    "fig15_length_rate_error.png",
+    "fig16_pulley_angles.png",
+    "fig17_pressure.png",
+    "fig18_valve_voltage.png",
+    "fig19_poses.png",
+)
+#: the files :func:`design_figure` writes
+DESIGN_FIGURE_FILES = ("fig4_design.png", "fig4_design.pdf")
+#: the files :func:`workspace_figures` writes
+WORKSPACE_FIGURE_FILES = tuple(
+    f"{stem}.{ext}"
+    for stem in ("fig5_alpha0", "fig6_alpha90", "fig7_workspace3d")
+    for ext in ("png", "pdf")
+)
 
 
-_SUBPLOTS = ("sharex", "sharey", "squeeze", "width_ratios", "height_ratios", "subplot_kw")
+_SUBPLOTS = (
+    "sharex", "sharey", "squeeze", "width_ratios", "height_ratios", "subplot_kw", "gridspec_kw",
+)  # fmt: skip
 
 
 def new_figure(
@@ -85,9 +117,31 @@ def _label(name, res):
     return f"{name} (diverged at {res.diverged_at:.2f} s)" if res.diverged else name
 
 
+#: line styles cycled with the colours: runs that overlap (two controllers with the
+#: same natural frequency) stay visible
+_STYLES = ("-", "--", "-.", ":")
+
+
+def _bounds_of(runs: dict):
+    """The plant's parameters of the runs (their metadata), or the defaults."""
+    from cpppms_ocp.params import Params
+
+    for res in runs.values():
+        params = res.metadata.get("params")
+        if params:
+            return Params.from_mapping(params)
+    return Params()
+
+
+@checked_keywords
 def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
     """Figs. 11-18 of the paper for every run, overlaid, and Fig. 19, the poses at
     ``instants`` (:func:`analysis.view.poses_figure`).
+
+    Readable with a run that diverged: the error figures (12-15) are scaled to the
+    runs that ran to the end, a diverged run's curve leaving the axes
+    (its legend entry says so); Fig. 11 has the end effector's position error over
+    time beside the paths; Fig. 17 is in kPa with the pressure bounds drawn.
 
     Parameters
     ----------
@@ -108,55 +162,83 @@ def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
         raise TypeError(f"runs {bad} are not run records (cpppms_ocp.results.RunRecord)")
     out = Path(out)
     files: list[str] = []
-    model = None
-    # Fig. 11: end-effector path (x-y projection of r_OE), reference and actual
-    fig, ax = new_figure(figsize=(5.5, 5))
+    p = _bounds_of(runs)
+    model = CpppmsModel(p)
+    # one colour and line style per run in every figure and axis (a run without a
+    # record draws nothing)
+    style = {
+        name: {"color": f"C{j % 10}", "linestyle": _STYLES[j % len(_STYLES)]}
+        for j, name in enumerate(runs)
+    }
+    # Fig. 11: end-effector path (x-y projection of r_OE) and its position error
+    fig, (ax, ax_err) = new_figure(
+        1, 2, figsize=(11, 4.8), gridspec_kw={"width_ratios": [1.0, 1.25]}
+    )
     first = True
-    # one colour per run in every figure and axis (a run without a record draws nothing)
-    colours = {name: f"C{j % 10}" for j, name in enumerate(runs)}
     for name, res in runs.items():
         if len(res.t) == 0:  # named in the legend, nothing to draw
-            ax.plot([], [], lw=1, color=colours[name], label=_label(name, res))
+            ax.plot([], [], lw=1, label=_label(name, res), **style[name])
             continue
-        if model is None:
-            model = CpppmsModel()
         f = model.end_effector.map(len(res.t))
-        rE = np.array(f(res.q.T).full())
+        rE, rR = np.array(f(res.q.T).full()), np.array(f(res.q_r.T).full())
         if first:
-            rR = np.array(f(res.q_r.T).full())
-            ax.plot(rR[0], rR[1], "k--", lw=1.5, label="reference")
+            ax.plot(rR[0], rR[1], "k", lw=3, alpha=0.25, label="reference")
             first = False
-        ax.plot(rE[0], rE[1], lw=1, color=colours[name], label=_label(name, res))
+        ax.plot(rE[0], rE[1], lw=1, label=_label(name, res), **style[name])
+        err = np.linalg.norm(rE - rR, axis=0) * 1e3
+        ax_err.semilogy(res.t, np.maximum(err, 1e-6), lw=0.9, **style[name])
     ax.set_xlabel("x_E (m)")
     ax.set_ylabel("y_E (m)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("Fig. 11: end-effector tracking (projection on the base plane)")
+    ax.set_title("Fig. 11: end-effector path (base-plane projection)", fontsize=10)
     ax.legend(fontsize=7)
+    ax_err.set_ylim(bottom=1e-3)  # 1 um: below it the record's own rounding
+    ax_err.set_xlabel("t (s)")
+    ax_err.set_ylabel("|r_E - r_E,ref| (mm)")
+    ax_err.set_title("its position error (log scale)", fontsize=10)
+    ax_err.grid(alpha=0.3, which="both")
     files += save_figure(fig, out / "fig11_end_effector")
 
-    def series(fig_id, title, getter, ylabels, fname):
+    def series(fig_id, title, getter, ylabels, fname, *, scale=1.0, zoom=False, bounds=None):
         n = len(ylabels)
         fig, axes = new_figure(n, 1, figsize=(8.5, 1.9 * n + 0.6), sharex=True, squeeze=False)
+        ends = []  # what the runs that ran to the end reach, per axis (the zoom)
+        off = set()
         for name, res in runs.items():
             if len(res.t) == 0:
-                axes[0, 0].plot([], [], lw=0.9, color=colours[name], label=_label(name, res))
+                axes[0, 0].plot([], [], lw=0.9, label=_label(name, res), **style[name])
                 continue
-            data = getter(res)
+            data = np.asarray(getter(res), dtype=float) * scale
+            data = data if data.ndim > 1 else data[:, None]
+            if not res.diverged:
+                ends.append(np.nanmax(np.abs(data), axis=0))
             for i in range(n):
-                axes[i, 0].plot(
-                    res.t,
-                    data[:, i] if data.ndim > 1 else data,
-                    lw=0.9,
-                    color=colours[name],
-                    label=_label(name, res),
-                )
+                axes[i, 0].plot(res.t, data[:, i], lw=0.9, label=_label(name, res), **style[name])
+        if zoom and ends and any(r.diverged for r in runs.values()):
+            lim = 1.15 * np.max(np.array(ends), axis=0)
+            for i in range(n):
+                if lim[i] > 0:
+                    axes[i, 0].set_ylim(-lim[i], lim[i])
+            off = {name for name, r in runs.items() if r.diverged and len(r.t)}
+            title = f"{title} (zoomed to the runs that ran to the end)"
         for i, yl in enumerate(ylabels):
             axes[i, 0].set_ylabel(yl)
             axes[i, 0].grid(alpha=0.3)
+            for value, label in bounds or ():
+                axes[i, 0].axhline(value, color="firebrick", lw=0.8, ls="--")
+                axes[i, 0].annotate(
+                    label, (1.0, value), xycoords=("axes fraction", "data"), fontsize=7,
+                    color="firebrick", ha="right", va="bottom",
+                )  # fmt: skip
         axes[-1, 0].set_xlabel("t (s)")
         axes[0, 0].set_title(f"Fig. {fig_id}: {title}")
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        labels = [
+            f"{lab} (off scale)" if any(lab.startswith(f"{o} (diverged") for o in off) else lab
+            for lab in labels
+        ]
         # outside the axes: a legend inside covered the curves (Fig. 16)
-        fig.legend(*axes[0, 0].get_legend_handles_labels(), fontsize=7, loc="outside right upper")
+        fig.legend(handles, labels, fontsize=7, loc="outside right upper")
         return save_figure(fig, out / fname)
 
     files += series(
@@ -165,6 +247,7 @@ def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
         lambda r: r.errors()[0][:, :3],
         ["e_alpha (rad)", "e_beta (rad)", "e_gamma (rad)"],
         "fig12_angle_errors",
+        zoom=True,
     )
     files += series(
         13,
@@ -172,6 +255,7 @@ def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
         lambda r: r.errors()[1][:, :3],
         ["de_alpha (rad/s)", "de_beta (rad/s)", "de_gamma (rad/s)"],
         "fig13_angle_rate_errors",
+        zoom=True,
     )
     files += series(
         14,
@@ -179,6 +263,7 @@ def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
         lambda r: r.errors()[0][:, 3],
         ["e_h1 (m)"],
         "fig14_length_error",
+        zoom=True,
     )
     files += series(
         15,
@@ -186,6 +271,7 @@ def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
         lambda r: r.errors()[1][:, 3],
         ["de_h1 (m/s)"],
         "fig15_length_rate_error",
+        zoom=True,
     )
     files += series(
         16,
@@ -194,8 +280,14 @@ def study_figures(runs: dict, out: Path, *, instants=None) -> list[str]:
         [f"theta_{i} (rad)" for i in range(1, 6)],
         "fig16_pulley_angles",
     )
-    files += series(17, "muscle pressure", lambda r: r.pressure, ["P (Pa)"], "fig17_pressure")
-    files += series(18, "valve voltage", lambda r: r.U, ["U_p (V)"], "fig18_valve_voltage")
+    files += series(
+        17, "muscle pressure", lambda r: r.pressure, ["P (kPa)"], "fig17_pressure",
+        scale=1e-3, bounds=((p.P_min / 1e3, "P_min"), (p.P_max / 1e3, "P_max")),
+    )  # fmt: skip
+    files += series(
+        18, "valve voltage", lambda r: r.U, ["U_p (V)"], "fig18_valve_voltage",
+        bounds=((-p.U_max, "-U_max"), (p.U_max, "U_max")),
+    )  # fmt: skip
     from .view import PAPER_INSTANTS, poses_figure
 
     files += poses_figure(

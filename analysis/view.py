@@ -61,6 +61,7 @@ class PlatformView:
         figure of its own; the figure then carries the colour bars.
     """
 
+    @checked_keywords
     def __init__(self, model: CpppmsModel, figsize=(6.4, 5.2), dpi: int = 90, *, ax=None):
         if not isinstance(model, CpppmsModel):
             raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")

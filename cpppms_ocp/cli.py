@@ -25,9 +25,11 @@ __all__ = ["build_parser", "main"]
 
 
 # ----------------------------------------------------------------------------- checks
-def check_out(out: str | None, option: str = "--out") -> Path | None:
+def check_out(out: str | None, option: str = "--out", *, files=(), folders=()) -> Path | None:
     """Check that ``out`` can be an output folder before any work is done: not an
-    existing file, inside a writable folder. Nothing is created.
+    existing file, inside a writable folder, and none of the files or folders the
+    command will write there in the way (a folder where a file goes, or the
+    reverse). Nothing is created.
 
     Parameters
     ----------
@@ -35,6 +37,8 @@ def check_out(out: str | None, option: str = "--out") -> Path | None:
         The folder (None: no output).
     option : str
         The option's name (for the message).
+    files, folders : sequence of str
+        What the command writes inside ``out``.
 
     Returns
     -------
@@ -45,6 +49,12 @@ def check_out(out: str | None, option: str = "--out") -> Path | None:
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise OptionError(f"{option} {out} exists and is not a folder")
+    for name in files:
+        if (path / name).is_dir():
+            raise OptionError(f"{option} {out}: {path / name} is a folder where a file goes")
+    for name in folders:
+        if (path / name).exists() and not (path / name).is_dir():
+            raise OptionError(f"{option} {out}: {path / name} is a file where a folder goes")
     parent = path
     while not parent.exists():
         parent = parent.parent
@@ -82,6 +92,8 @@ FINITE = _number(float, name="number")
 COUNT = _number(int, low=1, strict=False, name="integer >= 1")
 NATURAL = _number(int, low=0, strict=False, name="integer >= 0")
 NONNEGATIVE = _number(float, low=0.0, strict=False, name="number >= 0")
+GRID = _number(int, low=2, strict=False, name="integer >= 2")
+MAP = _number(int, low=3, strict=False, name="integer >= 3")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -137,7 +149,11 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     from .references import make_reference
 
     model = CpppmsModel(_load_params(args.config))
-    opts = {"backend": args.backend} if args.method == "qp" and args.backend else {}
+    if args.backend and args.method != "qp":
+        raise OptionError(
+            f"--backend {args.backend} needs --method qp (got --method {args.method})"
+        )
+    opts = {"backend": args.backend} if args.backend else {}
     alloc = Allocator(model, args.method, **opts)
     if args.trajectory:
         ref = make_reference(args.trajectory)
@@ -189,6 +205,17 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     return 0 if r.success else 1
 
 
+def _names(text: str) -> list[str]:
+    """The comma-separated names of ``--controllers`` (none: an error, not all)."""
+    names = [n.strip() for n in text.split(",")]
+    if not any(names) or not all(names):
+        raise OptionError(
+            f"--controllers {text!r} names no controller (or an empty one): give "
+            f"comma-separated names, or leave the option out for the default set"
+        )
+    return names
+
+
 def _with_estimator(specs: dict, estimator: str | None) -> dict:
     """The controller specs (``mpc.study.ControllerSpec``) with ``--estimator``
     applied to every one."""
@@ -198,14 +225,22 @@ def _with_estimator(specs: dict, estimator: str | None) -> dict:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from analysis.plots import STUDY_FIGURE_FILES
     from mpc.study import StudyConfig, run_compare, run_rates
+    from mpc.study.metrics import STUDY_FILES, STUDY_FOLDERS
+    from mpc.study.run import RATES_FILES
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
-    check_out(args.out)
+    if args.study == "rates":
+        check_out(args.out, files=RATES_FILES)
+    else:
+        figures = () if args.no_figures else STUDY_FIGURE_FILES
+        folders = STUDY_FOLDERS + (("animations",) if args.animate else ())
+        check_out(args.out, files=STUDY_FILES + figures, folders=folders)
     if args.animate and not args.out:
         raise OptionError("--animate needs --out (the animations go to OUT/animations/)")
-    if args.controllers:
-        names = [n.strip() for n in args.controllers.split(",")]
+    if args.controllers is not None:
+        names = _names(args.controllers)
         unknown = sorted(set(names) - set(cfg.controllers))
         if unknown:
             raise ValueError(
@@ -292,10 +327,10 @@ def cmd_stiffness(args: argparse.Namespace) -> int:
 
 def cmd_design(args: argparse.Namespace) -> int:
     from analysis.design import design_sweep
-    from analysis.plots import design_figure
+    from analysis.plots import DESIGN_FIGURE_FILES, design_figure
 
     params = _load_params(args.config)
-    check_out(args.out)
+    check_out(args.out, files=("design.npz", "design.json", *DESIGN_FIGURE_FILES))
     with _optional_executor(args) as ex:
         res = design_sweep(
             params,
@@ -308,13 +343,13 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def cmd_workspace(args: argparse.Namespace) -> int:
-    from analysis.plots import workspace_figures
+    from analysis.plots import WORKSPACE_FIGURE_FILES, workspace_figures
     from analysis.workspace import workspace_analysis
 
     from .model import CpppmsModel
 
     model = CpppmsModel(_load_params(args.config))
-    check_out(args.out)
+    check_out(args.out, files=("workspace.npz", "workspace.json", *WORKSPACE_FIGURE_FILES))
     with _optional_executor(args) as ex:
         res = workspace_analysis(
             model,
@@ -349,7 +384,7 @@ def cmd_codegen(args: argparse.Namespace) -> int:
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
-    from mpc.montecarlo import ALIASES, load_perturb, run_montecarlo
+    from mpc.montecarlo import ALIASES, SWEEP_FILES, load_perturb, run_montecarlo
     from mpc.study import DEFAULT_CONTROLLERS, ControllerSpec, StudyConfig
 
     from .executor import make_executor
@@ -357,7 +392,7 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
     specs = {**{n: ControllerSpec.of(s) for n, s in DEFAULT_CONTROLLERS.items()}, **cfg.controllers}
     chosen = {}
-    for name in (n.strip() for n in args.controllers.split(",")):
+    for name in _names(args.controllers):
         full = ALIASES.get(name, name)
         if full == "nmpc" and "nmpc" not in specs:
             specs["nmpc"] = ControllerSpec(kind="nmpc")
@@ -372,7 +407,7 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         if getattr(args, key) is not None:
             study = study.replace(**{key: getattr(args, key)})
     perturb = load_perturb(args.perturb)
-    check_out(args.out)
+    check_out(args.out, files=SWEEP_FILES, folders=("runs",))
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
         res = run_montecarlo(
             chosen,
@@ -506,7 +541,9 @@ def _add_allocate(sub) -> None:
         metavar=("W1", "W2", "W3", "W4"),
         help="demanded generalized force (N m x3, N); default: hold the pose at rest",
     )
-    p.add_argument("--method", choices=METHODS, default="realtime")
+    p.add_argument(
+        "--method", choices=METHODS, default="realtime", help="allocation method (default realtime)"
+    )
     p.add_argument("--backend", choices=QP_BACKENDS, help="QP backend for --method qp")
     p.add_argument(
         "--trajectory",
@@ -552,13 +589,24 @@ def _add_compare(sub) -> None:
         help="'rates': control steps x holds x PD levels (docs/spec.md section 6)",
     )
     p.add_argument("--controllers", help="comma-separated subset of the configured controllers")
-    p.add_argument("--dt-control", dest="dt_control", type=POSITIVE)
-    p.add_argument("--hold", choices=["feedforward", "zoh"])
-    p.add_argument("--uncertainty", choices=["per_step", "per_run", "none"])
+    p.add_argument(
+        "--dt-control", dest="dt_control", type=POSITIVE,
+        help="control step (s), a multiple of the plant's 0.25 ms substep (default 0.001)",
+    )  # fmt: skip
+    p.add_argument(
+        "--hold", choices=["feedforward", "zoh"],
+        help="winch command between control steps (default feedforward)",
+    )  # fmt: skip
+    p.add_argument(
+        "--uncertainty", choices=["per_step", "per_run", "none"],
+        help="eq. 55 model uncertainty draws (default per_step)",
+    )  # fmt: skip
     _estimation_args(p)
-    p.add_argument("--seed", type=NATURAL)
-    p.add_argument("--t-final", dest="t_final", type=POSITIVE)
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--seed", type=NATURAL, help="seed of the uncertainty and the noise (default 0)")
+    p.add_argument(
+        "--t-final", dest="t_final", type=POSITIVE, help="duration (s, at most 3600; default 10)"
+    )
+    p.add_argument("--no-figures", action="store_true", help="write the tables and runs only")
     p.add_argument(
         "--animate", action="store_true", help="one 3-D GIF per controller in OUT/animations/"
     )
@@ -569,37 +617,51 @@ def _add_compare(sub) -> None:
 def _add_linearize(sub) -> None:
     """The ``linearize`` subcommand."""
     p = sub.add_parser("linearize", help="poles of the sampled closed loops about home")
-    p.add_argument("--config")
-    p.add_argument("--dt", type=POSITIVE, nargs="+", default=[1e-3, 1e-2])
+    p.add_argument("--config", help="TOML file with [params] and [controllers.*]")
+    p.add_argument("--dt", type=POSITIVE, nargs="+", default=[1e-3, 1e-2], help="control steps (s)")
     p.add_argument(
-        "--hold", nargs="+", choices=["feedforward", "zoh"], default=["feedforward", "zoh"]
-    )
+        "--hold", nargs="+", choices=["feedforward", "zoh"], default=["feedforward", "zoh"],
+        help="winch holds between control steps",
+    )  # fmt: skip
     p.set_defaults(func=cmd_linearize)
 
 
 def _add_stiffness(sub) -> None:
     """The ``stiffness`` subcommand."""
     p = sub.add_parser("stiffness", help="screw-theory stiffness at a pose (Sec. 3.1)")
-    p.add_argument("--pose", nargs=4, type=FINITE, help="pose (rad, rad, rad, m); default home")
+    p.add_argument(
+        "--pose", nargs=4, type=FINITE, metavar=("ALPHA", "BETA", "GAMMA", "H1"),
+        help="pose (rad, rad, rad, m); default home",
+    )  # fmt: skip
     p.add_argument(
         "--grid",
         nargs=3,
-        type=COUNT,
+        type=GRID,
         default=[13, 9, 9],
-        help="workspace grid of the global index (alpha, beta, gamma)",
+        metavar=("N_ALPHA", "N_BETA", "N_GAMMA"),
+        help="workspace grid of the global index, each >= 2 (default 13 9 9)",
     )
-    p.add_argument("--config")
+    p.add_argument("--config", help="TOML file with a [params] table")
     p.set_defaults(func=cmd_stiffness)
 
 
 def _add_design(sub) -> None:
     """The ``design`` subcommand."""
     p = sub.add_parser("design", help="dimension optimisation over (nu1, nu2) (Fig. 4)")
-    p.add_argument("--out")
-    p.add_argument("--n", type=COUNT, default=31, help="grid points per design angle")
-    p.add_argument("--grid", nargs=3, type=COUNT, default=[13, 9, 9])
-    p.add_argument("--config")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", help="folder for design.npz/.json and Fig. 4")
+    p.add_argument(
+        "--n", type=MAP, default=31, help="grid points per design angle, >= 3 (default 31)"
+    )
+    p.add_argument(
+        "--grid",
+        nargs=3,
+        type=GRID,
+        default=[13, 9, 9],
+        metavar=("N_ALPHA", "N_BETA", "N_GAMMA"),
+        help="workspace grid of each design's global index, each >= 2 (default 13 9 9)",
+    )
+    p.add_argument("--config", help="TOML file with a [params] table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     _executor_args(p)
     p.set_defaults(func=cmd_design)
 
@@ -607,12 +669,21 @@ def _add_design(sub) -> None:
 def _add_workspace(sub) -> None:
     """The ``workspace`` subcommand."""
     p = sub.add_parser("workspace", help="real and feasible workspace maps (Figs. 5-7)")
-    p.add_argument("--out")
-    p.add_argument("--n", type=COUNT, default=61, help="map resolution in beta and gamma")
-    p.add_argument("--grid", nargs=3, type=COUNT, default=[25, 19, 19])
+    p.add_argument("--out", help="folder for workspace.npz/.json and Figs. 5-7")
+    p.add_argument(
+        "--n", type=MAP, default=61, help="map resolution in beta and gamma, >= 3 (default 61)"
+    )
+    p.add_argument(
+        "--grid",
+        nargs=3,
+        type=GRID,
+        default=[25, 19, 19],
+        metavar=("N_ALPHA", "N_BETA", "N_GAMMA"),
+        help="3-D workspace grid, each >= 2 (default 25 19 19)",
+    )
     p.add_argument("--threshold", type=POSITIVE, default=100.0, help="k_r,min threshold (N m/rad)")
-    p.add_argument("--config")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--config", help="TOML file with a [params] table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     _executor_args(p)
     p.set_defaults(func=cmd_workspace)
 
@@ -620,8 +691,11 @@ def _add_workspace(sub) -> None:
 def _add_codegen(sub) -> None:
     """The ``codegen`` subcommand."""
     p = sub.add_parser("codegen", help="export a controller as a C99 package")
-    p.add_argument("--controller", choices=["smc", "pd", "nmpc"], default="smc")
-    p.add_argument("--out", required=True)
+    p.add_argument(
+        "--controller", choices=["smc", "pd", "nmpc"], default="smc",
+        help="which controller (default smc)",
+    )  # fmt: skip
+    p.add_argument("--out", required=True, help="folder of the package")
     p.add_argument("--prefix", help="C symbol prefix (default cpppms_<controller>)")
     p.add_argument("--dt", type=POSITIVE, default=1e-3, help="control step of the demo (s)")
     p.add_argument(
@@ -630,7 +704,7 @@ def _add_codegen(sub) -> None:
         help="the controller uses the EKF's disturbance: fed forward (smc, pd), predicted "
         "with (nmpc, with the study's offset-free weights)",
     )
-    p.add_argument("--config")
+    p.add_argument("--config", help="TOML file with a [params] table")
     p.set_defaults(func=cmd_codegen)
 
 
@@ -644,7 +718,7 @@ def _add_animate(sub) -> None:
         "--speedup", type=POSITIVE, default=1.0, help="simulated seconds per second shown"
     )
     p.add_argument("--config", help="TOML with [params] (default: the run's own)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_animate)
 
 
@@ -669,27 +743,33 @@ def _add_montecarlo(sub) -> None:
     p = sub.add_parser("montecarlo", help="robustness over uncertainty seeds and parameters")
     p.add_argument(
         "--controllers",
-        default="smc,pd",
-        help="comma-separated: smc, pd, smc-tuned, pd-tuned, nmpc, or a configured name",
+        default="smc-tuned,pd-tuned",
+        help="comma-separated: smc, pd (the paper's; its SMC diverges on this plant), "
+        "smc-tuned, pd-tuned, nmpc, or a configured name (default smc-tuned,pd-tuned)",
     )
-    p.add_argument("--runs", type=COUNT, default=20)
-    p.add_argument("--out", required=True)
+    p.add_argument("--runs", type=COUNT, default=20, help="seeds per controller (default 20)")
+    p.add_argument("--out", required=True, help="folder of the sweep (its runs/ are resumed)")
     p.add_argument(
         "--perturb",
         help="TOML of fractions, e.g. E = 0.1 (default: +-10 %% on E, k_s, m_u, a, b, A_e)",
     )
     _executor_args(p)
     p.add_argument("--seed", type=NATURAL, default=0, help="first uncertainty seed")
-    p.add_argument("--t-final", dest="t_final", type=POSITIVE)
+    p.add_argument(
+        "--t-final", dest="t_final", type=POSITIVE, help="duration (s, at most 3600; default 10)"
+    )
     _estimation_args(p)
-    p.add_argument("--config")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--config", help="TOML file with a [params] table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_montecarlo)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``cpppms`` argument parser, one subcommand per ``_add_<name>``."""
+    from ._version import __version__
+
     parser = _Parser(prog="cpppms", description="CPPPMS toolkit (cpppms-ocp)")
+    parser.add_argument("--version", action="version", version=f"cpppms {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in (
         _add_info,
@@ -712,8 +792,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run ``cpppms`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code.
 
     A user error (bad option, value, file or folder) prints one line,
-    ``cpppms: error: ...``, and returns 2; a closed output pipe ends quietly. Only
-    an internal error shows a traceback.
+    ``cpppms: error: ...``, and returns 2; a fault of the machine (a full disk, no
+    memory, a file that cannot be written) prints one line and returns 1; Ctrl-C
+    ends the command within a second, inside solver calls too, with
+    ``cpppms: interrupted`` and 130; a closed output pipe ends quietly. Only an
+    internal error shows a traceback.
 
     Parameters
     ----------
@@ -724,19 +807,38 @@ def main(argv: list[str] | None = None) -> int:
     -------
     int
     """
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    import logging
+
+    from . import interrupts
+
+    notices = logging.getLogger("cpppms_ocp.compile")
+    if not notices.handlers:  # one line per long compile, before the work
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("cpppms: %(message)s"))
+        notices.addHandler(handler)
+        notices.setLevel(logging.INFO)
+        notices.propagate = False
     try:
-        return int(args.func(args) or 0)
+        with interrupts.deadline(message="cpppms: interrupted"):
+            args = build_parser().parse_args(argv)
+            return int(args.func(args) or 0)
     except (CpppmsError, ValueError) as exc:  # bad input: a clear message, no traceback
         print(f"cpppms: error: {'; '.join(str(exc).splitlines())}", file=sys.stderr)
         return 2
-    except BrokenPipeError:  # `cpppms info | head -1`: the reader left
-        with contextlib.suppress(OSError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+    except MemoryError:
+        print("cpppms: error: out of memory (a shorter run or a coarser record needs less)",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    except OSError as exc:  # the machine's fault (disk full, permissions): one line
+        if isinstance(exc, BrokenPipeError):
+            with contextlib.suppress(OSError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"cpppms: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
-        print("cpppms: interrupted", file=sys.stderr)
+        interrupts.announce()
         return 130
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import hashlib
+import logging
 import os
 import re
 import shutil
@@ -27,6 +28,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from . import interrupts
 from .options import checked_keywords
 
 __all__ = [
@@ -73,6 +75,25 @@ def cache_dir() -> Path:
     path = Path(root) if root else Path.home() / ".cache" / "cpppms-ocp"
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+#: compiled C lines per second of gcc -O2 on the generated code (measured on the
+#: 2-core test machine: 139 k lines in 45 s), for the notice before a long compile
+_LINES_PER_SECOND = 3000.0
+#: a compile expected to take longer than this (s) is announced
+_NOTICE_AFTER = 5.0
+_log = logging.getLogger("cpppms_ocp.compile")
+
+
+def _announce(name: str, n_lines: int) -> None:
+    """Log (INFO, ``cpppms_ocp.compile``) a compile that will take a while: the CLI
+    prints it as one line before the work."""
+    seconds = n_lines / _LINES_PER_SECOND
+    if seconds >= _NOTICE_AFTER:
+        _log.info(
+            "compiling %s (%d lines of C), about %.0f s, once: the cache keeps it", name,
+            n_lines, seconds,
+        )  # fmt: skip
 
 
 def have_compiler(cc: str | None = None) -> bool:
@@ -136,6 +157,7 @@ def compile_function(
     key = hashlib.sha256(source + " ".join((cc, *flags, *link)).encode() + ca.__version__.encode())
     lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
     if not lib.exists():
+        _announce(name, source.count(b"\n"))
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
             src = Path(tmp) / f"{name}.c"
             src.write_bytes(source)
@@ -204,6 +226,7 @@ def compile_sources(
                 digest.update(header.encode() + b"\0" + sources[header].encode())
         obj = obj_dir / f"{Path(fname).stem}_{digest.hexdigest()[:16]}.o"
         if not obj.exists():
+            _announce(f"{name} ({fname})", sources[fname].count("\n"))
             with tempfile.TemporaryDirectory(dir=obj_dir) as tmp:
                 for other, text in sources.items():
                     (Path(tmp) / other).write_text(text)
@@ -266,6 +289,7 @@ class BufferedFunction:
         for dst, src in zip(self.inputs, args):
             dst[:] = src
         self._eval()
+        interrupts.check()  # a Ctrl-C the evaluation (a solver inside) swallowed
         return [r.copy() for r in self.outputs]
 
     def _call(self) -> None:

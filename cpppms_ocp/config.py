@@ -37,7 +37,8 @@ def load_toml(path: str | os.PathLike, *, tables: Sequence[str] | None = None) -
     Raises
     ------
     OptionError
-        The file is missing, unreadable, not valid TOML, or holds an unknown table.
+        The file is missing, unreadable, not valid TOML, empty, or holds an unknown
+        table.
     """
     p = Path(path)
     try:
@@ -55,6 +56,10 @@ def load_toml(path: str | os.PathLike, *, tables: Sequence[str] | None = None) -
         unknown = sorted(set(data) - set(tables))
         if unknown:
             raise OptionError(f"{p}: unknown table(s) {unknown}; valid: {', '.join(tables)}")
+    if not data:  # a file given but holding nothing: not a silent run of the defaults
+        raise OptionError(
+            f"config file {p} is empty: it sets nothing (leave the option out to run the defaults)"
+        )
     return data
 
 

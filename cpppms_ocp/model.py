@@ -26,7 +26,14 @@ from .errors import ModelInputError
 from .options import checked_keywords
 from .params import Params
 
-__all__ = ["CpppmsModel", "ModelFunction", "cable_geometry", "rotation_zyx"]
+__all__ = [
+    "RATE_LIMIT",
+    "CpppmsModel",
+    "ModelFunction",
+    "cable_geometry",
+    "rotation_zyx",
+    "check_time",
+]
 
 # ----------------------------------------------------------------------------
 # numeric input validation
@@ -57,15 +64,55 @@ def _as_columns(name: str, value, n: int) -> np.ndarray:
     return arr
 
 
+#: the largest rate of a state the model takes (rad/s for the angles, m/s for h1):
+#: the simulator stops a run beyond it (a physical platform does not get near it)
+RATE_LIMIT = 100.0
+
+
+def check_time(t, name: str = "t") -> float:
+    """A time as a float, or a :class:`ModelInputError` naming it when it is not a
+    finite real number (s).
+
+    Parameters
+    ----------
+    t : float
+        The time (s).
+    name : str
+        Its name in the message.
+
+    Returns
+    -------
+    float
+    """
+    if isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t):
+        return float(t)
+    try:
+        value = float(t)
+    except (TypeError, ValueError):
+        raise ModelInputError(f"{name} = {t!r} must be a time (s), a finite real number") from None
+    if isinstance(t, bool) or not math.isfinite(value) or np.iscomplexobj(t):
+        raise ModelInputError(f"{name} = {t!r} s must be a finite real number")
+    return value
+
+
 class _Checks:
     """Validators for the named inputs of the model functions."""
 
     def __init__(self, params: Params):
         self.h1_lo, self.h1_hi = params.h1_range
         self.p = params
+        #: the pressure range a state may have: positive, at most twice the supply
+        self.P_hi = 2.0 * params.P_s
 
     def q(self, name: str, value) -> None:
         arr = _as_columns(name, value, 4)
+        for i, label in ((0, "alpha"), (2, "gamma")):
+            out = np.abs(arr[i]) > math.pi
+            if np.any(out):
+                raise ModelInputError(
+                    f"{name}[{i}] = {label} = {arr[i][np.argmax(out)]:.6g} rad is outside the "
+                    f"valid range [-pi, pi] rad"
+                )
         beta = arr[1]
         if np.any(np.abs(beta) >= 0.5 * math.pi - 1e-9):
             raise ModelInputError(
@@ -81,16 +128,29 @@ class _Checks:
                 f"({self.h1_lo:.4f}, {self.h1_hi:.4f}) m (V > 0 and dV/dS < 0, eq. 15-16)"
             )
 
+    def dq(self, name: str, value) -> None:
+        arr = _as_columns(name, value, 4)
+        out = np.abs(arr) > RATE_LIMIT
+        if np.any(out):
+            i = np.argwhere(out)[0]
+            raise ModelInputError(
+                f"{name}[{i[0]}] = {arr[tuple(i)]:.6g} (rad/s or m/s) is outside the valid "
+                f"range [-{RATE_LIMIT:g}, {RATE_LIMIT:g}]"
+            )
+
     def pressure(self, name: str, value) -> None:
         arr = _as_columns(name, value, 1)
-        if np.any(arr <= 0.0):
+        bad = (arr <= 0.0) | (arr > self.P_hi)
+        if np.any(bad):
             raise ModelInputError(
-                f"{name} = {arr[arr <= 0.0][0]:.6g} Pa must be a positive absolute pressure"
+                f"{name} = {arr[bad][0]:.6g} Pa is outside the valid absolute pressure range "
+                f"(0, {self.P_hi:g}] Pa (twice the supply)"
             )
 
     def x(self, name: str, value) -> None:
         arr = _as_columns(name, value, 9)
         self.q(f"{name}[0:4] (q)", arr[:4])
+        self.dq(f"{name}[4:8] (dq)", arr[4:8])
         self.pressure(f"{name}[8] (P)", arr[8:9])
 
     @staticmethod
@@ -603,17 +663,20 @@ class CpppmsModel:
         return np.array([0.0, 0.0, 0.0, self.params.h1_nominal])
 
     def check_q(self, q, name: str = "q") -> np.ndarray:
-        """Validate a pose and return it as a float array of shape (4,)."""
+        """Validate a pose (finite; alpha, gamma in [-pi, pi]; beta in (-pi/2, pi/2);
+        h1 in the muscle's range) and return it as a float array of shape (4,)."""
         try:
             v = np.asarray(q, dtype=float)
         except (TypeError, ValueError):
             v = None
         if v is not None and v.shape in ((4,), (4, 1)):
             v = v.reshape(4)
-            _, beta, _, h1 = v.tolist()
+            alpha, beta, gamma, h1 = v.tolist()
             if (
                 abs(beta) < 0.5 * math.pi - 1e-9
                 and self._check.h1_lo < h1 < self._check.h1_hi
+                and abs(alpha) <= math.pi
+                and abs(gamma) <= math.pi
                 and math.isfinite(v.sum())
             ):
                 return v
@@ -621,29 +684,39 @@ class CpppmsModel:
         raise ModelInputError(f"{name} must have shape (4,), got {np.shape(q)}")
 
     def check_dq(self, dq, name: str = "dq") -> np.ndarray:
-        """Validate a velocity and return it as a float array of shape (4,)."""
+        """Validate a velocity (finite, within :data:`RATE_LIMIT`) and return it as a
+        float array of shape (4,)."""
         try:
             v = np.asarray(dq, dtype=float)
         except (TypeError, ValueError):
             v = None
         if v is not None and v.shape in ((4,), (4, 1)) and math.isfinite(v.sum()):
-            return v.reshape(4)
+            v = v.reshape(4)
+            if max(abs(r) for r in v.tolist()) <= RATE_LIMIT:
+                return v
+        self._check.dq(name, dq)
         return _as_columns(name, dq, 4).reshape(4)
 
     def check_x(self, x, name: str = "x") -> np.ndarray:
-        """Validate a plant state ``[q, dq, P]`` (finite, pose in range, positive
-        absolute pressure) and return it as a float array of shape (9,)."""
+        """Validate a plant state ``[q, dq, P]`` (finite; alpha and gamma in
+        [-pi, pi], beta in (-pi/2, pi/2), h1 in the muscle's range; rates within
+        :data:`RATE_LIMIT`; absolute pressure in (0, 2 P_s]) and return it as a float
+        array of shape (9,)."""
         try:
             v = np.asarray(x, dtype=float)
         except (TypeError, ValueError):
             v = None
         if v is not None and v.shape in ((9,), (9, 1)):
             v = v.reshape(9)
-            beta, h1, P = float(v[1]), float(v[3]), float(v[8])
+            vals = v.tolist()
+            alpha, beta, gamma, h1, P = vals[0], vals[1], vals[2], vals[3], vals[8]
             if (
                 abs(beta) < 0.5 * math.pi - 1e-9
                 and self._check.h1_lo < h1 < self._check.h1_hi
-                and P > 0.0
+                and 0.0 < P <= self._check.P_hi
+                and abs(alpha) <= math.pi
+                and abs(gamma) <= math.pi
+                and max(abs(r) for r in vals[4:8]) <= RATE_LIMIT
                 and math.isfinite(v.sum())
             ):
                 return v

@@ -54,6 +54,10 @@ def _vec(n: int, default: tuple[float, ...], unit: str, **bounds):
 class Params:
     """Parameters of the CPPPMS, all in SI units.
 
+    Every field has a physical range (in its declaration: at most about a thousand
+    times the platform's values, e.g. m_u in (0, 1000] kg, E in (0, 1e13] Pa); a
+    value outside it is refused by name, with the range and the unit.
+
     Construct with keywords (``Params(E=2e9)``), load from TOML
     (:meth:`from_toml`) or a mapping (:meth:`from_mapping`), and override with
     :meth:`replace`: the options mechanism of :mod:`cpppms_ocp.options`
@@ -158,56 +162,56 @@ class Params:
     """
 
     # Up-platform and geometry
-    m_u: float = option(2.0, gt=0.0, unit="kg")
-    h2: float = option(0.1, gt=0.0, unit="m")
-    Ra: float = option(0.2, gt=0.0, unit="m")
-    Rb: float = option(0.2, gt=0.0, unit="m")
+    m_u: float = option(2.0, gt=0.0, le=1e3, unit="kg")
+    h2: float = option(0.1, gt=0.0, le=10.0, unit="m")
+    Ra: float = option(0.2, gt=0.0, le=10.0, unit="m")
+    Rb: float = option(0.2, gt=0.0, le=10.0, unit="m")
     phi: tuple[float, ...] = _vec(5, (72 * _DEG, -72 * _DEG, 144 * _DEG, -144 * _DEG, 0.0), "rad")
     nu1: float = option(1.9, unit="rad")
     nu2: float = option(1.9, unit="rad")
-    inertia: tuple[float, ...] = _vec(3, (0.02, 0.02, 0.04), "kg m^2", gt=0.0)
-    g0: float = option(9.81, gt=0.0, unit="m/s^2")
+    inertia: tuple[float, ...] = _vec(3, (0.02, 0.02, 0.04), "kg m^2", gt=0.0, le=1e3)
+    g0: float = option(9.81, gt=0.0, le=100.0, unit="m/s^2")
     # cables and winches
-    E: float = option(1e9, gt=0.0, unit="Pa")
-    A_a: float = option(1e-5, gt=0.0, unit="m^2")
-    mu: float = option(0.1, ge=0.0, unit="N s/m")
-    R_p: float = option(0.02, gt=0.0, unit="m")
+    E: float = option(1e9, gt=0.0, le=1e13, unit="Pa")
+    A_a: float = option(1e-5, gt=0.0, le=1.0, unit="m^2")
+    mu: float = option(0.1, ge=0.0, le=1e6, unit="N s/m")
+    R_p: float = option(0.02, gt=0.0, le=1.0, unit="m")
     cable_law: str = option("physical", kind="choice", choices=("physical", "paper"))
-    f_min: float = option(10.0, ge=0.0, unit="N")
-    f_max: float = option(200.0, gt=0.0, unit="N")
-    f_mean: float = option(105.0, unit="N")
+    f_min: float = option(10.0, ge=0.0, le=1e6, unit="N")
+    f_max: float = option(200.0, gt=0.0, le=1e6, unit="N")
+    f_mean: float = option(105.0, ge=0.0, le=1e6, unit="N")
     # pneumatic muscle active support
-    a: float = option(-0.003)
-    b: float = option(0.00075, unit="m^2")
-    k_s: float = option(1e4, gt=0.0, unit="N/m")
-    h10: float = option(0.466, gt=0.0, unit="m")
-    h1_nominal: float = option(0.4, gt=0.0, unit="m")
-    P_min: float = option(1e5, unit="Pa")
-    P_max: float = option(5e5, unit="Pa")
-    P_mean: float = option(3e5, unit="Pa")
-    P0: float = option(1e5, gt=0.0, unit="Pa")
+    a: float = option(-0.003, ge=-1e3, le=1e3)
+    b: float = option(0.00075, ge=-1e3, le=1e3, unit="m^2")
+    k_s: float = option(1e4, gt=0.0, le=1e9, unit="N/m")
+    h10: float = option(0.466, gt=0.0, le=10.0, unit="m")
+    h1_nominal: float = option(0.4, gt=0.0, le=10.0, unit="m")
+    P_min: float = option(1e5, ge=0.0, le=1e8, unit="Pa")
+    P_max: float = option(5e5, ge=0.0, le=1e8, unit="Pa")
+    P_mean: float = option(3e5, ge=0.0, le=1e8, unit="Pa")
+    P0: float = option(1e5, gt=0.0, le=1e7, unit="Pa")
     # air and valve
-    P_s: float = option(6e5, gt=0.0, unit="Pa")
-    lam: float = option(1.4, gt=1.0)
-    Rg: float = option(287.0, gt=0.0, unit="J/(kg K)")
-    Tg: float = option(293.15, gt=0.0, unit="K")
-    A_e: float = option(5e-6, gt=0.0, unit="m^2")
-    U_max: float = option(10.0, gt=0.0, unit="V")
+    P_s: float = option(6e5, gt=0.0, le=1e8, unit="Pa")
+    lam: float = option(1.4, gt=1.0, le=3.0)
+    Rg: float = option(287.0, gt=0.0, le=1e4, unit="J/(kg K)")
+    Tg: float = option(293.15, gt=0.0, le=2000.0, unit="K")
+    A_e: float = option(5e-6, gt=0.0, le=1.0, unit="m^2")
+    U_max: float = option(10.0, gt=0.0, le=1e3, unit="V")
     # smoothing widths (for *_smooth functions)
-    slack_eps: float = option(1e-5, gt=0.0, unit="m")
-    muscle_eps: float = option(1e-6, gt=0.0, unit="m^2")
-    flow_eps: float = option(1e-4, gt=0.0)
+    slack_eps: float = option(1e-5, gt=0.0, le=1.0, unit="m")
+    muscle_eps: float = option(1e-6, gt=0.0, le=1.0, unit="m^2")
+    flow_eps: float = option(1e-4, gt=0.0, le=1.0)
     # controllers from the paper (Table II, Sec. 5.3)
     smc_p: float = option(25.0 / 23.0, gt=1.0, lt=2.0)
-    smc_C1: tuple[float, ...] = _vec(4, (1.2, 1.2, 1.2, 1.2), "", gt=0.0)
-    smc_nb: tuple[float, ...] = _vec(3, (150.0, 1.0, 1.0), "", ge=0.0)
-    k1: float = option(2e-4, gt=0.0, unit="V/Pa")
-    k2: float = option(1.5e-4, gt=0.0, unit="V/Pa")
-    pd_Kp: float = option(20.0, gt=0.0)
-    pd_Kd: float = option(20.0, gt=0.0)
+    smc_C1: tuple[float, ...] = _vec(4, (1.2, 1.2, 1.2, 1.2), "", gt=0.0, le=1e6)
+    smc_nb: tuple[float, ...] = _vec(3, (150.0, 1.0, 1.0), "", ge=0.0, le=1e9)
+    k1: float = option(2e-4, gt=0.0, le=1.0, unit="V/Pa")
+    k2: float = option(1.5e-4, gt=0.0, le=1.0, unit="V/Pa")
+    pd_Kp: float = option(20.0, gt=0.0, le=1e9)
+    pd_Kd: float = option(20.0, gt=0.0, le=1e9)
     # simulation (Sec. 6)
-    t_final: float = option(10.0, gt=0.0, unit="s")
-    dt_log: float = option(0.01, gt=0.0, unit="s")
+    t_final: float = option(10.0, gt=0.0, le=3600.0, unit="s")
+    dt_log: float = option(0.01, gt=0.0, le=10.0, unit="s")
 
     # ------------------------------------------------------------------ checks
     def _check(self) -> None:

@@ -33,7 +33,7 @@ import numpy as np
 from cpppms_ocp.allocation import Allocator, closed_form_qp_function
 from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import CpppmsModel, check_time
 from cpppms_ocp.options import option, options_class, unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Layout, Status
@@ -387,6 +387,7 @@ class AllocatingController:
         ControlCommand
         """
         t0 = time.perf_counter()
+        t = check_time(t)
         x = self.model.check_x(x)
         d = _ZERO5
         if disturbance is not None:

@@ -39,6 +39,7 @@ from cpppms_ocp.params import Params
 from cpppms_ocp.results import Result, Status, save_folder
 
 __all__ = [
+    "SWEEP_FILES",
     "ALIASES",
     "DEFAULT_PERTURB",
     "MonteCarloResult",
@@ -59,6 +60,9 @@ DEFAULT_PERTURB: dict[str, float] = {
     "b": 0.10,
     "A_e": 0.10,
 }
+
+#: the files a sweep writes into its folder (and its run records into ``runs/``)
+SWEEP_FILES = ("summary.md", "runs.csv", "montecarlo_box.png")
 
 #: command-line names of the study's controllers
 ALIASES = {
@@ -400,10 +404,16 @@ class MonteCarloResult(Result):
                     r["status"],
                     *[r["perturbation"].get(n, "") for n in pnames],
                     *[m.get(k, "") for k in keys],
-                    (r.get("error") or "").splitlines()[0:1],
+                    _last_line(r.get("error")),
                 ]
             )
         return buf.getvalue()
+
+
+def _last_line(error: str | None) -> str:
+    """The message of a recorded error, one line (``Type: message``, its first)."""
+    lines = [ln.strip() for ln in (error or "").splitlines() if ln.strip()]
+    return lines[0] if lines else ""
 
 
 def load_perturb(path: str | os.PathLike | None) -> dict[str, float]:
@@ -426,6 +436,11 @@ def load_perturb(path: str | os.PathLike | None) -> dict[str, float]:
     data = data.get("perturb", data)
     if not isinstance(data, dict):
         raise OptionError(f"{path}: [perturb] must be a table of fractions")
+    if not data:
+        raise OptionError(
+            f"{path}: [perturb] is empty: it perturbs no parameter (write e.g. E = 0.1; "
+            f"leave --perturb out for the default +-10 % on E, k_s, m_u, a, b, A_e)"
+        )
     return check_perturb(data, str(path))
 
 
@@ -591,7 +606,7 @@ def _box_plots(res: MonteCarloResult, out: Path) -> list[str]:
             ]
             if vals:
                 data.append(vals)
-                labels.append(c)
+                labels.append(f"{c}\n(n = {len(vals)})")
         if data:
             ax.boxplot(data, tick_labels=labels)
             ax.set_yscale("log")

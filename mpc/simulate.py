@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -143,11 +146,27 @@ class SimulationResult(Result):
 
     @classmethod
     def load(cls, path: str | Path) -> SimulationResult:
-        """Read a run written by :meth:`save` (``path``: the .npz, the .json or the stem)."""
+        """Read a run written by :meth:`save` (``path``: the .npz, the .json or the
+        stem); a file that is not such a run raises ``ValueError`` saying which."""
         path = Path(path)
-        with np.load(path.with_suffix(".npz")) as data:
-            arrays = {k: data[k] for k in cls._arrays}
-        meta = json.loads(path.with_suffix(".json").read_text())
+        npz, meta_path = path.with_suffix(".npz"), path.with_suffix(".json")
+        if npz.is_file() and not zipfile.is_zipfile(npz):
+            raise ValueError(f"{npz} is not a saved run (not an NPZ archive)")
+        try:
+            with np.load(npz, allow_pickle=False) as data:
+                missing = [k for k in cls._arrays if k not in data.files]
+                if missing:
+                    raise ValueError(f"{npz} is not a saved run: it has no {missing}")
+                arrays = {k: data[k] for k in cls._arrays}
+        except (OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{npz} is not a saved run (not an NPZ archive: {exc})") from None
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{meta_path} is not a saved run's JSON ({exc})") from None
+        keys = {"diverged", "diverged_at", "reason", "alloc_failures", "metadata"}
+        if not isinstance(meta, dict) or set(meta) != keys:
+            raise ValueError(f"{meta_path} is not a saved run's JSON (keys {sorted(keys)})")
         return cls(**arrays, **meta)
 
 
@@ -158,7 +177,7 @@ class SimulationOptions:
     Attributes
     ----------
     t_final : float or None
-        Duration (s), > 0; ``None``: ``Params.t_final`` (10 s).
+        Duration (s), in (0, 3600]; ``None``: ``Params.t_final`` (10 s).
     dt_control : float
         Control step (s), > 0; default 1 ms (docs/spec.md section 6).
     dt_log : float or None
@@ -179,6 +198,8 @@ class SimulationOptions:
         run counts as diverged, >= 1.
     progress : bool
         Show a tqdm progress bar.
+    label : str
+        The progress bar's label (default the controller's name).
     compile : bool or None
         Compile the plant's step Function (default: if a compiler is found).
     t_settle : float
@@ -187,10 +208,10 @@ class SimulationOptions:
         start-up transient of a plant unlike the model dies out. Only t >= 0 is
         logged (the errors); the tension and pressure envelope, the allocation
         failures and a divergence count from the start. Default 0 (the paper's
-        study); a whole multiple of ``dt_control``.
+        study); a whole multiple of ``dt_control``, at most 60 s.
     """
 
-    t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
+    t_final: float | None = option(None, gt=0.0, le=3600.0, unit="s", none_ok=True)
     dt_control: float = option(1e-3, gt=0.0, unit="s")
     dt_log: float | None = option(None, gt=0.0, unit="s", none_ok=True)
     hold: str = option("feedforward", kind="choice", choices=HOLDS)
@@ -199,8 +220,9 @@ class SimulationOptions:
     substep: float = option(DEFAULT_SUBSTEP, gt=0.0, unit="s")
     max_alloc_failures: int = option(50, kind="int", ge=1)
     progress: bool = option(False, kind="bool")
+    label: str = option("", kind="any")
     compile: bool | None = option(None, kind="bool", none_ok=True)
-    t_settle: float = option(0.0, ge=0.0, unit="s")
+    t_settle: float = option(0.0, ge=0.0, le=60.0, unit="s")
 
     def _check(self) -> None:
         for name in ("t_settle", "dt_log"):
@@ -303,7 +325,7 @@ def simulate(
     run = _Run(plant_model, controller, reference, plant.stepper(dt_control, o.hold), o.hold)
     rng = np.random.default_rng(o.seed)
     n_steps = round(t_final / dt_control)
-    log = _Log(n_steps // n_log_every + 1)
+    log = _Log.checked(n_steps // n_log_every + 1)
     x = run.initial_state(x0, -n_settle * dt_control)
     # the plant's own state: x and its internal states (the muscle's hysteresis)
     xp = np.concatenate([x, np.zeros(plant.n_extra)])
@@ -315,7 +337,8 @@ def simulate(
     if o.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_steps + n_settle, desc=controller.name, unit="step", leave=False)
+        label = str(o.label) or controller.name
+        bar = tqdm(total=n_steps + n_settle, desc=label, unit="step", leave=False)
     cmd = None
     est = _Estimation(sensors, estimator, x, -n_settle * dt_control)
     offset_free = controller.offset_free
@@ -456,6 +479,24 @@ def _sample_every(controller, dt_control: float) -> int:
 
 class _Log:
     """The logged arrays of a run (every ``dt_log``), NaN until written."""
+
+    #: bytes per logged sample (the arrays below)
+    ROW_BYTES = 8 * (1 + 9 + 4 + 4 + 5 + 5 + 1 + 4 + 5 + 1) + 4 * 16
+
+    @classmethod
+    def checked(cls, n: int) -> _Log:
+        """A log of ``n`` samples, refused before the run when it would not fit in
+        memory (at most a quarter of the machine's, 4 GB)."""
+        need = n * cls.ROW_BYTES
+        limit = 4 * 2**30
+        with contextlib.suppress(ValueError, OSError, AttributeError):
+            limit = min(limit, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 4)
+        if need > limit:
+            raise OptionError(
+                f"the record of {n} samples would need {need / 2**30:.1f} GB (at most "
+                f"{limit / 2**30:.1f} GB): a shorter t_final or a longer dt_log"
+            )
+        return cls(n)
 
     def __init__(self, n: int):
         self.data: dict[str, Any] = {

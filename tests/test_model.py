@@ -548,7 +548,7 @@ def test_bad_pose_raises(model, q, match):
 
 def test_bad_inputs_raise(model):
     q = model.home
-    with pytest.raises(ValueError, match=r"P = -5 Pa must be a positive absolute pressure"):
+    with pytest.raises(ValueError, match=r"P = -5 Pa is outside the valid absolute pressure range"):
         model.support_force(q, -5.0)
     with pytest.raises(ValueError, match=r"theta must have shape \(5,\)"):
         model.tensions(q, np.zeros(4), np.zeros(4))

@@ -46,7 +46,7 @@ def cli(*argv, capsys=None):
     ("index", "value", "message"),
     [
         (8, np.nan, r"x\[8\] = nan is not finite"),
-        (8, -1e5, r"x\[8\] \(P\) = -100000 Pa must be a positive absolute pressure"),
+        (8, -1e5, r"x\[8\] \(P\) = -100000 Pa is outside the valid absolute pressure range"),
         (1, np.nan, r"x\[1\] = nan is not finite"),
         (3, 0.6, r"h1 = 0.6 m is outside the muscle's valid range"),
     ],
@@ -80,17 +80,19 @@ def test_model_function_call_is_validated_too():
 # ------------------------------------------------------------------ overflow
 @pytest.mark.parametrize("method", METHODS)
 def test_an_overflowing_demand_is_never_optimal(method):
+    """A demand no actuator could give (1e300) is out of range, named, for every
+    method (it was a solver failure, or NaN tensions with a numpy warning)."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        res = Allocator(MODEL, method).solve(MODEL.home, np.zeros(4), [1e300] * 4)
-    assert res.status is not Status.OPTIMAL
-    assert "1e+300" in res.message
-    assert np.isinf(res.residual_norm) or res.residual_norm > 1e299
+        warnings.simplefilter("error")
+        with pytest.raises(ModelInputError, match=r"w = \[1e\+300.*is out of range"):
+            Allocator(MODEL, method).solve(MODEL.home, np.zeros(4), [1e300] * 4)
+        big = Allocator(MODEL, method).solve(MODEL.home, np.zeros(4), [9e4, 0, 0, 9e4])
+    assert big.status is not Status.OPTIMAL and np.all(np.isfinite(big.tensions))
 
 
 def test_cli_overflow_demand_fails(capsys):
-    assert cli("allocate", "--wrench", "1e300", "1e300", "1e300", "1e300") == 1
-    assert "optimal" not in capsys.readouterr().out.split("method realtime:")[1].split(":")[0]
+    one_line_error(capsys, cli("allocate", "--wrench", "1e300", "1e300", "1e300", "1e300"),
+                   "is out of range")  # fmt: skip
 
 
 # ------------------------------------------------------------------ CLI errors first

@@ -51,7 +51,8 @@ def test_frozen_and_replace():
 @pytest.mark.parametrize(
     "changes, match",
     [
-        ({"m_u": -1.0}, r"m_u = -1 kg must be > 0"),
+        ({"m_u": -1.0}, r"m_u = -1 kg must be in \(0, 1000\] kg"),
+        ({"m_u": 1e300}, r"m_u = 1e\+300 kg must be in \(0, 1000\] kg"),
         ({"nu1": 2.0, "nu2": 1.5}, r"nu1 <= nu2"),
         ({"f_min": 300.0}, r"f_min < f_mean < f_max"),
         ({"P_min": 6e5}, r"0 < P_min < P_mean < P_max"),

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import OptionError, SolverError
+from ..errors import ModelInputError, OptionError, SolverError
 from ..model import CpppmsModel
 from ..options import unknown_names_error
 from ..results import Status
@@ -23,7 +23,12 @@ from .qp import QPBackend
 from .realtime import REALTIME, RealtimeBackend
 from .result import AllocationResult
 
-__all__ = ["BACKENDS", "Allocator", "static_demand"]
+__all__ = ["BACKENDS", "DEMAND_LIMIT", "Allocator", "static_demand"]
+
+#: the largest demand entry :meth:`Allocator.solve` takes (N m, N): about a thousand
+#: times what the cables and the muscle produce (a larger one is a unit or sign
+#: error, not an infeasible demand)
+DEMAND_LIMIT = 1e5
 
 #: The backend class of each method.
 BACKENDS: dict[str, type[AllocationBackend]] = {
@@ -188,7 +193,8 @@ class Allocator:
         dq : array (4,)
             Velocity (rad/s, m/s).
         w : array (4,)
-            Demanded generalized force (N m for the three angles, N along the support).
+            Demanded generalized force (N m for the three angles, N along the support),
+            each entry within :data:`DEMAND_LIMIT` (else ``ModelInputError``).
         strict : bool, optional
             Override the ``strict`` option for this call.
         **parameters
@@ -202,6 +208,11 @@ class Allocator:
         q = self.model.check_q(q)
         dq = self.model.check_dq(dq)
         w = check_vector("w", w, 4)
+        if max(abs(v) for v in w.tolist()) > DEMAND_LIMIT:
+            raise ModelInputError(
+                f"w = {w.tolist()} (N m, N m, N m, N) is out of range: a demand beyond "
+                f"{DEMAND_LIMIT:g} N m or N is a thousand times what the actuators give"
+            )
         t0 = time.perf_counter()
         if parameters and not hasattr(self.backend, "parameters"):
             raise OptionError(
@@ -224,15 +235,20 @@ class Allocator:
         return math.isfinite(r_max) and math.isfinite(tol) and r_max <= tol
 
     def _status(self, w, attempt: Attempt, residual) -> Status:
+        """OPTIMAL only when the solver said so, the values are finite, the demand is
+        met, the bounds hold and so does every constraint the user posed; INFEASIBLE
+        for a successful least-violation solve within the bounds; else
+        SOLVER_FAILED (the solver's own status in the message)."""
         prob, tol = self.problem, self.options.tol
         y, out = attempt.y, attempt.out
         if not (np.all(np.isfinite(y)) and np.all(np.isfinite(out[: RECOVERY.size]))):
             return Status.SOLVER_FAILED
         in_bounds = bool(np.all(y >= prob.y_lo - 10 * tol) and np.all(y <= prob.y_hi + 10 * tol))
         meets = self._meets(w, residual)
-        if in_bounds and meets:
+        posed = math.isfinite(attempt.violation) and attempt.violation <= 1e3 * tol
+        if attempt.solver_ok and in_bounds and meets and posed:
             return Status.OPTIMAL
-        if in_bounds and (attempt.solver_ok or attempt.detail == "infeasible"):
+        if in_bounds and attempt.solver_ok and attempt.detail == "infeasible":
             return Status.INFEASIBLE
         return Status.SOLVER_FAILED
 
@@ -268,6 +284,8 @@ class Allocator:
         active, message = prob.describe(y, residual, status, 1e3 * tol)
         if status is Status.SOLVER_FAILED and attempt.detail:
             message += f" ({attempt.detail})"
+        if status is not Status.OPTIMAL and attempt.violated:
+            message += f"; {attempt.violated}"
         if not np.all(np.isfinite(out[: RECOVERY.size])):
             demand = ", ".join(f"{v:.4g}" for v in w.tolist())
             message += f"; no finite allocation for the demand w = [{demand}] (N m, N)"

@@ -32,6 +32,12 @@ class Attempt:
     cost : float or None
         The backend's own objective value (None: the default ``l2`` cost is
         reported).
+    violation : float
+        The largest violation of the constraints the user posed beyond the balance
+        and the bounds (a user-written NLP's ``subject_to`` and variable bounds),
+        relative to ``max(1, |bound|)``; 0 for the built-in methods.
+    violated : str
+        Which of them, in words ('' when none).
     """
 
     out: np.ndarray
@@ -40,6 +46,8 @@ class Attempt:
     solver_ok: bool
     detail: str = ""
     cost: float | None = None
+    violation: float = 0.0
+    violated: str = ""
 
 
 class AllocationBackend:

@@ -35,16 +35,18 @@ in the scaled variables ``y = [T / f_mean, P / P_mean]``:
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from .. import interrupts
 from ..compiled import quiet_stdout
 from ..errors import ModelInputError, OptionError
 from ..model import CpppmsModel
-from ..options import checked_keywords
+from ..options import check_number, checked_keywords
 from .base import AllocationBackend, Attempt
 from .kernels import check_vector, iterations_of
 from .problem import RECOVERY, AllocationProblem
@@ -111,8 +113,11 @@ class AllocationNLP:
         -------
         casadi.SX
         """
+        size = check_number("size", size, ge=1, integer=True)
+        lb, ub = _bounds(f"variable {name!r}", lb, ub)
+        init = check_number("init", init)
         x = ca.SX.sym(name, size)
-        self._extra.append((x, float(lb), float(ub), float(init)))
+        self._extra.append((x, lb, ub, init))
         return x
 
     def parameter(self, name: str, size: int = 1, default=None):
@@ -140,7 +145,7 @@ class AllocationNLP:
 
     def minimize(self, expr) -> None:
         """Set the objective (a scalar expression of the symbols)."""
-        expr = ca.SX(expr)
+        expr = self._expression("the objective", expr)
         if expr.numel() != 1:
             raise OptionError(f"the objective must be a scalar, got shape {expr.shape}")
         self._objective = expr
@@ -155,8 +160,35 @@ class AllocationNLP:
         lb, ub : float
             Bounds.
         """
-        expr = ca.vec(ca.SX(expr))
-        self._g.append((expr, float(lb), float(ub)))
+        n = len(self._g) + 1
+        expr = ca.vec(self._expression(f"constraint {n}", expr))
+        lb, ub = _bounds(f"constraint {n}", lb, ub)
+        self._g.append((expr, lb, ub))
+
+    def _expression(self, what: str, expr) -> ca.SX:
+        """``expr`` as SX of this problem's symbols only (variables, parameters, q,
+        dq, w), else an OptionError naming the foreign symbols."""
+        try:
+            expr = ca.SX(expr)
+        except (NotImplementedError, TypeError, RuntimeError):
+            raise OptionError(
+                f"{what} must be a CasADi SX expression of the problem's symbols, got "
+                f"{type(expr).__name__} (MX or another problem's symbols are not allowed)"
+            ) from None
+        known = {s.name() for s in self._symbols()}
+        foreign = sorted({s.name() for s in ca.symvar(expr)} - known)
+        if foreign:
+            mine = [x.name() for x, *_ in self._extra] + list(self._params)
+            raise OptionError(
+                f"{what} uses symbol(s) {foreign} of no variable or parameter of this "
+                f"problem (its symbols: T, P, q, dq, w{''.join(', ' + n for n in mine)})"
+            )
+        return expr
+
+    def _symbols(self) -> list:
+        syms = [self._y, self.q, self.dq, self.w]
+        syms += [x for x, *_ in self._extra] + [s for s, _ in self._params.values()]
+        return [e for s in syms for e in ca.symvar(s)]
 
     # ------------------------------------------------------------------ codegen
     def function(self, name: str = "alloc_custom", *, max_iter: int = 50) -> ca.Function:
@@ -369,10 +401,12 @@ class CustomBackend(AllocationBackend):
         if self._warm is not None:
             args.update(self._warm)
         sol = self._solver(**args)
+        interrupts.check()  # a Ctrl-C the solver turned into a return status
         stats = self._solver.stats()
         xs = np.array(sol["x"].full()).ravel()
         y = xs[: self._n_y]
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(xs)))
+        violation, violated = self._violation(xs, np.array(sol["g"].full()).ravel())
         if ok:
             self._warm = {"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
             self._last_y = y.copy()
@@ -381,7 +415,28 @@ class CustomBackend(AllocationBackend):
         out = self.problem.recover_numeric(q, dq, w, y)
         detail = "" if ok else f"{self.plugin}: {stats.get('return_status', '')}"
         cost = float(sol["f"])
-        return Attempt(out[: RECOVERY.size], y, iterations_of(stats), ok, detail, cost)
+        return Attempt(
+            out[: RECOVERY.size], y, iterations_of(stats), ok, detail, cost, violation, violated
+        )
+
+    def _violation(self, xs: np.ndarray, g: np.ndarray) -> tuple[float, str]:
+        """The largest violation of the user's constraints (rows of ``g`` after the
+        balance) and of their variables' bounds, relative to ``max(1, |bound|)``,
+        and the worst one named."""
+        lbx, ubx, _, lbg, ubg = self._bounds
+        worst, what = 0.0, ""
+        rows = [(f"constraint {i - 3} (subject_to, in order)", g[i], lbg[i], ubg[i])
+                for i in range(4, len(g))]  # fmt: skip
+        rows += [(f"variable entry {i - 5}", xs[i], lbx[i], ubx[i]) for i in range(6, len(xs))]
+        for name, v, lo, hi in rows:
+            if not np.isfinite(v):
+                return math.inf, f"{name} is not finite"
+            for bound, excess in ((lo, lo - v), (hi, v - hi)):
+                rel = excess / max(1.0, abs(bound)) if np.isfinite(bound) else 0.0
+                if rel > worst:
+                    side = ">=" if bound == lo else "<="
+                    worst, what = rel, f"{name} = {v:.6g} does not hold {side} {bound:.6g}"
+        return worst, what
 
 
 def builtin_objective(model: CpppmsModel, objective: str, weights=None) -> AllocationNLP:
@@ -430,6 +485,25 @@ def builtin_objective(model: CpppmsModel, objective: str, weights=None) -> Alloc
         scale = 1.0 / float(p.E * p.A_a * p.Rb**2)  # O(1) entries
         nlp.minimize(-ca.log(ca.det(S * scale)))
     return nlp
+
+
+def _bounds(what: str, lb, ub) -> tuple[float, float]:
+    """``(lb, ub)`` as floats: each a number or an infinity of the right sign, not NaN,
+    ``lb <= ub``; else an OptionError naming them."""
+    out = []
+    for name, v in (("lb", lb), ("ub", ub)):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise OptionError(f"{what}: {name} = {v!r} must be a number") from None
+        if math.isnan(f) or isinstance(v, bool):
+            raise OptionError(f"{what}: {name} = {v!r} must be a number (or an infinity)")
+        out.append(f)
+    if out[0] > out[1]:
+        raise OptionError(f"{what}: lb = {out[0]:g} > ub = {out[1]:g}: no value can hold")
+    if out[0] == math.inf or out[1] == -math.inf:
+        raise OptionError(f"{what}: bounds [{out[0]:g}, {out[1]:g}] leave no value")
+    return out[0], out[1]
 
 
 def _offsets(params: dict) -> list[int]:

@@ -10,6 +10,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .. import interrupts
 from ..compiled import quiet_stdout
 from ..errors import ModelInputError
 
@@ -307,6 +308,7 @@ def solve_least_violation(solver: ca.Function, A, b, prob, rho: float = 1e-6):
     Hm = A.T @ A + rho * W
     g = -A.T @ b - rho * W @ ca.DM(prob.y_ref)
     sol = solver(h=Hm, g=g, lbx=prob.y_lo, ubx=prob.y_hi, x0=ca.DM(prob.y_ref))
+    interrupts.check()  # a Ctrl-C the QP solver turned into a return status
     # the solver enforces the box; clipping removes its round-off only
     return ca.DM(np.clip(np.array(sol["x"].full()).ravel(), prob.y_lo, prob.y_hi))
 
@@ -380,10 +382,21 @@ def check_vector(name: str, value, n: int, finite: bool = True) -> np.ndarray:
     -------
     ndarray (n,)
     """
-    try:
-        v = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ModelInputError(f"{name} must be numeric, got {value!r}") from exc
+    if not (isinstance(value, np.ndarray) and value.dtype == np.float64):
+        raw = np.asarray(value)
+        if raw.dtype.kind == "c":  # a complex value would lose its imaginary part
+            raise ModelInputError(f"{name} = {raw.tolist()} must be real, not complex")
+        if raw.dtype.kind not in "fiub":
+            try:
+                raw = raw.astype(float)
+            except (TypeError, ValueError) as exc:
+                raise ModelInputError(f"{name} must be numeric, got {value!r}") from exc
+            if raw.dtype.kind == "c":
+                raise ModelInputError(f"{name} = {value!r} must be real, not complex")
+        value = raw
+    v = value.astype(float, copy=False).reshape(-1)
+    if value.ndim > 1 and value.shape not in ((n, 1), (1, n)):
+        raise ModelInputError(f"{name} must have shape ({n},), got {value.shape}")
     if v.shape == (n,) and (not finite or math.isfinite(v.sum())):
         return v
     if v.shape != (n,):

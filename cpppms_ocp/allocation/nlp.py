@@ -6,6 +6,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from .. import interrupts
 from ..compiled import BufferedFunction
 from .base import AllocationBackend, Attempt
 from .problem import RECOVERY
@@ -93,6 +94,7 @@ class NLPBackend(AllocationBackend):
         if self.options.warm_start and self._warm is not None:
             args.update(self._warm)
         sol = self._nlp(**args)
+        interrupts.check()  # a Ctrl-C IPOPT turned into a return status
         stats = self._nlp.stats()
         out, y = self._unpack(sol, par)
         iters = int(stats.get("iter_count", 0))
@@ -108,6 +110,7 @@ class NLPBackend(AllocationBackend):
             ubg=self._T_hi,
             x0=self.problem.y_ref,
         )
+        interrupts.check()
         stats_lv = self._nlp_lv.stats()
         out, y = self._unpack(sol, par)
         lv_ok = bool(stats_lv.get("success", False))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from .. import interrupts
 from ..compiled import BufferedFunction, quiet_stdout
 from ..errors import OptionError
 from .base import AllocationBackend, Attempt
@@ -75,6 +76,7 @@ class QPBackend(AllocationBackend):
         for key in ("x0", "lam_x0", "lam_a0"):
             buf[idx[key]][:] = self._warm[key] if warm else 0.0
         self._qp_fast._eval()
+        interrupts.check()  # a Ctrl-C the QP solver turned into a return status
         x, _, lam_a, lam_x = (o.copy() for o in self._qp_fast.outputs)
         stats = self._qp_fast.stats()
         ok = bool(stats.get("success", False))

@@ -195,10 +195,12 @@ class ExtendedKalmanFilter(AugmentedEstimate):
         Returns
         -------
         EstimatorReport
-            OPTIMAL; REJECTED when a reading is not finite (the estimate is only
-            predicted; the estimate is held when an input is not finite); DIVERGED
-            when the step's estimate or covariance is not finite (the last finite
-            estimate is kept).
+            OPTIMAL; REJECTED when a reading is not finite or outside its sensor's
+            range (:meth:`reading_ranges`), or when the correction would put the
+            estimate outside the model's valid range (the estimate is only
+            predicted; it is held when an input is not finite); DIVERGED when the
+            prediction itself is not finite or outside that range (the last estimate
+            is kept).
         """
         t0 = time.perf_counter()
         theta, dtheta, U = self._inputs(theta, dtheta, U)
@@ -211,11 +213,16 @@ class ExtendedKalmanFilter(AugmentedEstimate):
             xi, cov_next = self._predict(self.xi, cov, theta, dtheta, U)
         else:
             xi, cov_next = self._step(self.xi, cov, theta, dtheta, U, y)
-        if not (np.all(np.isfinite(xi)) and np.all(np.isfinite(cov_next))):
+            outside = self._out_of_range(xi) if np.all(np.isfinite(xi)) else ""
+            if outside:  # gated: the correction would leave the model's range
+                why = f"measurement rejected: the correction would give {outside}"
+                xi, cov_next = self._predict(self.xi, cov, theta, dtheta, U)
+        finite = np.all(np.isfinite(xi)) and np.all(np.isfinite(cov_next))
+        if not finite or self._out_of_range(xi):
+            what = "not finite" if not finite else self._out_of_range(xi)
             return self._report(
                 Status.DIVERGED, t0,
-                "the EKF's estimate or covariance is not finite; the last finite estimate "
-                "is kept (reset the filter)",
+                f"the EKF's prediction is {what}; the last estimate is kept (reset the filter)",
             )  # fmt: skip
         self.xi, self.cov = xi, cov_next.reshape(NX_AUG, NX_AUG, order="F")
         self._theta = theta + self.options.dt * dtheta

@@ -264,6 +264,15 @@ class MovingHorizonEstimator(AugmentedEstimate):
                     f"Gauss-Newton stopped at max_iter = {o.max_iter} with a step of "
                     f"{step[0]:.3g} (tolerance {o.tol:g} of the window's scale)"
                 )
+        outside = self._out_of_range(X_new[:, -1]) if np.all(np.isfinite(X_new)) else ""
+        if outside:  # gated: the window's estimate left the model's range
+            self._restart(self.ekf.xi, self.ekf.cov)
+            self.xi = self.ekf.xi.copy()
+            return self._report(
+                Status.REJECTED, t0,
+                f"the window's estimate would give {outside}; it restarts from the EKF",
+                iters,
+            )  # fmt: skip
         if not np.all(np.isfinite(X_new)):
             return self._report(
                 Status.DIVERGED, t0,

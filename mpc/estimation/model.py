@@ -39,8 +39,8 @@ import numpy as np
 
 from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction
-from cpppms_ocp.errors import ModelInputError
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.errors import ModelInputError, OptionError
+from cpppms_ocp.model import RATE_LIMIT, CpppmsModel
 from cpppms_ocp.options import unknown_names_error
 from cpppms_ocp.results import Layout, Status
 
@@ -207,9 +207,9 @@ class AugmentedEstimate:
         if not isinstance(model, CpppmsModel):
             raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
         if sensors is not None and not isinstance(sensors, RigSensorOptions):
-            raise TypeError(
-                f"sensors must be a RigSensorOptions (the noise the filter expects), got "
-                f"{type(sensors).__name__}: pass RigSensorOptions(...) or None"
+            raise OptionError(
+                f"sensors = {sensors!r} must be a RigSensorOptions (the noise the filter "
+                f"expects: RigSensorOptions(load_cell_sigma=...)) or None (the rig's defaults)"
             )
         unknown = set(options) - set(options_class.names())
         if unknown:
@@ -219,6 +219,7 @@ class AugmentedEstimate:
         return options_class(**options)
 
     def _init_estimate(self, model: CpppmsModel) -> None:
+        self._ranges = self.reading_ranges()
         self.xi = np.zeros(NX_AUG)
         self._theta = None  # the winch angles at the last update
         xi, th = ca.SX.sym("xi", NX_AUG), ca.SX.sym("theta", 5)
@@ -279,15 +280,65 @@ class AugmentedEstimate:
         dtheta = check_vector("dtheta", dtheta, 5, finite=False)
         return theta, dtheta, float(check_vector("U", U, 1, finite=False)[0])
 
-    @staticmethod
-    def _refusal(theta, dtheta, U, y) -> str:
-        """Why the data of an update cannot be used ('' if they can)."""
+    def reading_ranges(self) -> list[tuple[str, str, float, float]]:
+        """The range each entry of the measurement vector may read, as
+        ``(name, unit, low, high)``: what a sensor of this platform can deliver.
+
+        - load cells: ``[-10 sigma, 5 f_max]`` N (a cable cannot push; no cable of
+          the platform pulls five times its bound);
+        - support length: the muscle's valid range widened by ``10 sigma``;
+        - pressure: ``[0, P_s + 10 sigma]`` Pa (absolute, at most the supply);
+        - orientation: alpha and gamma in ``[-pi, pi]``, beta in ``(-pi/2, pi/2)``;
+        - body rates: ``+-(RATE_LIMIT + 10 sigma)`` rad/s;
+        - a measured state (``measurement = "state"``): the model's state range.
+        """
+        p, s = self.model.params, self.sensors
+        lo, hi = p.h1_range
+        pi = math.pi
+        if self.options.measurement == "state":
+            names = ("alpha", "beta", "gamma", "h1", "dalpha", "dbeta", "dgamma", "dh1", "P")
+            units = ("rad", "rad", "rad", "m", "rad/s", "rad/s", "rad/s", "m/s", "Pa")
+            lows = (-pi, -0.5 * pi, -pi, lo, *[-RATE_LIMIT] * 4, 0.0)
+            highs = (pi, 0.5 * pi, pi, hi, *[RATE_LIMIT] * 4, 2 * p.P_s)
+            return list(zip(names, units, lows, highs))
+        cells = [
+            (f"load cell {i + 1}", "N", -10 * s.load_cell_sigma, 5 * p.f_max) for i in range(5)
+        ]
+        rate = RATE_LIMIT + 10 * s.imu_rate_sigma
+        return cells + [
+            ("support length", "m", lo - 10 * s.length_sigma, hi + 10 * s.length_sigma),
+            ("pressure", "Pa", 0.0, p.P_s + 10 * s.pressure_sigma),
+            ("IMU alpha", "rad", -pi, pi),
+            ("IMU beta", "rad", -0.5 * pi, 0.5 * pi),
+            ("IMU gamma", "rad", -pi, pi),
+            *[(f"IMU rate {a}", "rad/s", -rate, rate) for a in ("x", "y", "z")],
+        ]
+
+    def _refusal(self, theta, dtheta, U, y) -> str:
+        """Why the data of an update cannot be used ('' if they can): an input that
+        is not finite, a reading that is not finite or outside its sensor's range
+        (:meth:`reading_ranges`)."""
         for name, v in (("theta", theta), ("dtheta", dtheta), ("U", [U])):
             if not np.all(np.isfinite(v)):
                 return f"{name} = {np.asarray(v).tolist()} has a value that is not finite"
         if not np.all(np.isfinite(y)):
             bad = [i for i, v in enumerate(y) if not math.isfinite(v)]
             return f"measurement entries {bad} are not finite ({y[bad].tolist()})"
+        ranges = self._ranges
+        for v, (name, unit, lo, hi) in zip(y.tolist(), ranges):
+            if not lo <= v <= hi:
+                return (
+                    f"measurement: {name} reads {v:.6g} {unit}, outside its range "
+                    f"[{lo:.6g}, {hi:.6g}] {unit}"
+                )
+        return ""
+
+    def _out_of_range(self, xi) -> str:
+        """Why an estimate is outside the model's valid range ('' if it is not)."""
+        try:
+            self.model.check_x(xi[:9], "estimate")
+        except ModelInputError as exc:
+            return str(exc)
         return ""
 
     def _report(self, status: Status, t0: float, message: str = "", iterations: int = 1):

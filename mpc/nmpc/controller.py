@@ -13,8 +13,8 @@ import numpy as np
 from cpppms_ocp.allocation import Allocator
 from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
-from cpppms_ocp.errors import OptionError
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.errors import ModelInputError, OptionError
+from cpppms_ocp.model import CpppmsModel, check_time
 from cpppms_ocp.options import unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Status
@@ -221,12 +221,21 @@ class NMPCController:
         sample); ``None``: zero. A controller without ``offset_free``
         ignores it (the paper-faithful study).
         """
+        t = check_time(t)
+        x = self.model.check_x(x)
+        if not isinstance(reference, Reference):
+            if len(reference) != 3:
+                raise ModelInputError(
+                    f"reference must be a Reference or (q_r, dq_r, ddq_r), got {len(reference)} "
+                    f"item(s)"
+                )
+            reference = tuple(
+                check_vector(n, v, 4) for n, v in zip(("q_r", "dq_r", "ddq_r"), reference)
+            )
         if disturbance is not None and self.options.offset_free:
             d = check_vector("disturbance", disturbance, 5)
             self._disturbance = self.disturbance_filter(t, d)
-        if self.options.inner == "none":
-            return self.inner.step(t, x, reference)
-        return self.inner.step(t, self.model.check_x(x), reference)
+        return self.inner.step(t, x, reference)
 
     # ------------------------------------------------------------------ sample
     def _solve_native(self, t0: float, t: float, x: np.ndarray, reference) -> ControlCommand:

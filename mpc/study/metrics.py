@@ -18,7 +18,21 @@ from cpppms_ocp.results import Result, Status, save_folder
 from ..simulate import SimulationResult
 from .specs import StudyConfig
 
-__all__ = ["ESTIMATION_ROWS", "METRIC_ROWS", "StudyResult", "metrics", "slug", "write_study"]
+__all__ = [
+    "ESTIMATION_ROWS",
+    "METRIC_ROWS",
+    "STUDY_FILES",
+    "STUDY_FOLDERS",
+    "StudyResult",
+    "metrics",
+    "slug",
+    "write_study",
+]
+
+#: the files :func:`write_study` writes into its folder (the figures:
+#: ``analysis.plots.STUDY_FIGURE_FILES``), and its folders
+STUDY_FILES = ("table.md", "table.csv", "metrics.json")
+STUDY_FOLDERS = ("runs",)
 
 
 METRIC_ROWS = (
@@ -268,7 +282,7 @@ def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[st
     files += [str(out / "table.md"), str(out / "table.csv")]
     runs_dir = out / "runs"
     for name, res in result.runs.items():
-        files.append(res.save(runs_dir, slug(name))[0])
+        files += res.save(runs_dir, slug(name))
     atomic_write_json(
         out / "metrics.json",
         {

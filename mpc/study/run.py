@@ -28,13 +28,16 @@ from .specs import (
     check_specs,
 )
 
-__all__ = ["RATE_CASES", "run_compare", "run_rates", "simulate_settings"]
+__all__ = ["RATE_CASES", "RATES_FILES", "run_compare", "run_rates", "simulate_settings"]
+
+#: the files :func:`run_rates` writes
+RATES_FILES = ("rates.md", "rates.json")
 
 
 @checked_keywords
 def simulate_settings(
     model: CpppmsModel, controller, settings: StudySettings, *, seed: int | None = None,
-    progress: bool = False, estimator: str | None = None,
+    progress: bool = False, estimator: str | None = None, label: str = "",
 ) -> SimulationResult:  # fmt: skip
     """:func:`~mpc.simulate.simulate` of ``controller`` on ``model`` with ``settings``.
 
@@ -54,6 +57,8 @@ def simulate_settings(
         What the controller reads (:data:`~mpc.study.ESTIMATORS`); default "none" on
         the ideal sensors, "ekf" on the rig's. The estimator reads the state on the
         ideal sensors (a disturbance observer) and the sensors' values on the rig.
+    label : str
+        The progress bar's label (default the controller's kind).
 
     Returns
     -------
@@ -87,7 +92,7 @@ def simulate_settings(
         model,
         controller,
         make_reference(s.reference, h1=model.params.h1_nominal),
-        options=s.simulation(seed=run_seed, t_settle=settle, progress=progress),
+        options=s.simulation(seed=run_seed, t_settle=settle, progress=progress, label=label),
         **extra,
     )
 
@@ -99,7 +104,7 @@ def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
     runs, mets = {}, {}
     for name, spec in specs.items():
         res = simulate_settings(
-            model, spec.build(model), s, progress=progress, estimator=spec.estimator
+            model, spec.build(model), s, progress=progress, estimator=spec.estimator, label=name
         )
         res.metadata["label"] = name
         runs[name] = res

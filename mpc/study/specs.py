@@ -253,7 +253,7 @@ class StudySettings:
     Attributes
     ----------
     t_final : float or None
-        Duration (s), > 0; ``None``: ``Params.t_final``.
+        Duration (s), in (0, 3600]; ``None``: ``Params.t_final``.
     dt_control : float
         Control step (s), > 0 (docs/spec.md section 6).
     dt_log : float or None
@@ -278,7 +278,7 @@ class StudySettings:
         The loop runs this long (s) before the record starts
         (:func:`~mpc.simulate.simulate`); ``None`` (default): 1 s for a controller
         that reads an estimator (it converges first, as on a rig), else 0 (the
-        paper's start).
+        paper's start); at most 60 s.
     sensor_options : dict or None
         The rig's sensors (the ``[sensors]`` table): noise levels, encoder counts,
         delay (:class:`mpc.estimation.RigSensorOptions` without ``seed``).
@@ -294,7 +294,7 @@ class StudySettings:
         the paper's 1.6, 3.3, 6.6 and 8.3 s.
     """
 
-    t_final: float | None = option(None, gt=0.0, unit="s", none_ok=True)
+    t_final: float | None = option(None, gt=0.0, le=3600.0, unit="s", none_ok=True)
     dt_control: float = option(1e-3, gt=0.0, unit="s")
     dt_log: float | None = option(None, gt=0.0, unit="s", none_ok=True)
     hold: str = option("feedforward", kind="choice", choices=HOLDS)
@@ -303,7 +303,7 @@ class StudySettings:
     reference: str = option("circle", kind="choice", choices=REFERENCES)
     substep: float = option(DEFAULT_SUBSTEP, gt=0.0, unit="s")
     sensors: str = option("ideal", kind="choice", choices=SENSOR_KINDS)
-    t_settle: float | None = option(None, ge=0.0, unit="s", none_ok=True)
+    t_settle: float | None = option(None, ge=0.0, le=60.0, unit="s", none_ok=True)
     sensor_options: dict | None = option(None, kind="mapping", none_ok=True)
     hysteresis: float | None = option(None, ge=0.0, lt=0.5, none_ok=True)
     valve_dead_zone: float | None = option(None, ge=0.0, unit="V", none_ok=True)
@@ -330,13 +330,14 @@ class StudySettings:
         return PlantOptions(substep=self.substep, **self.plant_realism())
 
     def simulation(self, *, seed: int | None = None, t_settle: float = 0.0,
-                   progress: bool = False) -> SimulationOptions:  # fmt: skip
-        """The options of one run of these settings (``seed`` overrides theirs)."""
+                   progress: bool = False, label: str = "") -> SimulationOptions:  # fmt: skip
+        """The options of one run of these settings (``seed`` overrides theirs;
+        ``label`` names its progress bar)."""
         return SimulationOptions(
             t_final=self.t_final, dt_control=self.dt_control, dt_log=self.dt_log,
             hold=self.hold, uncertainty=self.uncertainty,
             seed=self.seed if seed is None else seed, substep=self.substep,
-            t_settle=t_settle, progress=progress,
+            t_settle=t_settle, progress=progress, label=label,
         )  # fmt: skip
 
 

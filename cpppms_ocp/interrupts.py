@@ -1,0 +1,138 @@
+"""Ctrl-C that works inside solver calls.
+
+CasADi polls for interrupts inside its evaluations and its solvers' callbacks: it
+runs Python's SIGINT handler there, catches the ``KeyboardInterrupt`` that handler
+raises and turns it into a failed solve (a warning and a return status), so a loop
+of solves runs on after Ctrl-C (three SIGINTs into a loop of infeasible realtime
+allocations were all swallowed). This module keeps the interrupt:
+
+- :func:`install` chains a handler in front of Python's default one (in the main
+  thread, when the default is in place): it records the interrupt in a flag that
+  CasADi cannot clear, then raises ``KeyboardInterrupt`` as before. It is installed
+  when this module is imported, so the Python API behaves the same way.
+- :func:`check` raises ``KeyboardInterrupt`` when the flag is set: the toolkit's
+  solver wrappers call it after every evaluation (``BufferedFunction``, the
+  allocator, the NMPC's solvers, the estimators), so an interrupt swallowed by a
+  solver surfaces as soon as it returns.
+- :func:`deadline` (the CLI's): after a SIGINT, the process ends within ``grace``
+  seconds even if a C call holds it, with ``cpppms: interrupted`` and exit code 130
+  (results are written atomically, so an unfinished write leaves no partial file).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+
+__all__ = ["announce", "check", "clear", "deadline", "install", "interrupted"]
+
+_state = {"tripped": False, "grace": None, "timer": None, "message": "", "announced": False}
+_lock = threading.Lock()
+
+
+def _handler(signum, frame):
+    _state["tripped"] = True
+    grace = _state["grace"]
+    if grace is not None and _state["timer"] is None:
+        timer = threading.Timer(grace, _hard_exit)
+        timer.daemon = True
+        _state["timer"] = timer
+        timer.start()
+    raise KeyboardInterrupt
+
+
+def _hard_exit() -> None:
+    """The process did not end within the grace period: end it."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        with contextlib.suppress(Exception):
+            child.terminate()
+    announce()
+    os._exit(130)
+
+
+def announce() -> None:
+    """Write the deadline's message on stderr, once (the main thread when it unwinds
+    in time, else the deadline's timer)."""
+    with _lock:
+        if _state["announced"] or not _state["message"]:
+            return
+        _state["announced"] = True
+    with contextlib.suppress(Exception):
+        sys.stderr.write(_state["message"] + "\n")
+        sys.stderr.flush()
+
+
+def install() -> bool:
+    """Chain the flag-keeping SIGINT handler in front of Python's default one.
+
+    Only in the main thread and when Python's default handler is in place (a
+    handler the user or another library set is left alone).
+
+    Returns
+    -------
+    bool
+        Whether the handler is (now) installed.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    current = signal.getsignal(signal.SIGINT)
+    if current is _handler:
+        return True
+    if current is not signal.default_int_handler:
+        return False
+    signal.signal(signal.SIGINT, _handler)
+    return True
+
+
+def interrupted() -> bool:
+    """Whether a SIGINT arrived since the last :func:`clear`."""
+    return _state["tripped"]
+
+
+def clear() -> None:
+    """Forget a handled interrupt (after its ``KeyboardInterrupt`` was handled)."""
+    _state["tripped"] = False
+
+
+def check() -> None:
+    """Raise ``KeyboardInterrupt`` if a SIGINT arrived (and was swallowed by a solver)
+    since the last :func:`clear`."""
+    if _state["tripped"]:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def deadline(grace: float = 0.7, message: str = "cpppms: interrupted"):
+    """Within the block, a SIGINT ends the process within ``grace`` seconds even if
+    a C call holds it (``message`` on stderr, exit code 130); the usual
+    ``KeyboardInterrupt`` unwinds it first when it can.
+
+    Parameters
+    ----------
+    grace : float
+        Seconds the interpreter has to unwind after the first SIGINT.
+    message : str
+        The line written before the hard exit.
+    """
+    installed = install()
+    _state["grace"], _state["message"] = (grace if installed else None), message
+    _state["announced"] = False
+    clear()
+    try:
+        yield
+    finally:
+        # after an interrupt the timer runs on: the process still ends in time if
+        # its unwinding blocks (worker pools, a C call)
+        _state["grace"] = None
+        timer = _state["timer"]
+        if timer is not None and not _state["tripped"]:
+            timer.cancel()
+            _state["timer"] = None
+
+
+install()
