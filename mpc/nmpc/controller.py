@@ -282,10 +282,18 @@ class NMPCController:
         self._u_prev = w_new[nx : nx + nu].copy()
         rep, R = nat.report, REPORT
         viol_T, viol_P = float(rep[R.tension_violation]), float(rep[R.pressure_violation])
+        applied = status if self._inputs_hold(self._u_prev) else Status.SOLVER_FAILED
         return self._report(
             t0, theta, dtheta, U, float(rep[R.P1]), rep[R.T1].copy(), iters=iters, status=status,
-            message=message, viol_T=viol_T, viol_P=viol_P, command_status=status,
+            message=message, viol_T=viol_T, viol_P=viol_P, command_status=applied,
         )  # fmt: skip
+
+    def _inputs_hold(self, u0: np.ndarray) -> bool:
+        """The posed input bounds (winch rates, valve voltage) hold on ``u0``."""
+        nx, nu = self.ocp.nx, self.ocp.nu
+        lo, hi = self.ocp.lbw[nx : nx + nu], self.ocp.ubw[nx : nx + nu]
+        slack = 1e-6 * (1.0 + np.abs(hi))
+        return bool(np.all(u0 >= lo - slack) and np.all(u0 <= hi + slack))
 
     def _horizon_function(self, reference):
         """A compiled ``times (N + 1) -> [q_r; dq_r] (8 x (N + 1))`` of ``reference``
@@ -390,7 +398,8 @@ class NMPCController:
         # applied, and the command reports the QP's status (ITERATION_LIMIT, or
         # SOLVER_FAILED for HPIPM's min_step/nan with a finite step); a non-finite
         # step is not used
-        ok = bool(np.all(np.isfinite(w_new))) and sol.usable
+        # the posed input bounds (winch rates, valve voltage) hold on what is applied
+        ok = bool(np.all(np.isfinite(w_new))) and sol.usable and self._inputs_hold(u0)
         P_ref = float(np.clip(w_new[nst + 8] * self.ocp.scale[8], p.P_min, p.P_max))
         return self._report(
             t0, theta, dtheta, U, P_ref, self.plan_tensions(1),
