@@ -430,3 +430,33 @@ def test_ctrl_c_ends_every_command_within_a_second(tmp_path):
         code, dt, err = _interrupt(cmd, rng.uniform(0.0, 4.0), tmp_path)
         assert code == 130 and dt < 1.0, (i, code, dt, err[-400:])
         assert err.strip().splitlines()[-1] == "cpppms: interrupted" and "Traceback" not in err
+
+
+def test_the_mhe_refuses_an_orientation_of_100_rad():
+    from mpc.estimation import MovingHorizonEstimator, open_loop_rig
+
+    rig = open_loop_rig(MODEL, 16, seed=3)
+    mhe = MovingHorizonEstimator(MODEL, horizon=3, compile=False)
+    mhe.reset(rig.x0)
+    for k, r in enumerate(rig.samples):
+        y = r.measurement
+        if k == 8:
+            y = Measurement(**{**y.__dict__, "orientation": np.array([100.0, 0.0, 0.0])})
+        report = mhe.update(r.theta, r.dtheta, 0.0, y)
+        assert (report.status is Status.REJECTED) == (k == 8), (k, report.message)
+        assert abs(report.state[0]) < 0.01  # the estimate never takes the reading
+        if k == 8:
+            assert "IMU alpha reads 100 rad, outside its range" in report.message
+
+
+def test_a_long_compile_is_announced(caplog):
+    import logging
+
+    from cpppms_ocp import compiled
+
+    with caplog.at_level(logging.INFO, logger="cpppms_ocp.compile"):
+        compiled._announce("small", 1000)
+        compiled._announce("cpppms_nmpc", 90000)
+    assert [r.getMessage() for r in caplog.records] == [
+        "compiling cpppms_nmpc (90000 lines of C), about 30 s, once: the cache keeps it"
+    ]
