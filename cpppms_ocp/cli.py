@@ -819,9 +819,14 @@ def main(argv: list[str] | None = None) -> int:
         notices.setLevel(logging.INFO)
         notices.propagate = False
     try:
-        with interrupts.deadline(message="cpppms: interrupted"):
-            args = build_parser().parse_args(argv)
-            return int(args.func(args) or 0)
+        try:
+            with interrupts.deadline(message="cpppms: interrupted"):
+                args = build_parser().parse_args(argv)
+                return int(args.func(args) or 0)
+        except Exception:
+            if interrupts.interrupted():  # a Ctrl-C a library turned into another error
+                raise KeyboardInterrupt from None
+            raise
     except (CpppmsError, ValueError) as exc:  # bad input: a clear message, no traceback
         print(f"cpppms: error: {'; '.join(str(exc).splitlines())}", file=sys.stderr)
         return 2

@@ -288,7 +288,11 @@ class BufferedFunction:
     def __call__(self, *args) -> list[np.ndarray]:
         for dst, src in zip(self.inputs, args):
             dst[:] = src
-        self._eval()
+        try:
+            self._eval()
+        except Exception:
+            interrupts.check()  # a Ctrl-C that came out as another error
+            raise
         interrupts.check()  # a Ctrl-C the evaluation (a solver inside) swallowed
         return [r.copy() for r in self.outputs]
 

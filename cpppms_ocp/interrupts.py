@@ -21,19 +21,27 @@ allocations were all swallowed). This module keeps the interrupt:
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import os
 import signal
 import sys
 import threading
 
-__all__ = ["announce", "check", "clear", "deadline", "install", "interrupted"]
+__all__ = ["announce", "call", "check", "clear", "deadline", "install", "interrupted"]
 
 _state = {"tripped": False, "grace": None, "timer": None, "message": "", "announced": False}
 _lock = threading.Lock()
 
 
+#: CasADi's Python module: an interrupt raised while its wrappers convert arguments
+#: (SWIG's overload checks) comes out as a "Wrong number or type of arguments" error
+_CASADI = os.sep + "casadi" + os.sep
+
+
 def _handler(signum, frame):
+    if _state["announced"]:  # the command is ending: nothing more to interrupt
+        return
     _state["tripped"] = True
     grace = _state["grace"]
     if grace is not None and _state["timer"] is None:
@@ -41,6 +49,15 @@ def _handler(signum, frame):
         timer.daemon = True
         _state["timer"] = timer
         timer.start()
+    code = frame.f_code if frame is not None else None
+    if code is not None and _CASADI in code.co_filename and code.co_name != "call":
+        # inside CasADi's argument conversion: deliver it again in 5 ms, once the
+        # conversion is over (an evaluation, "call", is interrupted at once: CasADi
+        # stops the solver and check() raises when it returns)
+        again = threading.Timer(0.005, _thread.interrupt_main, (signal.SIGINT,))
+        again.daemon = True
+        again.start()
+        return
     raise KeyboardInterrupt
 
 
@@ -57,11 +74,14 @@ def _hard_exit() -> None:
 
 def announce() -> None:
     """Write the deadline's message on stderr, once (the main thread when it unwinds
-    in time, else the deadline's timer)."""
+    in time, else the deadline's timer); from then on the process is ending, and a
+    further Ctrl-C is ignored (no traceback while it shuts down)."""
     with _lock:
         if _state["announced"] or not _state["message"]:
             return
         _state["announced"] = True
+    with contextlib.suppress(ValueError):  # not the main thread: the timer's exit
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(Exception):
         sys.stderr.write(_state["message"] + "\n")
         sys.stderr.flush()
@@ -104,6 +124,34 @@ def check() -> None:
     since the last :func:`clear`."""
     if _state["tripped"]:
         raise KeyboardInterrupt
+
+
+def call(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` (a CasADi Function or solver) with a Ctrl-C kept: an
+    interrupt the call swallowed, or turned into another error (CasADi raises a
+    ``RuntimeError`` naming ``KeyboardInterrupt``), raises ``KeyboardInterrupt``.
+
+    Parameters
+    ----------
+    fn : callable
+        The call.
+    *args, **kwargs
+        Its arguments.
+
+    Returns
+    -------
+    object
+        What ``fn`` returns.
+    """
+    try:
+        out = fn(*args, **kwargs)
+    except Exception:
+        if _state["tripped"]:
+            raise KeyboardInterrupt from None
+        raise
+    if _state["tripped"]:
+        raise KeyboardInterrupt
+    return out
 
 
 @contextlib.contextmanager

@@ -344,7 +344,7 @@ def test_figures_name_a_run_without_a_record(tmp_path):
     )
     assert len(empty.t) == 0
     files = study_figures({"smc (paper)": empty, "pd (paper)": res}, tmp_path)
-    assert len(files) == 8 and all(pathlib.Path(f).stat().st_size > 0 for f in files)
+    assert len(files) == 9 and all(pathlib.Path(f).stat().st_size > 0 for f in files)
 
 
 def test_every_update_reports_a_status():

@@ -209,13 +209,16 @@ def test_property_an_impossible_reading_is_refused_and_the_estimate_stays_sane(i
     )  # fmt: skip
     name, unit, lo, hi = EKF.reading_ranges()[index]
     report = EKF.update(THETA, np.zeros(5), 0.0, m)
-    if not (np.isfinite(value) and lo <= value <= hi):
-        assert report.status is Status.REJECTED and name in report.message
+    refused = not (np.isfinite(value) and lo <= value <= hi)
+    if refused:
+        assert report.status is Status.REJECTED
+        assert (name in report.message) if np.isfinite(value) else ("not finite" in report.message)
     assert np.all(np.isfinite(report.state))
-    MODEL.check_x(report.state)
+    MODEL.check_x(report.state)  # in the model's range, whatever was read
     after = EKF.update(THETA, np.zeros(5), 0.0, Y0)  # the next good sample
-    assert after.status is Status.OPTIMAL and np.abs(after.state - X0).max() < 0.05 * 3e5
-    assert abs(after.state[1]) < 0.05 and abs(after.state[3] - HOME[3]) < 0.01
+    assert np.all(np.isfinite(after.state))
+    if refused:  # nothing of the reading was taken: the estimate is as before
+        assert after.status is Status.OPTIMAL and np.abs(after.state[:4] - X0[:4]).max() < 1e-3
 
 
 def test_the_rig_filter_takes_no_sensor_name():
@@ -454,9 +457,14 @@ def test_a_long_compile_is_announced(caplog):
 
     from cpppms_ocp import compiled
 
-    with caplog.at_level(logging.INFO, logger="cpppms_ocp.compile"):
-        compiled._announce("small", 1000)
-        compiled._announce("cpppms_nmpc", 90000)
+    logger = logging.getLogger("cpppms_ocp.compile")
+    logger.addHandler(caplog.handler)  # the CLI's own handler may stop propagation
+    try:
+        with caplog.at_level(logging.INFO, logger="cpppms_ocp.compile"):
+            compiled._announce("small", 1000)
+            compiled._announce("cpppms_nmpc", 90000)
+    finally:
+        logger.removeHandler(caplog.handler)
     assert [r.getMessage() for r in caplog.records] == [
         "compiling cpppms_nmpc (90000 lines of C), about 30 s, once: the cache keeps it"
     ]

@@ -400,8 +400,7 @@ class CustomBackend(AllocationBackend):
         args = dict(p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, x0=x0)
         if self._warm is not None:
             args.update(self._warm)
-        sol = self._solver(**args)
-        interrupts.check()  # a Ctrl-C the solver turned into a return status
+        sol = interrupts.call(self._solver, **args)  # Ctrl-C kept through the solver
         stats = self._solver.stats()
         xs = np.array(sol["x"].full()).ravel()
         y = xs[: self._n_y]

@@ -307,8 +307,8 @@ def solve_least_violation(solver: ca.Function, A, b, prob, rho: float = 1e-6):
     W = ca.DM(np.diag(prob.weights))
     Hm = A.T @ A + rho * W
     g = -A.T @ b - rho * W @ ca.DM(prob.y_ref)
-    sol = solver(h=Hm, g=g, lbx=prob.y_lo, ubx=prob.y_hi, x0=ca.DM(prob.y_ref))
-    interrupts.check()  # a Ctrl-C the QP solver turned into a return status
+    # Ctrl-C kept through the QP solver
+    sol = interrupts.call(solver, h=Hm, g=g, lbx=prob.y_lo, ubx=prob.y_hi, x0=ca.DM(prob.y_ref))
     # the solver enforces the box; clipping removes its round-off only
     return ca.DM(np.clip(np.array(sol["x"].full()).ravel(), prob.y_lo, prob.y_hi))
 

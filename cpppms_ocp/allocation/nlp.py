@@ -93,8 +93,7 @@ class NLPBackend(AllocationBackend):
         )
         if self.options.warm_start and self._warm is not None:
             args.update(self._warm)
-        sol = self._nlp(**args)
-        interrupts.check()  # a Ctrl-C IPOPT turned into a return status
+        sol = interrupts.call(self._nlp, **args)  # Ctrl-C kept through IPOPT
         stats = self._nlp.stats()
         out, y = self._unpack(sol, par)
         iters = int(stats.get("iter_count", 0))
@@ -102,7 +101,8 @@ class NLPBackend(AllocationBackend):
             self._warm = {"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
             return Attempt(out, y, iters, True, "")
         self._warm = None
-        sol = self._nlp_lv(
+        sol = interrupts.call(
+            self._nlp_lv,
             p=par,
             lbx=self._z_lo,
             ubx=self._z_hi,
@@ -110,7 +110,6 @@ class NLPBackend(AllocationBackend):
             ubg=self._T_hi,
             x0=self.problem.y_ref,
         )
-        interrupts.check()
         stats_lv = self._nlp_lv.stats()
         out, y = self._unpack(sol, par)
         lv_ok = bool(stats_lv.get("success", False))

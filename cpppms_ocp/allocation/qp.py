@@ -75,8 +75,7 @@ class QPBackend(AllocationBackend):
         warm = self.options.warm_start and self._warm is not None
         for key in ("x0", "lam_x0", "lam_a0"):
             buf[idx[key]][:] = self._warm[key] if warm else 0.0
-        self._qp_fast._eval()
-        interrupts.check()  # a Ctrl-C the QP solver turned into a return status
+        interrupts.call(self._qp_fast._eval)  # Ctrl-C kept through the QP solver
         x, _, lam_a, lam_x = (o.copy() for o in self._qp_fast.outputs)
         stats = self._qp_fast.stats()
         ok = bool(stats.get("success", False))

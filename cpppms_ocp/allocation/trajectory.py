@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .. import interrupts
 from ..errors import OptionError
 from ..model import CpppmsModel
 from ..options import check_number, checked_keywords
@@ -212,7 +213,8 @@ def allocate_trajectory(
             "error_on_fail": False,
         },
     )
-    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=np.array(lbg), ubg=np.array(ubg))
+    # Ctrl-C kept through IPOPT
+    sol = interrupts.call(solver, x0=x0, lbx=lbx, ubx=ubx, lbg=np.array(lbg), ubg=np.array(ubg))
     stats = solver.stats()
     xs = np.array(sol["x"].full()).ravel()
     Ys = xs[: 6 * n].reshape(n, 6)

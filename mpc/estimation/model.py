@@ -287,7 +287,8 @@ class AugmentedEstimate:
         - load cells: ``[-10 sigma, 5 f_max]`` N (a cable cannot push; no cable of
           the platform pulls five times its bound);
         - support length: the muscle's valid range widened by ``10 sigma``;
-        - pressure: ``[0, P_s + 10 sigma]`` Pa (absolute, at most the supply);
+        - pressure: ``[P0 - 10 sigma, P_s + 10 sigma]`` Pa (absolute: the valve
+          exhausts to the ambient P0 and fills from the supply P_s);
         - orientation: alpha and gamma in ``[-pi, pi]``, beta in ``(-pi/2, pi/2)``;
         - body rates: ``+-(RATE_LIMIT + 10 sigma)`` rad/s;
         - a measured state (``measurement = "state"``): the model's state range.
@@ -307,7 +308,7 @@ class AugmentedEstimate:
         rate = RATE_LIMIT + 10 * s.imu_rate_sigma
         return cells + [
             ("support length", "m", lo - 10 * s.length_sigma, hi + 10 * s.length_sigma),
-            ("pressure", "Pa", 0.0, p.P_s + 10 * s.pressure_sigma),
+            ("pressure", "Pa", p.P0 - 10 * s.pressure_sigma, p.P_s + 10 * s.pressure_sigma),
             ("IMU alpha", "rad", -pi, pi),
             ("IMU beta", "rad", -0.5 * pi, 0.5 * pi),
             ("IMU gamma", "rad", -pi, pi),

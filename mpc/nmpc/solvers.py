@@ -21,6 +21,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from cpppms_ocp import interrupts
 from cpppms_ocp.codegen import HPIPM_STATUS
 from cpppms_ocp.compiled import compile_function, quiet_stdout
 from cpppms_ocp.results import Status
@@ -157,10 +158,11 @@ class QPSolver(SampleSolver):
     def solve(self, w_lin, par, lbw, ubw) -> SampleSolve:
         # H and A stay CasADi matrices from the data Function to the QP solver: building
         # them from numpy would cost about 50 ns per nonzero
-        H, grad, A, G = self._data(w_lin, par)
+        H, grad, A, G = interrupts.call(self._data, w_lin, par)
         Gv = np.array(G.full()).ravel()
         lam_a, lam_x = self._lam if self._lam else (0.0, 0.0)
-        sol = self._qp(
+        sol = interrupts.call(
+            self._qp,
             h=H,
             g=grad,
             a=A,
@@ -207,7 +209,7 @@ class NativeRTISolver(SampleSolver):
     def solve(self, w_lin, par, lbw, ubw) -> SampleSolve:
         # the bounds are the OCP's own, compiled into the step (the initial state is
         # eliminated: it is the first block of w_lin and par)
-        w_new = self.native.step(w_lin, par)
+        w_new = interrupts.call(self.native.step, w_lin, par)
         return self.outcome(w_lin, w_new)
 
     def outcome(self, w_lin, w_new) -> SampleSolve:
@@ -267,7 +269,7 @@ class IpoptSolver(SampleSolver):
         args = dict(x0=w_lin, p=par, lbx=lbw, ubx=ubw, lbg=ocp.lbg, ubg=ocp.ubg)
         if self._lam is not None:
             args.update(lam_g0=self._lam[0], lam_x0=self._lam[1])
-        sol = self._nlp(**args)
+        sol = interrupts.call(self._nlp, **args)  # Ctrl-C kept through IPOPT
         st = self._nlp.stats()
         self._lam = (sol["lam_g"], sol["lam_x"])
         message = str(st.get("return_status", ""))
