@@ -126,8 +126,8 @@ def check() -> None:
         raise KeyboardInterrupt
 
 
-def call(fn, *args, **kwargs):
-    """``fn(*args, **kwargs)`` (a CasADi Function or solver) with a Ctrl-C kept: an
+def call(fn, *args, **arguments):
+    """``fn(*args, **arguments)`` (a CasADi Function or solver) with a Ctrl-C kept: an
     interrupt the call swallowed, or turned into another error (CasADi raises a
     ``RuntimeError`` naming ``KeyboardInterrupt``), raises ``KeyboardInterrupt``.
 
@@ -135,7 +135,7 @@ def call(fn, *args, **kwargs):
     ----------
     fn : callable
         The call.
-    *args, **kwargs
+    *args, **arguments
         Its arguments.
 
     Returns
@@ -144,7 +144,7 @@ def call(fn, *args, **kwargs):
         What ``fn`` returns.
     """
     try:
-        out = fn(*args, **kwargs)
+        out = fn(*args, **arguments)
     except Exception:
         if _state["tripped"]:
             raise KeyboardInterrupt from None

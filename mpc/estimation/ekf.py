@@ -15,6 +15,7 @@ skips the model's structural zeros.
 
 from __future__ import annotations
 
+import math
 import time
 
 import casadi as ca
@@ -213,13 +214,14 @@ class ExtendedKalmanFilter(AugmentedEstimate):
             xi, cov_next = self._predict(self.xi, cov, theta, dtheta, U)
         else:
             xi, cov_next = self._step(self.xi, cov, theta, dtheta, U, y)
-            outside = self._out_of_range(xi) if np.all(np.isfinite(xi)) else ""
+            outside = self._out_of_range(xi) if math.isfinite(xi.sum()) else ""
             if outside:  # gated: the correction would leave the model's range
                 why = f"measurement rejected: the correction would give {outside}"
                 xi, cov_next = self._predict(self.xi, cov, theta, dtheta, U)
-        finite = np.all(np.isfinite(xi)) and np.all(np.isfinite(cov_next))
-        if not finite or self._out_of_range(xi):
-            what = "not finite" if not finite else self._out_of_range(xi)
+        finite = math.isfinite(xi.sum() + cov_next.sum())
+        outside = self._out_of_range(xi) if finite and why else ""
+        if not finite or outside:
+            what = "not finite" if not finite else outside
             return self._report(
                 Status.DIVERGED, t0,
                 f"the EKF's prediction is {what}; the last estimate is kept (reset the filter)",

@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.allocation.kernels import check_vector
-from cpppms_ocp.compiled import BufferedFunction
+from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.errors import ModelInputError, OptionError
 from cpppms_ocp.model import RATE_LIMIT, CpppmsModel
 from cpppms_ocp.options import unknown_names_error
@@ -220,6 +220,9 @@ class AugmentedEstimate:
 
     def _init_estimate(self, model: CpppmsModel) -> None:
         self._ranges = self.reading_ranges()
+        self._lo = [r[2] for r in self._ranges]
+        self._hi = [r[3] for r in self._ranges]
+        self._y_buf = np.zeros(len(self._ranges))
         self.xi = np.zeros(NX_AUG)
         self._theta = None  # the winch angles at the last update
         xi, th = ca.SX.sym("xi", NX_AUG), ca.SX.sym("theta", 5)
@@ -235,7 +238,9 @@ class AugmentedEstimate:
             ["xi", "theta"],
             ["d"],
         )
-        self._disturbance = BufferedFunction(self.disturbance_function)
+        compiled = have_compiler() if self.options.compile is None else self.options.compile
+        fn = compile_function(self.disturbance_function) if compiled else self.disturbance_function
+        self._disturbance = BufferedFunction(fn)
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -266,6 +271,18 @@ class AugmentedEstimate:
                     "give it, the 'rig' sensors do not (use measurement = 'sensors')"
                 )
             return check_vector("measurement.state", measurement.state, 9, finite=False)
+        y = self._y_buf
+        try:  # the usual case: arrays of the right sizes, filled in place
+            y[0:5] = measurement.tensions
+            y[5] = measurement.h1
+            y[6] = measurement.pressure
+            y[7:10] = measurement.orientation
+            y[10:13] = measurement.body_rates
+            if not (np.iscomplexobj(measurement.tensions) or np.iscomplexobj(measurement.body_rates)
+                    or np.iscomplexobj(measurement.orientation)):  # fmt: skip
+                return y.copy()
+        except (ValueError, TypeError):
+            pass  # the checks below name what is wrong
         return np.r_[
             check_vector("measurement.tensions", measurement.tensions, 5, finite=False),
             check_vector("measurement.h1", measurement.h1, 1, finite=False),
@@ -276,6 +293,12 @@ class AugmentedEstimate:
 
     def _inputs(self, theta, dtheta, U) -> tuple[np.ndarray, np.ndarray, float]:
         """The update's inputs as arrays (shapes checked)."""
+        if (
+            isinstance(theta, np.ndarray) and theta.shape == (5,) and theta.dtype == np.float64
+            and isinstance(dtheta, np.ndarray) and dtheta.shape == (5,)
+            and dtheta.dtype == np.float64 and isinstance(U, float)
+        ):  # fmt: skip
+            return theta, dtheta, U
         theta = check_vector("theta", theta, 5, finite=False)
         dtheta = check_vector("dtheta", dtheta, 5, finite=False)
         return theta, dtheta, float(check_vector("U", U, 1, finite=False)[0])
@@ -319,6 +342,10 @@ class AugmentedEstimate:
         """Why the data of an update cannot be used ('' if they can): an input that
         is not finite, a reading that is not finite or outside its sensor's range
         (:meth:`reading_ranges`)."""
+        if math.isfinite(theta.sum() + dtheta.sum() + U) and all(
+            lo <= v <= hi for v, lo, hi in zip(y.tolist(), self._lo, self._hi)
+        ):  # a NaN fails the comparisons
+            return ""
         for name, v in (("theta", theta), ("dtheta", dtheta), ("U", [U])):
             if not np.all(np.isfinite(v)):
                 return f"{name} = {np.asarray(v).tolist()} has a value that is not finite"
