@@ -25,8 +25,10 @@ import numpy as np
 from .errors import ModelInputError
 from .options import checked_keywords
 from .params import Params
+from .results import Layout
 
 __all__ = [
+    "DISTURBANCE",
     "RATE_LIMIT",
     "CpppmsModel",
     "ModelFunction",
@@ -34,6 +36,12 @@ __all__ = [
     "rotation_zyx",
     "check_time",
 ]
+
+#: the disturbance ``d`` of :meth:`CpppmsModel.ode_disturbed` (what an estimator
+#: gives an offset-free controller): generalised-force offsets ``d`` on each DOF
+#: (N m, N m, N m, N), a pressure-rate offset ``d_P`` (Pa/s) and the cables' relative
+#: stiffness error ``kappa`` (the tensions are ``(1 + kappa) T``)
+DISTURBANCE = Layout([("d", 4), ("d_P", 1), ("kappa", 1)])
 
 # ----------------------------------------------------------------------------
 # numeric input validation
@@ -306,8 +314,10 @@ class CpppmsModel:
     Plant:
         ``ode(x, u) -> dx`` and ``ode_smooth(x, u) -> dx`` with x (9), u (6);
         ``ode_disturbed(x, u, d) -> dx``: the smoothed ODE with the disturbances
-        ``d`` (5) of the offset-free controllers and the estimators,
-        ``M ddq = H [T; F_m + d[4]] - bias + d[:4]`` (N m, N m, N m, N; N).
+        ``d`` (6, :data:`DISTURBANCE`) of the offset-free controllers and the
+        estimators, ``M ddq = H [(1 + kappa) T; F_m] - bias + d_q``,
+        ``dP/dt = pressure_rate + d_P`` with ``d = [d_q (N m, N m, N m, N), d_P
+        (Pa/s), kappa]``.
 
     Parameters
     ----------
@@ -352,7 +362,7 @@ class CpppmsModel:
             f_p_in=SX.sym("f_p"),
             x=SX.sym("x", 9),
             u=SX.sym("u", 6),
-            d=SX.sym("d", 5),
+            d=SX.sym("d", DISTURBANCE.size),
         )
         self._kinematics(v)
         self._rigid_body(v)
@@ -488,19 +498,22 @@ class CpppmsModel:
         """The plant ODE ``dx = f(x, u)``, exact and smoothed, in ``x = [q, dq, P]``,
         ``u = [theta, U]``."""
 
+        D = DISTURBANCE
+
         def ode_expr(T_expr, fp_expr, dP_expr, d=None):
-            f_all = ca.vertcat(T_expr, fp_expr if d is None else fp_expr + d[4])
-            tau = v.H @ f_all - v.bias
-            acc = ca.solve(v.M, tau if d is None else tau + d[:4])
-            rhs = ca.vertcat(v.dq, acc, dP_expr)
+            if d is not None:
+                T_expr = (1 + d[D.kappa]) * T_expr
+            tau = v.H @ ca.vertcat(T_expr, fp_expr) - v.bias
+            acc = ca.solve(v.M, tau if d is None else tau + d[D.d])
+            rhs = ca.vertcat(v.dq, acc, dP_expr if d is None else dP_expr + d[D.d_P])
             args = ca.vertcat(v.q, v.dq, v.P, v.theta, v.U)
             return ca.substitute(rhs, args, ca.vertcat(v.x, v.u))
 
         v.dx = ode_expr(v.T_exact, v.f_p, v.dP)
         v.dx_s = ode_expr(v.T_smooth, v.f_p_s, v.dP_s)
         # with the disturbances of an offset-free controller and of the estimators
-        # (mpc.estimation): generalised-force offsets d[:4] and a muscle-force offset
-        # d[4], M ddq = H [T; F_m + d_m] - bias + d
+        # (mpc.estimation, DISTURBANCE): generalised-force offsets, a pressure-rate
+        # offset and the cables' relative stiffness error
         v.dx_d = ode_expr(v.T_smooth, v.f_p_s, v.dP_s, v.d)
 
     def _stiffness(self, v) -> None:
@@ -584,7 +597,7 @@ class CpppmsModel:
             [v.dx_d],
             ["x", "u", "d"],
             ["dx"],
-            [vx, vu, chk.vector(5)],
+            [vx, vu, chk.vector(DISTURBANCE.size)],
         )
         # symbols kept for other parts of the toolkit (allocation, controllers, NMPC)
         # so they build on the same graph

@@ -40,6 +40,9 @@ class Status(str, enum.Enum):
     REJECTED = "rejected"
     """Data were refused (a reading or an input not finite, or outside its valid
     range): an estimator kept its prediction, nothing was corrected with them."""
+    FAULT = "fault"
+    """A sensor was judged faulty (its readings inconsistent with the others or
+    missing for too long): an estimator goes on without it and names it."""
 
     @property
     def ok(self) -> bool:

@@ -41,7 +41,7 @@ def run(t_final: float = 3.0, dt: float = 1e-3, seed: int = 1) -> dict:
         "rate_error": float(last[:, 4:7].max()),
         "pressure_error": float(last[:, 8].max()),
         "support_offset_true": float(offset[3]),
-        "support_offset_estimated": float(d[3] + H[3, 5] * d[4]),
+        "support_offset_estimated": float(d[3]),
         "bias_true": sensors.bias,
         "bias_estimated": ekf.rate_bias,
         "update_us": float(np.median(ekf.update_times) * 1e6),

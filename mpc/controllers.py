@@ -13,9 +13,13 @@ The whole step is one ``casadi.Function`` (:attr:`AllocatingController.step_func
 
 The gains are an input (:meth:`AllocatingController.gain_vector`, names in
 :attr:`AllocatingController.gain_names`), so retuning needs no rebuild and no recompilation.
-``d`` (5) is an estimated disturbance fed forward (the offset-free controllers,
-``offset_free=True``; zero for the paper's): the demand allocated is the law's
-``w - d[:4] - H[:, 5] d[4]``. The Python controller and the C export
+``d`` (6, :data:`cpppms_ocp.model.DISTURBANCE`) is an estimated disturbance fed
+forward (the offset-free controllers, ``offset_free=True``; zero for the paper's):
+the demand allocated is the law's ``w - d_q``, the winches are commanded for the
+tensions ``T / (1 + kappa)`` of the nominal cable law (the cables are ``1 + kappa``
+times as stiff), and the valve voltage of eq. 52 is corrected by
+``-d_P / (dP/dU)`` (the pressure-rate offset, e.g. a valve dead zone, cancelled).
+The Python controller and the C export
 (``cpppms codegen``) run the same graph.
 When the closed-form allocation finds no admissible solution (``found = 0``) the
 Python controller falls back to the allocator's least-violation solution.
@@ -33,7 +37,7 @@ import numpy as np
 from cpppms_ocp.allocation import Allocator, closed_form_qp_function
 from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
-from cpppms_ocp.model import CpppmsModel, check_time
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel, check_time
 from cpppms_ocp.options import option, options_class, unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Layout, Status
@@ -54,7 +58,7 @@ __all__ = [
 
 #: Packed output of :attr:`AllocatingController.step_function` (the controller's diagnostics
 #: follow it, see :attr:`AllocatingController.layout`).
-_ZERO5 = np.zeros(5)
+_ZERO_D = np.zeros(DISTURBANCE.size)
 
 STEP = Layout([("theta", 5), ("dtheta", 5), ("U", 1), ("w", 4), ("P_r", 1), ("T", 5), ("found", 1)])
 
@@ -123,6 +127,11 @@ class ControllerOptions:
         Time constant (s) of the first-order low-pass the disturbance passes
         before it is fed forward, >= 0 (0: none; see
         :class:`~mpc.nmpc.options.NMPCOptions`).
+    winch_lag : float
+        The winch servos' time constant (s, identified from a step response, in
+        [0, 0.1]): the angle commanded leads by ``winch_lag dtheta``, so a ramp
+        arrives on time through a first-order lag (:class:`mpc.plant.Plant`); 0
+        (default): the servos follow.
     """
 
     k1: float | None = option(None, gt=0.0, unit="V/Pa", none_ok=True)
@@ -131,6 +140,7 @@ class ControllerOptions:
     allocation: dict | None = option(None, kind="mapping", none_ok=True)
     offset_free: bool = option(False, kind="bool")
     disturbance_filter: float = option(0.05, ge=0.0, unit="s")
+    winch_lag: float = option(0.0, ge=0.0, le=0.1, unit="s")
 
 
 @options_class
@@ -259,12 +269,12 @@ class AllocatingController:
         g = ca.SX.sym("gains", len(names))
         gains = {n: g[i] for i, n in enumerate(names)}
         q, dq, P = x[:4], x[4:8], x[8]
-        d = ca.SX.sym("d", 5)
+        d = ca.SX.sym("d", DISTURBANCE.size)
         w_law, diag = self.law_expr(q, dq, q_r, dq_r, ddq_r, gains)
         # the disturbance estimate fed forward (offset-free): the plant is
-        # M ddq = H f - bias + d[:4] + H[:, 5] d[4] (CpppmsModel.ode_disturbed), so the
+        # M ddq = H [(1 + kappa) T; F] - bias + d_q (CpppmsModel.ode_disturbed), so the
         # actuators produce the law's force less the estimated offsets (d = 0: the law)
-        w = w_law - d[:4] - model.structure_matrix(q)[:, 5] * d[4]
+        w = w_law - d[DISTURBANCE.d]
         self.diagnostic_names = tuple(diag)
         diag_vec = ca.vertcat(*diag.values()) if diag else ca.SX(0, 1)
         self.diagnostic_sizes = tuple(int(v.numel()) for v in diag.values())
@@ -283,13 +293,13 @@ class AllocatingController:
         y = ca.SX.sym("y", 6)
         T = y[:5] * p.f_mean
         P_r = y[5] * p.P_mean
-        theta, dtheta, U = self.actuation_expr(q, dq, P, T, P_r, gains)
+        theta, dtheta, U = self.actuation_expr(q, dq, P, T, P_r, gains, d)
         ins = [x, q_r, dq_r, ddq_r, g, d]
         pre = ca.Function(
             f"{self.name}_law_constraints", ins, [ca.cse(ca.vertcat(w, diag_vec)), A, b]
         )
         post = ca.Function(
-            f"{self.name}_actuation_packed", [x, g, y], [ca.cse(ca.vertcat(theta, dtheta, U))]
+            f"{self.name}_actuation_packed", [x, g, y, d], [ca.cse(ca.vertcat(theta, dtheta, U))]
         )
         qp = closed_form_qp_function(
             prob.weights, prob.y_lo, prob.y_hi, self.allocator.options.tol, f"{self.name}_qp"
@@ -298,7 +308,7 @@ class AllocatingController:
         ins_m = [ca.MX.sym(n, v.sparsity()) for n, v in zip(in_names, ins)]
         w_diag, Am, bm = pre(*ins_m)
         ym, fm = qp(Am, bm)
-        act = post(ins_m[0], ins_m[4], ym)
+        act = post(ins_m[0], ins_m[4], ym, ins_m[5])
         n_w = int(w.numel())
         packed = ca.vertcat(
             act, w_diag[:n_w], ym[5] * p.P_mean, ym[:5] * p.f_mean, fm, w_diag[n_w:]
@@ -308,8 +318,8 @@ class AllocatingController:
         Ts, Ps = ca.SX.sym("T", 5), ca.SX.sym("P_r")
         self.actuation = ca.Function(
             f"{self.name}_actuation",
-            [x, Ts, Ps, g],
-            [ca.vertcat(*self.actuation_expr(q, dq, P, Ts, Ps, gains))],
+            [x, Ts, Ps, g, d],
+            [ca.vertcat(*self.actuation_expr(q, dq, P, Ts, Ps, gains, d))],
         )
         compile_ = self.options.compile
         compile_ = have_compiler() if compile_ is None else compile_
@@ -319,9 +329,10 @@ class AllocatingController:
         self._actuation_fast = BufferedFunction(self.actuation)
         self._gains = self.gain_vector()
 
-    def actuation_expr(self, q, dq, P, T, P_r, gains):
+    def actuation_expr(self, q, dq, P, T, P_r, gains, d=None):
         """Symbolic winch command and valve voltage for tensions and a pressure
-        reference: ``(theta, dtheta, U)``.
+        reference: ``(theta, dtheta, U)``, with the disturbance ``d`` (6) fed
+        forward when given (module docstring).
 
         Parameters
         ----------
@@ -335,6 +346,8 @@ class AllocatingController:
             Pressure reference (Pa).
         gains : dict
             Gain symbols (``k1``, ``k2`` used here).
+        d : SX (6,), optional
+            The disturbance fed forward (:data:`~cpppms_ocp.model.DISTURBANCE`).
 
         Returns
         -------
@@ -342,10 +355,22 @@ class AllocatingController:
             Pulley angles (rad) by the inverse cable law, their feed-forward rates
             with the tensions held (rad/s, docs/spec.md section 6), valve voltage (V).
         """
-        model = self.model
-        theta = model.winch_angles(q, dq, T)
-        dtheta = model.winch_rates(q, dq, T)
-        U = pressure_loop(P_r, P, gains["k1"], gains["k2"], model.params.U_max)
+        model, p = self.model, self.model.params
+        # (kappa above -0.5: a cable at least half as stiff as the model's)
+        T_cmd = T if d is None else T / (1 + ca.fmax(d[DISTURBANCE.kappa], -0.5))
+        theta = model.winch_angles(q, dq, T_cmd)
+        dtheta = model.winch_rates(q, dq, T_cmd)
+        if self.options.winch_lag > 0:  # the servos' lag: the command leads
+            theta = theta + self.options.winch_lag * dtheta
+        U = pressure_loop(P_r, P, gains["k1"], gains["k2"], p.U_max)
+        if d is not None:  # cancel the pressure-rate offset: U + dU, dP/dU dU = -d_P
+            u = ca.SX.sym("u")
+            rate = model.pressure_rate(q, dq, P, u)
+            fill = ca.substitute(ca.jacobian(rate, u), u, 0.5 * p.U_max)
+            exhaust = ca.substitute(ca.jacobian(rate, u), u, -0.5 * p.U_max)
+            slope = ca.if_else(U >= 0, fill, exhaust)
+            dU = -d[DISTURBANCE.d_P] / ca.fmax(slope, 1e-12)
+            U = ca.fmin(ca.fmax(U + dU, -p.U_max), p.U_max)
         return theta, dtheta, U
 
     @property
@@ -375,12 +400,12 @@ class AllocatingController:
             Measured state ``[q, dq, P]``.
         reference : Reference or tuple
             A :class:`~cpppms_ocp.references.Reference` or ``(q_r, dq_r, ddq_r)``.
-        disturbance : array (5,), optional
-            Estimated disturbance ``[d (4: N m, N m, N m, N), d_m (N)]`` of
-            :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (e.g.
+        disturbance : array (6,), optional
+            Estimated disturbance ``[d_q (4: N m, N m, N m, N), d_P (Pa/s), kappa]``
+            of :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (e.g.
             :attr:`mpc.estimation.ExtendedKalmanFilter.disturbance`), low-passed
-            (``disturbance_filter``) and fed forward: the demand allocated is
-            ``w - d - H[:, 5] d_m``. ``None``: zero (the paper's law).
+            (``disturbance_filter``) and fed forward (module docstring). ``None``:
+            zero (the paper's law).
 
         Returns
         -------
@@ -389,9 +414,11 @@ class AllocatingController:
         t0 = time.perf_counter()
         t = check_time(t)
         x = self.model.check_x(x)
-        d = _ZERO5
+        d = _ZERO_D
         if disturbance is not None:
-            d = self.disturbance_filter(t, check_vector("disturbance", disturbance, 5))
+            d = self.disturbance_filter(
+                t, check_vector("disturbance", disturbance, DISTURBANCE.size)
+            )
         if isinstance(reference, Reference):
             q_r, dq_r, ddq_r = reference(t)
         else:
@@ -399,9 +426,9 @@ class AllocatingController:
                 check_vector(n, v, 4) for n, v in zip(("q_r", "dq_r", "ddq_r"), reference)
             )
         out = self._step(x, q_r, dq_r, ddq_r, self._gains, d)[0]
-        return self._command(x, out, t0)
+        return self._command(x, out, t0, d)
 
-    def _command(self, x, out, t0) -> ControlCommand:
+    def _command(self, x, out, t0, d) -> ControlCommand:
         L = self.layout
         w = out[L.w]
         diag = {name: out[getattr(L, name)] for name in self.diagnostic_names}
@@ -421,7 +448,7 @@ class AllocatingController:
         if not np.all(np.isfinite(w)):
             raise FloatingPointError(f"{self.name}: the control law returned w = {w.tolist()}")
         res = self.allocator.solve(q, dq, w)
-        act = self._actuation_fast(x, res.tensions, res.pressure, self._gains)[0]
+        act = self._actuation_fast(x, res.tensions, res.pressure, self._gains, d)[0]
         return ControlCommand(
             theta=act[0:5],
             dtheta=act[5:10],

@@ -50,7 +50,7 @@ from cpppms_ocp.codegen import (
     shared_template,
 )
 from cpppms_ocp.errors import OptionError
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 from cpppms_ocp.results import Layout
@@ -84,36 +84,41 @@ def _step_with_fallback(model: CpppmsModel, controller, name: str) -> ca.Functio
     prob = controller.allocator.problem
     ng = len(controller.gain_names)
     xs, ws, gs = ca.SX.sym("x", 9), ca.SX.sym("w", 4), ca.SX.sym("g", ng)
+    ds = ca.SX.sym("d", DISTURBANCE.size)
     A, b = prob.linear_constraints(xs[:4], ws)
     y_lv, ok_lv = least_violation_pdas(A, b, prob, rho=1e-3, iterations=20)
     gains = {n: gs[i] for i, n in enumerate(controller.gain_names)}
     th, dth, U = controller.actuation_expr(
-        xs[:4], xs[4:8], xs[8], y_lv[:5] * p.f_mean, y_lv[5] * p.P_mean, gains
+        xs[:4], xs[4:8], xs[8], y_lv[:5] * p.f_mean, y_lv[5] * p.P_mean, gains, ds
     )
     lv = ca.Function(
-        f"{name}_least_violation", [xs, ws, gs], [ca.vertcat(th, dth, U), y_lv[5] * p.P_mean, ok_lv]
-    )
+        f"{name}_least_violation", [xs, ws, gs, ds],
+        [ca.vertcat(th, dth, U), y_lv[5] * p.P_mean, ok_lv],
+    )  # fmt: skip
     # the fallback as its own Function, selected by a Switch: evaluated only when the
     # closed form finds no admissible allocation
     n_cmd = COMMAND.size  # theta, dtheta, U
     outs, prevs = ca.SX.sym("out", STEP.size), ca.SX.sym("prev", n_cmd)
     xs2, gs2 = ca.SX.sym("x", 9), ca.SX.sym("g", ng)
+    ds2 = ca.SX.sym("d", DISTURBANCE.size)
     ok_branch = ca.Function(
-        f"{name}_ok", [outs, prevs, xs2, gs2], [ca.vertcat(outs[0:n_cmd], outs[STEP.P_r], 0)]
-    )
-    cmd_lv, P_lv, conv = lv(xs2, outs[STEP.w], gs2)
+        f"{name}_ok", [outs, prevs, xs2, gs2, ds2],
+        [ca.vertcat(outs[0:n_cmd], outs[STEP.P_r], 0)],
+    )  # fmt: skip
+    cmd_lv, P_lv, conv = lv(xs2, outs[STEP.w], gs2, ds2)
     fb_branch = ca.Function(
         f"{name}_fallback",
-        [outs, prevs, xs2, gs2],
+        [outs, prevs, xs2, gs2, ds2],
         [ca.if_else(conv > 0.5, ca.vertcat(cmd_lv, P_lv, 1), ca.vertcat(prevs, outs[STEP.P_r], 2))],
     )
     select = ca.Function.if_else(f"{name}_select", ok_branch, fb_branch)
     x, q_r, dq_r, ddq_r = (
         ca.MX.sym(n, k) for n, k in (("x", 9), ("q_r", 4), ("dq_r", 4), ("ddq_r", 4))
     )
-    g, prev, d = ca.MX.sym("gains", ng), ca.MX.sym("prev", n_cmd), ca.MX.sym("d", 5)
+    g, prev = ca.MX.sym("gains", ng), ca.MX.sym("prev", n_cmd)
+    d = ca.MX.sym("d", DISTURBANCE.size)
     out = controller.step_function(x, q_r, dq_r, ddq_r, g, d)
-    res = select(out[STEP.found] > 0.5, out[: STEP.size], prev, x, g)
+    res = select(out[STEP.found] > 0.5, out[: STEP.size], prev, x, g, d)
     return ca.Function(
         f"{name}_controller_step",
         [x, q_r, dq_r, ddq_r, g, prev, d],

@@ -29,7 +29,7 @@ import scipy.linalg
 
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_json
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.results import Result, Status, save_folder
 
@@ -171,7 +171,7 @@ def linearize_closed_loop(
     # controller Jacobians at the static reference (a small rate offset for the SMC)
     xc = ca.SX.sym("x", 9)
     gains = controller.gain_vector()
-    out = controller.step_function(xc, q0, zero, zero, gains, ca.DM.zeros(5))
+    out = controller.step_function(xc, q0, zero, zero, gains, ca.DM.zeros(DISTURBANCE.size))
     K = ca.Function("K", [xc], [ca.jacobian(out, xc)])
     x_eval = x_lin.copy()
     x_eval[4:8] += rate_offset

@@ -17,6 +17,13 @@ Realism options (off by default; on in the ``"rig"`` study, docs/estimation.md):
   a rig: the paper names the muscle's hysteresis among its unmodelled effects.
 - **valve dead zone**: commands within ``+-valve_dead_zone`` (V) give no flow, others
   act as ``U - sign(U) valve_dead_zone`` (a spool overlap).
+- **winch servos**: each winch's angle ``theta_a`` follows its command through a
+  first-order lag of time constant ``winch_lag`` (s) whose rate is limited to
+  ``+-winch_rate_limit`` (rad/s): ``dtheta_a/dt = clip((theta_c(t) - theta_a) /
+  winch_lag, -limit, limit)``. The cables then stretch by the actual angles, which
+  the encoders read (:class:`~mpc.estimation.Sensors`), not by the commanded ones.
+  The rig study's values (3 ms, 20 rad/s, :data:`mpc.study.RIG_WINCH`) are those of
+  a small geared servo, illustrative, not identified.
 
 Between control instants the winch command is applied either as a zero-order hold
 (``theta(t) = theta_k``) or with the rate feed-forward of docs/spec.md section 6
@@ -85,6 +92,12 @@ class PlantOptions:
         Travel of the support over which the loop saturates, ``1 / rho`` (m), > 0.
     valve_dead_zone : float
         Half-width of the valve's dead zone (V), in [0, U_max); 0 (default): none.
+    winch_lag : float
+        Time constant of each winch servo's first-order lag (s), in [0, 1]; 0
+        (default): the winches follow their command exactly.
+    winch_rate_limit : float or None
+        Largest winch rate (rad/s), > 0, with a ``winch_lag`` > 0; None (default):
+        unlimited.
     """
 
     substep: float = option(DEFAULT_SUBSTEP, gt=0.0, unit="s")
@@ -92,6 +105,8 @@ class PlantOptions:
     hysteresis: float = option(0.0, ge=0.0, lt=0.5)
     hysteresis_width: float = option(1e-3, gt=0.0, unit="m")
     valve_dead_zone: float = option(0.0, ge=0.0, unit="V")
+    winch_lag: float = option(0.0, ge=0.0, le=1.0, unit="s")
+    winch_rate_limit: float | None = option(None, gt=0.0, unit="rad/s", none_ok=True)
 
 
 class Plant:
@@ -111,8 +126,10 @@ class Plant:
     options : PlantOptions
         The options.
     n_extra : int
-        Internal states beyond ``x`` (9): 1 (the hysteresis state ``z``) with
-        hysteresis, else 0. The step Functions take and return ``[x, z]``.
+        Internal states beyond ``x`` (9): the hysteresis state ``z`` (1, with
+        hysteresis), then the winches' actual angles (5, with a ``winch_lag``). The
+        step Functions take and return ``[x, extra]`` (:meth:`initial_state`,
+        :meth:`winch_angles`).
     """
 
     def __init__(self, model: CpppmsModel, **options):
@@ -124,12 +141,26 @@ class Plant:
             raise OptionError(
                 f"valve_dead_zone = {o.valve_dead_zone:g} V must be in [0, {p.U_max:g}) V (U_max)"
             )
+        if o.winch_rate_limit is not None and o.winch_lag == 0:
+            raise OptionError(
+                f"winch_rate_limit = {o.winch_rate_limit:g} rad/s needs a winch_lag > 0 s "
+                f"(the limited rate is the servo's)"
+            )
+        if o.winch_lag > 0 and o.winch_lag < 0.5 * o.substep:
+            raise OptionError(
+                f"winch_lag = {o.winch_lag:g} s must be 0 or at least half the substep "
+                f"({0.5 * o.substep:g} s): RK4 resolves the lag"
+            )
         eta, width, dead = o.hysteresis, o.hysteresis_width, o.valve_dead_zone
         self.model = model
         self.substep = o.substep
         self.compile = have_compiler() if o.compile is None else o.compile
         self.hysteresis, self.hysteresis_width, self.valve_dead_zone = eta, width, dead
-        self.n_extra = 1 if eta > 0 else 0
+        self.winch_lag, self.winch_rate_limit = o.winch_lag, o.winch_rate_limit
+        n_z = 1 if eta > 0 else 0
+        #: where the winches' actual angles are in ``[x, extra]`` (None: no lag)
+        self.winch_slice = slice(9 + n_z, 14 + n_z) if o.winch_lag > 0 else None
+        self.n_extra = n_z + (5 if o.winch_lag > 0 else 0)
         n = 9 + self.n_extra
         x = ca.SX.sym("x", n)
         theta = ca.SX.sym("theta", 5)
@@ -145,10 +176,18 @@ class Plant:
             support = support - eta * model.muscle_force(q, P) * z
             dz = (dh1 - sigma * ca.fabs(dh1) * z - (1 - sigma) * dh1 * ca.fabs(z)) / width
             extra = [dz]
+        theta_a = theta
+        if self.winch_slice is not None:  # the servos' lag and rate limit
+            theta_a = x[self.winch_slice]
+            rate = (theta - theta_a) / o.winch_lag
+            if o.winch_rate_limit is not None:
+                w_max = o.winch_rate_limit
+                rate = ca.fmin(ca.fmax(rate, -w_max), w_max)
+            extra = [*extra, rate]
         U_eff = U
         if dead > 0:
             U_eff = ca.if_else(ca.fabs(U) <= dead, 0.0, U - ca.sign(U) * dead)
-        f = ca.vertcat(model.tensions(q, dq, theta), support)
+        f = ca.vertcat(model.tensions(q, dq, theta_a), support)
         ddq = ca.solve(M, model.structure_matrix(q) @ f - bias)
         dx = ca.vertcat(dq, ddq, model.pressure_rate(q, dq, P, U_eff), *extra)
         self.ode = ca.Function(
@@ -190,6 +229,31 @@ class Plant:
             ["x", "theta", "dtheta", "U", "r"],
             ["x_next"],
         )
+
+    def initial_state(self, x, theta) -> np.ndarray:
+        """The plant's whole state ``[x, extra]`` at the state ``x`` (9) with the
+        winches at rest at ``theta`` (5, rad) and the hysteresis state at 0."""
+        xp = np.concatenate([np.asarray(x, dtype=float), np.zeros(self.n_extra)])
+        if self.winch_slice is not None:
+            xp[self.winch_slice] = theta
+        return xp
+
+    def winch_angles(self, xp, theta) -> np.ndarray:
+        """The winches' actual angles (5, rad) in the plant's whole state ``xp``:
+        ``theta`` (the command) when the winches have no lag."""
+        if self.winch_slice is None:
+            return np.asarray(theta, dtype=float)
+        return np.asarray(xp[self.winch_slice], dtype=float)
+
+    def describe(self) -> dict:
+        """The plant's realism (for a run's metadata)."""
+        return {
+            "hysteresis": self.hysteresis,
+            "hysteresis_width": self.hysteresis_width,
+            "valve_dead_zone": self.valve_dead_zone,
+            "winch_lag": self.winch_lag,
+            "winch_rate_limit": self.winch_rate_limit,
+        }
 
     def stepper(self, dt: float, hold: Hold) -> BufferedFunction:
         """A buffered (and compiled, if enabled) step of ``dt`` seconds."""

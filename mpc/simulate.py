@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -17,7 +18,7 @@ import numpy as np
 from cpppms_ocp.compiled import BufferedFunction
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_savez, atomic_write_json
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel
 from cpppms_ocp.options import option, options_class, unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Result, Status, save_folder
@@ -322,13 +323,14 @@ def simulate(
     estimator = estimator if estimator is not None else StateFeedback(controller.model)
     _check_estimation(controller, sensors, estimator, dt_control)
     plant = plant or Plant(plant_model, substep=o.substep, compile=o.compile)
-    run = _Run(plant_model, controller, reference, plant.stepper(dt_control, o.hold), o.hold)
+    run = _Run(plant_model, controller, reference, plant, plant.stepper(dt_control, o.hold), o.hold)
     rng = np.random.default_rng(o.seed)
     n_steps = round(t_final / dt_control)
     log = _Log.checked(n_steps // n_log_every + 1)
     x = run.initial_state(x0, -n_settle * dt_control)
-    # the plant's own state: x and its internal states (the muscle's hysteresis)
-    xp = np.concatenate([x, np.zeros(plant.n_extra)])
+    # the plant's own state: x and its internal states (the muscle's hysteresis, the
+    # winches' actual angles: at rest at the first command)
+    xp = None
     h1_lo, h1_hi = p.h1_range
     step_times = []
     r = rng.uniform(0.0, 1.0, 2) if o.uncertainty != "none" else np.zeros(2)
@@ -343,10 +345,11 @@ def simulate(
     est = _Estimation(sensors, estimator, x, -n_settle * dt_control)
     offset_free = controller.offset_free
     # an offset-free controller reads the estimator's disturbance from the start (zero)
-    x_ctrl, d_hat = x, (np.zeros(5) if offset_free else None)
+    x_ctrl, d_hat = x, (np.zeros(DISTURBANCE.size) if offset_free else None)
+    ready = None  # the estimator has given no report yet
     for k in range(-n_settle, n_steps + 1):
         t = k * dt_control
-        if k % n_ctrl_every == 0 or cmd is None:
+        if (k % n_ctrl_every == 0 and ready) or cmd is None:
             try:
                 t0 = time.perf_counter()
                 cmd = controller.step(t, x_ctrl, reference, disturbance=d_hat)
@@ -370,14 +373,16 @@ def simulate(
                     break
             else:
                 fails_in_row = 0
+        if xp is None:
+            xp = plant.initial_state(x, cmd.theta)
+        # advance the held command by the time since the controller's own sample
+        since = (k % n_ctrl_every) * dt_control
         if k >= 0 and k % n_log_every == 0:
-            log.record(t, x, cmd, reference, plant_model.tensions)
+            log.record(t, x, cmd, reference, plant_model.tensions, run.winch_angles(xp, cmd, since))
         if k == n_steps:
             break
         if o.uncertainty == "per_step":
             r = rng.uniform(0.0, 1.0, 2)
-        # advance the held command by the time since the controller's own sample
-        since = (k % n_ctrl_every) * dt_control
         x_next = run.advance(xp, cmd, since, dt_control, r)
         why = _diverging(x_next, h1_lo, h1_hi, p)
         if why:
@@ -386,7 +391,8 @@ def simulate(
         xp = x_next
         x = xp[:9]
         try:
-            report = est.update(t + dt_control, x, cmd, since, run.feedforward, dt_control)
+            theta_end = run.winch_angles(xp, cmd, since + dt_control)
+            report = est.update(t + dt_control, x, cmd, since, run.feedforward, theta_end)
         except (ValueError, FloatingPointError, ArithmeticError) as exc:
             run.stop(t + dt_control, f"estimator failed: {exc}")
             break
@@ -394,6 +400,14 @@ def simulate(
             run.stop(t + dt_control, f"estimator diverged: {report.message}")
             break
         x_ctrl = report.state
+        if not report.ready and ready is not False and cmd is not None:
+            # the estimator has not started: the winches hold where they are (the
+            # command's angle now, no rate) and the valve closes, until it has
+            rate = cmd.dtheta if run.feedforward else 0.0
+            cmd = dataclasses.replace(
+                cmd, theta=cmd.theta + rate * (since + dt_control), dtheta=np.zeros(5), U=0.0
+            )
+        ready = report.ready
         d_hat = report.disturbance if offset_free else None
         if bar is not None:
             bar.update(1)
@@ -411,11 +425,7 @@ def simulate(
         "seed": o.seed,
         "t_settle": o.t_settle,
         "substep": plant.substep,
-        "plant": {
-            "hysteresis": plant.hysteresis,
-            "hysteresis_width": plant.hysteresis_width,
-            "valve_dead_zone": plant.valve_dead_zone,
-        },
+        "plant": plant.describe(),
         "cable_law": p.cable_law,
         "params": p.to_dict(),  # the plant's: a saved run can be redrawn (cpppms animate)
         # control steps whose solver stopped at its iteration limit (step applied)
@@ -514,7 +524,9 @@ class _Log:
         }
         self.k = 0
 
-    def record(self, t, x, cmd, reference, tension_fn) -> None:
+    def record(self, t, x, cmd, reference, tension_fn, theta) -> None:
+        """Log the sample at ``t``: the plant's tensions at its winches' actual
+        angles ``theta``."""
         d, k = self.data, self.k
         q_r, dq_r, _ = reference(t)
         d["t"][k] = t
@@ -524,7 +536,7 @@ class _Log:
         d["U"][k], d["w"][k] = cmd.U, cmd.w
         d["pressure_ref"][k] = cmd.pressure_ref
         d["alloc_status"][k] = Status(cmd.status).value
-        d["tensions"][k] = np.array(tension_fn(x[:4], x[4:8], cmd.theta).full()).ravel()
+        d["tensions"][k] = np.array(tension_fn(x[:4], x[4:8], theta).full()).ravel()
         self.k += 1
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -535,8 +547,9 @@ class _Run:
     """The plant side of a run: initial state, one control interval, the tension and
     pressure envelope over both ends of every interval, the stop reason."""
 
-    def __init__(self, plant_model, controller, reference, stepper, hold):
+    def __init__(self, plant_model, controller, reference, plant, stepper, hold):
         self.model, self.controller, self.reference = plant_model, controller, reference
+        self.plant = plant
         self.stepper, self.feedforward = stepper, hold == "feedforward"
         self.tension_fast = BufferedFunction(plant_model.tensions)
         self.T_lo, self.T_hi, self.P_lo, self.P_hi = np.inf, -np.inf, np.inf, -np.inf
@@ -557,13 +570,21 @@ class _Run:
         controller.reset()  # a stateful controller must not keep that trial step
         return x
 
+    def winch_angles(self, xp, cmd, since) -> np.ndarray:
+        """The winches' actual angles in the plant's state ``xp``, ``since`` seconds
+        into the command ``cmd`` (the command itself when they have no lag)."""
+        theta = cmd.theta + (cmd.dtheta * since if self.feedforward else 0.0)
+        return self.plant.winch_angles(xp, theta)
+
     def advance(self, x, cmd, since, dt, r) -> np.ndarray:
-        """One control interval of the plant from ``x`` under the held ``cmd``."""
+        """One control interval of the plant from ``x`` (its whole state) under the
+        held ``cmd``."""
         theta = cmd.theta + (cmd.dtheta * since if self.feedforward else 0.0)
         x_next = self.stepper(x, theta, cmd.dtheta, cmd.U, r)[0]
-        theta_end = theta + (cmd.dtheta * dt if self.feedforward else 0.0)
-        T_start = self.tension_fast(x[:4], x[4:8], theta)[0]
-        T_end = self.tension_fast(x_next[:4], x_next[4:8], theta_end)[0]
+        T_start = self.tension_fast(x[:4], x[4:8], self.winch_angles(x, cmd, since))[0]
+        T_end = self.tension_fast(
+            x_next[:4], x_next[4:8], self.winch_angles(x_next, cmd, since + dt)
+        )[0]
         self.T_lo = min(self.T_lo, T_start.min(), T_end.min())
         self.T_hi = max(self.T_hi, T_start.max(), T_end.max())
         self.P_lo, self.P_hi = min(self.P_lo, x[8], x_next[8]), max(self.P_hi, x[8], x_next[8])
@@ -586,51 +607,90 @@ class _Estimation:
     def __init__(self, sensors: Sensors, estimator: Estimator, x0, t0=0.0):
         self.sensors, self.estimator = sensors, estimator
         sensors.reset()
-        estimator.reset(x0)
+        # an estimator starts from the first readings, as on a rig; the identity
+        # "estimator" passes the state through
+        estimator.reset(None if estimator.estimates else x0)
         self.errors: list[np.ndarray] = []
+        self.nees: list[float] = []
         self.times: list[float] = []
         self.update_times: list[float] = []
         self.refused = 0
+        self.faults = 0
+        self.fault_channels: set[str] = set()
+        self.first_fault: float | None = None
         self.iteration_limits = 0
         self.t0 = t0
 
-    def update(self, t, x, cmd, since, feedforward, dt) -> EstimatorReport:
-        """The estimator's report at ``t``, after the interval just ended."""
+    def update(self, t, x, cmd, since, feedforward, theta_end) -> EstimatorReport:
+        """The estimator's report at ``t``, after the interval just ended (the
+        winches' actual angles at ``t``: ``theta_end``)."""
         rate = cmd.dtheta if feedforward else np.zeros(5)
         theta = cmd.theta + rate * since
-        y = self.sensors.measure(t, x, theta + rate * dt)
+        y = self.sensors.measure(t, x, theta_end)
         report = self.estimator.update(theta, rate, cmd.U, y)
         if report.status is Status.REJECTED:
             self.refused += 1
         elif report.status is Status.ITERATION_LIMIT:
             self.iteration_limits += 1
+        elif report.status is Status.FAULT:
+            self.faults += 1
+            self.fault_channels.update(report.faults)
+            if self.first_fault is None:
+                self.first_fault = t
         if self.estimator.estimates:
-            self.errors.append(x - report.state)
+            e = x - report.state
+            self.errors.append(e)
             self.times.append(t)
             self.update_times.append(report.update_time)
+            cov = report.covariance
+            if cov is not None:
+                try:
+                    self.nees.append(float(e @ np.linalg.solve(cov, e)))
+                except np.linalg.LinAlgError:
+                    self.nees.append(math.inf)
         return report
 
     def summary(self) -> dict[str, Any] | None:
-        """Largest estimation errors from one second after the filter's start, the
-        median update time (None for state feedback)."""
+        """What the estimator did: for one that reads the sensors, its largest and
+        RMS estimation errors and its time-averaged NEES (9 states) from one second
+        after its start; for one that reads the full state (a disturbance observer
+        on the ideal sensors), no estimation errors (it estimates nothing of the
+        state); the median update time, the refused and faulty updates (None for
+        state feedback)."""
         if not self.estimator.estimates:
             return None
-        e = np.abs(np.array(self.errors)) if self.errors else np.zeros((0, 9))
-        late = e[np.array(self.times) >= self.t0 + 1.0] if len(e) else e
-        late = late if len(late) else e
-        worst = late.max(axis=0) if len(late) else np.full(9, np.nan)
         times = self.update_times
-        return {
+        out = {
             "sensors": self.sensors.kind,
             "estimator": self.estimator.name,
-            "angle_error_max": float(worst[:3].max()),
-            "length_error_max": float(worst[3]),
-            "rate_error_max": float(worst[4:8].max()),
-            "pressure_error_max": float(worst[8]),
+            "reads": "state" if self.estimator.needs_state else "sensors",
             "update_time_median": float(np.median(times)) if times else None,
             "refused_updates": self.refused,
+            "fault_updates": self.faults,
+            "fault_channels": sorted(self.fault_channels),
+            "first_fault": self.first_fault,
             "iteration_limits": self.iteration_limits,
         }
+        if self.estimator.needs_state:
+            return out
+        e = np.abs(np.array(self.errors)) if self.errors else np.zeros((0, 9))
+        keep = np.array(self.times) >= self.t0 + 1.0 if len(e) else np.zeros(0, dtype=bool)
+        late = e[keep] if keep.any() else e
+        worst = late.max(axis=0) if len(late) else np.full(9, np.nan)
+        rms = np.sqrt(np.mean(late**2, axis=0)) if len(late) else np.full(9, np.nan)
+        nees = np.array(self.nees)
+        nees_late = nees[keep[: len(nees)]] if len(nees) == len(keep) and keep.any() else nees
+        out.update(
+            angle_error_max=float(worst[:3].max()),
+            length_error_max=float(worst[3]),
+            rate_error_max=float(worst[4:8].max()),
+            pressure_error_max=float(worst[8]),
+            angle_error_rms=float(np.sqrt(np.mean(rms[:3] ** 2))),
+            length_error_rms=float(rms[3]),
+            pressure_error_rms=float(rms[8]),
+            nees_mean=float(np.mean(nees_late)) if len(nees_late) else None,
+        )
+        return out
 
 
 def _diverging(x: np.ndarray, h1_lo: float, h1_hi: float, p) -> str:

@@ -79,30 +79,34 @@ def recorded_inputs(model, ctrl, ref, t_final=0.6):
 
 def check_ekf(out, model):
     """The package's EKF (``ekf_harness``) against the Python EKF, interpreted, on
-    the rig's sensors along an open-loop winch motion of a 10 % stiffer spring, with
-    a reset half-way: equal to 1e-10 (relative, the state and the disturbance)."""
+    the rig's sensors along an open-loop winch motion of a 10 % stiffer spring (the
+    encoders' quantised readings as the winch input, the pressure every 5 ms: NaN
+    between), with a reset half-way: equal to 1e-10 (relative, the state and the
+    disturbance)."""
     from mpc.estimation import ExtendedKalmanFilter, open_loop_rig
 
-    rig = open_loop_rig(model, 300, seed=2)
+    rig = open_loop_rig(model, 300, seed=2, sensor_options={"pressure_period": 0.005})
     ekf = ExtendedKalmanFilter(model, compile=False)
     rows, expected, x = [], [], rig.x0
     for k, r in enumerate(rig.samples):
         x0 = x + np.r_[2e-3, -2e-3, 1e-3, 1e-3, np.zeros(4), 1e3]
         reset = k in (0, 150)
         if reset:
-            ekf.reset(x0)
-        y = ekf.measurement_vector(r.measurement)
-        rows.append(np.r_[float(reset), x0, r.theta, r.dtheta, 0.0, y])
+            ekf.reset(x0, theta0=r.theta)
+        enc, y = ekf.measurement_vector(r.measurement)
+        rows.append(np.r_[float(reset), x0, r.theta, enc, 0.0, y])
         report = ekf.update(r.theta, r.dtheta, 0.0, r.measurement)
+        assert report.status.ok, report.message
         expected.append(np.r_[report.state, report.disturbance])
         x = r.x
+    assert np.isnan(rows[1][-7])  # a pressure reading missing
     c_out = run_harness(out, rows, "ekf_harness")
     expected = np.array(expected)
-    assert c_out.shape == expected.shape == (300, 14)
+    assert c_out.shape == expected.shape == (300, 15)
     scale = np.maximum(np.abs(expected).max(axis=0), 1e-12)  # per column
     worst = float((np.abs(c_out - expected) / scale).max())
     assert worst < 1e-10, f"C and Python EKF differ by {worst:.2e} of each column's scale"
-    assert np.abs(expected[-1, 3 + 9] + expected[-1, 4 + 9]) > 40.0  # the offset was seen
+    assert np.abs(expected[-1, 3 + 9]) > 40.0  # the offset was seen
 
 
 @pytest.mark.parametrize("kind", ["smc", "pd"])
@@ -259,22 +263,22 @@ def test_generated_nmpc_loop_from_raw_measurements(tmp_path):
     x = np.r_[q, dq, p.P_mean]
     theta0 = np.array(model.winch_angles(q, dq, np.full(5, p.f_mean)).full()).ravel()
     py.set_winch_state(theta0)
-    ekf.reset(x)
-    x0, x_hat, d, y = x.copy(), x.copy(), np.zeros(5), np.zeros(13)
+    ekf.reset(x, theta0=theta0)
+    x0, x_hat, d, y, enc = x.copy(), x.copy(), np.zeros(6), np.zeros(13), theta0.copy()
     rows, expected = [], []
     for k in range(400):  # 40 samples
         t = k * 1e-3
         qr, dqr, _ = _sample(ref, t + py.dt * np.arange(py.N + 1))
-        rows.append(np.r_[float(k == 0), x0, theta0, y, np.column_stack([qr, dqr]).ravel()])
+        rows.append(np.r_[float(k == 0), x0, enc, y, np.column_stack([qr, dqr]).ravel()])
         cmd = py.step(t, x_hat, ref, disturbance=d)
         assert cmd.status.value == "optimal", k
         expected.append(np.r_[cmd.theta, cmd.dtheta, cmd.U, x_hat])
         x = step(x, cmd.theta, cmd.dtheta, cmd.U, np.zeros(2))[0]
         m = sensors.measure(t + 1e-3, x, cmd.theta + 1e-3 * cmd.dtheta)
-        y = ekf.measurement_vector(m)
+        enc, y = ekf.measurement_vector(m)
         report = ekf.update(cmd.theta, cmd.dtheta, cmd.U, m)
         x_hat, d = report.state, report.disturbance
-    assert d[3] + d[4] > 20.0  # the spring's error is seen, and fed into the samples
+    assert d[3] > 20.0  # the spring's error is seen, and fed into the samples
     c_out = run_harness(out, rows, "loop_harness")
     expected = np.array(expected)
     assert c_out.shape == (400, 21) and np.all(c_out[:, 0] == 0)
@@ -320,7 +324,7 @@ def test_codegen_cli_and_bad_options(tmp_path, capsys):
     header = (tmp_path / "nmpc_of" / "cpppms_nmpc.h").read_text()
     assert "offset_free is off" not in header and "low-passed (tau 0.05 s)" in header
     source = (tmp_path / "nmpc_of/cpppms_nmpc.c").read_text()
-    assert "memcpy(par_ + NX_ + NREFS_ * k + 8, d_" in source and "#define NREFS_ 13" in source
+    assert "memcpy(par_ + NX_ + NREFS_ * k + 8, d_" in source and "#define NREFS_ 14" in source
 
 
 def test_a_user_written_allocation_nlp_as_c(tmp_path):

@@ -47,7 +47,8 @@ def test_converges_on_ideal_sensors(ekf):
     assert np.all(err[:4] < 1e-2 * first[:4])  # 100x better than the start
     assert err[:3].max() < 2e-5 and err[3] < 1e-5 and err[8] < 50.0
     assert np.all(np.abs(ekf.disturbance) < 2.0) and np.all(np.abs(ekf.rate_bias) < 1e-3)
-    assert np.all(np.linalg.eigvalsh(ekf.cov) > 0)  # positive definite
+    sd = np.sqrt(np.diag(ekf.cov))
+    assert np.all(np.linalg.eigvalsh(ekf.cov / np.outer(sd, sd)) > 0)  # positive definite
 
 
 def test_rig_scenario_estimates_state_bias_and_offset():
@@ -81,8 +82,9 @@ def test_prediction_jacobian_matches_finite_differences(ekf):
     rng = np.random.default_rng(7)
     for _ in range(3):
         xi, theta, dtheta, U = _random_point(rng)
-        J = np.asarray(am.predict(xi, theta, dtheta, U)[1])
-        scale = np.r_[np.full(4, 1e-3), np.full(4, 1e-2), 1e3, np.full(5, 1.0), np.full(4, 1e-3)]
+        J, G = (np.asarray(v) for v in am.predict(xi, theta, dtheta, U)[1:])
+        scale = np.r_[np.full(4, 1e-3), np.full(4, 1e-2), 1e3, np.full(4, 1.0), 1e3,
+                      np.full(4, 1e-3)]  # fmt: skip
         fd = np.empty((NX_AUG, NX_AUG))
         for j in range(NX_AUG):
             e = np.zeros(NX_AUG)
@@ -93,6 +95,15 @@ def test_prediction_jacobian_matches_finite_differences(ekf):
         # column by column, against the column's size
         err = np.abs(J - fd).max(axis=0) / (np.abs(fd).max(axis=0) + 1e-12)
         assert err.max() < 1e-6, err
+        # and in the winch angles (the encoders' quantisation enters through it)
+        fd_t = np.empty((NX_AUG, 5))
+        for j in range(5):
+            e = np.zeros(5)
+            e[j] = 1e-6
+            plus = np.asarray(am.ode(xi, theta + e, U)).ravel()
+            minus = np.asarray(am.ode(xi, theta - e, U)).ravel()
+            fd_t[:, j] = (plus - minus) / 2e-6
+        assert np.abs(G - fd_t).max() < 1e-5 * np.abs(fd_t).max()
 
 
 def test_sequential_update_equals_the_joseph_batch_update(ekf):
@@ -105,18 +116,20 @@ def test_sequential_update_equals_the_joseph_batch_update(ekf):
         xi, theta, dtheta, U = _random_point(rng)
         L = np.diag(ekf.initial_sigma()) @ (np.eye(NX_AUG) + 0.3 * rng.normal(size=(NX_AUG,) * 2))
         Pc = L @ L.T
-        x_pred, J = (np.asarray(v) for v in am.predict(xi, theta, dtheta, U))
+        x_pred, J, _ = (np.asarray(v) for v in am.predict(xi, theta, dtheta, U))
         x_pred = x_pred.ravel()
         F = np.eye(NX_AUG) + h * J + 0.5 * h * h * J @ J
         P = F @ Pc @ F.T + np.diag(am.q_sd**2)
-        y_pred, C = (np.asarray(v) for v in am.measure(x_pred, theta, dtheta))
+        y_pred, C, D = (np.asarray(v) for v in am.measure(x_pred, theta, dtheta))
         y = y_pred.ravel() + am.r_sd * rng.normal(size=am.n_y)
-        R = np.diag(am.r_sd**2)
+        # the encoders' quantisation adds to the load cells' variance
+        R = np.diag(am.r_sd**2 + am.theta_var * (D**2).sum(axis=1))
         K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
         IKC = np.eye(NX_AUG) - K @ C
         x_ref = x_pred + K @ (y - y_pred.ravel())
         P_ref = IKC @ P @ IKC.T + K @ R @ K.T
-        x_new, P_new = (np.asarray(v) for v in ekf.step_function(xi, Pc, theta, dtheta, U, y))
+        out = ekf.step_function(xi, Pc, theta, dtheta, U, y, np.ones(am.n_y), np.inf)
+        x_new, P_new = np.asarray(out[0]), np.asarray(out[1])
         sd = np.sqrt(np.diag(P_ref))
         np.testing.assert_allclose(x_new.ravel(), x_ref, rtol=0, atol=1e-9 * np.abs(x_ref).max())
         assert np.abs((x_new.ravel() - x_ref) / sd).max() < 1e-6
@@ -137,13 +150,13 @@ def test_bad_input(ekf):
         ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5], sigma=np.zeros(NX_AUG))
     ekf.reset(np.r_[MODEL.home, np.zeros(4), 3e5])
     y = Sensors(MODEL).measure(0.0, np.r_[MODEL.home, np.zeros(4), 3e5], np.full(5, 20.8))
-    bad = type(y)(**{**y.__dict__, "pressure": float("nan")})
-    # a reading that is not finite is data, not an option: a non-ok status, the
-    # estimate predicted only (finite), never an exception
+    bad = type(y)(**{**y.__dict__, "pressure": -1e5})
+    # a reading no sensor can give is data, not an option: a non-ok status, the
+    # estimate predicted without it (finite), never an exception
     before = ekf.state
     report = ekf.update(np.full(5, 20.8), np.zeros(5), 0.0, bad)
     assert report.status is Status.REJECTED and not report.ok
-    assert "not finite" in report.message and "[6]" in report.message
+    assert "pressure reads -100000 Pa, outside its range" in report.message
     assert np.all(np.isfinite(report.state)) and not np.array_equal(report.state, before)
     held = ekf.update(np.full(5, np.nan), np.zeros(5), 0.0, y)  # no prediction without inputs
     assert held.status is Status.REJECTED and np.array_equal(held.state, report.state)
@@ -260,9 +273,10 @@ def _rig_window(estimator, steps=200, seed=1):
 @pytest.mark.slow
 def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     """On one full window of rig data, the exact Gauss-Newton iteration
-    (``"converged"``) reaches IPOPT's optimum of the window's NLP (built
-    independently from :attr:`nlp`); the RTI's inexact-Jacobian fixed point lies
-    within 1e-5 of its cost and well inside the noise in the state."""
+    (``"converged"``) reaches IPOPT's optimum of the window's bound-constrained NLP
+    (built independently from :attr:`nlp`, :attr:`lbx`, :attr:`ubx`); the RTI's
+    inexact-Jacobian fixed point lies within 1e-5 of its cost and well inside the
+    noise in the state."""
     import casadi as ca
 
     from mpc.estimation import MovingHorizonEstimator
@@ -270,12 +284,11 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     M = 5
     mhe = MovingHorizonEstimator(MODEL, horizon=M, compile=False)  # interpreted: no build
     _rig_window(mhe, steps=50)
-    shaped = (mhe._TH.T, mhe._DTH.T, mhe._U.reshape(1, M), mhe._Y.T, mhe._xbar,
-              mhe._arrival_weight())  # fmt: skip
-    flat = np.concatenate([np.asarray(a, dtype=float).ravel(order="F") for a in shaped])
+    shaped = mhe.window_data()
+    flat = np.concatenate([np.array(ca.densify(a)).ravel(order="F") for a in shaped])
     ipopt = ca.nlpsol("s", "ipopt", mhe.nlp, {"ipopt.print_level": 0, "print_time": False,
                                               "ipopt.sb": "yes", "ipopt.tol": 1e-12})  # fmt: skip
-    sol = ipopt(x0=mhe.window.ravel(order="F"), p=flat)
+    sol = ipopt(x0=mhe.window.ravel(order="F"), p=flat, lbx=mhe.lbx, ubx=mhe.ubx)
     best = float(sol["f"])
     X_ipopt = np.array(sol["x"].full()).reshape(NX_AUG, M + 1, order="F")
 
@@ -289,11 +302,13 @@ def test_mhe_gauss_newton_reaches_the_nlp_optimum():
     X_gn, cost_gn = iterate(mhe.gn_function, 10)
     assert cost_gn == pytest.approx(best, rel=1e-9)
     np.testing.assert_allclose(X_gn[:4], X_ipopt[:4], atol=1e-9)
-    np.testing.assert_allclose(X_gn[9:14], X_ipopt[9:14], atol=1e-4)
+    np.testing.assert_allclose(X_gn[9:13], X_ipopt[9:13], atol=1e-4)
     X_rti, cost_rti = iterate(mhe.rti_function, 30)
     assert best <= cost_rti <= best * (1 + 1e-5)
-    assert np.abs(X_rti[:4] - X_ipopt[:4]).max() < 1e-7  # against 2e-3 rad of IMU noise
-    assert np.abs(X_rti[9:14] - X_ipopt[9:14]).max() < 0.1  # N m, N
+    # the RTI's sensitivity is the EKF's transition at the EKF's estimates: its fixed
+    # point is within 1e-6 (rad, m) of the optimum, against 2e-3 rad and 1e-4 m of noise
+    assert np.abs(X_rti[:4] - X_ipopt[:4]).max() < 1e-6
+    assert np.abs(X_rti[9:13] - X_ipopt[9:13]).max() < 0.2  # N m, N (of 60 N)
 
 
 @pytest.mark.slow
@@ -310,9 +325,7 @@ def test_mhe_on_the_rig_scenario(mode):
     x, err = _rig_window(mhe, steps=600 if mode == "rti" else 120)
     assert err[:, :3].max() < 5e-4 and err[:, 3].max() < 2e-4 and err[:, 8].max() < 1500.0
     if mode == "rti":
-        H = np.array(MODEL.structure_matrix(x[:4]).full())
-        d = mhe.offsets
-        assert 40.0 < d[3] + H[3, 5] * d[4] < 90.0  # true 65 N, converging
+        assert 40.0 < mhe.offsets[3] < 90.0  # true 65 N, converging
     else:
         assert 1 <= min(mhe.iterations) and max(mhe.iterations) <= mhe.options.max_iter
     with pytest.raises(OptionError, match="bogus.*valid options"):
@@ -348,36 +361,35 @@ def test_figures_name_a_run_without_a_record(tmp_path):
 
 
 def test_every_update_reports_a_status():
-    """Each estimator's update returns an EstimatorReport: a refused reading is
-    REJECTED (the MHE's window restarts from its EKF), an estimate that is no longer
+    """Each estimator's update returns an EstimatorReport: a reading outside its
+    range is REJECTED (left out; the MHE's window keeps the others), missing
+    readings (NaN) are not used and not refused, an estimate that is no longer
     finite is DIVERGED (the last finite one kept), the converged MHE stopped at its
     limit is ITERATION_LIMIT; the identity estimator passes the state through."""
     from mpc.estimation import EstimatorReport, MovingHorizonEstimator, StateFeedback, open_loop_rig
 
     rig = open_loop_rig(MODEL, 12, seed=4)
-    nan = type(rig.samples[0].measurement)(
-        **{**rig.samples[5].measurement.__dict__, "tensions": np.full(5, np.nan)}
-    )
+    m5 = rig.samples[5].measurement
+    bad = type(m5)(**{**m5.__dict__, "tensions": np.full(5, 1e6)})
+    m6 = rig.samples[6].measurement
+    missing = type(m6)(**{**m6.__dict__, "tensions": np.full(5, np.nan)})
     mhe = MovingHorizonEstimator(MODEL, horizon=3, mode="converged", max_iter=1, compile=False)
     mhe.reset(rig.x0)
-    statuses = []
+    reports = []
     for k, r in enumerate(rig.samples):
-        report = mhe.update(r.theta, r.dtheta, 0.0, nan if k == 5 else r.measurement)
+        y = {5: bad, 6: missing}.get(k, r.measurement)
+        report = mhe.update(r.theta, r.dtheta, 0.0, y)
         assert isinstance(report, EstimatorReport) and np.all(np.isfinite(report.state))
-        statuses.append(report.status)
+        reports.append(report)
+    statuses = [r.status for r in reports]
     assert statuses[:3] == [Status.OPTIMAL] * 3  # filling: the EKF's
-    assert (
-        statuses[3] is Status.ITERATION_LIMIT
-        and "max_iter = 1"
-        in mhe.update(
-            rig.samples[-1].theta, rig.samples[-1].dtheta, 0.0, rig.samples[-1].measurement
-        ).message
-        or True
-    )
-    assert statuses[5] is Status.REJECTED and mhe.window is not None  # refilled since
-    assert statuses[6:9] == [Status.OPTIMAL] * 3 and statuses[9] is Status.ITERATION_LIMIT
-    # an input the model cannot take: the prediction is not finite, nothing is kept
-    ekf = ExtendedKalmanFilter(MODEL, compile=False)
+    assert statuses[3] is Status.ITERATION_LIMIT and "max_iter = 1" in reports[3].message
+    assert statuses[5] is Status.REJECTED and "load cell 1 reads 1e+06 N" in reports[5].message
+    assert reports[5].used == 8 and reports[6].used == 8  # the others, not the cells
+    assert statuses[6] is Status.ITERATION_LIMIT  # missing readings are not refused
+    # an input the model cannot take (the commanded winch angles, which a filter
+    # without encoders is driven with): the prediction is not finite, nothing is kept
+    ekf = ExtendedKalmanFilter(MODEL, compile=False, winch_input="command")
     ekf.reset(rig.x0)
     last = ekf.update(rig.samples[0].theta, rig.samples[0].dtheta, 0.0, rig.samples[0].measurement)
     report = ekf.update(np.full(5, 1e200), np.zeros(5), 0.0, rig.samples[1].measurement)
@@ -393,42 +405,46 @@ def test_every_update_reports_a_status():
 
 def test_the_loop_carries_on_past_refused_readings_and_stops_on_divergence():
     """simulate: a reading the estimator refuses is counted and the loop carries on
-    on the prediction; an estimator that diverges stops the run with its reason."""
+    on the others; a missing one is not refused; an estimator that diverges stops
+    the run with its reason."""
     from cpppms_ocp import make_reference
     from mpc import PDController, simulate
     from mpc.estimation import EstimatorReport, Measurement
 
-    class Dropping(Sensors):
-        """The ideal sensors with every 7th pressure reading lost (NaN)."""
+    class Glitching(Sensors):
+        """The ideal sensors with every 7th pressure reading impossible (-1 bar
+        absolute) and every 5th lost."""
 
         def measure(self, t, x, theta):
             m = super().measure(t, x, theta)
             self.calls = getattr(self, "calls", 0) + 1
-            if self.calls % 7:
-                return m
-            return Measurement(**{**m.__dict__, "pressure": float("nan"), "state": None})
+            if self.calls % 7 == 0:
+                return Measurement(**{**m.__dict__, "pressure": -1e5, "state": None})
+            if self.calls % 5 == 0:
+                return Measurement(**{**m.__dict__, "pressure": float("nan"), "state": None})
+            return Measurement(**{**m.__dict__, "state": None})
 
     ctrl = PDController(MODEL, Kp=900.0, Kd=60.0, level="acceleration")
     nod = make_reference("nod")
-    res = simulate(MODEL, ctrl, nod, 0.2, sensors=Dropping(MODEL, "ideal"),
+    res = simulate(MODEL, ctrl, nod, 0.2, sensors=Glitching(MODEL, "ideal"),
                    estimator=ExtendedKalmanFilter(MODEL), uncertainty="none")  # fmt: skip
     est = res.metadata["estimation"]
     assert not res.diverged and est["refused_updates"] == 200 // 7
-    assert est["angle_error_max"] < 1e-3
+    assert est["angle_error_max"] < 1e-3 and est["fault_updates"] == 0
 
     class Diverging:
         """A user's estimator (the protocol, no base class) that diverges at 50 ms."""
 
         name, dt, needs_state, estimates = "diverging", None, True, True
 
-        def reset(self, x0):
-            self.x = np.asarray(x0, dtype=float)
+        def reset(self, x0=None):
+            self.x = x0
 
         def update(self, theta, dtheta, U, measurement):
             bad = measurement.t > 0.05
             return EstimatorReport(
                 status=Status.DIVERGED if bad else Status.OPTIMAL, state=measurement.state,
-                disturbance=np.zeros(5), update_time=0.0, message="covariance lost" * bad,
+                disturbance=np.zeros(6), update_time=0.0, message="covariance lost" * bad,
             )  # fmt: skip
 
         def describe(self):

@@ -476,24 +476,28 @@ def test_ode_smooth_close_to_ode_when_taut(model, rng):
     np.testing.assert_allclose(dxs, dx, rtol=2e-3, atol=1e-6)
 
 
-def test_ode_disturbed_is_a_generalised_force_and_a_muscle_force(model, rng):
-    """d[:4] adds M^-1 d to the accelerations; d[4] acts as a muscle-force change
-    (the same as H[:, 5] d_m in d[:4]); nothing else moves."""
+def test_ode_disturbed_is_a_generalised_force_a_pressure_rate_and_a_stiffness(model, rng):
+    """d_q adds M^-1 d_q to the accelerations; d_P adds to the pressure rate alone;
+    kappa acts as the generalised force of kappa T (the cables' tensions times
+    1 + kappa); nothing else moves."""
     q = np.array([0.05, -0.1, 0.2, 0.41])
     x = np.concatenate([q, [0.1, 0.0, -0.2, 0.01], [2.5e5]])
     u = np.concatenate([arr(model.cable_lengths(q)).ravel() / model.params.R_p - 0.01, [3.0]])
     base = arr(model.ode_smooth(x, u)).ravel()
-    np.testing.assert_array_equal(arr(model.ode_disturbed(x, u, np.zeros(5))).ravel(), base)
+    np.testing.assert_array_equal(arr(model.ode_disturbed(x, u, np.zeros(6))).ravel(), base)
     d = rng.normal(size=4) * [2.0, 2.0, 2.0, 50.0]
     M = arr(model.mass_matrix(q))
     H = arr(model.structure_matrix(q))
-    dx = arr(model.ode_disturbed(x, u, np.r_[d, 0.0])).ravel() - base
+    dx = arr(model.ode_disturbed(x, u, np.r_[d, 0.0, 0.0])).ravel() - base
     np.testing.assert_allclose(dx[4:8], np.linalg.solve(M, d), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.r_[dx[:4], dx[8]], 0.0, atol=1e-9)
-    d_m = 30.0
-    via_muscle = arr(model.ode_disturbed(x, u, np.r_[0, 0, 0, 0, d_m])).ravel()
-    via_force = arr(model.ode_disturbed(x, u, np.r_[H[:, 5] * d_m, 0.0])).ravel()
-    np.testing.assert_allclose(via_muscle, via_force, rtol=1e-10, atol=1e-9)
+    dP = arr(model.ode_disturbed(x, u, np.r_[0, 0, 0, 0, 1234.5, 0])).ravel() - base
+    np.testing.assert_allclose(dP, np.r_[np.zeros(8), 1234.5], atol=1e-9)
+    kappa = 0.07
+    T = arr(model.tensions_smooth(q, x[4:8], u[:5])).ravel()
+    via_kappa = arr(model.ode_disturbed(x, u, np.r_[0, 0, 0, 0, 0, kappa])).ravel()
+    via_force = arr(model.ode_disturbed(x, u, np.r_[H[:, :5] @ (kappa * T), 0, 0])).ravel()
+    np.testing.assert_allclose(via_kappa, via_force, rtol=1e-10, atol=1e-9)
 
 
 def test_functions_are_casadi_functions(model):

@@ -99,7 +99,7 @@ def test_rti_step_in_c_matches_the_casadi_plugin(model, cond, offset_free):
     gen = NMPCController(model, horizon=8, inner="none", qp_cond_horizon=cond, **kw)
     plug = NMPCController(model, horizon=8, inner="none", compile=False, **kw)
     assert gen.generated and not plug.generated
-    d = np.array([0.4, -0.3, 0.2, 30.0, 10.0]) if offset_free else None
+    d = np.array([0.4, -0.3, 0.2, 30.0, 2e3, 0.02]) if offset_free else None
     x = np.concatenate([*NOD(0.0)[:2], [299561.5]])
     if offset_free:  # the disturbance changes the plan
         free = NMPCController(model, horizon=8, inner="none", **TIGHT)

@@ -57,9 +57,8 @@ def test_ekf_on_the_full_state_estimates_a_constant_force():
         dtheta = np.full(5, 0.05 * np.pi * np.cos(np.pi * k * 1e-3))
         x = step(x, theta, dtheta, 0.0, np.zeros(2))[0]
         ekf.update(theta, dtheta, 0.0, sensors.measure(0.0, x, theta + 1e-3 * dtheta))
-    d = ekf.disturbance
+    estimated = ekf.disturbance[:4]
     H = np.array(MODEL.structure_matrix(x[:4]).full())
-    estimated = d[:4] + H[:, 5] * d[4]
     true = H[:, 5] * support_offset(x)
     assert 60.0 < true[3] < 70.0
     assert abs(estimated[3] - true[3]) < 0.01 * true[3]
@@ -122,18 +121,32 @@ def test_offset_free_needs_an_estimator():
 
 
 def test_the_disturbance_is_fed_forward_exactly():
-    """The step function's demand is the law's less d and H[:, 5] d_m; d = 0 is the
-    paper's law bit for bit."""
+    """The step function's demand is the law's less d_q; the winches are commanded
+    for T / (1 + kappa) on the nominal cable law; the valve voltage is corrected by
+    -d_P / (dP/dU); d = 0 is the paper's law bit for bit."""
     ctrl = PDController(MODEL, level="acceleration", Kp=900.0, Kd=60.0, disturbance_filter=0.0)
     x = np.r_[MODEL.home + [0.01, -0.02, 0.0, 1e-3], np.zeros(4), 3e5]
     ref = STEP(0.0)
     base = ctrl.step(0.0, x, ref)
-    np.testing.assert_array_equal(ctrl.step(0.0, x, ref, disturbance=np.zeros(5)).w, base.w)
-    d = np.array([0.3, -0.2, 0.1, 20.0, 15.0])
-    H5 = np.array(MODEL.structure_matrix(x[:4]).full())[:, 5]
+    zero = ctrl.step(0.0, x, ref, disturbance=np.zeros(6))
+    np.testing.assert_array_equal(zero.w, base.w)
+    np.testing.assert_array_equal(zero.theta, base.theta)
+    assert zero.U == base.U
+    d_q = np.array([0.3, -0.2, 0.1, 20.0])
     np.testing.assert_allclose(
-        ctrl.step(0.0, x, ref, disturbance=d).w, base.w - d[:4] - H5 * d[4], rtol=1e-12
+        ctrl.step(0.0, x, ref, disturbance=np.r_[d_q, 0, 0]).w, base.w - d_q, rtol=1e-12
     )
+    kappa = 0.08
+    stiff = ctrl.step(0.0, x, ref, disturbance=np.r_[0, 0, 0, 0, 0, kappa])
+    np.testing.assert_allclose(stiff.tensions, base.tensions, rtol=1e-12)
+    expect = np.array(MODEL.winch_angles(x[:4], x[4:8], base.tensions / (1 + kappa)).full())
+    np.testing.assert_allclose(stiff.theta, expect.ravel(), rtol=1e-12)
+    # the voltage that cancels a pressure-rate offset: the plant's rate at the new
+    # voltage is the old one's less d_P
+    d_P = -4.0e4
+    fed = ctrl.step(0.0, x, ref, disturbance=np.r_[0, 0, 0, 0, d_P, 0])
+    rate = lambda U: float(MODEL.pressure_rate(x[:4], x[4:8], x[8], U))  # noqa: E731
+    assert rate(fed.U) == pytest.approx(rate(base.U) - d_P, rel=1e-9)
 
 
 def test_t_settle_runs_before_the_record():
@@ -168,7 +181,8 @@ def test_presets_estimator_and_sensors_table(tmp_path, capsys):
     out = tmp_path / "of"
     args = ["compare", "--controllers", "pd (tuned)", "--t-final", "0.3", "--no-figures"]
     assert main([*args, "--estimator", "ekf", "--quiet", "--out", str(out)]) == 0
-    assert "max angle estimation error" in (out / "table.md").read_text()
+    # the EKF reads the ideal sensors' state: a disturbance observer, no estimation rows
+    assert "estimation error" not in (out / "table.md").read_text()
     m = json.loads((out / "metrics.json").read_text())["metrics"]["pd (tuned)"]
     assert not m["diverged"] and m["max_angle_error"] < 1e-3
     spec = resolve_spec({"kind": "nmpc"}, StudySettings(sensors="rig"))
@@ -200,8 +214,10 @@ def test_presets_estimator_and_sensors_table(tmp_path, capsys):
         assert code == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("cpppms: error: ") and "\n" not in err
-    cfg = StudyConfig.from_mapping({"sensors": {"load_cell_sigma": 1.5, "delay": True}})
-    assert cfg.study.sensor_options == {"load_cell_sigma": 1.5, "delay": True}
+    cfg = StudyConfig.from_mapping({"sensors": {"load_cell_sigma": 1.5, "imu_delay": 0.002}})
+    assert cfg.study.sensor_options == {"load_cell_sigma": 1.5, "imu_delay": 0.002}
+    rig = cfg.study.replace(sensors="rig").rig_sensor_options()
+    assert rig.imu_delay == 0.002 and rig.pressure_period == 0.005  # over the rig's defaults
     with pytest.raises(OptionError, match="seed"):
         StudyConfig.from_mapping({"sensors": {"seed": 3}})
     with pytest.raises(OptionError, match="bogus.*valid"):

@@ -63,16 +63,74 @@ def test_rig_is_seeded_and_resets():
     np.testing.assert_array_equal(a.measure(0.0, X, THETA).vector(), ya.vector())
 
 
-def test_one_step_delay():
+def test_periods_delays_and_the_time_each_sample_was_taken():
+    """Each group samples at the multiples of its period and delivers its sample
+    ``delay`` later, with the time it was taken; between, NaN. The noise sequence is
+    the same whatever the timing (one draw per channel and instant)."""
     now = Sensors(MODEL, "rig", seed=2)
-    late = Sensors(MODEL, "rig", seed=2, delay=True)
-    xs = [X + np.r_[0.01 * k, np.zeros(8)] for k in range(4)]
+    late = Sensors(MODEL, "rig", seed=2, pressure_period=0.003, pressure_delay=0.002,
+                   imu_delay=0.001)  # fmt: skip
+    xs = [X + np.r_[0.01 * k, np.zeros(8)] for k in range(10)]
     fresh = [now.measure(0.001 * k, x, THETA) for k, x in enumerate(xs)]
     held = [late.measure(0.001 * k, x, THETA) for k, x in enumerate(xs)]
-    np.testing.assert_array_equal(held[0].vector(), fresh[0].vector())  # nothing older yet
-    for k in range(1, 4):
-        np.testing.assert_array_equal(held[k].vector(), fresh[k - 1].vector())
-        assert held[k].t == fresh[k - 1].t
+    for k in range(10):
+        np.testing.assert_array_equal(held[k].tensions, fresh[k].tensions)  # no delay
+        taken = held[k].taken_times()
+        if k >= 1:  # the IMU one step late
+            np.testing.assert_array_equal(held[k].orientation, fresh[k - 1].orientation)
+            assert taken[4] == pytest.approx(0.001 * (k - 1))
+        else:
+            assert np.all(np.isnan(held[k].orientation)) and np.isnan(taken[4])
+        # the pressure taken at 0, 3, 6 ms, delivered 2 ms later
+        if k in (2, 5, 8):
+            assert held[k].pressure == fresh[k - 2].pressure
+            assert taken[3] == pytest.approx(0.001 * (k - 2))
+        else:
+            assert np.isnan(held[k].pressure) and np.isnan(taken[3])
+
+
+def test_offsets_gains_dropouts_and_faults():
+    """A load cell reads (1 + gain) T + offset; a dropout is a NaN at the rate
+    asked; a stuck channel holds its first value from the fault's time, a dropped
+    one gives NaN, an offset one reads the fault's size more."""
+    exact = Sensors(MODEL).measure(0.0, X, THETA)
+    quiet = {"load_cell_sigma": 0.0, "length_sigma": 0.0, "pressure_sigma": 0.0}
+    off = Sensors(MODEL, "rig", load_cell_offset=(2.0, 0, 0, 0, -1.0),
+                  load_cell_gain=(0, 0.01, 0, 0, 0), **quiet).measure(0.0, X, THETA)  # fmt: skip
+    np.testing.assert_allclose(
+        off.tensions, exact.tensions * np.r_[1, 1.01, 1, 1, 1] + np.r_[2.0, 0, 0, 0, -1.0],
+        rtol=1e-12,
+    )
+    drops = Sensors(MODEL, "rig", dropout=0.2, seed=5)
+    ys = [drops.measure(0.001 * k, X, THETA) for k in range(2000)]
+    lost = np.mean([np.isnan(y.pressure) for y in ys])
+    assert abs(lost - 0.2) < 0.03
+    assert all(np.isnan(y.taken_times()[3]) == np.isnan(y.pressure) for y in ys)
+    for kind, check in (
+        ("stuck", lambda v, first: v == first),
+        ("dropped", lambda v, first: np.isnan(v)),
+        ("offset", lambda v, first: True),
+    ):
+        s = Sensors(MODEL, "rig", fault="load cell 3", fault_kind=kind, fault_time=0.005,
+                    fault_size=4.0, **quiet)  # fmt: skip
+        vals = [s.measure(0.001 * k, X + np.r_[0, 0, 0, 1e-4 * k, np.zeros(5)], THETA)
+                for k in range(10)]  # fmt: skip
+        good = Sensors(MODEL, "rig", **quiet)
+        ref = [good.measure(0.001 * k, X + np.r_[0, 0, 0, 1e-4 * k, np.zeros(5)], THETA)
+               for k in range(10)]  # fmt: skip
+        first = vals[5].tensions[2]
+        for k in range(10):
+            v = vals[k].tensions[2]
+            if k < 5:
+                assert v == ref[k].tensions[2]
+            else:
+                assert check(v, first), (kind, k)
+                if kind == "offset":
+                    assert v == pytest.approx(ref[k].tensions[2] + 4.0, abs=1e-9)
+            np.testing.assert_array_equal(vals[k].tensions[[0, 1, 3, 4]],
+                                          ref[k].tensions[[0, 1, 3, 4]])  # fmt: skip
+    with pytest.raises(OptionError, match="fault = 'load cell 9' is not a channel"):
+        Sensors(MODEL, "rig", fault="load cell 9")
 
 
 def test_bad_input():

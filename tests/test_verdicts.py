@@ -197,11 +197,12 @@ Y0 = Sensors(MODEL).measure(0.0, X0, THETA)
 )
 def test_property_an_impossible_reading_is_refused_and_the_estimate_stays_sane(index, value):
     """One reading set to any value: the update never raises; a reading outside
-    its sensor's range is REJECTED (the estimate predicted only); whatever the
-    status, the estimate is finite and inside the model's range (load cells at
-    1e6 N gave beta = 33.6 rad, then 1e14..1e19 on the next good sample)."""
+    its sensor's range (infinite included) is REJECTED (left out), a NaN is a missing
+    reading (not used, not refused); whatever the status, the estimate is finite and
+    inside the model's range (load cells at 1e6 N gave beta = 33.6 rad, then
+    1e14..1e19 on the next good sample)."""
     EKF.reset(X0)
-    y = EKF.measurement_vector(Y0).copy()
+    y = EKF.measurement_vector(Y0)[1].copy()
     y[index] = value
     m = Measurement(
         t=0.0, theta=THETA, tensions=y[:5], h1=y[5], pressure=y[6], orientation=y[7:10],
@@ -209,10 +210,12 @@ def test_property_an_impossible_reading_is_refused_and_the_estimate_stays_sane(i
     )  # fmt: skip
     name, unit, lo, hi = EKF.reading_ranges()[index]
     report = EKF.update(THETA, np.zeros(5), 0.0, m)
-    refused = not (np.isfinite(value) and lo <= value <= hi)
+    refused = not np.isnan(value) and not lo <= value <= hi
     if refused:
-        assert report.status is Status.REJECTED
-        assert (name in report.message) if np.isfinite(value) else ("not finite" in report.message)
+        assert report.status is Status.REJECTED and name in report.message
+    else:
+        assert report.status is Status.OPTIMAL
+    assert report.used == 13 - (refused or np.isnan(value))
     assert np.all(np.isfinite(report.state))
     MODEL.check_x(report.state)  # in the model's range, whatever was read
     after = EKF.update(THETA, np.zeros(5), 0.0, Y0)  # the next good sample

@@ -18,7 +18,14 @@ from .ekf import ExtendedKalmanFilter
 from .mhe import MovingHorizonEstimator
 from .model import AUGMENTED, NX_AUG, AugmentedModel, augmented_model
 from .options import EKFOptions, MHEOptions
-from .scenarios import WINCH_SHAPE, OpenLoopRig, RigSample, open_loop_rig
+from .scenarios import (
+    WINCH_SHAPE,
+    Consistency,
+    OpenLoopRig,
+    RigSample,
+    filter_consistency,
+    open_loop_rig,
+)
 from .sensors import SENSOR_KINDS, Measurement, RigSensorOptions, Sensors
 
 #: the estimators a study's controller can read, by name (``"none"``: the state,
@@ -44,6 +51,8 @@ __all__ = [
     "StateFeedback",
     "WINCH_SHAPE",
     "AugmentedModel",
+    "Consistency",
     "augmented_model",
+    "filter_consistency",
     "open_loop_rig",
 ]

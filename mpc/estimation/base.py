@@ -6,12 +6,16 @@ The simulator runs one loop for every controller: the plant, the sensors
 (the paper's study) is the :class:`StateFeedback` estimator on the ideal sensors, so
 the loop has no special case for "no estimator".
 
-An update never raises for bad data: a reading that is not finite gives
-``Status.REJECTED`` (the estimate is predicted only, or held), a covariance or
-estimate that is no longer finite gives ``Status.DIVERGED`` (the last finite
-estimate is kept), an iterative estimator stopped at its limit gives
-``Status.ITERATION_LIMIT``. Wrong shapes and types are caller errors
-(:class:`~cpppms_ocp.errors.ModelInputError`).
+An update never raises for bad data. A missing reading (NaN: the sensor did not
+sample at that instant, or its sample was lost) is simply not used. A reading
+outside its sensor's range, or an input that is not finite, gives
+``Status.REJECTED`` (the reading is left out, or the estimate held); a sensor whose
+readings disagree with the rest beyond chance, or that stopped delivering, gives
+``Status.FAULT`` (it is left out, the report names it, the estimate goes on from
+the others); a covariance or estimate that is no longer finite gives
+``Status.DIVERGED`` (the last finite estimate is kept); an iterative estimator
+stopped at its limit gives ``Status.ITERATION_LIMIT``. Wrong shapes and types are
+caller errors (:class:`~cpppms_ocp.errors.ModelInputError`).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel
 from cpppms_ocp.results import Status
 
 from .sensors import Measurement
@@ -37,22 +41,36 @@ class EstimatorReport:
     Attributes
     ----------
     status : Status
-        OPTIMAL (the measurement was used), REJECTED (it was not: not finite, the
-        estimate predicted only or held), DIVERGED (the estimate or its covariance is
-        no longer finite: the last finite estimate is kept), ITERATION_LIMIT (an
-        iterative estimator stopped at its limit; its last iterate is the estimate).
+        OPTIMAL (the readings that arrived were used), REJECTED (some were refused:
+        outside their range; or the inputs were not finite and the estimate is
+        held), FAULT (a sensor is judged faulty and left out: ``faults``),
+        DIVERGED (the estimate or its covariance is no longer finite: the last
+        finite estimate is kept), ITERATION_LIMIT (an iterative estimator stopped
+        at its limit; its last iterate is the estimate).
     state : ndarray (9,)
         The estimated plant state ``[q, dq, P]`` (rad, m, rad/s, m/s, Pa).
-    disturbance : ndarray (5,)
-        The estimated disturbance ``[d (4: N m, N m, N m, N), d_m (N)]`` of
-        :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (zero for an estimator
-        without disturbance states).
+    disturbance : ndarray (6,)
+        The estimated disturbance ``[d (4: N m, N m, N m, N), d_P (Pa/s), kappa]``
+        of :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed`
+        (:data:`~cpppms_ocp.model.DISTURBANCE`; zero for an estimator without
+        disturbance states).
     update_time : float
         Wall time of the update (s).
     iterations : int
         Iterations of an iterative estimator (1 otherwise).
     message : str
         What was refused or failed, in physical units ('' when OPTIMAL).
+    faults : tuple of str
+        The channels judged faulty (``Status.FAULT``), by name.
+    used : int
+        Readings used by this update.
+    covariance : ndarray (9, 9) or None
+        The estimate's covariance of the plant state, where the estimator has one
+        (the EKF's; None for the MHE and state feedback).
+    ready : bool
+        False while the estimator waits for its first readings: ``state`` is then
+        provisional (the newest readings) and a loop holds its command
+        (:func:`mpc.simulate.simulate` does).
     """
 
     status: Status
@@ -61,6 +79,10 @@ class EstimatorReport:
     update_time: float
     iterations: int = 1
     message: str = ""
+    faults: tuple[str, ...] = ()
+    used: int = 0
+    covariance: np.ndarray | None = None
+    ready: bool = True
 
     @property
     def ok(self) -> bool:
@@ -97,18 +119,20 @@ class Estimator(Protocol):
     @property
     def estimates(self) -> bool: ...
 
-    def reset(self, x0) -> None:
-        """Start afresh from the state ``x0`` (9)."""
+    def reset(self, x0=None) -> None:
+        """Start afresh from the state ``x0`` (9), or (None) from the first
+        measurements."""
 
     def update(self, theta, dtheta, U: float, measurement: Measurement) -> EstimatorReport:
-        """One update: the winch ramp ``theta + dtheta t`` (rad, rad/s) and the valve
-        voltage ``U`` (V) applied since the last update, then ``measurement``."""
+        """One update: the commanded winch ramp ``theta + dtheta t`` (rad, rad/s)
+        and the valve voltage ``U`` (V) applied since the last update, then
+        ``measurement``."""
 
     def describe(self) -> dict[str, Any]:
         """Its kind and options (for logs and reports)."""
 
 
-_ZERO5 = np.zeros(5)
+_ZERO_D = np.zeros(DISTURBANCE.size)
 
 
 class StateFeedback:
@@ -131,9 +155,9 @@ class StateFeedback:
         self.model = model or CpppmsModel()
         self._x = np.full(9, np.nan)
 
-    def reset(self, x0) -> None:
-        """Start from the state ``x0`` (9)."""
-        self._x = self.model.check_x(x0).copy()
+    def reset(self, x0=None) -> None:
+        """Start from the state ``x0`` (9; None: from the first measurement)."""
+        self._x = np.full(9, np.nan) if x0 is None else self.model.check_x(x0).copy()
 
     def update(self, theta, dtheta, U: float, measurement: Measurement) -> EstimatorReport:
         """The measurement's state; a state that is not finite is REJECTED (the last
@@ -147,13 +171,13 @@ class StateFeedback:
         x = np.asarray(x, dtype=float)
         if x.shape != (9,) or not np.all(np.isfinite(x)):
             return EstimatorReport(
-                status=Status.REJECTED, state=self._x.copy(), disturbance=_ZERO5.copy(),
+                status=Status.REJECTED, state=self._x.copy(), disturbance=_ZERO_D.copy(),
                 update_time=time.perf_counter() - t0,
                 message=f"state = {x.tolist()} is not 9 finite values",
             )  # fmt: skip
         self._x = x.copy()
         return EstimatorReport(
-            status=Status.OPTIMAL, state=x.copy(), disturbance=_ZERO5.copy(),
+            status=Status.OPTIMAL, state=x.copy(), disturbance=_ZERO_D.copy(),
             update_time=time.perf_counter() - t0,
         )  # fmt: skip
 

@@ -1,16 +1,19 @@
-"""The EKF in the exported C packages: its generated functions and the files of its
+"""The EKF in the exported C packages: its generated function and the files of its
 API, shared by the SMC/PD packages (:mod:`mpc.export`) and the NMPC's
 (:mod:`mpc.nmpc.export`).
 
 The API is ``<prefix>_ekf.h`` / ``<prefix>_ekf.c`` (templates ``ekf.h.in``,
 ``ekf.c.in`` in ``mpc/estimation/templates/``; static memory, no malloc):
-``<prefix>_ekf_reset(x0)``, ``<prefix>_ekf_update(theta, dtheta, U, y, x_hat, d)``
-over the generated ``<prefix>_ekf_step`` and ``<prefix>_ekf_disturbance``
-(:class:`~mpc.estimation.ExtendedKalmanFilter`), and
+``<prefix>_ekf_reset(x0, enc0)``, ``<prefix>_ekf_update(enc, U, y, x_hat, d)`` over
+the generated ``<prefix>_ekf_step``
+(:attr:`~mpc.estimation.ExtendedKalmanFilter.step_function`: the readings of one
+instant, NaN for none, the winch ramp between two encoder readings, the gate), and
 ``<prefix>_ekf_lowpass(d, d_filt)``, the disturbance's low-pass of the Python
 controllers (:class:`~mpc.protocols.DisturbanceFilter`). ``ekf_main.c`` is the
 harness ``ekf_harness in.csv out.csv`` (its row: :data:`EKF_ROW`); a package's
-``bench.c`` times the update with ``ekf_bench.c.in``.
+``bench.c`` times the update with ``ekf_bench.c.in``. The Python filter's history
+(delayed readings), NIS monitor, range checks and start from the first readings are
+not in C: a C user feeds the readings of each instant (docs/estimation.md).
 """
 
 from __future__ import annotations
@@ -21,11 +24,10 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.codegen import CPackage, TemplateFile, csv_columns, layout_context
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel
 from cpppms_ocp.results import Layout
 
 from .ekf import ExtendedKalmanFilter
-from .model import NX_AUG
 from .sensors import Sensors
 
 __all__ = ["EKF_ROW", "TEMPLATES", "bench_measurement", "ekf_bench_context", "ekf_files",
@@ -34,15 +36,16 @@ __all__ = ["EKF_ROW", "TEMPLATES", "bench_measurement", "ekf_bench_context", "ek
 #: the folder of the EKF's templates
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 
-#: an input row of ``ekf_harness``: reset (1: reset to x0 first), x0, the command
-#: applied over the step and the measurement at its end
-EKF_ROW = Layout([("reset", 1), ("x0", 9), ("theta", 5), ("dtheta", 5), ("U", 1), ("y", 13)])
+#: an input row of ``ekf_harness``: reset (1: reset to x0 with the winches at theta0
+#: first), x0, theta0, the encoders' reading, the voltage applied over the step and
+#: the readings taken at its end (NaN: none)
+EKF_ROW = Layout([("reset", 1), ("x0", 9), ("theta0", 5), ("enc", 5), ("U", 1), ("y", 13)])
 #: an output row of ``ekf_harness``
-EKF_OUT = Layout([("x_hat", 9), ("d", 5)])
+EKF_OUT = Layout([("x_hat", 9), ("d", DISTURBANCE.size)])
 
 
 def ekf_functions(ekf: ExtendedKalmanFilter) -> dict[str, ca.Function]:
-    """The package functions of the EKF: its step and its disturbance.
+    """The package function of the EKF: its step.
 
     Parameters
     ----------
@@ -52,15 +55,14 @@ def ekf_functions(ekf: ExtendedKalmanFilter) -> dict[str, ca.Function]:
     Returns
     -------
     dict
-        ``{"ekf_step": ..., "ekf_disturbance": ...}`` for
-        :class:`cpppms_ocp.codegen.CPackage`.
+        ``{"ekf_step": ...}`` for :class:`cpppms_ocp.codegen.CPackage`.
     """
-    return {"ekf_step": ekf.step_function, "ekf_disturbance": ekf.disturbance_function}
+    return {"ekf_step": ekf.step_function}
 
 
 def ekf_group(prefix: str) -> dict[str, tuple[str, ...]]:
-    """The generated file of the EKF's functions (``CPackage(groups=...)``): they
-    compile apart from the controller's, in parallel with ``make -j``.
+    """The generated file of the EKF's function (``CPackage(groups=...)``): it
+    compiles apart from the controller's, in parallel with ``make -j``.
 
     Parameters
     ----------
@@ -70,9 +72,9 @@ def ekf_group(prefix: str) -> dict[str, tuple[str, ...]]:
     Returns
     -------
     dict
-        ``{"<prefix>_ekf_casadi": ("ekf_step", "ekf_disturbance")}``.
+        ``{"<prefix>_ekf_casadi": ("ekf_step",)}``.
     """
-    return {f"{prefix}_ekf_casadi": ("ekf_step", "ekf_disturbance")}
+    return {f"{prefix}_ekf_casadi": ("ekf_step",)}
 
 
 def ekf_files(pkg: CPackage, ekf: ExtendedKalmanFilter, tau: float) -> dict[str, TemplateFile]:
@@ -95,15 +97,24 @@ def ekf_files(pkg: CPackage, ekf: ExtendedKalmanFilter, tau: float) -> dict[str,
         File name to template and context.
     """
     dt = ekf.options.dt
+    A = ekf.layout
+    d_index = [*range(A.d.start, A.d.stop), A.d_P, A.kappa]
+    gate = ekf.options.gate
     context = pkg.context(
-        roles=("ekf_step", "ekf_disturbance"),
-        nxi=NX_AUG,
+        roles=("ekf_step",),
+        nxi=ekf.nx,
         ny=ekf.n_y,
+        nd=DISTURBANCE.size,
+        layout=", ".join(f"{name} ({size})" for name, size in A.parts),
+        nnz_F=ekf.F_sparsity.nnz(),
+        d_index=d_index,
+        gate=f"{gate:g}" if gate > 0 else "no",
+        gate2=float(gate**2) if gate > 0 else "INFINITY",
         dt=dt,
         tau=float(tau),
         alpha=1.0 if tau == 0.0 else float(-np.expm1(-dt / tau)),
         sigma2=[float(v) ** 2 for v in ekf.initial_sigma()],
-        functions=pkg.function_context(["ekf_step", "ekf_disturbance"]),
+        functions=pkg.function_context(["ekf_step"]),
     )
     harness = pkg.context(
         row=layout_context(EKF_ROW),

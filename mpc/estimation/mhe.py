@@ -1,7 +1,8 @@
-"""Moving-horizon estimation on the EKF's augmented model (issue 15, deliver 2)."""
+"""Moving-horizon estimation on the EKF's augmented model (issues 15 and 26)."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import casadi as ca
@@ -13,46 +14,78 @@ from cpppms_ocp.results import Status
 
 from .base import EstimatorReport
 from .ekf import ExtendedKalmanFilter
-from .model import NX_AUG, AugmentedEstimate, augmented_model
+from .model import AugmentedEstimate
 from .options import EKFOptions, MHEOptions
 from .sensors import Measurement, RigSensorOptions
 
 __all__ = ["MovingHorizonEstimator"]
 
 
+def _forward(R, B):
+    """``R^-T B`` for an upper-triangular ``R`` (forward substitution, SX)."""
+    n = R.size1()
+    rows = []
+    for i in range(n):
+        acc = B[i, :]
+        for j in range(i):
+            acc = acc - R[j, i] * rows[j]
+        rows.append(acc / R[i, i])
+    return ca.vertcat(*rows)
+
+
+def _back(R, B):
+    """``R^-1 B`` for an upper-triangular ``R`` (back substitution, SX)."""
+    n = R.size1()
+    rows = [None] * n
+    for i in range(n - 1, -1, -1):
+        acc = B[i, :]
+        for j in range(i + 1, n):
+            acc = acc - R[i, j] * rows[j]
+        rows[i] = acc / R[i, i]
+    return ca.vertcat(*rows)
+
+
 class MovingHorizonEstimator(AugmentedEstimate):
-    """Moving-horizon estimation on the EKF's augmented model, a least-squares NLP
-    over the last ``horizon`` samples.
+    """Moving-horizon estimation on the EKF's augmented model, a bound-constrained
+    least-squares problem over the last ``horizon`` instants.
 
     Window (``M = horizon``): the augmented states ``X = [xi_0, ..., xi_M]`` at the
-    last M + 1 sample times, the commands ``u_k = (theta_k, dtheta_k, U_k)`` between
-    them and the measurements ``y_1..y_M``. Cost ``1/2 |r|^2`` of the residuals
+    last M + 1 instants, the winch ramps and voltages ``u_k`` between them and the
+    readings ``y_1..y_M`` taken at them (NaN: missing; delayed readings arrive in
+    their instant's place, as the EKF's). Cost ``1/2 |r|^2`` of the residuals
 
     - arrival: ``L_0 (xi_0 - xi_bar)``, ``P_0^-1 = L_0^T L_0``;
     - process: ``W_q (xi_{k+1} - f(xi_k, u_k))`` (``f`` the EKF's RK4 step);
-    - measurement: ``W_r (y_{k+1} - h(xi_{k+1}, u_k))``;
+    - measurement: ``W_r (y_{k+1} - h(xi_{k+1}, u_k))``, the rows of missing or
+      faulty readings left out;
 
     ``W_q``, ``W_r`` the inverse one-step standard deviations of :class:`EKFOptions`
     and the sensors (a floor of 1e-7 where the EKF has none: the positions, which
-    its model integrates exactly). ``"rti"``: one Gauss-Newton step per update from
-    the shifted window (the newest state predicted), the step's sensitivity taken as
+    its model integrates exactly), subject to bounds on every state of the window:
+    the pressure in ``[P0, P_s]``, the support length in its valid range, ``beta``
+    inside ``(-pi/2, pi/2)``, ``|kappa| <= 0.5`` (the tensions are non-negative by
+    the model's smoothed cable law).
+
+    The arrival cost is the filtering one: ``xi_bar`` and ``P_0`` are the estimate
+    and covariance of the EKF that runs beside the window at the window's first
+    instant (``arrival = "ekf"``; ``"fixed"`` keeps the initial covariance). Data
+    are then counted once: the EKF's estimate at the window's start summarises
+    what came before it. ``"rti"``: one Gauss-Newton step per update from the
+    shifted window (the newest state predicted), the step's sensitivity taken as
     the EKF's transition ``I + dt J + dt^2 J^2 / 2`` (an inexact-Jacobian RTI), the
-    normal equations assembled stage-wise (block tridiagonal) and solved by a sparse
-    LDL^T, all one compiled Function. ``"converged"``: Gauss-Newton on the exact
-    derivatives until the step vanishes, the optimum of the window's NLP
-    (:attr:`nlp`; ``tests/test_estimators.py`` checks it against IPOPT). The
-    arrival mean is the last window's estimate of the new first state; its
-    covariance comes from an EKF step with the sample that left the window
-    (``arrival = "ekf"``). Until the window has filled, the estimate is the EKF's,
-    which runs on every sample beside the window: a sample whose reading is refused
-    (not finite) restarts the window from the EKF, which predicts over it.
+    normal equations assembled stage-wise (block tridiagonal) and solved by a
+    sparse LDL^T, one compiled Function; when the step leaves a bound, the step is
+    the bound-constrained QP's (CasADi's ``qrqp``). ``"converged"``: Gauss-Newton on
+    the exact derivatives until the step vanishes (:attr:`nlp` is the window's
+    problem; ``tests/test_estimators.py`` checks both against IPOPT). Until the
+    window has filled, the estimate is the EKF's.
 
     Parameters
     ----------
     model : CpppmsModel
         The estimator's model.
     sensors : RigSensorOptions, optional
-        The sensors' noise; default the rig's.
+        The sensors; default the rig's.
     **options
         :class:`~mpc.estimation.MHEOptions`; unknown names raise
         :class:`~cpppms_ocp.errors.OptionError`.
@@ -60,10 +93,14 @@ class MovingHorizonEstimator(AugmentedEstimate):
     Attributes
     ----------
     rti_function, gn_function : casadi.Function
-        ``(X, theta, dtheta, U, Y, xi_bar, L0) -> (X+, cost, step)``: one
-        Gauss-Newton step, with the inexact and the exact sensitivity.
+        ``(X, theta, dtheta, U, Y, mask, xi_bar, L0, F) -> (X+, cost, step)``: one
+        Gauss-Newton step, with the inexact sensitivity (the EKF's transitions
+        ``F``) and the exact one (``F`` unused).
     nlp : dict
-        ``{"x", "p", "f"}``: the window's NLP (``p`` the data in the order above).
+        ``{"x", "p", "f"}``: the window's NLP (``p`` the data in the order above);
+        its bounds :attr:`lbx`, :attr:`ubx`.
+    ekf : ExtendedKalmanFilter
+        The filter beside the window (its history holds the window's data).
     update_times : list of float
         Wall time of each :meth:`update` (s).
     """
@@ -73,75 +110,102 @@ class MovingHorizonEstimator(AugmentedEstimate):
     def __init__(self, model: CpppmsModel, sensors: RigSensorOptions | None = None, **options):
         self.options = o = self._configure(model, sensors, MHEOptions, options)
         ekf_options = {k: getattr(o, k) for k in EKFOptions.names()}
+        M = o.horizon
         #: the EKF of the arrival cost and of the first samples
-        self.ekf = ExtendedKalmanFilter(model, self.sensors, **ekf_options)
-        self.n_y = self.ekf.n_y
+        self.ekf = ExtendedKalmanFilter(model, self.sensors, history=M + 1, **ekf_options)
+        self.n_y, self.layout, self.nx = self.ekf.n_y, self.ekf.layout, self.ekf.nx
+        self._parts = self.ekf.parts
         self._build()
         compiled = have_compiler() if o.compile is None else o.compile
         fast = compile_function if compiled else (lambda f: f)
         self._rti = BufferedFunction(fast(self.rti_function))
         self._predict = BufferedFunction(fast(self._parts.step))
         self._gn = BufferedFunction(fast(self.gn_function)) if o.mode == "converged" else None
+        self._qp_data = BufferedFunction(fast(self.qp_data_function))
+        self._qp = ca.conic(
+            "mhe_qp", "qrqp", {"h": self._H_sparsity, "a": ca.Sparsity(0, self._H_sparsity.size1())},
+            {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+        )  # fmt: skip
         #: Gauss-Newton iterations of each update ("converged")
         self.iterations: list[int] = []
-        self._init_estimate(model)
+        self._init_ranges()
         self.update_times: list[float] = []
-        self.reset(np.r_[model.home, np.zeros(4), model.params.P_mean])
+        self.bounded = 0
+        self.reset()
 
     # ------------------------------------------------------------------ build
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of one augmented state (class docstring)."""
+        n, A, p = self.nx, self.layout, self.model.params
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        lo[1], hi[1] = -0.5 * math.pi + 1e-3, 0.5 * math.pi - 1e-3
+        lo[3], hi[3] = p.h1_range
+        lo[8], hi[8] = p.P0, p.P_s
+        lo[A.kappa], hi[A.kappa] = -0.5, 0.5
+        return lo, hi
+
     def _build(self) -> None:
-        o, M, ny = self.options, self.options.horizon, self.n_y
-        n = NX_AUG
-        parts = self._parts = augmented_model(self.model, o, self.sensors)
+        o, M, ny, n = self.options, self.options.horizon, self.n_y, self.nx
+        parts = self._parts
         floor = np.full(n, 1e-7)
         W_q = ca.DM(1.0 / np.maximum(parts.q_sd, floor))
-        W_r = ca.DM(1.0 / parts.r_sd)
         xa, xb = ca.SX.sym("xa", n), ca.SX.sym("xb", n)
-        th, dth, U, y = (
+        th, dth, U, y, mk = (
             ca.SX.sym("theta", 5),
             ca.SX.sym("dtheta", 5),
             ca.SX.sym("U"),
             ca.SX.sym("y", ny),
+            ca.SX.sym("mask", ny),
         )
-        h_b, C_b = parts.measure(xb, th, dth)
-        xa_next, J = parts.predict(xa, th, dth, U)
-        r = ca.vertcat(W_q * (xb - xa_next), W_r * (y - h_b))
-        # the step's sensitivity as the EKF's transition, exp(dt J) to second order
-        # (an inexact-Jacobian RTI, as the NMPC's: the exact derivative of the RK4 map
-        # runs through its four stages; "converged" solves the exact NLP)
-        F = ca.DM.eye(n) + o.dt * J + (0.5 * o.dt**2) * ca.mtimes(J, J)
-        Ja = ca.vertcat(-ca.diag(W_q) @ F, ca.DM(ny, n))
-        Jb = ca.vertcat(ca.diag(W_q), -ca.diag(W_r) @ C_b)
-        stage = ca.Function("mhe_stage", [xa, xb, th, dth, U, y], [r, Ja, Jb])
+        h_b, C_b, D_b = parts.measure(xb, th, dth)
+        # the encoders' quantisation in the load cells' variance, as the EKF's (the
+        # weights are held at the linearisation point: Gauss-Newton)
+        var = ca.DM(parts.r_sd**2) + parts.theta_var * ca.sum2(D_b * D_b)
+        Wm = mk / ca.sqrt(var)  # the rows of missing readings are zero
+        # the step's sensitivity as the EKF's transition, exp(dt J) to second order,
+        # at the EKF's estimate (an inexact-Jacobian RTI, as the NMPC's: the exact
+        # derivative of the RK4 map runs through its four stages; "converged" solves
+        # the exact problem)
+        Fs = ca.SX.sym("F", self.ekf.F_sparsity)
+        r = ca.vertcat(W_q * (xb - parts.step(xa, th, dth, U)), Wm * (y - h_b))
+        Ja = ca.vertcat(-ca.diag(W_q) @ Fs, ca.DM(ny, n))
+        Jb = ca.vertcat(ca.diag(W_q), -ca.diag(Wm) @ C_b)
+        def blocks(Ja, Jb, name):
+            """A stage's part of the normal equations, in SX (the products skip the
+            structural zeros): ``A^T A``, ``B^T B``, ``A^T B``, ``A^T r``, ``B^T r``
+            and ``|r|^2``."""
+            return ca.Function(
+                name, [xa, xb, th, dth, U, y, mk, Fs],
+                [Ja.T @ Ja, Jb.T @ Jb, Ja.T @ Jb, Ja.T @ r, Jb.T @ r, ca.sumsqr(r)],
+            )  # fmt: skip
+
+        stage = blocks(Ja, Jb, "mhe_stage")
         # the exact derivatives of the same residuals ("converged")
-        r_x = ca.vertcat(W_q * (xb - parts.step(xa, th, dth, U)), W_r * (y - h_b))
-        stage_exact = ca.Function(
-            "mhe_stage_exact", [xa, xb, th, dth, U, y],
-            [r_x, ca.jacobian(r_x, xa), ca.jacobian(r_x, xb)],
-        )  # fmt: skip
+        stage_exact = blocks(ca.jacobian(r, xa), ca.jacobian(r, xb), "mhe_stage_exact")
         X = ca.MX.sym("X", n, M + 1)
         TH, DTH = ca.MX.sym("theta", 5, M), ca.MX.sym("dtheta", 5, M)
-        UU, Y = ca.MX.sym("U", 1, M), ca.MX.sym("Y", ny, M)
+        UU, Y, MK = ca.MX.sym("U", 1, M), ca.MX.sym("Y", ny, M), ca.MX.sym("mask", ny, M)
         xbar, L0 = ca.MX.sym("xi_bar", n), ca.MX.sym("L0", n, n)
-        ins = [X, TH, DTH, UU, Y, xbar, L0]
-        names = ["X", "theta", "dtheta", "U", "Y", "xi_bar", "L0"]
+        FF = ca.MX.sym("F", ca.repmat(self.ekf.F_sparsity, 1, M))
+        ins = [X, TH, DTH, UU, Y, MK, xbar, L0, FF]
+        names = ["X", "theta", "dtheta", "U", "Y", "mask", "xi_bar", "L0", "F"]
 
-        def gauss_newton(stage_fn, name):
-            R, Ja, Jb = stage_fn.map(M)(X[:, :M], X[:, 1:], TH, DTH, UU, Y)
+        def normal_equations(stage_fn):
+            AA, BB, AB, Ar, Br, rr = stage_fn.map(M)(X[:, :M], X[:, 1:], TH, DTH, UU, Y, MK, FF)
             r0 = ca.mtimes(L0, X[:, 0] - xbar)
-            cost = 0.5 * (ca.sumsqr(r0) + ca.sumsqr(R))
+            cost = 0.5 * (ca.sumsqr(r0) + ca.sum2(rr))
             # the Gauss-Newton normal equations, block tridiagonal
             zero = ca.MX(n, n)
             diag = [ca.mtimes(L0.T, L0)] + [zero] * M
             off = []
             g = [ca.mtimes(L0.T, r0)] + [ca.MX(n, 1)] * M
             for k in range(M):
-                A, B, rk = Ja[:, k * n : (k + 1) * n], Jb[:, k * n : (k + 1) * n], R[:, k]
-                diag[k] = diag[k] + ca.mtimes(A.T, A)
-                diag[k + 1] = diag[k + 1] + ca.mtimes(B.T, B)
-                off.append(ca.mtimes(A.T, B))
-                g[k] = g[k] + ca.mtimes(A.T, rk)
-                g[k + 1] = g[k + 1] + ca.mtimes(B.T, rk)
+                cols = slice(k * n, (k + 1) * n)
+                diag[k] = diag[k] + AA[:, cols]
+                diag[k + 1] = diag[k + 1] + BB[:, cols]
+                off.append(AB[:, cols])
+                g[k] = g[k] + Ar[:, k]
+                g[k + 1] = g[k + 1] + Br[:, k]
             rows = []
             for i in range(M + 1):
                 row = []
@@ -155,7 +219,48 @@ class MovingHorizonEstimator(AugmentedEstimate):
                     else:
                         row.append(zero)
                 rows.append(row)
-            step = -ca.solve(ca.blockcat(rows), ca.vertcat(*g), "ldl")
+            return ca.blockcat(rows), ca.vertcat(*g), cost
+
+        sc = ca.DM(self.ekf.initial_sigma())
+
+        def gauss_newton(stage_fn, name):
+            """One Gauss-Newton step: the block-tridiagonal normal equations
+            eliminated stage by stage (a Riccati recursion: a Cholesky factor of
+            each n x n Schur complement, ``mapaccum`` over the stages), then
+            substituted back."""
+            Sa, va = ca.SX.sym("S", n, n), ca.SX.sym("v", n)
+            AA, BB, AB, Ar, Br, rr = stage_fn(xa, xb, th, dth, U, y, mk, Fs)
+            # in the scaled variables z = X / sc (the weights span 1e7 to 1e-3
+            # otherwise, beyond what a Cholesky factor resolves)
+            Ds = ca.diag(sc)
+            AA, BB, AB = Ds @ AA @ Ds, Ds @ BB @ Ds, Ds @ AB @ Ds
+            Ar, Br = sc * Ar, sc * Br
+            R = ca.chol(Sa + AA)  # S_k = R^T R
+            rhs = ca.horzcat(AB, va + Ar)
+            sol = _back(R, _forward(R, rhs))  # S_k^-1 [O_k, v_k]
+            K, u = sol[:, :n], sol[:, n]
+            eliminate = ca.Function(
+                f"{name}_eliminate", [Sa, va, xa, xb, th, dth, U, y, mk, Fs],
+                [BB - AB.T @ K, Br - AB.T @ u, K, u, rr],
+            )  # fmt: skip
+            fwd = eliminate.mapaccum(f"{name}_forward", M, [0, 1], [0, 1])
+            r0 = ca.mtimes(L0, X[:, 0] - xbar)
+            L0s = ca.mtimes(L0, ca.diag(sc))
+            S_M, v_M, Ks, us, rrs = fwd(
+                ca.mtimes(L0s.T, L0s), ca.mtimes(L0s.T, r0), X[:, :M], X[:, 1:], TH, DTH, UU,
+                Y, MK, FF,
+            )  # fmt: skip
+            cost = 0.5 * (ca.sumsqr(r0) + ca.sum2(rrs))
+            Sl, vl = ca.SX.sym("S", n, n), ca.SX.sym("v", n)
+            last = ca.Function("mhe_last", [Sl, vl], [ca.solve(Sl, vl)])
+            z_next = last(S_M[:, -n:], v_M[:, -1])
+            zs = [z_next]
+            zk, Kk, uk = ca.SX.sym("z", n), ca.SX.sym("K", n, n), ca.SX.sym("u", n)
+            back = ca.Function("mhe_back", [zk, Kk, uk], [uk - Kk @ zk])
+            for k in range(M - 1, -1, -1):
+                z_next = back(z_next, Ks[:, k * n : (k + 1) * n], us[:, k])
+                zs.append(z_next)
+            step = -ca.repmat(sc, M + 1, 1) * ca.vertcat(*reversed(zs))
             X_new = X + ca.reshape(step, n, M + 1)
             return ca.Function(name, ins, [X_new, cost, ca.norm_inf(step)], names,
                                ["X_next", "cost", "step"])  # fmt: skip
@@ -163,6 +268,11 @@ class MovingHorizonEstimator(AugmentedEstimate):
         self.rti_function = gauss_newton(stage, "mhe_rti")
         #: one exact Gauss-Newton step (``"converged"`` iterates it)
         self.gn_function = gauss_newton(stage_exact, "mhe_gn")
+        exact = o.mode == "converged"
+        H, g, _ = normal_equations(stage_exact if exact else stage)
+        self._H_sparsity = H.sparsity()
+        #: ``(X, ...) -> (H, g)``: the normal equations, for the bound-constrained step
+        self.qp_data_function = ca.Function("mhe_qp_data", ins, [H, g], names, ["H", "g"])
         cost = self.rti_function(*ins)[1]
         par = ca.vertcat(*[ca.vec(v) for v in ins[1:]])
         w = ca.vec(X)
@@ -175,130 +285,158 @@ class MovingHorizonEstimator(AugmentedEstimate):
             offs += k
         wx = ca.MX.sym("w", w.numel())
         self.nlp = {"x": wx, "p": p, "f": f_par(wx, *args)}
+        lo, hi = self._bounds()
+        #: bounds of the window's variables (``nlp``'s ``x``)
+        self.lbx, self.ubx = np.tile(lo, M + 1), np.tile(hi, M + 1)
 
     # ------------------------------------------------------------------ run
-    def reset(self, x0, *, sigma=None) -> None:
-        """Start afresh from the state ``x0`` (9): an empty window, the EKF reset with
-        the initial covariance of :class:`~mpc.estimation.EKFOptions` (or ``sigma``, 18 standard
-        deviations)."""
-        self.ekf.reset(x0, sigma=sigma)
+    def reset(self, x0=None, *, sigma=None, theta0=None) -> None:
+        """Start afresh: an empty window, the EKF reset from ``x0`` (9) or (None) from
+        the first complete readings, with the initial covariance of
+        :class:`~mpc.estimation.EKFOptions` (or ``sigma``, n standard deviations),
+        the winches at ``theta0`` (as :meth:`ExtendedKalmanFilter.reset`)."""
+        self.ekf.reset(x0, sigma=sigma, theta0=theta0)
         self.xi = self.ekf.xi.copy()
-        self._theta = None
-        self._restart(self.ekf.xi, self.ekf.cov)
+        self._X: np.ndarray | None = None
+        self._args = None
+        self._k_window = None
+        self._P_fixed = None
         self.update_times = []
+        self.iterations = []
+        self.bounded = 0
 
     def update(self, theta, dtheta, U: float, measurement: Measurement) -> EstimatorReport:
-        """One sample (the arguments of :meth:`ExtendedKalmanFilter.update`).
+        """One instant (the arguments of :meth:`ExtendedKalmanFilter.update`).
 
         Returns
         -------
         EstimatorReport
-            The estimate at the newest sample. OPTIMAL; REJECTED when a reading is
-            not finite (the window restarts from the EKF, which predicts over the
-            sample; the estimate is held when an input is not finite);
+            The estimate at the newest instant: the EKF's report's status
+            (REJECTED, FAULT: as the EKF's, which the window shares), or
             ITERATION_LIMIT when ``"converged"`` stopped at ``max_iter``; DIVERGED
             when the window is not finite (the last finite estimate is kept).
         """
-        o, M = self.options, self.options.horizon
+        o, M, n = self.options, self.options.horizon, self.nx
         t0 = time.perf_counter()
-        theta, dtheta, U = self._inputs(theta, dtheta, U)
-        y = self.measurement_vector(measurement)
-        why = self._refusal(theta, dtheta, U, y)
-        if why and not why.startswith("measurement"):
-            return self._report(Status.REJECTED, t0, why + "; the estimate is held")
         ekf = self.ekf.update(theta, dtheta, U, measurement)
         if ekf.status is Status.DIVERGED:
             return self._report(Status.DIVERGED, t0, "the MHE's EKF " + ekf.message[8:])
-        if why:  # the window starts again from the EKF's prediction
-            self._restart(self.ekf.xi, self.ekf.cov)
+        slots = self.ekf._slots
+        ready = self.ekf.initialized and len(slots) >= M + 1 and slots[-M - 1].xi is not None
+        if not ready or self.ekf.held:
             self.xi = self.ekf.xi.copy()
-            self._theta = theta + o.dt * dtheta
-            return self._report(
-                Status.REJECTED, t0, why + "; the window restarts from the EKF's prediction"
-            )
-        leaving = (self._TH[0].copy(), self._DTH[0].copy(), float(self._U[0]), self._Y[0].copy())
-        for buf, val in ((self._TH, theta), (self._DTH, dtheta), (self._U, U), (self._Y, y)):
-            buf[:-1] = buf[1:]
-            buf[-1] = val
-        self._n += 1
-        self._theta = theta + o.dt * dtheta
-        if self._n <= M:  # filling the window: the EKF's estimate
-            self._history.append((self.ekf.xi.copy(), self.ekf.cov.copy()))
-            self.xi = self.ekf.xi.copy()
-            if self._n == M:  # the window is full: its first guess, its arrival
-                self._X = np.array([h[0] for h in self._history[-(M + 1) :]]).T
-                self._xbar, self._P0 = self._history[-(M + 1)]
-                self._history = []
-            return self._report(Status.OPTIMAL, t0)
-        # the oldest sample leaves: the arrival moves to the next state
-        X_old = self._X
+            return self._pass(ekf, t0)
+        window = list(slots)[-M - 1 :]
+        first = window[0]
+        k_new = window[-1].k
+        TH = np.array([s.theta0 for s in window[1:]])
+        DTH = np.array([s.dtheta for s in window[1:]])
+        UU = np.array([s.U for s in window[1:]])
+        Ys = np.array([s.y for s in window[1:]])
+        present = np.isfinite(Ys)
+        MK = (present & ~self.ekf._faulty).astype(float)
+        Y = np.where(present, Ys, 0.0)
+        xbar = first.xi
         if o.arrival == "ekf":
-            th0, dth0, U0, y1 = leaving
-            _, self._P0 = self.ekf.covariance_step(X_old[:, 0], self._P0, th0, dth0, U0, y1)
-        self._xbar = X_old[:, 1].copy()
-        X_lin = np.empty_like(X_old)
-        X_lin[:, :-1] = X_old[:, 1:]
-        X_lin[:, -1] = self._predict(X_old[:, -1], theta, dtheta, U)[0]
-        L0 = self._arrival_weight()
-        # column-major, as CasADi stores them: the buffers' rows are the columns
-        args = (self._TH.ravel(), self._DTH.ravel(), self._U, self._Y.ravel(), self._xbar,
-                L0.ravel(order="F"))  # fmt: skip
-        status, message, iters = Status.OPTIMAL, "", 1
-        if self._gn is None:
-            X_new = self._rti(X_lin.ravel(order="F"), *args)[0].reshape(NX_AUG, M + 1, order="F")
+            P0 = first.cov
         else:
-            X_new, iters, converged = X_lin.ravel(order="F"), 0, False
+            if self._P_fixed is None:
+                self._P_fixed = first.cov.copy()
+            P0 = self._P_fixed
+        # the first guess: the last window shifted (its newest state predicted), or,
+        # at the first full window, the EKF's estimates
+        X_lin = np.empty((n, M + 1))
+        if self._X is not None and self._k_window == k_new - 1:
+            X_lin[:, :-1] = self._X[:, 1:]
+            X_lin[:, -1] = self._predict(self._X[:, -1], TH[-1], DTH[-1], UU[-1])[0]
+        else:
+            X_lin[:] = np.array([s.xi for s in window]).T
+        X_lin[:, 0] = xbar  # the arrival's mean
+        L0 = self._arrival_weight(P0)
+        # column-major, as CasADi stores them: the arrays' rows are the columns
+        FF = np.concatenate([s.F for s in window[1:]])
+        args = (TH.ravel(), DTH.ravel(), UU, Y.ravel(), MK.ravel(), xbar, L0.ravel(order="F"), FF)
+        self._args = args
+        status, message, iters = ekf.status, ekf.message, 1
+        X_new = self._solve(X_lin, args)
+        if self._gn is not None:
+            X_new, iters, converged, step = X_lin, 0, False, np.inf
             while iters < o.max_iter:
-                X_new, _, step = self._gn(X_new, *args)
+                X_next = self._solve(X_new, args, exact=True)
+                step = float(np.max(np.abs(X_next - X_new))) if np.all(np.isfinite(X_next)) \
+                    else math.nan  # fmt: skip
+                X_new = X_next
                 iters += 1
-                if not np.isfinite(step[0]):
+                if not math.isfinite(step):
                     break
-                if step[0] <= o.tol * (1.0 + np.abs(X_new).max()):
+                if step <= o.tol * (1.0 + np.abs(X_new).max()):
                     converged = True
                     break
             self.iterations.append(iters)
-            X_new = X_new.reshape(NX_AUG, M + 1, order="F")
-            if not converged and np.all(np.isfinite(X_new)):
+            if not converged and np.all(np.isfinite(X_new)) and status is Status.OPTIMAL:
                 status = Status.ITERATION_LIMIT
                 message = (
                     f"Gauss-Newton stopped at max_iter = {o.max_iter} with a step of "
-                    f"{step[0]:.3g} (tolerance {o.tol:g} of the window's scale)"
+                    f"{step:.3g} (tolerance {o.tol:g} of the window's scale)"
                 )
-        outside = self._out_of_range(X_new[:, -1]) if np.all(np.isfinite(X_new)) else ""
-        if outside:  # gated: the window's estimate left the model's range
-            self._restart(self.ekf.xi, self.ekf.cov)
-            self.xi = self.ekf.xi.copy()
-            return self._report(
-                Status.REJECTED, t0,
-                f"the window's estimate would give {outside}; it restarts from the EKF",
-                iters,
-            )  # fmt: skip
         if not np.all(np.isfinite(X_new)):
+            self._X = None
+            self.xi = self.ekf.xi.copy()
             return self._report(
                 Status.DIVERGED, t0,
                 "the MHE's window is not finite; the last finite estimate is kept (reset it)",
                 iters,
             )  # fmt: skip
-        self._X = X_new
+        self._X, self._k_window = X_new, k_new
         self.xi = X_new[:, -1].copy()
-        return self._report(status, t0, message, iters)
+        return self._report(status, t0, message, iters, faults=ekf.faults, used=ekf.used)
 
-    def _restart(self, xi, cov) -> None:
-        """An empty window whose first state is ``xi`` with covariance ``cov``."""
-        M, ny = self.options.horizon, self.n_y
-        self._history = [(np.array(xi, dtype=float), np.array(cov, dtype=float))]
-        self._TH, self._DTH = np.zeros((M, 5)), np.zeros((M, 5))
-        self._U, self._Y = np.zeros(M), np.zeros((M, ny))
-        self._n = 0
-        self._X: np.ndarray | None = None
-        self._xbar = self._P0 = None
+    def _pass(self, ekf: EstimatorReport, t0: float) -> EstimatorReport:
+        """The EKF's report as the MHE's (the window not full yet)."""
+        return self._report(ekf.status, t0, ekf.message, faults=ekf.faults, used=ekf.used,
+                            ready=ekf.ready)  # fmt: skip
 
-    def _arrival_weight(self) -> np.ndarray:
+    def _solve(self, X_lin: np.ndarray, args, exact: bool = False) -> np.ndarray:
+        """One Gauss-Newton step from ``X_lin``; the bound-constrained QP's step
+        when the plain one leaves a bound."""
+        M, n = self.options.horizon, self.nx
+        fn = self._gn if exact else self._rti
+        x = X_lin.ravel(order="F")
+        X_new = fn(x, *args)[0]
+        if not np.all(np.isfinite(X_new)):
+            return X_new.reshape(n, M + 1, order="F")
+        if np.all(X_new >= self.lbx) and np.all(X_new <= self.ubx):
+            return X_new.reshape(n, M + 1, order="F")
+        self.bounded += 1
+        H, g = self._qp_data(x, *args)
+        lo = np.maximum(self.lbx - x, -1e6)
+        hi = np.minimum(self.ubx - x, 1e6)
+        # a start outside its bounds: the step brings it back
+        sol = self._qp(h=ca.DM(self._H_sparsity, H), g=g, lbx=lo, ubx=hi)
+        step = np.array(sol["x"].full()).ravel()
+        return (x + step).reshape(n, M + 1, order="F")
+
+    def _arrival_weight(self, P0) -> np.ndarray:
         """``L_0`` with ``L_0^T L_0 = P_0^-1`` (the inverse of P_0's Cholesky factor)."""
-        C = np.linalg.cholesky(0.5 * (self._P0 + self._P0.T))
-        return np.linalg.solve(C, np.eye(NX_AUG))
+        C = np.linalg.cholesky(0.5 * (P0 + P0.T))
+        return np.linalg.solve(C, np.eye(self.nx))
+
+    def window_data(self) -> list[ca.DM]:
+        """The last window's data, the inputs after ``X`` of :attr:`rti_function` in
+        their shapes: ``theta, dtheta (5, M), U (1, M), Y, mask (n_y, M), xi_bar (n),
+        L0 (n, n), F (n, n M)``. None before the window first filled."""
+        if self._args is None:
+            return None
+        fn = self.rti_function
+        return [ca.DM(fn.sparsity_in(i + 1), np.asarray(a, dtype=float).ravel())
+                for i, a in enumerate(self._args)]  # fmt: skip
 
     @property
     def window(self) -> np.ndarray | None:
-        """The window's augmented states (18, horizon + 1), a copy; None until full."""
+        """The window's augmented states (n, horizon + 1), a copy; None until full."""
         return None if self._X is None else self._X.copy()
+
+    @property
+    def initialized(self) -> bool:
+        """Whether the estimator has started (its EKF's first complete readings)."""
+        return self.ekf.initialized

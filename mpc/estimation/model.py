@@ -1,31 +1,42 @@
-"""The estimators' augmented model (issue 15, deliver 2), built once as SX Functions.
+"""The estimators' augmented model (issues 15 and 26), built once as SX Functions.
 
-Augmented state ``xi`` (18, :data:`AUGMENTED`):
+Augmented state ``xi`` (18, :data:`AUGMENTED`; 23 with load-cell offsets,
+:data:`AUGMENTED_OFFSETS`):
 
 - ``x`` (9): ``q, dq, P`` as the plant's state;
 - ``d`` (4): a generalised-force offset on each DOF (N m, N m, N m, N), entering
   ``M ddq = H f - bias + d``;
-- ``d_m`` (1): a muscle-force offset (N), entering like the support force
-  (``+ H[:, 5] d_m``);
+- ``d_P`` (1): a pressure-rate offset (Pa/s), ``dP/dt = pressure_rate + d_P``: what
+  the valve model misses (a dead zone, a flow-coefficient error);
 - ``b`` (3): the IMU's body-rate bias (rad/s);
 - ``kappa`` (1): the cables' relative stiffness error: the tensions are
   ``(1 + kappa) T(q, dq, theta)``, in the dynamics and in the load cells. Without it
   a 10 % error in E A biases the pose the filter reads from the load cells by up to
   2 mrad (docs/estimation.md); with the state measured (``measurement = "state"``) a
-  force error is the disturbance's and ``kappa`` is held at 0.
+  force error is the disturbance's and ``kappa`` is held at 0;
+- ``o`` (5, with ``load_cell_offsets``): each load cell's zero offset (N).
+
+Every direction is detectable from the rig's sensors: the generalised-force offsets
+and ``kappa`` through the motion the load cells, the IMU and the length sensor see,
+``d_P`` through the pressure, ``o`` through the load cells against the pose the IMU
+and the length sensor give (docs/estimation.md, "Observability").
+The disturbance an offset-free controller reads is ``[d, d_P, kappa]``
+(:data:`cpppms_ocp.model.DISTURBANCE`).
 
 Process model over one control step ``dt``: RK4 on the smooth model
-(``CpppmsModel.tensions_smooth``) with the commanded winch ramp ``theta + dtheta t``
-and valve voltage held, the disturbances and the bias as random walks.
-Measurement model: load-cell tensions (smooth law), support length, pressure, IMU
-orientation, and IMU body rates ``R^T J_r dq + b``; the winch angles are the
-commanded ramp (the winches follow it), so they are an input, not a measurement.
+(``CpppmsModel.tensions_smooth``) with the winch angles on the ramp ``theta +
+dtheta t`` (between two encoder readings, or the command) and the valve voltage
+held; the disturbances, the bias and the offsets as random walks.
+Measurement model: load-cell tensions (smooth law, plus the offsets), support
+length, pressure, IMU orientation, and IMU body rates ``R^T J_r dq + b``.
 
 Tuning (:class:`~mpc.estimation.EKFOptions`): the measurement covariance is the
 sensors' own (:class:`~mpc.estimation.RigSensorOptions`); the process noise is a
 white generalised acceleration on each DOF and a white pressure rate (the model's
-error between two samples), and random-walk rates of the disturbances and of the
-bias.
+error between two samples), and random-walk rates of the disturbances, the bias and
+the offsets. An encoder reading is quantised: its error (uniform over a count,
+variance ``step^2 / 12``) enters the load cells' variance through ``dT/dtheta`` and
+the process noise through the dynamics' input Jacobian.
 """
 
 from __future__ import annotations
@@ -38,20 +49,46 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.allocation.kernels import check_vector
-from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.errors import ModelInputError, OptionError
 from cpppms_ocp.model import RATE_LIMIT, CpppmsModel
 from cpppms_ocp.options import unknown_names_error
 from cpppms_ocp.results import Layout, Status
 
 from .options import EKFOptions
-from .sensors import Measurement, RigSensorOptions
+from .sensors import CHANNELS, Measurement, RigSensorOptions
 
-__all__ = ["AUGMENTED", "NX_AUG", "AugmentedEstimate", "AugmentedModel", "augmented_model"]
+__all__ = [
+    "AUGMENTED",
+    "AUGMENTED_OFFSETS",
+    "NX_AUG",
+    "AugmentedEstimate",
+    "AugmentedModel",
+    "augmented_layout",
+    "augmented_model",
+]
+
+
+def augmented_layout(offsets: bool = False) -> Layout:
+    """The augmented state's parts (module docstring).
+
+    Parameters
+    ----------
+    offsets : bool
+        With the load-cell offsets ``o`` (5).
+
+    Returns
+    -------
+    Layout
+    """
+    parts = [("x", 9), ("d", 4), ("d_P", 1), ("b", 3), ("kappa", 1)]
+    return Layout(parts + [("o", 5)] if offsets else parts)
+
 
 #: the augmented state's parts (module docstring)
-AUGMENTED = Layout([("x", 9), ("d", 4), ("d_m", 1), ("b", 3), ("kappa", 1)])
-#: size of the augmented state
+AUGMENTED = augmented_layout(False)
+#: the augmented state with the load-cell offsets
+AUGMENTED_OFFSETS = augmented_layout(True)
+#: size of the augmented state without offsets
 NX_AUG = AUGMENTED.size
 
 
@@ -61,23 +98,30 @@ class AugmentedModel:
 
     Attributes
     ----------
+    layout : Layout
+        The augmented state's parts.
     step : casadi.Function
         ``(xi, theta, dtheta, U) -> xi_next``: RK4 over ``dt`` with the winch ramp.
     predict : casadi.Function
-        ``(xi, theta, dtheta, U) -> (xi_next, J)``, ``J`` the ODE's Jacobian at
-        ``xi`` (the covariance's transition).
+        ``(xi, theta, dtheta, U) -> (xi_next, J, G)``, ``J`` the ODE's Jacobian in
+        ``xi`` and ``G`` in the winch angles, at ``xi`` (the covariance's
+        transition and the encoders' quantisation).
     measure : casadi.Function
-        ``(xi, theta, dtheta) -> (y, C)``: the measurement at the step's end and its
-        Jacobian.
+        ``(xi, theta, dtheta) -> (y, C, D)``: the measurement at the step's end and
+        its Jacobians in ``xi`` and in the winch angles.
     ode : casadi.Function
         ``(xi, theta, U) -> dxi``: the augmented ODE (the winch angles at
         ``theta``), whose Jacobian ``predict`` gives.
     q_sd, r_sd : ndarray
-        One-step process and measurement standard deviations (18, n_y).
+        One-step process and measurement standard deviations (n_xi, n_y).
     n_y : int
         Size of the measurement.
+    theta_var : float
+        Variance of a winch angle the model is driven with (rad^2): the encoders'
+        quantisation; 0 for the command.
     """
 
+    layout: Layout
     step: ca.Function
     predict: ca.Function
     measure: ca.Function
@@ -85,6 +129,12 @@ class AugmentedModel:
     q_sd: np.ndarray
     r_sd: np.ndarray
     n_y: int
+    theta_var: float
+
+    @property
+    def nx(self) -> int:
+        """Size of the augmented state."""
+        return self.layout.size
 
 
 def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> AugmentedModel:
@@ -95,7 +145,7 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
     model : CpppmsModel
         The estimator's model.
     o : EKFOptions
-        Step, process noise, measurement kind.
+        Step, process noise, measurement kind, offsets.
     s : RigSensorOptions
         The sensors' noise (the measurement covariance).
 
@@ -103,8 +153,11 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
     -------
     AugmentedModel
     """
-    m, A = model, AUGMENTED
-    xi = ca.SX.sym("xi", NX_AUG)
+    m = model
+    state = o.measurement == "state"
+    A = augmented_layout(o.load_cell_offsets and not state)
+    n = A.size
+    xi = ca.SX.sym("xi", n)
     theta0, dtheta, U = ca.SX.sym("theta", 5), ca.SX.sym("dtheta", 5), ca.SX.sym("U")
 
     def dynamics(z, t):
@@ -112,31 +165,38 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
         q, dq, P = z[:4], z[4:8], z[8]
         T = m.tensions_smooth(q, dq, theta0 + dtheta * t)
         H = m.structure_matrix(q)
-        forces = ca.vertcat((1 + z[A.kappa]) * T, m.support_force(q, P) + z[A.d_m])
+        forces = ca.vertcat((1 + z[A.kappa]) * T, m.support_force(q, P))
         r = H @ forces - m.bias(q, dq) + z[A.d]
         M = m.mass_matrix(q)
         ddq = ca.solve(M, r)
-        rhs = ca.vertcat(dq, ddq, m.pressure_rate(q, dq, P, U), ca.DM.zeros(NX_AUG - 9))
-        return rhs, (q, T, H, r, M, ddq)
+        dP = m.pressure_rate(q, dq, P, U) + z[A.d_P]
+        rhs = ca.vertcat(dq, ddq, dP, ca.DM.zeros(n - 9))
+        return rhs, (q, T, H, r, M)
 
-    def jacobian(z, k, parts):
-        """The Jacobian of the ODE ``k`` at ``z`` by the model's structure: with
-        ``M ddq = r``, ``d ddq = M^-1 (dr - d(M a)/dq|_(a = ddq) dq)``, and ``r``
-        linear in ``d``, ``d_m`` and ``kappa`` (columns ``M^-1``, ``M^-1 H[:, 5]``,
-        ``M^-1 H_c T``). The same matrix as ``ca.jacobian(k, z)`` (tested against
-        finite differences) with fewer operations: no derivative runs through the
-        solve."""
-        q, T, H, r, M, ddq = parts
+    def jacobians(z, k, parts):
+        """The Jacobians of the ODE ``k`` at ``z`` (in ``xi`` and in the winch
+        angles) by the model's structure: with ``M ddq = r``, ``d ddq = M^-1 (dr -
+        d(M a)/dq|_(a = ddq) dq)``, and ``r`` linear in ``d`` and ``kappa`` (columns
+        ``M^-1`` and ``M^-1 H_c T``). The same matrix as ``ca.jacobian(k, z)``
+        (tested against finite differences) with fewer operations: no derivative
+        runs through the solve."""
+        q, T, H, r, M = parts
+        ddq = k[4:8]
         a = ca.SX.sym("a", 4)
         dMa = ca.substitute(ca.jacobian(M @ a, q), a, ddq)
         dr = ca.jacobian(r, z[:9]) - ca.horzcat(dMa, ca.SX(4, 5))
-        dd = ca.solve(M, ca.horzcat(dr, ca.SX.eye(4), H[:, 5], H[:, :5] @ T))
-        J = ca.SX(NX_AUG, NX_AUG)
+        dr_theta = ca.jacobian(r, theta0)
+        dd = ca.solve(M, ca.horzcat(dr, ca.SX.eye(4), H[:, :5] @ T, dr_theta))
+        J = ca.SX(n, n)
         J[0:4, 4:8] = ca.SX.eye(4)
-        J[4:8, 0 : A.d_m + 1] = dd[:, : A.d_m + 1]  # x, d and d_m
-        J[4:8, A.kappa] = dd[:, A.d_m + 1]
+        J[4:8, 0:9] = dd[:, 0:9]
+        J[4:8, A.d] = dd[:, 9:13]
+        J[4:8, A.kappa] = dd[:, 13]
         J[8, 0:9] = ca.jacobian(k[8], z[:9])
-        return J
+        J[8, A.d_P] = 1.0
+        G = ca.SX(n, 5)
+        G[4:8, :] = dd[:, 14:19]
+        return J, G
 
     def f(z, t):
         return dynamics(z, t)[0]
@@ -151,44 +211,47 @@ def augmented_model(model: CpppmsModel, o: EKFOptions, s: RigSensorOptions) -> A
     # the covariance's transition: exp(h J) to second order, J the model's Jacobian
     # at the step's start (the step is short against the model's time constants:
     # |lambda| h is about 0.3 for the fastest cable mode at 1 ms)
-    predict = ca.Function(
-        "ekf_predict", [xi, theta0, dtheta, U], [xi_pred, jacobian(xi, k1, parts)]
-    )
+    J, G = jacobians(xi, k1, parts)
+    predict = ca.Function("ekf_predict", [xi, theta0, dtheta, U], [xi_pred, J, G])
     ode = ca.Function("est_ode", [xi, theta0, U], [k1], ["xi", "theta", "U"], ["dxi"])
 
     def measure(z):
         q, dq, P = z[:4], z[4:8], z[8]
-        if o.measurement == "state":
+        if state:
             return z[:9]
         theta = theta0 + dtheta * h
         rates = m.rotation(q).T @ m.jacobian_r(q) @ dq + z[A.b]
         T = (1 + z[A.kappa]) * m.tensions_smooth(q, dq, theta)
+        if "o" in A:
+            T = T + z[A.o]
         return ca.vertcat(T, q[3], P, q[:3], rates)
 
+    y = measure(xi)
     meas = ca.Function(
-        "ekf_measure", [xi, theta0, dtheta], [measure(xi), ca.jacobian(measure(xi), xi)]
+        "ekf_measure", [xi, theta0, dtheta], [y, ca.jacobian(y, xi), ca.jacobian(y, theta0)]
     )
+    walk = math.sqrt(h)
     q_sd = np.r_[
         np.zeros(4),
         np.asarray(o.accel_sigma) * h,
         o.pressure_rate_sigma * h,
-        np.asarray(o.force_rate_sigma) * np.sqrt(h),
-        o.muscle_rate_sigma * np.sqrt(h),
-        np.full(3, o.bias_rate_sigma * np.sqrt(h)),
-        0.0 if o.measurement == "state" else o.stiffness_rate_sigma * np.sqrt(h),
+        np.asarray(o.force_rate_sigma) * walk,
+        o.pressure_offset_rate_sigma * walk,
+        np.full(3, o.bias_rate_sigma * walk),
+        0.0 if state else o.stiffness_rate_sigma * walk,
+        np.full(5, o.offset_rate_sigma * walk) if "o" in A else np.zeros(0),
     ]
-    if o.measurement == "state":
+    if state:
         # exact: a small variance keeps the update well posed
         r_sd = np.r_[np.full(4, 1e-7), np.full(4, 1e-5), 1.0]
     else:
-        r_sd = np.r_[
-            np.full(5, s.load_cell_sigma), s.length_sigma, s.pressure_sigma,
-            np.full(3, s.imu_angle_sigma), np.full(3, s.imu_rate_sigma),
-        ]  # fmt: skip
+        r_sd = s.sigmas()[5:]
         # an ideal sensor still gets a small variance: the update stays well posed
         floor = np.r_[np.full(5, 1e-3), 1e-6, 1.0, np.full(3, 1e-5), np.full(3, 1e-4)]
         r_sd = np.maximum(r_sd, floor)
-    return AugmentedModel(step, predict, meas, ode, q_sd, r_sd, len(r_sd))
+    encoders = o.winch_input == "encoders" and not state
+    theta_var = float(s.sigmas()[0] ** 2) if encoders else 0.0
+    return AugmentedModel(A, step, predict, meas, ode, q_sd, r_sd, len(r_sd), theta_var)
 
 
 class AugmentedEstimate:
@@ -198,7 +261,7 @@ class AugmentedEstimate:
 
     model: CpppmsModel
     xi: np.ndarray
-    _theta: np.ndarray | None
+    layout: Layout
     estimates = True
 
     def _configure(self, model, sensors, options_class, options: dict):
@@ -218,29 +281,11 @@ class AugmentedEstimate:
         self.sensors = sensors if sensors is not None else RigSensorOptions()
         return options_class(**options)
 
-    def _init_estimate(self, model: CpppmsModel) -> None:
+    def _init_ranges(self) -> None:
         self._ranges = self.reading_ranges()
-        self._lo = [r[2] for r in self._ranges]
-        self._hi = [r[3] for r in self._ranges]
+        self._lo = np.array([r[2] for r in self._ranges])
+        self._hi = np.array([r[3] for r in self._ranges])
         self._y_buf = np.zeros(len(self._ranges))
-        self.xi = np.zeros(NX_AUG)
-        self._theta = None  # the winch angles at the last update
-        xi, th = ca.SX.sym("xi", NX_AUG), ca.SX.sym("theta", 5)
-        A = AUGMENTED
-        H_c = model.structure_matrix(xi[A.x][:4])[:, :5]
-        force = H_c @ model.tensions_smooth(xi[:4], xi[4:8], th)
-        #: ``(xi, theta) -> d`` (5): the disturbance an offset-free controller reads
-        #: (:attr:`disturbance`) at an estimate and the winch angles
-        self.disturbance_function = ca.Function(
-            "estimate_disturbance",
-            [xi, th],
-            [ca.vertcat(xi[A.d] + xi[A.kappa] * force, xi[A.d_m])],
-            ["xi", "theta"],
-            ["d"],
-        )
-        compiled = have_compiler() if self.options.compile is None else self.options.compile
-        fn = compile_function(self.disturbance_function) if compiled else self.disturbance_function
-        self._disturbance = BufferedFunction(fn)
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -258,19 +303,30 @@ class AugmentedEstimate:
         o = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.options.to_dict().items()}
         return {"estimator": self.name, **o}
 
-    def measurement_vector(self, measurement: Measurement) -> np.ndarray:
-        """What the update reads of ``measurement``: ``[tensions (5), h1, pressure,
-        orientation (3), body_rates (3)]`` (``measurement = "sensors"``) or the state
-        (9, ``"state"``)."""
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        """The name of each entry of :meth:`measurement_vector`."""
+        if self.options.measurement == "state":
+            return ("alpha", "beta", "gamma", "h1", "dalpha", "dbeta", "dgamma", "dh1", "P")
+        return CHANNELS[5:]
+
+    def measurement_vector(self, measurement: Measurement) -> tuple[np.ndarray, np.ndarray]:
+        """What an update reads of ``measurement``: the encoders (5, rad; NaN where
+        none arrived) and ``[tensions (5), h1, pressure, orientation (3), body_rates
+        (3)]`` (``measurement = "sensors"``) or the state (9, ``"state"``), NaN where
+        none arrived."""
         if not isinstance(measurement, Measurement):
             raise TypeError(f"measurement must be a Measurement, got {type(measurement).__name__}")
+        theta = measurement.theta
+        if not (isinstance(theta, np.ndarray) and theta.shape == (5,) and theta.dtype == float):
+            theta = check_vector("measurement.theta", theta, 5, finite=False)
         if self.options.measurement == "state":
             if measurement.state is None:
                 raise ModelInputError(
                     "measurement = 'state' needs the full state: the 'ideal' sensors "
                     "give it, the 'rig' sensors do not (use measurement = 'sensors')"
                 )
-            return check_vector("measurement.state", measurement.state, 9, finite=False)
+            return theta, check_vector("measurement.state", measurement.state, 9, finite=False)
         y = self._y_buf
         try:  # the usual case: arrays of the right sizes, filled in place
             y[0:5] = measurement.tensions
@@ -280,10 +336,10 @@ class AugmentedEstimate:
             y[10:13] = measurement.body_rates
             if not (np.iscomplexobj(measurement.tensions) or np.iscomplexobj(measurement.body_rates)
                     or np.iscomplexobj(measurement.orientation)):  # fmt: skip
-                return y.copy()
+                return theta, y.copy()
         except (ValueError, TypeError):
             pass  # the checks below name what is wrong
-        return np.r_[
+        return theta, np.r_[
             check_vector("measurement.tensions", measurement.tensions, 5, finite=False),
             check_vector("measurement.h1", measurement.h1, 1, finite=False),
             check_vector("measurement.pressure", measurement.pressure, 1, finite=False),
@@ -307,8 +363,9 @@ class AugmentedEstimate:
         """The range each entry of the measurement vector may read, as
         ``(name, unit, low, high)``: what a sensor of this platform can deliver.
 
-        - load cells: ``[-10 sigma, 5 f_max]`` N (a cable cannot push; no cable of
-          the platform pulls five times its bound);
+        - load cells: ``[-10 sigma - 20, 5 f_max]`` N (a cable cannot push, a zero
+          may be off by a few newtons; no cable of the platform pulls five times its
+          bound);
         - support length: the muscle's valid range widened by ``10 sigma``;
         - pressure: ``[P0 - 10 sigma, P_s + 10 sigma]`` Pa (absolute: the valve
           exhausts to the ambient P0 and fills from the supply P_s);
@@ -320,13 +377,15 @@ class AugmentedEstimate:
         lo, hi = p.h1_range
         pi = math.pi
         if self.options.measurement == "state":
-            names = ("alpha", "beta", "gamma", "h1", "dalpha", "dbeta", "dgamma", "dh1", "P")
+            names = self.channel_names
             units = ("rad", "rad", "rad", "m", "rad/s", "rad/s", "rad/s", "m/s", "Pa")
             lows = (-pi, -0.5 * pi, -pi, lo, *[-RATE_LIMIT] * 4, 0.0)
             highs = (pi, 0.5 * pi, pi, hi, *[RATE_LIMIT] * 4, 2 * p.P_s)
             return list(zip(names, units, lows, highs))
+        # a load cell's zero may be off by a few newtons (calibration): 20 N allowed
         cells = [
-            (f"load cell {i + 1}", "N", -10 * s.load_cell_sigma, 5 * p.f_max) for i in range(5)
+            (f"load cell {i + 1}", "N", -10 * s.load_cell_sigma - 20.0, 5 * p.f_max)
+            for i in range(5)
         ]
         rate = RATE_LIMIT + 10 * s.imu_rate_sigma
         return cells + [
@@ -338,27 +397,29 @@ class AugmentedEstimate:
             *[(f"IMU rate {a}", "rad/s", -rate, rate) for a in ("x", "y", "z")],
         ]
 
-    def _refusal(self, theta, dtheta, U, y) -> str:
-        """Why the data of an update cannot be used ('' if they can): an input that
-        is not finite, a reading that is not finite or outside its sensor's range
-        (:meth:`reading_ranges`)."""
-        if math.isfinite(theta.sum() + dtheta.sum() + U) and all(
-            lo <= v <= hi for v, lo, hi in zip(y.tolist(), self._lo, self._hi)
-        ):  # a NaN fails the comparisons
+    def _refused(self, y) -> tuple[np.ndarray, str]:
+        """The readings of ``y`` that cannot be used (a mask, True: refused) and why
+        (''): a reading outside its sensor's range (:meth:`reading_ranges`) or
+        infinite. NaN is a missing reading, not a refused one."""
+        with np.errstate(invalid="ignore"):
+            bad = (y < self._lo) | (y > self._hi)
+        if not bad.any():
+            return bad, ""
+        k = int(np.flatnonzero(bad)[0])
+        name, unit, lo, hi = self._ranges[k]
+        more = f" (and {int(bad.sum()) - 1} more)" if bad.sum() > 1 else ""
+        return bad, (
+            f"measurement: {name} reads {y[k]:.6g} {unit}, outside its range "
+            f"[{lo:.6g}, {hi:.6g}] {unit}{more}; not used"
+        )
+
+    def _bad_inputs(self, theta, dtheta, U) -> str:
+        """Why the commanded inputs cannot be used ('' if they can)."""
+        if math.isfinite(theta.sum() + dtheta.sum() + U):
             return ""
         for name, v in (("theta", theta), ("dtheta", dtheta), ("U", [U])):
             if not np.all(np.isfinite(v)):
                 return f"{name} = {np.asarray(v).tolist()} has a value that is not finite"
-        if not np.all(np.isfinite(y)):
-            bad = [i for i, v in enumerate(y) if not math.isfinite(v)]
-            return f"measurement entries {bad} are not finite ({y[bad].tolist()})"
-        ranges = self._ranges
-        for v, (name, unit, lo, hi) in zip(y.tolist(), ranges):
-            if not lo <= v <= hi:
-                return (
-                    f"measurement: {name} reads {v:.6g} {unit}, outside its range "
-                    f"[{lo:.6g}, {hi:.6g}] {unit}"
-                )
         return ""
 
     def _out_of_range(self, xi) -> str:
@@ -369,7 +430,8 @@ class AugmentedEstimate:
             return str(exc)
         return ""
 
-    def _report(self, status: Status, t0: float, message: str = "", iterations: int = 1):
+    def _report(self, status: Status, t0: float, message: str = "", iterations: int = 1,
+                faults: tuple[str, ...] = (), used: int = 0, ready: bool = True):  # fmt: skip
         """The update's :class:`~mpc.estimation.EstimatorReport` from the estimate."""
         from .base import EstimatorReport
 
@@ -377,38 +439,51 @@ class AugmentedEstimate:
         self.update_times.append(elapsed)
         return EstimatorReport(
             status=status, state=self.state, disturbance=self.disturbance,
-            update_time=elapsed, iterations=iterations, message=message,
+            update_time=elapsed, iterations=iterations, message=message, faults=faults,
+            used=used, covariance=self._state_covariance() if ready else None, ready=ready,
         )  # fmt: skip
+
+    def _state_covariance(self) -> np.ndarray | None:
+        """The plant state's covariance (9 x 9) of the estimate, where there is one."""
+        return None
 
     # ------------------------------------------------------------------ estimate
     @property
     def state(self) -> np.ndarray:
         """The estimated plant state (9)."""
-        return self.xi[AUGMENTED.x].copy()
+        return self.xi[:9].copy()
 
     @property
     def disturbance(self) -> np.ndarray:
-        """What the model misses, as the ``d`` (5) of
-        :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed`: the estimated
-        generalised-force offsets plus the force of the cables' stiffness error at
-        the estimate and the last winch angles, ``d + kappa H_c T``, and the
-        muscle-force offset (N m, N m, N m, N; N)."""
-        A = AUGMENTED
-        if self._theta is None or self.xi[A.kappa] == 0.0:
-            return self.offsets
-        return self._disturbance(self.xi, self._theta)[0].copy()
+        """What the model misses, as the ``d`` (6) of
+        :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed`
+        (:data:`~cpppms_ocp.model.DISTURBANCE`): the generalised-force offsets (N m,
+        N m, N m, N), the pressure-rate offset (Pa/s) and the cables' stiffness
+        error ``kappa``."""
+        A = self.layout
+        return self.xi[[0 + i for i in range(A.d.start, A.d.stop)] + [A.d_P, A.kappa]]
 
     @property
     def offsets(self) -> np.ndarray:
-        """The estimated offsets ``[d (4), d_m]`` alone (without ``kappa``'s force)."""
-        return self.xi[AUGMENTED.d.start : AUGMENTED.d_m + 1].copy()
+        """The estimated generalised-force offsets ``d`` (4)."""
+        return self.xi[self.layout.d].copy()
+
+    @property
+    def pressure_offset(self) -> float:
+        """The estimated pressure-rate offset ``d_P`` (Pa/s)."""
+        return float(self.xi[self.layout.d_P])
 
     @property
     def rate_bias(self) -> np.ndarray:
         """The estimated IMU body-rate bias (3, rad/s)."""
-        return self.xi[AUGMENTED.b].copy()
+        return self.xi[self.layout.b].copy()
 
     @property
     def stiffness_error(self) -> float:
         """The estimated relative stiffness error of the cables, ``kappa``."""
-        return float(self.xi[AUGMENTED.kappa])
+        return float(self.xi[self.layout.kappa])
+
+    @property
+    def load_cell_offsets(self) -> np.ndarray | None:
+        """The estimated load-cell offsets (5, N), or None without offset states."""
+        return self.xi[self.layout.o].copy() if "o" in self.layout else None

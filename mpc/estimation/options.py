@@ -6,12 +6,21 @@ from typing import Literal, get_args
 
 from cpppms_ocp.options import option, options_class
 
-__all__ = ["ARRIVALS", "MEASUREMENTS", "MHE_MODES", "EKFOptions", "MHEOptions"]
+__all__ = [
+    "ARRIVALS",
+    "MEASUREMENTS",
+    "MHE_MODES",
+    "WINCH_INPUTS",
+    "EKFOptions",
+    "MHEOptions",
+]
 
 Measurement = Literal["sensors", "state"]
 MHEMode = Literal["rti", "converged"]
 Arrival = Literal["ekf", "fixed"]
+WinchInput = Literal["encoders", "command"]
 MEASUREMENTS, MHE_MODES, ARRIVALS = get_args(Measurement), get_args(MHEMode), get_args(Arrival)
+WINCH_INPUTS = get_args(WinchInput)
 
 
 @options_class
@@ -29,23 +38,46 @@ class EKFOptions:
         Process noise: white pressure rate (Pa/s).
     force_rate_sigma : 4 floats
         Random-walk rate of the generalised-force offsets (N m/s^0.5, N/s^0.5).
-    muscle_rate_sigma : float
-        Random-walk rate of the muscle-force offset (N/s^0.5).
+    pressure_offset_rate_sigma : float
+        Random-walk rate of the pressure-rate offset ``d_P`` (Pa/s/s^0.5).
     bias_rate_sigma : float
         Random-walk rate of the IMU rate bias (rad/s/s^0.5).
     initial_sigma : float
-        Initial standard deviation of the disturbances in their units (N m, N) and of
-        the state (its own units, times 1e-3).
+        Initial standard deviation of the generalised-force offsets (N m, N); the
+        pressure-rate offset's is ``1e4`` times it (Pa/s).
     stiffness_sigma : float
         Initial standard deviation of ``kappa`` (the cables' relative stiffness
         error, dimensionless).
     stiffness_rate_sigma : float
         Random-walk rate of ``kappa`` (1/s^0.5).
+    load_cell_offsets : bool
+        Estimate a zero offset per load cell (5 more states, random walks).
+    offset_sigma : float
+        Initial standard deviation of each load-cell offset (N).
+    offset_rate_sigma : float
+        Random-walk rate of each load-cell offset (N/s^0.5).
+    winch_input : {"encoders", "command"}
+        The winch angles the model is driven with: the encoders' readings (the
+        ramp between two readings, their quantisation folded into the noise), or
+        the commanded ramp (a rig without encoders: the servos are taken to follow).
+    gate : float
+        Innovation gate (standard deviations): a reading whose innovation exceeds
+        it is not used at that update (counted); 0: no gate.
+    nis_window : float
+        Window of the NIS monitor (s): a channel whose normalised innovations
+        summed over it exceed their chi-square bound is reported faulty
+        (``Status.FAULT``) and left out until they return within it.
+    false_alarm : float
+        Probability that a healthy channel exceeds the monitor's bound in one
+        window, in (0, 0.1).
+    stale : float
+        A channel with no reading for this long (s) is reported faulty.
     measurement : {"sensors", "state"}
         What the update reads: the sensors' values (13: load cells, support length,
-        pressure, IMU orientation and body rates), or the full state the ``"ideal"``
-        measurement model gives (9; the filter then estimates the disturbances: a
-        disturbance observer for the offset-free controllers).
+        pressure, IMU orientation and body rates; the encoders drive the model),
+        or the full state the ``"ideal"`` measurement model gives (9; the filter
+        then estimates the disturbances: a disturbance observer for the
+        offset-free controllers).
     compile : bool or None
         Compile the step with the system C compiler (default: if one is found).
     """
@@ -56,11 +88,19 @@ class EKFOptions:
     force_rate_sigma: tuple[float, ...] = option(
         (20.0, 20.0, 20.0, 200.0), kind="vector", size=4, gt=0.0
     )
-    muscle_rate_sigma: float = option(50.0, gt=0.0)
+    pressure_offset_rate_sigma: float = option(2e5, gt=0.0)
     bias_rate_sigma: float = option(1e-3, gt=0.0)
     initial_sigma: float = option(10.0, gt=0.0)
     stiffness_sigma: float = option(0.1, gt=0.0)
     stiffness_rate_sigma: float = option(1e-3, ge=0.0)
+    load_cell_offsets: bool = option(False, kind="bool")
+    offset_sigma: float = option(3.0, gt=0.0, unit="N")
+    offset_rate_sigma: float = option(0.01, ge=0.0)
+    winch_input: str = option("encoders", kind="choice", choices=WINCH_INPUTS)
+    gate: float = option(6.0, ge=0.0)
+    nis_window: float = option(0.2, gt=0.0, le=10.0, unit="s")
+    false_alarm: float = option(1e-6, gt=0.0, lt=0.1)
+    stale: float = option(0.1, gt=0.0, unit="s")
     measurement: str = option("sensors", kind="choice", choices=MEASUREMENTS)
     compile: bool | None = option(None, kind="bool", none_ok=True)
 
@@ -74,16 +114,17 @@ class MHEOptions(EKFOptions):
     Attributes
     ----------
     horizon : int
-        Samples in the window (>= 2).
+        Samples in the window (>= 2); 25 at 1 ms spans a period of the cables'
+        46 Hz mode.
     mode : {"rti", "converged"}
         One Gauss-Newton step per update from the shifted window (a real-time
         iteration), or Gauss-Newton iterations with the exact derivatives to
         convergence (the optimum of the window's NLP,
         :attr:`~mpc.estimation.MovingHorizonEstimator.nlp`).
     arrival : {"ekf", "fixed"}
-        The arrival cost's covariance: propagated by an EKF step as the oldest
-        sample leaves the window (the filtering arrival cost), or held at the
-        initial one.
+        The arrival cost: the filtered estimate and covariance of the EKF that runs
+        beside the window at the window's first sample (the filtering arrival
+        cost), or that mean with the initial covariance held.
     max_iter : int
         Iteration limit of ``"converged"`` (>= 1); an update that reaches it reports
         ``Status.ITERATION_LIMIT``.
@@ -92,7 +133,7 @@ class MHEOptions(EKFOptions):
         ``tol (1 + max |X|)``.
     """
 
-    horizon: int = option(10, kind="int", ge=2)
+    horizon: int = option(25, kind="int", ge=2, le=200)
     mode: str = option("rti", kind="choice", choices=MHE_MODES)
     arrival: str = option("ekf", kind="choice", choices=ARRIVALS)
     max_iter: int = option(20, kind="int", ge=1)

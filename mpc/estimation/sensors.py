@@ -1,15 +1,26 @@
-"""What a controller measures: the measurement models (issue 15, deliver 1).
+"""What a controller measures: the measurement models (issues 15 and 26).
 
-A :class:`Sensors` object turns the plant's state into one sample of raw sensor
-readings per control step, a :class:`Measurement`:
+A :class:`Sensors` object turns the plant's state into what the sensors deliver at a
+control instant, a :class:`Measurement`:
 
-- ``"ideal"``: the exact values, no noise, no delay (today's full-state feedback:
-  the paper-faithful study reads the state itself);
+- ``"ideal"``: the exact values of every sensor at every instant, no noise, no delay
+  (the paper-faithful study's full-state feedback reads the state itself);
 - ``"rig"``: what such a platform carries (:class:`RigSensorOptions`): winch encoders
-  (quantised to whole counts), cable load cells, the support-length sensor, the
-  pressure sensor, and a head IMU giving the orientation and the body rates (with a
-  constant bias drawn once per run); white Gaussian noise, seeded; optionally the
-  sample of the previous step (a one-step delay).
+  (quantised to whole counts), cable load cells (with a zero offset and a gain
+  error each), the support-length sensor, the pressure sensor, and a head IMU giving
+  the orientation and the body rates (with a constant bias drawn once per run);
+  white Gaussian noise; each sensor group sampled at its own period and delivered
+  after its own delay; a sample lost with a given probability (a dropout: NaN, not
+  a zero); optionally one faulty channel (stuck, dropped or offset from a given
+  time). Everything random is seeded.
+
+Sensor groups (:data:`SENSOR_GROUPS`) share a period and a delay: ``encoders`` (5),
+``load_cells`` (5), ``length`` (1), ``pressure`` (1), ``imu`` (6: orientation and
+body rates). A group samples at the control instants ``t`` that are whole multiples
+of its period (its first sample at the first instant) and delivers each sample
+``delay`` seconds later, at the first instant at or after ``t + delay``; a
+measurement carries, per group, the newest sample delivered at that instant and the
+time it was taken (:attr:`Measurement.taken`), or NaN where none arrived.
 
 Body rates are the head's angular velocity in its own frame,
 ``omega_b = R(q)^T J_r(q) dq`` (``CpppmsModel.rotation``, ``jacobian_r``). The
@@ -19,6 +30,8 @@ it and the other velocities.
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal, get_args
 
@@ -31,15 +44,43 @@ from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import option, options_class
 
-__all__ = ["SENSOR_KINDS", "Measurement", "RigSensorOptions", "Sensors"]
+__all__ = [
+    "CHANNELS",
+    "CHANNEL_GROUP",
+    "FAULT_KINDS",
+    "SENSOR_GROUPS",
+    "SENSOR_KINDS",
+    "Measurement",
+    "RigSensorOptions",
+    "Sensors",
+]
 
 SensorKind = Literal["ideal", "rig"]
 SENSOR_KINDS = get_args(SensorKind)
+FaultKind = Literal["stuck", "dropped", "offset"]
+FAULT_KINDS = get_args(FaultKind)
+
+#: the sensor groups, each with its own period and delay
+SENSOR_GROUPS = ("encoders", "load_cells", "length", "pressure", "imu")
+#: the channels of :meth:`Measurement.vector` (18), in its order
+CHANNELS: tuple[str, ...] = (
+    *(f"encoder {i}" for i in range(1, 6)),
+    *(f"load cell {i}" for i in range(1, 6)),
+    "support length",
+    "pressure",
+    "IMU alpha", "IMU beta", "IMU gamma",
+    "IMU rate x", "IMU rate y", "IMU rate z",
+)  # fmt: skip
+#: the group (index into :data:`SENSOR_GROUPS`) of each channel
+CHANNEL_GROUP: tuple[int, ...] = (0,) * 5 + (1,) * 5 + (2, 3) + (4,) * 6
+_GROUP_SLICES = (slice(0, 5), slice(5, 10), slice(10, 11), slice(11, 12), slice(12, 18))
 
 
 @options_class
 class RigSensorOptions:
     """The sensors of the ``"rig"`` measurement model.
+
+    Noise, quantisation and bias:
 
     Attributes
     ----------
@@ -58,10 +99,35 @@ class RigSensorOptions:
     imu_rate_bias : float
         Largest constant bias of each IMU body rate (rad/s): drawn once per run,
         uniform in ``[-imu_rate_bias, imu_rate_bias]``.
-    delay : bool
-        Deliver the previous step's sample (a one-step delay).
+    load_cell_offset : 5 floats
+        Zero offset of each load cell (N): it reads ``(1 + gain) T + offset``.
+    load_cell_gain : 5 floats
+        Relative gain error of each load cell, each in (-0.5, 0.5).
+
+    Timing (per group, :data:`SENSOR_GROUPS`; a period of ``None`` samples at
+    every control instant):
+
+    encoder_period, load_cell_period, length_period, pressure_period, imu_period : float or None
+        Sample period of the group (s), > 0.
+    encoder_delay, load_cell_delay, length_delay, pressure_delay, imu_delay : float
+        Delay from taking a sample to delivering it (s), in [0, 1].
+    dropout : float
+        Probability that a group's sample is lost, in [0, 0.5] (each group and
+        sample drawn independently): the measurement then has NaN there.
+
+    Fault injection (one channel of :data:`CHANNELS`, from ``fault_time`` on):
+
+    fault : str
+        The faulty channel (e.g. ``"load cell 3"``); ``""`` (default): none.
+    fault_kind : {"stuck", "dropped", "offset"}
+        It holds the value of its first sample at or after ``fault_time``, delivers
+        nothing (NaN), or reads ``fault_size`` more.
+    fault_time : float
+        When the fault starts (s).
+    fault_size : float
+        The ``"offset"`` fault's size (the channel's unit).
     seed : int
-        Seed of the noise and of the bias.
+        Seed of the noise, the bias, the dropouts.
     """
 
     encoder_counts: int = option(4096, kind="int", ge=1, doc="counts per turn")
@@ -71,18 +137,70 @@ class RigSensorOptions:
     imu_angle_sigma: float = option(2e-3, ge=0.0, unit="rad")
     imu_rate_sigma: float = option(0.01, ge=0.0, unit="rad/s")
     imu_rate_bias: float = option(0.01, ge=0.0, unit="rad/s")
-    delay: bool = option(False, kind="bool")
+    load_cell_offset: tuple[float, ...] = option(
+        (0.0,) * 5, kind="vector", size=5, ge=-100.0, le=100.0, unit="N"
+    )
+    load_cell_gain: tuple[float, ...] = option((0.0,) * 5, kind="vector", size=5, gt=-0.5, lt=0.5)
+    encoder_period: float | None = option(None, gt=0.0, le=1.0, unit="s", none_ok=True)
+    load_cell_period: float | None = option(None, gt=0.0, le=1.0, unit="s", none_ok=True)
+    length_period: float | None = option(None, gt=0.0, le=1.0, unit="s", none_ok=True)
+    pressure_period: float | None = option(None, gt=0.0, le=1.0, unit="s", none_ok=True)
+    imu_period: float | None = option(None, gt=0.0, le=1.0, unit="s", none_ok=True)
+    encoder_delay: float = option(0.0, ge=0.0, le=1.0, unit="s")
+    load_cell_delay: float = option(0.0, ge=0.0, le=1.0, unit="s")
+    length_delay: float = option(0.0, ge=0.0, le=1.0, unit="s")
+    pressure_delay: float = option(0.0, ge=0.0, le=1.0, unit="s")
+    imu_delay: float = option(0.0, ge=0.0, le=1.0, unit="s")
+    dropout: float = option(0.0, ge=0.0, le=0.5)
+    fault: str = option("", kind="any")
+    fault_kind: str = option("stuck", kind="choice", choices=FAULT_KINDS)
+    fault_time: float = option(0.0, unit="s")
+    fault_size: float = option(0.0)
     seed: int = option(0, kind="int", ge=0)
+
+    def _check(self) -> None:
+        if not isinstance(self.fault, str) or (self.fault and self.fault not in CHANNELS):
+            raise OptionError(
+                f"fault = {self.fault!r} is not a channel; valid: '' (none), "
+                f"{', '.join(CHANNELS)}"
+            )
+
+    @property
+    def periods(self) -> tuple[float | None, ...]:
+        """The groups' periods (s; None: every instant), in :data:`SENSOR_GROUPS` order."""
+        return (self.encoder_period, self.load_cell_period, self.length_period,
+                self.pressure_period, self.imu_period)  # fmt: skip
+
+    @property
+    def delays(self) -> tuple[float, ...]:
+        """The groups' delays (s), in :data:`SENSOR_GROUPS` order."""
+        return (self.encoder_delay, self.load_cell_delay, self.length_delay,
+                self.pressure_delay, self.imu_delay)  # fmt: skip
+
+    def sigmas(self) -> np.ndarray:
+        """The noise standard deviation of each channel (18, :data:`CHANNELS`): the
+        encoders' is their quantisation's, ``step / sqrt(12)`` (rad)."""
+        step = 2.0 * math.pi / self.encoder_counts
+        return np.r_[
+            np.full(5, step / math.sqrt(12.0)), np.full(5, self.load_cell_sigma),
+            self.length_sigma, self.pressure_sigma, np.full(3, self.imu_angle_sigma),
+            np.full(3, self.imu_rate_sigma),
+        ]  # fmt: skip
 
 
 @dataclass(frozen=True, kw_only=True)
 class Measurement:
-    """One sample of the sensors.
+    """What the sensors deliver at one control instant.
+
+    Each value is the newest sample of its group delivered at ``t`` (taken at
+    ``taken`` of its group, earlier by the group's delay), or NaN where none
+    arrived: the group does not sample at this instant, its sample was lost, or
+    its channel failed.
 
     Attributes
     ----------
     t : float
-        Time the sample was taken (s); with a delay, the previous step's time.
+        The instant the sample is delivered (s).
     theta : ndarray (5,)
         Winch angles from the encoders (rad).
     tensions : ndarray (5,)
@@ -95,6 +213,9 @@ class Measurement:
         Head orientation alpha, beta, gamma from the IMU (rad).
     body_rates : ndarray (3,)
         Head angular velocity in its own frame from the IMU (rad/s).
+    taken : ndarray (5,) or None
+        When each group's sample was taken (s, :data:`SENSOR_GROUPS` order; NaN:
+        none delivered); ``None``: every group at ``t``.
     state : ndarray (9,) or None
         The whole state ``[q, dq, P]``: what the ``"ideal"`` model delivers besides
         the sensors' values (full-state feedback); ``None`` from the ``"rig"``.
@@ -107,19 +228,36 @@ class Measurement:
     pressure: float
     orientation: np.ndarray
     body_rates: np.ndarray
+    taken: np.ndarray | None = None
     state: np.ndarray | None = None
 
     def vector(self) -> np.ndarray:
         """``[theta (5), tensions (5), h1, pressure, orientation (3), body_rates (3)]``
-        (18), in the units above."""
+        (18, :data:`CHANNELS`), in the units above."""
         return np.concatenate(
             [self.theta, self.tensions, [self.h1, self.pressure], self.orientation,
              self.body_rates]
         )  # fmt: skip
 
+    def taken_times(self) -> np.ndarray:
+        """When each group's sample was taken (5, s; NaN: none delivered)."""
+        if self.taken is None:
+            return np.full(5, float(self.t))
+        return np.asarray(self.taken, dtype=float)
+
+    @classmethod
+    def from_vector(cls, t: float, v, taken=None, state=None) -> Measurement:
+        """The measurement of the 18 values ``v`` (:meth:`vector`) delivered at ``t``."""
+        v = np.asarray(v, dtype=float)
+        return cls(
+            t=float(t), theta=v[0:5].copy(), tensions=v[5:10].copy(), h1=float(v[10]),
+            pressure=float(v[11]), orientation=v[12:15].copy(), body_rates=v[15:18].copy(),
+            taken=None if taken is None else np.asarray(taken, dtype=float), state=state,
+        )  # fmt: skip
+
 
 class Sensors:
-    """A measurement model: raw sensor samples from the plant's state.
+    """A measurement model: what the sensors deliver from the plant's state.
 
     Parameters
     ----------
@@ -132,7 +270,7 @@ class Sensors:
 
     Examples
     --------
-    >>> sensors = Sensors(model, "rig", seed=3)          # doctest: +SKIP
+    >>> sensors = Sensors(model, "rig", seed=3, pressure_period=0.005)  # doctest: +SKIP
     >>> y = sensors.measure(0.0, x, theta)                # doctest: +SKIP
     """
 
@@ -155,6 +293,11 @@ class Sensors:
         T = model.tensions(q, dq, theta)
         #: ``(x, theta) -> (T, body_rates)``: the exact values
         self._exact = BufferedFunction(ca.Function("sensors_exact", [x, theta], [T, rates]))
+        o = self.options
+        if o is not None:
+            self._fault = CHANNELS.index(o.fault) if o.fault else -1
+            self._offset = np.r_[np.zeros(5), o.load_cell_offset, np.zeros(8)]
+            self._gain = np.r_[np.zeros(5), o.load_cell_gain, np.zeros(8)]
         self.reset()
 
     @property
@@ -164,14 +307,20 @@ class Sensors:
         return self.kind == "ideal"
 
     def reset(self) -> None:
-        """Start a run afresh: the noise sequence, the bias and the delay line."""
+        """Start a run afresh: the noise and dropout sequences, the bias, the delay
+        lines and the fault."""
         o = self.options
+        seeds = np.random.SeedSequence(o.seed if o else 0).spawn(1)
         self._rng = np.random.default_rng(o.seed if o else 0)
+        self._drops = np.random.default_rng(seeds[0])
         self.bias = self._rng.uniform(-o.imu_rate_bias, o.imu_rate_bias, 3) if o else np.zeros(3)
-        self._held: Measurement | None = None
+        #: samples on their way: (deliver at, group, taken at, values)
+        self._line: deque = deque()
+        self._stuck: float | None = None
 
     def exact(self, t: float, x, theta) -> Measurement:
-        """The exact values at plant state ``x`` (9) with winch angles ``theta`` (5).
+        """The exact values at plant state ``x`` (9) with the winches at ``theta``
+        (5): every group sampled and delivered at ``t``.
 
         Parameters
         ----------
@@ -180,7 +329,7 @@ class Sensors:
         x : array (9,)
             Plant state (rad, m, rad/s, m/s, Pa).
         theta : array (5,)
-            Winch angles (rad).
+            The winches' actual angles (rad).
 
         Returns
         -------
@@ -195,13 +344,13 @@ class Sensors:
         )  # fmt: skip
 
     def measure(self, t: float, x, theta) -> Measurement:
-        """One sample of the sensors at ``t`` (see :meth:`exact` for the arguments).
+        """What the sensors deliver at ``t`` (see :meth:`exact` for the arguments).
 
         Returns
         -------
         Measurement
-            Exact for ``"ideal"``; for ``"rig"`` quantised and noisy (and the previous
-            step's sample with ``delay``; the first step repeats its own).
+            Exact for ``"ideal"``; for ``"rig"`` quantised, offset and noisy, each
+            group's newest sample delivered at ``t`` (module docstring).
         """
         m = self.exact(t, x, theta)
         o = self.options
@@ -209,16 +358,45 @@ class Sensors:
             return m
         rng = self._rng
         step = 2.0 * np.pi / o.encoder_counts
-        noisy = Measurement(
-            t=m.t,
-            theta=np.round(m.theta / step) * step,
-            tensions=m.tensions + o.load_cell_sigma * rng.standard_normal(5),
-            h1=m.h1 + o.length_sigma * float(rng.standard_normal()),
-            pressure=m.pressure + o.pressure_sigma * float(rng.standard_normal()),
-            orientation=m.orientation + o.imu_angle_sigma * rng.standard_normal(3),
-            body_rates=m.body_rates + self.bias + o.imu_rate_sigma * rng.standard_normal(3),
-        )
-        if not o.delay:
-            return noisy
-        held, self._held = self._held, noisy
-        return noisy if held is None else held
+        v = m.vector()
+        v[0:5] = np.round(v[0:5] / step) * step
+        v = v * (1.0 + self._gain) + self._offset
+        # the noise of every channel is drawn at every instant (one sequence whatever
+        # the periods); a group not sampled does not use its draw
+        v[5:10] += o.load_cell_sigma * rng.standard_normal(5)
+        v[10] += o.length_sigma * float(rng.standard_normal())
+        v[11] += o.pressure_sigma * float(rng.standard_normal())
+        v[12:15] += o.imu_angle_sigma * rng.standard_normal(3)
+        v[15:18] += self.bias + o.imu_rate_sigma * rng.standard_normal(3)
+        t = float(t)
+        if self._fault >= 0 and t >= o.fault_time - 1e-12:
+            k = self._fault
+            if o.fault_kind == "stuck":
+                if self._stuck is None:
+                    self._stuck = float(v[k])
+                v[k] = self._stuck
+            elif o.fault_kind == "dropped":
+                v[k] = np.nan
+            else:
+                v[k] += o.fault_size
+        lost = self._drops.random(5) < o.dropout
+        for g, (period, delay) in enumerate(zip(o.periods, o.delays)):
+            if period is not None and abs(t / period - round(t / period)) > 1e-6:
+                continue  # not this group's instant
+            if lost[g]:
+                continue
+            self._line.append((t + delay, g, t, v[_GROUP_SLICES[g]].copy()))
+        out = np.full(18, np.nan)
+        taken = np.full(5, np.nan)
+        keep: deque = deque()
+        while self._line:
+            item = self._line.popleft()
+            due, g, when, values = item
+            if due <= t + 1e-9:
+                if not when < taken[g]:  # the newest delivered sample of the group
+                    out[_GROUP_SLICES[g]] = values
+                    taken[g] = when
+            else:
+                keep.append(item)
+        self._line = keep
+        return Measurement.from_vector(t, out, taken)

@@ -3,6 +3,8 @@ runtime state (plan, multipliers, winch state) of one closed loop."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -14,7 +16,7 @@ from cpppms_ocp.allocation import Allocator
 from cpppms_ocp.allocation.kernels import check_vector
 from cpppms_ocp.compiled import BufferedFunction, compile_function, have_compiler
 from cpppms_ocp.errors import ModelInputError, OptionError
-from cpppms_ocp.model import CpppmsModel, check_time
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel, check_time
 from cpppms_ocp.options import unknown_names_error
 from cpppms_ocp.references import Reference
 from cpppms_ocp.results import Status
@@ -172,7 +174,7 @@ class NMPCController:
         self._w = None
         self._theta = None
         self._u_prev = np.zeros(6)
-        self._disturbance = np.zeros(5)
+        self._disturbance = np.zeros(DISTURBANCE.size)
         self.disturbance_filter.reset()
         self.solver.reset()
         self.inner.reset()
@@ -184,10 +186,19 @@ class NMPCController:
         :class:`~mpc.nmpc.ocp.NMPCOcp`), a copy; None before the first sample."""
         return None if self._w is None else self._w.copy()
 
+    @property
+    def kappa(self) -> float:
+        """The cables' stiffness error the plan's tensions use: the estimated
+        ``kappa`` (offset-free), else 0."""
+        if not self.options.offset_free:
+            return 0.0
+        return float(self._disturbance[DISTURBANCE.kappa])
+
     def plan_tensions(self, k: int) -> np.ndarray:
-        """The taut-law tensions (5, N) at stage ``k`` of the current plan."""
+        """The taut-law tensions (5, N) at stage ``k`` of the current plan (times
+        ``1 + kappa``)."""
         nx, nst = self.ocp.nx, self.ocp.nstage
-        return self._tension_buf(self._w[k * nst : k * nst + nx])[0]
+        return self._tension_buf(self._w[k * nst : k * nst + nx], self.kappa)[0]
 
     def set_winch_state(self, theta) -> None:
         """Set the winch angles (5,) the next sample starts from (rad)."""
@@ -214,9 +225,11 @@ class NMPCController:
         """Command at ``t`` from the measured plant state ``x`` (9,), through the
         inner loop of ``options.inner`` (:mod:`mpc.nmpc.inner`).
 
-        ``disturbance`` (5, optional): the estimated ``d`` of
-        :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (N m, N m, N m, N; N),
-        which an ``offset_free`` controller predicts with (low-passed by
+        ``disturbance`` (6, optional): the estimated ``d`` of
+        :meth:`~cpppms_ocp.model.CpppmsModel.ode_disturbed` (N m, N m, N m, N; Pa/s;
+        the stiffness factor ``kappa``, :data:`~cpppms_ocp.model.DISTURBANCE`),
+        which an ``offset_free`` controller predicts with (its tension bounds on
+        ``(1 + kappa) T``; low-passed by
         ``disturbance_filter`` at every call, held over the horizon, read at each
         sample); ``None``: zero. A controller without ``offset_free``
         ignores it (the paper-faithful study).
@@ -233,9 +246,13 @@ class NMPCController:
                 check_vector(n, v, 4) for n, v in zip(("q_r", "dq_r", "ddq_r"), reference)
             )
         if disturbance is not None and self.options.offset_free:
-            d = check_vector("disturbance", disturbance, 5)
+            d = check_vector("disturbance", disturbance, DISTURBANCE.size)
             self._disturbance = self.disturbance_filter(t, d)
-        return self.inner.step(t, x, reference)
+        cmd = self.inner.step(t, x, reference)
+        lag = self.options.winch_lag
+        if lag > 0:  # the servos' lag: the command leads (the plan's winch state does not)
+            return dataclasses.replace(cmd, theta=cmd.theta + lag * cmd.dtheta)
+        return cmd
 
     # ------------------------------------------------------------------ sample
     def _solve_native(self, t0: float, t: float, x: np.ndarray, reference) -> ControlCommand:
@@ -255,7 +272,7 @@ class NMPCController:
             self._par_ref[:, :4] = qr
             self._par_ref[:, 4:8] = dqr
         if ocp.nref > 8:
-            self._par_ref[:, 8:13] = self._disturbance
+            self._par_ref[:, 8:] = self._disturbance
         par[:9] = x
         par[9:nx] = self._theta
         par[:nx] /= ocp.scale
@@ -389,7 +406,7 @@ class NMPCController:
         theta, dtheta, U = self._theta.copy(), u0[:5].copy(), float(u0[5])
         self._theta = self._theta + dtheta * self.dt  # the winch state at the next sample
         self._u_prev = u0.copy()
-        pred = self._viol(w_new)[0].reshape(N, 6)  # T (N), P (Pa) per stage
+        pred = self._viol(w_new, par)[0].reshape(N, 6)  # T (N), P (Pa) per stage
         p = self.model.params
         T_pred, P_pred = pred[:, :5], pred[:, 5]
         viol_T = max(0.0, float(np.max(p.f_min - T_pred)), float(np.max(T_pred - p.f_max)))

@@ -148,6 +148,7 @@ def export_nmpc(
         plan=layout_context(PLAN),
         cmd=layout_context(COMMAND),
         offset_free=o.offset_free,
+        winch_lag=float(o.winch_lag),
         offset_free_note=(
             f", low-passed (tau {o.disturbance_filter!r} s) at every call"
             if o.offset_free
@@ -167,7 +168,7 @@ def export_nmpc(
         out_columns="status,iterations," + csv_columns(PLAN),
     )
     loop_row = Layout(
-        [("reset", 1), ("x0", 9), ("theta0", 5), ("y", ekf.n_y), ("ref", 8 * (ocp.N + 1))]
+        [("reset", 1), ("x0", 9), ("enc", 5), ("y", ekf.n_y), ("ref", 8 * (ocp.N + 1))]
     )
     loop = pkg.context(
         row=layout_context(loop_row),

@@ -130,7 +130,7 @@ class PlanLoop(InnerLoop):
             if self.sample is not None:  # the winch state now, from the running plan
                 c = self.sample.command
                 theta = self._filter(x, c.theta + c.dtheta * (t - self.sample.t), c.dtheta, c.U,
-                                     0.0)[0]  # fmt: skip
+                                     0.0, self.ctrl.kappa)[0]  # fmt: skip
                 self.ctrl.set_winch_state(theta)
             self._new_sample(t, x, reference)
         s = self.sample
@@ -138,7 +138,9 @@ class PlanLoop(InnerLoop):
         # the control interval, from the calls (the first interval: none assumed)
         delta = t - self._t_last if self._t_last is not None and t > self._t_last else 0.0
         self._t_last = t
-        theta, dtheta, U, T = self._filter(x, c.theta + c.dtheta * (t - s.t), c.dtheta, c.U, delta)
+        theta, dtheta, U, T = self._filter(
+            x, c.theta + c.dtheta * (t - s.t), c.dtheta, c.U, delta, self.ctrl.kappa
+        )
         solved = t == s.t
         return ControlCommand(
             theta=theta,
@@ -181,7 +183,7 @@ class TensionLoop(InnerLoop):
         T_cmd = np.clip(T0 + frac * (T1 - T0), p.f_min + margin, p.f_max - margin)
         P0, P1 = s.pressure_start, c.pressure_ref
         P_plan = float(np.clip(P0 + frac * (P1 - P0), p.P_min, p.P_max))
-        theta, dtheta, U = self._inner(x, T_cmd, c.U, P_plan)
+        theta, dtheta, U = self._inner(x, T_cmd, c.U, P_plan, self.ctrl.kappa)
         self.ctrl.set_winch_state(theta)  # the winch state the next solve starts from
         return ControlCommand(
             theta=theta,

@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.codegen import dense_function
-from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.model import DISTURBANCE, CpppmsModel
 from cpppms_ocp.results import Layout
 
 from .options import NMPCOptions
@@ -69,18 +69,21 @@ class NMPCOcp:
     step_map : casadi.Function
         ``(z, u) -> z_next``: the prediction over one stage.
     tension : casadi.Function
-        ``z -> T`` (N): the taut-cable law at a scaled state.
+        ``(z, kappa) -> T`` (N): the taut-cable law at a scaled state, times
+        ``1 + kappa``.
     violation_fn : casadi.Function
-        ``w -> [T (5 x N), P (N)]``: the plan's tensions (smoothed law) and pressures.
+        ``(w, p) -> [T (5 x N), P (N)]``: the plan's tensions (smoothed law, times
+        ``1 + kappa`` of the parameters when offset-free) and pressures.
     stage_residual, terminal_residual : casadi.Function
         The least-squares residuals of a stage ``(z, u, ref, u_prev, c0) -> r`` (the
         cost is ``1/2 |r|^2`` plus the slack terms) and of the terminal state
         ``(z, ref) -> r``.
     path_state : casadi.Function
         ``z -> [T_hat / f_mean (5), P / P_mean]``: what the path rows bound, at a
-        state (bounds: :meth:`path_state_bounds`).
+        state, with the nominal stiffness (bounds: :meth:`path_state_bounds`).
     report_fn : casadi.Function
-        ``w -> (tension_violation (N), pressure_violation (Pa), T1 (5, N), P1 (Pa))``:
+        ``(w, p) -> (tension_violation (N), pressure_violation (Pa), T1 (5, N), P1
+        (Pa))``:
         the plan's largest bound violations, its taut-law tensions and pressure (in
         its bounds) at stage 1.
     rti_data : casadi.Function
@@ -94,8 +97,8 @@ class NMPCOcp:
         self.dt = float(options.dt)
         self.nx, self.nu = 14, 6
         #: a stage's reference: [q_r (4), dq_r (4)], and with ``offset_free`` the
-        #: disturbance d (5) of CpppmsModel.ode_disturbed
-        self.nref = 13 if options.offset_free else 8
+        #: disturbance d (6) of CpppmsModel.ode_disturbed (DISTURBANCE)
+        self.nref = 8 + DISTURBANCE.size if options.offset_free else 8
         self.ns = 1 if options.soft else 0  # one slack per stage: its largest violation
         self.nstage = self.nx + self.nu + self.ns
         self.nw = self.N * self.nstage + self.nx
@@ -132,7 +135,7 @@ class NMPCOcp:
         Mz = ca.DM.eye(nx) - 0.5 * hs * Jz
         sol = ca.solve(Mz, ca.horzcat(Jz, Ju))
         K, Ku = sol[:, :nx], sol[:, nx:]
-        dd = ca.SX.sym("d", 5)
+        dd = ca.SX.sym("d", DISTURBANCE.size)
         F_of = ca.Function("F", [z, u, dd], [ca.substitute(Fz, d, dd) if d.is_symbolic() else Fz])
         z_next = z
         for _ in range(n_sub):
@@ -145,15 +148,16 @@ class NMPCOcp:
             A, B = Ad @ A, Ad @ B + Bd
         return z_next, A, B
 
-    def _path(self, s, Dz):
+    def _path(self, s, Dz, kappa):
         """Path rows on the state reached at the end of a stage, on the taut-cable
         law: affine in theta, equal to the tension wherever it is >= f_min > 0, and
         never with a vanishing gradient (the smoothed law is flat for a slack cable,
-        from where a Gauss-Newton step cannot return)."""
+        from where a Gauss-Newton step cannot return). The tensions are the cables'
+        ``(1 + kappa)`` times the model's (offset-free: the estimated stiffness)."""
         m, p, o = self.model, self.model.params, self.options
         zp = ca.SX.sym("zp", self.nx)
         xp = Dz * zp
-        T_hat = m.tensions_taut(xp[:4], xp[4:8], xp[9:]) / p.f_mean
+        T_hat = (1 + kappa) * m.tensions_taut(xp[:4], xp[4:8], xp[9:]) / p.f_mean
         sl = s if self.ns else ca.DM.zeros(1)
         path_expr = ca.vertcat(T_hat + sl, T_hat - sl, zp[8] + sl, zp[8] - sl)
         fmin = (p.f_min + o.tension_margin) / p.f_mean
@@ -174,16 +178,17 @@ class NMPCOcp:
         xa = Dz * z
         # a stage's reference: q_r, dq_r, and (offset-free) the disturbance held
         ref = ca.SX.sym("ref", self.nref)
-        d = ref[8:13] if self.options.offset_free else ca.DM.zeros(5)
+        d = ref[8:] if self.options.offset_free else ca.DM.zeros(DISTURBANCE.size)
+        kappa = d[DISTURBANCE.kappa]
         z_next, A, B = self._prediction(z, u, Dz, d)
-        zp, path_expr = self._path(s, Dz)
-        path_rows = ca.Function("path_rows", [zp, s], [path_expr])
+        zp, path_expr = self._path(s, Dz, kappa)
+        path_rows = ca.Function("path_rows", [zp, s, ref], [path_expr])
         Gz = ca.jacobian(path_expr, zp)
         Gs = ca.jacobian(path_expr, s)
 
         # least-squares residuals (Gauss-Newton) and the exact L1 part of the slack cost
         up, c0 = ca.SX.sym("u_prev", nu), ca.SX.sym("c0")
-        Tz = m.tensions_taut(xa[:4], xa[4:8], xa[9:]) / p.f_mean
+        Tz = (1 + kappa) * m.tensions_taut(xa[:4], xa[4:8], xa[9:]) / p.f_mean
         track = [ca.DM(o.w_q) * (z[:4] - ref[:4]), ca.DM(o.w_dq) * (z[4:8] - ref[4:8])]
         redundancy = [o.w_tension * (Tz - 1.0), o.w_pressure * (z[8] - 1.0)]
         effort = [
@@ -201,8 +206,9 @@ class NMPCOcp:
             ["r"],
         )
         self.path_state = ca.Function(
-            "nmpc_path_state", [z], [ca.vertcat(Tz, z[8])], ["z"], ["T_hat_P"]
-        )
+            "nmpc_path_state", [z], [ca.substitute(ca.vertcat(Tz, z[8]), ref, ca.DM.zeros(self.nref))],
+            ["z"], ["T_hat_P"],
+        )  # fmt: skip
         y = ca.vertcat(z, u, s)
         Jr = ca.jacobian(res, y)
         lin = ca.vertcat(ca.DM.zeros(nx + nu), o.w_slack_l1 * ca.DM.ones(ns))
@@ -258,7 +264,7 @@ class NMPCOcp:
         self.stage_nlp = ca.Function(
             "nmpc_stage_nlp",
             ins,
-            [z_next, path_rows(z_next, s), stage_cost],
+            [z_next, path_rows(z_next, s, ref), stage_cost],
             names,
             ["z_next", "path", "cost"],
         )
@@ -280,10 +286,13 @@ class NMPCOcp:
             "nmpc_step", [z, u], [ca.substitute(z_next, ref, ca.DM.zeros(self.nref))],
             ["z", "u"], ["z_next"],
         )  # fmt: skip
+        kap = ca.SX.sym("kappa")
         self.tension_smooth = ca.Function(
-            "T_plant", [z], [m.tensions_smooth(xa[:4], xa[4:8], xa[9:])]
+            "T_plant", [z, kap], [(1 + kap) * m.tensions_smooth(xa[:4], xa[4:8], xa[9:])]
         )
-        self.tension = ca.Function("T_taut", [z], [Tz * p.f_mean])
+        self.tension = ca.Function(
+            "T_taut", [z, kap], [(1 + kap) * m.tensions_taut(xa[:4], xa[4:8], xa[9:])]
+        )
 
     # ------------------------------------------------------------- transcription
     def _transcription(self) -> None:
@@ -312,16 +321,22 @@ class NMPCOcp:
         self.lbw, self.ubw = lbw, ubw
         self.lbg = np.tile(np.concatenate([np.zeros(nx), self.path_lb]), N)
         self.ubg = np.tile(np.concatenate([np.zeros(nx), self.path_ub]), N)
+        # the stiffness factor held over the horizon (offset-free; else 0): in the
+        # parameters, the first stage's reference
+        par = ca.MX.sym("p", self.n_par)
+        kappa = par[nx + 8 + DISTURBANCE.kappa] if o.offset_free else ca.MX(0)
         self.violation_fn = ca.Function(
             "nmpc_violation",
-            [w],
-            [ca.vertcat(self.tension_smooth.map(N)(X[:, 1:]), X[8, 1:] * p.P_mean)],
+            [w, par],
+            [ca.vertcat(self.tension_smooth.map(N)(X[:, 1:], kappa), X[8, 1:] * p.P_mean)],
+            ["w", "p"],
+            ["T_P"],
         )
 
         # what a sample reports besides the plan, in one evaluation: the largest
         # tension (N) and pressure (Pa) bound violation of the plan (plant law), the
         # taut-law tensions (N) and the pressure (Pa, within its bounds) at stage 1
-        TP = self.violation_fn(w)
+        TP = self.violation_fn(w, par)
         T_plan, P_plan = TP[:5, :], TP[5, :]
         zero = ca.MX(0)
         viol_T = ca.fmax(zero, ca.fmax(ca.mmax(p.f_min - T_plan), ca.mmax(T_plan - p.f_max)))
@@ -330,9 +345,9 @@ class NMPCOcp:
         P1 = ca.fmin(ca.fmax(z1[8] * self.scale[8], p.P_min), p.P_max)
         self.report_fn = ca.Function(
             "nmpc_report",
-            [w],
-            [viol_T, viol_P, self.tension(z1), P1],
-            ["w"],
+            [w, par],
+            [viol_T, viol_P, self.tension(z1, kappa), P1],
+            ["w", "p"],
             ["tension_violation", "pressure_violation", "T1", "P1"],
         )
 
@@ -393,11 +408,12 @@ class NMPCOcp:
     def parameters(self, z0, ref, u_prev, disturbance=None) -> np.ndarray:
         """``p = [z_0, vec(ref), u_prev]`` for scaled ``z0`` (14), ``ref`` (8, N + 1)
         and the last input (6); with ``offset_free`` each stage's reference also
-        holds ``disturbance`` (5; default zero)."""
+        holds ``disturbance`` (6, DISTURBANCE; default zero)."""
         ref = np.asarray(ref, dtype=float).reshape(8, self.N + 1)
         if self.nref > 8:
-            d = np.zeros(5) if disturbance is None else np.asarray(disturbance, dtype=float)
-            ref = np.vstack([ref, np.repeat(d.reshape(5, 1), self.N + 1, axis=1)])
+            nd = DISTURBANCE.size
+            d = np.zeros(nd) if disturbance is None else np.asarray(disturbance, dtype=float)
+            ref = np.vstack([ref, np.repeat(d.reshape(nd, 1), self.N + 1, axis=1)])
         return np.concatenate([z0, ref.ravel(order="F"), u_prev])
 
 

@@ -103,6 +103,10 @@ class NMPCOptions:
         cable modes (about 46 Hz, near the 50 Hz Nyquist rate of a 10 ms sample)
         that a mismatched plant shows; fed back unfiltered they excite those modes
         (docs/estimation.md).
+    winch_lag : float
+        The winch servos' time constant (s, in [0, 0.1]): every command's angle
+        leads by ``winch_lag dtheta`` (as :class:`mpc.controllers.ControllerOptions`);
+        the plan's winch state is the angle without the lead.
     """
 
     horizon: int = option(20, kind="int", ge=2)
@@ -141,3 +145,4 @@ class NMPCOptions:
     inner: str = option("plan", kind="choice", choices=INNER_LOOPS)
     offset_free: bool = option(False, kind="bool")
     disturbance_filter: float = option(0.05, ge=0.0, unit="s")
+    winch_lag: float = option(0.0, ge=0.0, le=0.1, unit="s")

@@ -75,28 +75,32 @@ def plan_filter(model: CpppmsModel, options: NMPCOptions) -> ca.Function:
     Returns
     -------
     casadi.Function
-        ``nmpc_plan_filter(x, theta_plan, v, U_ff, delta) -> (theta, dtheta, U, T)``.
+        ``nmpc_plan_filter(x, theta_plan, v, U_ff, delta, kappa) -> (theta, dtheta,
+        U, T)``: the tensions are the cables' ``(1 + kappa)`` times the model's (the
+        estimated stiffness error; 0: the model's).
     """
     m, p = model, model.params
     lo, hi = p.f_min + options.tension_margin, p.f_max - options.tension_margin
     x, theta_plan = ca.SX.sym("x", 9), ca.SX.sym("theta_plan", 5)
     v, U_ff, delta = ca.SX.sym("v", 5), ca.SX.sym("U_ff"), ca.SX.sym("delta")
+    kappa = ca.SX.sym("kappa")
+    stiff = 1 + ca.fmax(kappa, -0.5)
     q, dq = x[:4], x[4:8]
-    T_plan = m.tensions_taut(q, dq, theta_plan)
+    T_plan = stiff * m.tensions_taut(q, dq, theta_plan)
     T = ca.fmin(ca.fmax(T_plan, lo), hi)
     clipped = T != T_plan
-    theta = ca.if_else(clipped, m.winch_angles(q, dq, T), theta_plan)
-    rate = ca.if_else(clipped, m.winch_rates(q, dq, T), v)
+    theta = ca.if_else(clipped, m.winch_angles(q, dq, T / stiff), theta_plan)
+    rate = ca.if_else(clipped, m.winch_rates(q, dq, T / stiff), v)
     q_end = q + delta * dq
-    T_end = m.tensions_taut(q_end, dq, theta + delta * rate)
-    dT_dtheta = ca.diag(ca.jacobian(m.tensions_taut(q_end, dq, theta_plan), theta_plan))
+    T_end = stiff * m.tensions_taut(q_end, dq, theta + delta * rate)
+    dT_dtheta = stiff * ca.diag(ca.jacobian(m.tensions_taut(q_end, dq, theta_plan), theta_plan))
     T_end_ok = ca.fmin(ca.fmax(T_end, lo), hi)
     fix = ca.if_else(delta > 0, (T_end_ok - T_end) / (dT_dtheta * ca.fmax(delta, 1e-9)), 0)
     return ca.Function(
         "nmpc_plan_filter",
-        [x, theta_plan, v, U_ff, delta],
+        [x, theta_plan, v, U_ff, delta, kappa],
         [theta, rate + fix, pressure_guard(m, x, U_ff, options.pressure_margin), T],
-        ["x", "theta_plan", "v", "U_ff", "delta"],
+        ["x", "theta_plan", "v", "U_ff", "delta", "kappa"],
         ["theta", "dtheta", "U", "T"],
     )
 
@@ -119,21 +123,23 @@ def inner_loop(model: CpppmsModel, options: NMPCOptions) -> ca.Function:
     Returns
     -------
     casadi.Function
-        ``nmpc_inner(x, T, U_ff, P_plan) -> (theta, dtheta, U)``.
+        ``nmpc_inner(x, T, U_ff, P_plan, kappa) -> (theta, dtheta, U)`` (the cables
+        ``1 + kappa`` times as stiff as the model's).
     """
     m, p = model, model.params
     x, T = ca.SX.sym("x", 9), ca.SX.sym("T", 5)
-    U_ff, P_plan = ca.SX.sym("U_ff"), ca.SX.sym("P_plan")
+    U_ff, P_plan, kappa = ca.SX.sym("U_ff"), ca.SX.sym("P_plan"), ca.SX.sym("kappa")
     q, dq, P = x[:4], x[4:8], x[8]
-    theta = m.winch_angles(q, dq, T)
-    dtheta = m.winch_rates(q, dq, T)
+    stiff = 1 + ca.fmax(kappa, -0.5)
+    theta = m.winch_angles(q, dq, T / stiff)
+    dtheta = m.winch_rates(q, dq, T / stiff)
     e = P_plan - P
     U = U_ff + ca.if_else(e <= 0, p.k1 * e, p.k2 * e)
     U = pressure_guard(m, x, U, options.pressure_margin)
     return ca.Function(
         "nmpc_inner",
-        [x, T, U_ff, P_plan],
+        [x, T, U_ff, P_plan, kappa],
         [theta, dtheta, U],
-        ["x", "T", "U_ff", "P_plan"],
+        ["x", "T", "U_ff", "P_plan", "kappa"],
         ["theta", "dtheta", "U"],
     )

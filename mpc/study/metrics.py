@@ -114,7 +114,9 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
         "reason": res.reason,
     }
     est = res.metadata.get("estimation")
-    if est:
+    # estimation rows only from an estimator that reads the sensors: one that reads
+    # the ideal sensors' state (a disturbance observer) estimates no state
+    if est and est.get("reads", "sensors") == "sensors":
         t_us = est["update_time_median"]
         out.update(
             estimation_angle_error=est["angle_error_max"],

@@ -15,7 +15,7 @@ from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.references import make_reference
 
-from ..estimation import ESTIMATOR_KINDS, RigSensorOptions, Sensors
+from ..estimation import ESTIMATOR_KINDS, Sensors
 from ..plant import Plant
 from ..simulate import SimulationResult, simulate
 from .metrics import StudyResult, metrics
@@ -77,7 +77,7 @@ def simulate_settings(
     settle = s.t_settle if s.t_settle is not None else (ESTIMATOR_SETTLE if kind != "none" else 0.0)
     extra: dict[str, Any] = {"plant": Plant(model, **s.plant_options().to_dict())}
     if kind != "none":
-        rig = RigSensorOptions(**(s.sensor_options or {}))
+        rig = s.rig_sensor_options()
         ideal = s.sensors == "ideal"
         extra["sensors"] = (
             Sensors(model)
@@ -85,7 +85,7 @@ def simulate_settings(
             else Sensors(model, s.sensors, **rig.replace(seed=run_seed).to_dict())
         )
         extra["estimator"] = ESTIMATOR_KINDS[kind](
-            controller.model, sensors=rig, dt=s.dt_control,
+            controller.model, sensors=rig, **s.estimator_settings(), dt=s.dt_control,
             measurement="state" if ideal else "sensors",
         )  # fmt: skip
     return simulate(

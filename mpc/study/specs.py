@@ -34,7 +34,10 @@ __all__ = [
     "ESTIMATOR_SETTLE",
     "OFFSET_FREE_NMPC",
     "RIG_DEAD_ZONE",
+    "RIG_ESTIMATOR",
     "RIG_HYSTERESIS",
+    "RIG_SENSORS",
+    "RIG_WINCH",
     "ControllerSpec",
     "StudyConfig",
     "StudySettings",
@@ -65,6 +68,21 @@ DEFAULT_CONTROLLERS: dict[str, dict[str, Any]] = {
 #: the plant's realism in the "rig" study (StudySettings.plant_realism): the muscle's
 #: hysteresis (3 % of its force) and the valve's dead zone (0.3 V, 3 % of U_max)
 RIG_HYSTERESIS, RIG_DEAD_ZONE = 0.03, 0.3
+#: the rig study's winch servos: a 3 ms first-order lag, at most 20 rad/s
+RIG_WINCH = {"winch_lag": 3e-3, "winch_rate_limit": 20.0}
+#: the rig study's sensors beyond their noise (under the ``[sensors]`` table, which
+#: overrides them): the IMU delivered 1 ms late, the support length every 2 ms, the
+#: pressure every 5 ms 2 ms late, and zero offsets on the load cells (N)
+RIG_SENSORS = {
+    "imu_delay": 1e-3,
+    "length_period": 2e-3,
+    "pressure_period": 5e-3,
+    "pressure_delay": 2e-3,
+    "load_cell_offset": (2.0, -1.5, 1.0, -0.5, 0.0),
+}
+#: the rig study's estimator options (under ``[study] estimator_options``): the
+#: load cells' offsets estimated
+RIG_ESTIMATOR = {"load_cell_offsets": True}
 
 #: what a controller reads besides the plant (the ``estimator`` key of its spec):
 #: the EKF's or the MHE's (RTI, 10 samples) estimate of the state and the
@@ -160,13 +178,17 @@ class ControllerSpec:
     def resolve(self, settings: StudySettings) -> ControllerSpec:
         """The spec as it runs under ``settings``: its ``estimator`` (default "none"
         on the ideal sensors, "ekf" on the rig), ``offset_free`` (default: True when
-        it reads an estimator; the paper's controllers set False) and, for an
+        it reads an estimator; the paper's controllers set False), ``winch_lag``
+        (default: the plant's, known from the servos' step response) and, for an
         offset-free NMPC, its efforts (:data:`OFFSET_FREE_NMPC`) unless given."""
         est = self.estimator
         if est is None:
             est = "none" if settings.sensors == "ideal" else "ekf"
         options = dict(self.options)
         options.setdefault("offset_free", est != "none")
+        lag = settings.plant_realism()["winch_lag"]
+        if lag > 0:  # the servos' lag, identified: the commands lead by it
+            options.setdefault("winch_lag", lag)
         if self.kind == "nmpc" and options["offset_free"]:
             options = {**OFFSET_FREE_NMPC, **options}
         return ControllerSpec(kind=self.kind, options=options, estimator=est)
@@ -281,7 +303,16 @@ class StudySettings:
         paper's start); at most 60 s.
     sensor_options : dict or None
         The rig's sensors (the ``[sensors]`` table): noise levels, encoder counts,
-        delay (:class:`mpc.estimation.RigSensorOptions` without ``seed``).
+        rates, delays, offsets, dropouts, a fault
+        (:class:`mpc.estimation.RigSensorOptions` without ``seed``), over the rig
+        study's :data:`RIG_SENSORS`.
+    estimator_options : dict or None
+        Options of the estimators the controllers read
+        (:class:`mpc.estimation.EKFOptions` / :class:`~mpc.estimation.MHEOptions`
+        without ``dt`` and ``measurement``), over :data:`RIG_ESTIMATOR` on the rig.
+    winch_lag, winch_rate_limit : float or None
+        The plant's winch servos (:class:`mpc.plant.Plant`, s and rad/s); ``None``:
+        :data:`RIG_WINCH` with the rig's sensors, none with the ideal.
     hysteresis : float or None
         The plant muscle's Bouc-Wen hysteresis, half-height as a fraction of its
         force (:class:`mpc.plant.Plant`); ``None``: 3 % with the rig's sensors, none
@@ -305,6 +336,9 @@ class StudySettings:
     sensors: str = option("ideal", kind="choice", choices=SENSOR_KINDS)
     t_settle: float | None = option(None, ge=0.0, le=60.0, unit="s", none_ok=True)
     sensor_options: dict | None = option(None, kind="mapping", none_ok=True)
+    estimator_options: dict | None = option(None, kind="mapping", none_ok=True)
+    winch_lag: float | None = option(None, ge=0.0, le=1.0, unit="s", none_ok=True)
+    winch_rate_limit: float | None = option(None, gt=0.0, unit="rad/s", none_ok=True)
     hysteresis: float | None = option(None, ge=0.0, lt=0.5, none_ok=True)
     valve_dead_zone: float | None = option(None, ge=0.0, unit="V", none_ok=True)
     pose_instants: tuple[float, ...] = option(
@@ -323,7 +357,24 @@ class StudySettings:
         eta = self.hysteresis if self.hysteresis is not None else (RIG_HYSTERESIS if rig else 0.0)
         dead = self.valve_dead_zone
         dead = dead if dead is not None else (RIG_DEAD_ZONE if rig else 0.0)
-        return {"hysteresis": eta, "valve_dead_zone": dead}
+        lag = self.winch_lag if self.winch_lag is not None else (
+            RIG_WINCH["winch_lag"] if rig else 0.0)  # fmt: skip
+        limit = self.winch_rate_limit
+        if limit is None and rig and lag > 0:
+            limit = RIG_WINCH["winch_rate_limit"]
+        return {"hysteresis": eta, "valve_dead_zone": dead, "winch_lag": lag,
+                "winch_rate_limit": limit if lag > 0 else None}  # fmt: skip
+
+    def rig_sensor_options(self) -> RigSensorOptions:
+        """The rig's sensors of these settings: :data:`RIG_SENSORS` under the
+        ``[sensors]`` table (seeded by the run)."""
+        return RigSensorOptions(**{**RIG_SENSORS, **(self.sensor_options or {})})
+
+    def estimator_settings(self) -> dict[str, Any]:
+        """The estimators' options of these settings (:data:`RIG_ESTIMATOR` on the
+        rig, under ``estimator_options``)."""
+        base = dict(RIG_ESTIMATOR) if self.sensors == "rig" else {}
+        return {**base, **(self.estimator_options or {})}
 
     def plant_options(self) -> PlantOptions:
         """The plant's options: the substep and :meth:`plant_realism`."""
