@@ -98,7 +98,8 @@ def test_offsets_gains_dropouts_and_faults():
     off = Sensors(MODEL, "rig", load_cell_offset=(2.0, 0, 0, 0, -1.0),
                   load_cell_gain=(0, 0.01, 0, 0, 0), **quiet).measure(0.0, X, THETA)  # fmt: skip
     np.testing.assert_allclose(
-        off.tensions, exact.tensions * np.r_[1, 1.01, 1, 1, 1] + np.r_[2.0, 0, 0, 0, -1.0],
+        off.tensions,
+        exact.tensions * np.r_[1, 1.01, 1, 1, 1] + np.r_[2.0, 0, 0, 0, -1.0],
         rtol=1e-12,
     )
     drops = Sensors(MODEL, "rig", dropout=0.2, seed=5)

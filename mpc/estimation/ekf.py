@@ -544,6 +544,7 @@ class ExtendedKalmanFilter(AugmentedEstimate):
                 break
         cov = np.linalg.inv(J.T @ J)
         return q, 2 * np.sqrt(np.diag(cov)) + np.r_[np.full(3, 1e-5), 1e-6]
+
     def _run_from(self, first: int) -> str:
         """Run the filter from the slot at ``first`` to the newest; '' or why it
         diverged (the slots then keep their last posteriors)."""
@@ -579,7 +580,9 @@ class ExtendedKalmanFilter(AugmentedEstimate):
                 outside = self._out_of_range(xi) if math.isfinite(xi.sum()) else "not finite"
             if outside or not math.isfinite(cov.sum()):
                 what = outside or "a covariance that is not finite"
-                return f"the EKF's prediction is {what}; the last estimate is kept (reset the filter)"
+                return (
+                    f"the EKF's prediction is {what}; the last estimate is kept (reset the filter)"
+                )
             s.xi, s.cov, s.theta = xi, cov.reshape(self.nx, self.nx, order="F"), th1
             s.theta0, s.dtheta, s.F = th0, dth, F
             s.z2 = np.where(present, z2, np.nan)

@@ -122,10 +122,9 @@ class MovingHorizonEstimator(AugmentedEstimate):
         self._predict = BufferedFunction(fast(self._parts.step))
         self._gn = BufferedFunction(fast(self.gn_function)) if o.mode == "converged" else None
         self._qp_data = BufferedFunction(fast(self.qp_data_function))
-        self._qp = ca.conic(
-            "mhe_qp", "qrqp", {"h": self._H_sparsity, "a": ca.Sparsity(0, self._H_sparsity.size1())},
-            {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
-        )  # fmt: skip
+        quiet = {"print_iter": False, "print_header": False, "print_info": False}
+        sparsity = {"h": self._H_sparsity, "a": ca.Sparsity(0, self._H_sparsity.size1())}
+        self._qp = ca.conic("mhe_qp", "qrqp", sparsity, {**quiet, "error_on_fail": False})
         #: Gauss-Newton iterations of each update ("converged")
         self.iterations: list[int] = []
         self._init_ranges()
@@ -170,6 +169,7 @@ class MovingHorizonEstimator(AugmentedEstimate):
         r = ca.vertcat(W_q * (xb - parts.step(xa, th, dth, U)), Wm * (y - h_b))
         Ja = ca.vertcat(-ca.diag(W_q) @ Fs, ca.DM(ny, n))
         Jb = ca.vertcat(ca.diag(W_q), -ca.diag(Wm) @ C_b)
+
         def blocks(Ja, Jb, name):
             """A stage's part of the normal equations, in SX (the products skip the
             structural zeros): ``A^T A``, ``B^T B``, ``A^T B``, ``A^T r``, ``B^T r``

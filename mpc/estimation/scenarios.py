@@ -25,7 +25,14 @@ from ..plant import Plant
 from .ekf import ExtendedKalmanFilter
 from .sensors import Measurement, RigSensorOptions, Sensors
 
-__all__ = ["Consistency", "OpenLoopRig", "RigSample", "WINCH_SHAPE", "filter_consistency", "open_loop_rig"]
+__all__ = [
+    "Consistency",
+    "OpenLoopRig",
+    "RigSample",
+    "WINCH_SHAPE",
+    "filter_consistency",
+    "open_loop_rig",
+]
 
 #: the winches' relative motion: theta_i = theta_hold_i + 0.16 sin(pi t) WINCH_SHAPE_i
 WINCH_SHAPE = np.array([1.0, -1.0, 0.5, -0.5, 0.2])

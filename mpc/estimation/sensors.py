@@ -161,8 +161,7 @@ class RigSensorOptions:
     def _check(self) -> None:
         if not isinstance(self.fault, str) or (self.fault and self.fault not in CHANNELS):
             raise OptionError(
-                f"fault = {self.fault!r} is not a channel; valid: '' (none), "
-                f"{', '.join(CHANNELS)}"
+                f"fault = {self.fault!r} is not a channel; valid: '' (none), {', '.join(CHANNELS)}"
             )
 
     @property

@@ -4,7 +4,6 @@ runtime state (plan, multipliers, winch state) of one closed loop."""
 from __future__ import annotations
 
 import dataclasses
-
 import time
 from dataclasses import dataclass
 from typing import Any

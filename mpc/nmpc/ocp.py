@@ -206,7 +206,8 @@ class NMPCOcp:
             ["r"],
         )
         self.path_state = ca.Function(
-            "nmpc_path_state", [z], [ca.substitute(ca.vertcat(Tz, z[8]), ref, ca.DM.zeros(self.nref))],
+            "nmpc_path_state", [z],
+            [ca.substitute(ca.vertcat(Tz, z[8]), ref, ca.DM.zeros(self.nref))],
             ["z"], ["T_hat_P"],
         )  # fmt: skip
         y = ca.vertcat(z, u, s)
