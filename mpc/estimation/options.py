@@ -39,7 +39,11 @@ class EKFOptions:
     force_rate_sigma : 4 floats
         Random-walk rate of the generalised-force offsets (N m/s^0.5, N/s^0.5).
     pressure_offset_rate_sigma : float
-        Random-walk rate of the pressure-rate offset ``d_P`` (Pa/s/s^0.5).
+        Random-walk rate of the pressure-rate offset ``d_P`` (Pa/s/s^0.5). The
+        valve's dead zone (0.3 V in the rig study) changes the flow's offset by up
+        to ``0.3 V x dP/dU`` whenever the voltage crosses zero; at 2e5 the NIS
+        monitor judged the pressure sensor faulty on such jumps (closed loop, PD
+        and NMPC), at 2e6 (default) it does not.
     bias_rate_sigma : float
         Random-walk rate of the IMU rate bias (rad/s/s^0.5).
     initial_sigma : float
@@ -88,7 +92,7 @@ class EKFOptions:
     force_rate_sigma: tuple[float, ...] = option(
         (20.0, 20.0, 20.0, 200.0), kind="vector", size=4, gt=0.0
     )
-    pressure_offset_rate_sigma: float = option(2e5, gt=0.0)
+    pressure_offset_rate_sigma: float = option(2e6, gt=0.0)
     bias_rate_sigma: float = option(1e-3, gt=0.0)
     initial_sigma: float = option(10.0, gt=0.0)
     stiffness_sigma: float = option(0.1, gt=0.0)
