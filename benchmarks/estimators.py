@@ -1,18 +1,26 @@
-"""Estimator update cost: the EKF and the MHE from Python, the EKF in the generated C.
+"""Estimators on the rig: update cost, accuracy and consistency.
 
 Usage::
 
-    python benchmarks/estimators.py [--steps 2000] [--repeats 3] [--out FILE]
+    python benchmarks/estimators.py [--steps 2000] [--repeats 3] [--runs 10] [--out FILE]
 
-Feeds each estimator the open-loop rig scenario of examples/ekf_rig.py (the rig's
-sensors, a 10 % stiffer spring) for ``--steps`` samples and prints the median update
-time over the steps after the first 100, best of ``--repeats`` runs: the EKF
-(compiled), the MHE in its real-time mode (10 samples) and to convergence (the
-latter over a tenth of the steps), the EKF of the exported PD package timed in C by
-its own ``bench``, the same step with the textbook covariance algebra (dense
-18 x 18 products, the batch update in the Joseph form) timed in C on the same
-inputs, and the EKF's model parts alone; ratios to the EKF from Python, measured in
-the same run.
+Feeds each estimator the open-loop rig scenario (``mpc.estimation.open_loop_rig``: a
+10 % stiffer spring) with the rig study's effects on (``mpc.study``: winch servos with
+a 3 ms lag and a 20 rad/s limit, the IMU 1 ms late, the support length every 2 ms,
+the pressure every 5 ms and 2 ms late, load-cell zero offsets, the offsets
+estimated), every estimator started from its first readings, for ``--steps``
+samples. Prints the median update time over the steps after the first 100, best of
+``--repeats`` runs: the EKF (compiled), the MHE in its real-time mode and to
+convergence (the latter over a tenth of the steps), the EKF step with the rig's 23
+states generated and timed in C, the same with the textbook covariance algebra
+(dense products, the batch update in the Joseph form), the EKF of the exported PD
+package timed by its own ``bench``, the EKF's model parts alone; ratios to the EKF
+from Python, measured in the same run. Then the estimators' RMS errors after the
+first 0.5 s and the EKF's consistency over ``--runs`` seeded runs
+(``mpc.estimation.filter_consistency``), and the two lines::
+
+    NEES rig (winch lag, delay, multi-rate): X.XX in [LO, HI]
+    MHE/EKF angle RMS: X.XX
 """
 
 from __future__ import annotations
@@ -28,35 +36,61 @@ import numpy as np
 from common import emit, machine_line, markdown_table, time_calls
 
 from cpppms_ocp import CpppmsModel
-from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator, open_loop_rig
+from mpc.estimation import (
+    ExtendedKalmanFilter,
+    MovingHorizonEstimator,
+    RigSensorOptions,
+    filter_consistency,
+    open_loop_rig,
+)
 from mpc.export import export_controller
+from mpc.study import RIG_ESTIMATOR, RIG_SENSORS, RIG_WINCH
+
+#: the rig's sensors of the scenario (the study's)
+SENSORS = RigSensorOptions(**RIG_SENSORS)
 
 
 def scenario(model: CpppmsModel, steps: int, seed: int = 1):
-    """Commands and measurements of the open-loop rig scenario."""
-    run = open_loop_rig(model, steps, seed=seed)
-    return run.x0, [(r.theta, r.dtheta, r.measurement) for r in run.samples]
+    """The open-loop rig scenario with the rig study's effects: its start, its
+    samples (commands, measurements) and the true states."""
+    run = open_loop_rig(model, steps, seed=seed, sensor_options=RIG_SENSORS, **RIG_WINCH)
+    data = [(r.theta, r.dtheta, r.measurement) for r in run.samples]
+    return run.x0, data, np.array([r.x for r in run.samples])
 
 
-def median_update(estimator, x0, data, repeats: int) -> float:
-    best = np.inf
+def rig_estimator(cls, model: CpppmsModel, **options):
+    """An estimator with the rig's sensors and the study's estimator options."""
+    return cls(model, SENSORS, **{**RIG_ESTIMATOR, **options})
+
+
+def run_estimator(estimator, data, repeats: int) -> tuple[float, np.ndarray]:
+    """The median update time (µs, best of ``repeats``) and the estimates (steps x 9;
+    NaN while the estimator initialises) of runs from the first readings."""
+    best, states = np.inf, None
     for _ in range(repeats):
-        estimator.reset(x0)
-        for theta, dtheta, y in data:
-            estimator.update(theta, dtheta, 0.0, y)
+        estimator.reset(None)
+        states = np.full((len(data), 9), np.nan)
+        for k, (theta, dtheta, y) in enumerate(data):
+            if estimator.update(theta, dtheta, 0.0, y).ready:
+                states[k] = estimator.state
         best = min(best, float(np.median(estimator.update_times[100:])))
-    return best * 1e6
+    return best * 1e6, states
+
+
+def rms(errors: np.ndarray) -> np.ndarray:
+    """Root mean square over the rows (the columns' RMS)."""
+    return np.sqrt(np.mean(errors**2, axis=0))
 
 
 def _parts(model: CpppmsModel, x0, data) -> list[tuple[str, float]]:
     """The EKF's model parts alone (compiled, called as the step calls them): the
     prediction with its Jacobian, the measurement with its Jacobian (µs)."""
     from cpppms_ocp.compiled import BufferedFunction, compile_function
-    from mpc.estimation import NX_AUG, augmented_model
+    from mpc.estimation import augmented_model
 
-    ekf = ExtendedKalmanFilter(model)
+    ekf = rig_estimator(ExtendedKalmanFilter, model)
     am = augmented_model(model, ekf.options, ekf.sensors)
-    xi = np.r_[x0, np.zeros(NX_AUG - 9)]
+    xi = np.r_[x0, np.zeros(ekf.nx - 9)]
     theta, dtheta, _ = data[0]
     out = []
     for name, fn, args in (
@@ -83,19 +117,21 @@ def c_ekf(model: CpppmsModel) -> float:
 
 def dense_joseph_step(ekf: ExtendedKalmanFilter) -> ca.Function:
     """The EKF step with the textbook algebra, the reference of the package's: the
-    same prediction and measurement Functions, dense 18 x 18 products (MX), the batch
-    gain by a solve and the Joseph-form update."""
-    from mpc.estimation import NX_AUG, augmented_model
+    same prediction and measurement Functions, dense n x n products (MX), the encoders'
+    quantisation through the winch-angle Jacobians, the batch gain by a solve and the
+    Joseph-form update, every reading used."""
+    from mpc.estimation import augmented_model
 
     am = augmented_model(ekf.model, ekf.options, ekf.sensors)
-    h, n = ekf.options.dt, NX_AUG
+    h, n = ekf.options.dt, ekf.nx
     xi, Pc = ca.MX.sym("xi", n), ca.MX.sym("Pc", n, n)
     th, dth, U, y = ca.MX.sym("th", 5), ca.MX.sym("dth", 5), ca.MX.sym("U"), ca.MX.sym("y", am.n_y)
-    x_pred, J = am.predict(xi, th, dth, U)
+    x_pred, J, _ = am.predict(xi, th, dth, U)
     F = ca.DM.eye(n) + h * J + (0.5 * h * h) * ca.mtimes(J, J)
     P = ca.mtimes([F, Pc, F.T]) + ca.DM(np.diag(am.q_sd**2))
-    y_pred, C = am.measure(x_pred, th, dth)
-    R = ca.DM(np.diag(am.r_sd**2))
+    y_pred, C, D = am.measure(x_pred, th, dth)
+    # the encoders' quantisation in each reading's variance, as the package's step
+    R = ca.DM(np.diag(am.r_sd**2)) + am.theta_var * ca.diag(ca.diag(ca.mtimes(D, D.T)))
     PCt = ca.mtimes(P, C.T)
     K = ca.solve(ca.mtimes(C, PCt) + R, PCt.T).T
     IKC = ca.DM.eye(n) - ca.mtimes(K, C)
@@ -170,19 +206,18 @@ def c_time(fn: ca.Function, args, calls: int = 20000) -> tuple[float, np.ndarray
 
 
 def algebra_rows(model: CpppmsModel, x0, data) -> tuple[float, float, float]:
-    """The package's step and the dense Joseph step timed in C on the same inputs
-    (one rig sample, the default initial covariance) (µs, µs), and how far their
-    states differ, relative to the state's scale."""
-    from mpc.estimation import NX_AUG
-
-    ekf = ExtendedKalmanFilter(model, compile=False)
-    theta, dtheta, y = data[0]
-    args = (
-        np.r_[x0, np.zeros(NX_AUG - 9)], np.diag(ekf.initial_sigma() ** 2), theta, dtheta,
-        0.0, ekf.measurement_vector(y),
-    )  # fmt: skip
+    """The rig EKF's step and the dense Joseph step timed in C on the same inputs (the
+    first rig sample with every reading, the default initial covariance) (µs, µs),
+    and how far their states differ, relative to the state's scale."""
+    ekf = rig_estimator(ExtendedKalmanFilter, model, compile=False)
+    k = next(k for k, (_, _, m) in enumerate(data)
+             if np.all(np.isfinite(ekf.measurement_vector(m)[1])))  # fmt: skip
+    theta, dtheta, m = data[k]
+    _, y = ekf.measurement_vector(m)
+    xi, P0 = np.r_[x0, np.zeros(ekf.nx - 9)], np.diag(ekf.initial_sigma() ** 2)
+    args = (xi, P0, theta, dtheta, 0.0, y, np.ones(ekf.n_y), 1e300)
     t_seq, x_seq = c_time(ekf.step_function, args)
-    t_dense, x_dense = c_time(dense_joseph_step(ekf), args)
+    t_dense, x_dense = c_time(dense_joseph_step(ekf), args[:6])
     diff = float(np.max(np.abs(x_seq - x_dense) / np.maximum(np.abs(x_dense), 1e-12)))
     return t_seq, t_dense, diff
 
@@ -191,31 +226,59 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=10, help="seeded runs of the NEES (>= 2)")
     ap.add_argument("--out", help="also write the table to this file")
     args = ap.parse_args(argv)
+    if args.steps < 600 or args.repeats < 1 or args.runs < 2:
+        ap.error("--steps must be >= 600, --repeats >= 1, --runs >= 2")
     model = CpppmsModel()
-    x0, data = scenario(model, args.steps)
-    ekf = median_update(ExtendedKalmanFilter(model), x0, data, args.repeats)
-    rti = median_update(MovingHorizonEstimator(model), x0, data, args.repeats)
+    x0, data, truth = scenario(model, args.steps)
+    ekf, est_ekf = run_estimator(rig_estimator(ExtendedKalmanFilter, model), data, args.repeats)
+    mhe = rig_estimator(MovingHorizonEstimator, model)
+    rti, est_mhe = run_estimator(mhe, data, args.repeats)
     short = data[: max(200, args.steps // 10)]
-    conv = median_update(MovingHorizonEstimator(model, mode="converged"), x0, short, 1)
+    converged = rig_estimator(MovingHorizonEstimator, model, mode="converged")
+    conv, _ = run_estimator(converged, short, 1)
     c = c_ekf(model)
     t_seq, t_dense, diff = algebra_rows(model, x0, data)
     parts = _parts(model, x0, data)
+    M = mhe.options.horizon
     rows = [
-        ["EKF, generated C (package bench)", f"{c:.1f}", f"{c / ekf:.2f}"],
-        ["EKF step alone, generated C", f"{t_seq:.1f}", f"{t_seq / ekf:.2f}"],
+        ["EKF, generated C (PD package bench, 18 states)", f"{c:.1f}", f"{c / ekf:.2f}"],
+        ["EKF step alone, generated C (rig, 23 states)", f"{t_seq:.1f}", f"{t_seq / ekf:.2f}"],
         ["  the same, dense Joseph algebra, generated C", f"{t_dense:.1f}", f"{t_dense / ekf:.2f}"],
-        ["EKF from Python", f"{ekf:.1f}", "1.00"],
-        ["MHE RTI (10 samples) from Python", f"{rti:.1f}", f"{rti / ekf:.2f}"],
-        ["MHE converged (10 samples) from Python", f"{conv:.1f}", f"{conv / ekf:.2f}"],
+        ["EKF from Python (rig, 23 states)", f"{ekf:.1f}", "1.00"],
+        [f"MHE RTI ({M} samples) from Python", f"{rti:.1f}", f"{rti / ekf:.2f}"],
+        [f"MHE converged ({M} samples) from Python", f"{conv:.1f}", f"{conv / ekf:.2f}"],
         *[[f"  of the EKF: {k}, from Python", f"{v:.1f}", f"{v / ekf:.2f}"] for k, v in parts],
     ]
     table = markdown_table(["estimator", "median update µs", "x EKF from Python"], rows)
+    late = slice(round(0.5 / 1e-3), None)
+    errs = {}
+    for name, est in (("EKF", est_ekf), ("MHE RTI", est_mhe)):
+        e = rms(est[late] - truth[late])
+        errs[name] = (float(np.max(e[:3])), float(e[3]), float(e[8]))
+    acc = markdown_table(
+        ["estimator", "angle RMS (rad)", "length RMS (m)", "pressure RMS (Pa)"],
+        [[k, f"{a:.3e}", f"{b:.3e}", f"{p:.1f}"] for k, (a, b, p) in errs.items()],
+    )
+    cons = filter_consistency(
+        model, args.runs, args.steps, sensor_options=RIG_SENSORS,
+        estimator_options=RIG_ESTIMATOR, **RIG_WINCH,
+    )  # fmt: skip
+    lo, hi = cons.nees_band
+    ratio = [errs["MHE RTI"][i] / errs["EKF"][i] for i in range(3)]
     emit(
-        f"Estimator updates, open-loop rig scenario, {args.steps} samples, best of "
-        f"{args.repeats}\n{machine_line()}\n\n{table}\n\nThe two algebras' updated states "
-        f"differ by {diff:.1e} at most (relative).",
+        f"Estimators on the rig (winch servos, delays, multi-rate sensors, load-cell "
+        f"offsets), open-loop rig scenario, {args.steps} samples, best of {args.repeats}\n"
+        f"{machine_line()}\n\n{table}\n\nThe two algebras' updated states differ by "
+        f"{diff:.1e} at most (relative).\n\nRMS errors after the first 0.5 s (largest of "
+        f"the three angles):\n\n{acc}\n\nMHE/EKF RMS: angle {ratio[0]:.2f}, length "
+        f"{ratio[1]:.2f}, pressure {ratio[2]:.2f}. EKF NIS per reading over {args.runs} "
+        f"seeded runs: {cons.nis_mean:.3f} in [{cons.nis_band[0]:.3f}, "
+        f"{cons.nis_band[1]:.3f}] (95 %).\n\n"
+        f"NEES rig (winch lag, delay, multi-rate): {cons.nees_mean:.2f} in [{lo:.2f}, {hi:.2f}]\n"
+        f"MHE/EKF angle RMS: {ratio[0]:.2f}",
         args.out,
     )
     return 0

@@ -236,29 +236,38 @@ class MovingHorizonEstimator(AugmentedEstimate):
             AA, BB, AB = Ds @ AA @ Ds, Ds @ BB @ Ds, Ds @ AB @ Ds
             Ar, Br = sc * Ar, sc * Br
             R = ca.chol(Sa + AA)  # S_k = R^T R
-            rhs = ca.horzcat(AB, va + Ar)
-            sol = _back(R, _forward(R, rhs))  # S_k^-1 [O_k, v_k]
-            K, u = sol[:, :n], sol[:, n]
+            # Y = R^-T O_k, w = R^-T v_k: the Schur complement B - O^T S^-1 O is
+            # B - Y^T Y (its lower triangle, mirrored), and the back substitution
+            # z_k = S^-1 (v_k - O_k z_k+1) = R^-1 (w - Y z_k+1)
+            Yw = _forward(R, ca.horzcat(AB, va + Ar))
+            Yo, wo = Yw[:, :n], Yw[:, n]
+            YtY = ca.SX(n, n)
+            for i in range(n):
+                for j in range(i + 1):
+                    YtY[i, j] = YtY[j, i] = ca.dot(Yo[:, i], Yo[:, j])
             eliminate = ca.Function(
                 f"{name}_eliminate", [Sa, va, xa, xb, th, dth, U, y, mk, Fs],
-                [BB - AB.T @ K, Br - AB.T @ u, K, u, rr],
+                [BB - YtY, Br - Yo.T @ wo, R, Yo, wo, rr],
             )  # fmt: skip
             fwd = eliminate.mapaccum(f"{name}_forward", M, [0, 1], [0, 1])
             r0 = ca.mtimes(L0, X[:, 0] - xbar)
             L0s = ca.mtimes(L0, ca.diag(sc))
-            S_M, v_M, Ks, us, rrs = fwd(
+            S_M, v_M, Rs, Ys, ws, rrs = fwd(
                 ca.mtimes(L0s.T, L0s), ca.mtimes(L0s.T, r0), X[:, :M], X[:, 1:], TH, DTH, UU,
                 Y, MK, FF,
             )  # fmt: skip
             cost = 0.5 * (ca.sumsqr(r0) + ca.sum2(rrs))
             Sl, vl = ca.SX.sym("S", n, n), ca.SX.sym("v", n)
-            last = ca.Function("mhe_last", [Sl, vl], [ca.solve(Sl, vl)])
+            Rl = ca.chol(Sl)
+            last = ca.Function("mhe_last", [Sl, vl], [_back(Rl, _forward(Rl, vl))])
             z_next = last(S_M[:, -n:], v_M[:, -1])
             zs = [z_next]
-            zk, Kk, uk = ca.SX.sym("z", n), ca.SX.sym("K", n, n), ca.SX.sym("u", n)
-            back = ca.Function("mhe_back", [zk, Kk, uk], [uk - Kk @ zk])
+            zk, Rk, Yk, wk = (ca.SX.sym("z", n), ca.SX.sym("R", n, n), ca.SX.sym("Y", n, n),
+                              ca.SX.sym("w", n))  # fmt: skip
+            back = ca.Function("mhe_back", [zk, Rk, Yk, wk], [_back(ca.triu(Rk), wk - Yk @ zk)])
             for k in range(M - 1, -1, -1):
-                z_next = back(z_next, Ks[:, k * n : (k + 1) * n], us[:, k])
+                cols = slice(k * n, (k + 1) * n)
+                z_next = back(z_next, Rs[:, cols], Ys[:, cols], ws[:, k])
                 zs.append(z_next)
             step = -ca.repmat(sc, M + 1, 1) * ca.vertcat(*reversed(zs))
             X_new = X + ca.reshape(step, n, M + 1)
