@@ -5,18 +5,19 @@ Usage::
     python benchmarks/estimators.py [--steps 2000] [--repeats 3] [--runs 10] [--out FILE]
 
 Feeds each estimator the open-loop rig scenario (``mpc.estimation.open_loop_rig``: a
-10 % stiffer spring) with the rig study's effects on (``mpc.study``: winch servos with
-a 3 ms lag and a 20 rad/s limit, the IMU 1 ms late, the support length every 2 ms,
-the pressure every 5 ms and 2 ms late, load-cell zero offsets, the offsets
-estimated), every estimator started from its first readings, for ``--steps``
-samples. Prints the median update time over the steps after the first 100, best of
-``--repeats`` runs: the EKF (compiled), the MHE in its real-time mode and to
-convergence (the latter over a tenth of the steps), the EKF step with the rig's 23
-states generated and timed in C, the same with the textbook covariance algebra
-(dense products, the batch update in the Joseph form), the EKF of the exported PD
-package timed by its own ``bench``, the EKF's model parts alone; ratios to the EKF
-from Python, measured in the same run. Then the estimators' RMS errors after the
-first 0.5 s and the EKF's consistency over ``--runs`` seeded runs
+10 % stiffer spring) with the rig study's effects on (``mpc.study``: winch servos
+with a 3 ms lag and a 20 rad/s limit, the IMU 1 ms late, the support length every
+2 ms, the pressure every 5 ms and 2 ms late, load-cell zero offsets, a tare of 200
+readings before the run, the offsets estimated), every estimator started from its
+first readings, for ``--steps`` samples. Prints the median update time over the
+steps after the first 100, best of ``--repeats`` runs: the EKF (compiled), the MHE
+in its real-time mode and to convergence (the latter over a tenth of the steps),
+the EKF step with the rig's 23 states generated and timed in C, the same with the
+textbook covariance algebra (dense products, the batch update in the Joseph form),
+the EKF of the exported PD package timed by its own ``bench``, the EKF's model
+parts alone; ratios to the EKF from Python, measured in the same run. Then the
+estimators' RMS errors after the first 0.5 s and the EKF's consistency over
+``--runs`` seeded runs
 (``mpc.estimation.filter_consistency``), and the two lines::
 
     NEES rig (winch lag, delay, multi-rate): X.XX in [LO, HI]
@@ -46,8 +47,10 @@ from mpc.estimation import (
 from mpc.export import export_controller
 from mpc.study import RIG_ESTIMATOR, RIG_SENSORS, RIG_WINCH
 
-#: the rig's sensors of the scenario (the study's)
+#: the rig's sensors of the scenario (the study's), and the load cells' tare before a
+#: run (the study's default ``tare_samples``)
 SENSORS = RigSensorOptions(**RIG_SENSORS)
+TARE = 200
 
 
 def scenario(model: CpppmsModel, steps: int, seed: int = 1):
@@ -55,12 +58,15 @@ def scenario(model: CpppmsModel, steps: int, seed: int = 1):
     samples (commands, measurements) and the true states."""
     run = open_loop_rig(model, steps, seed=seed, sensor_options=RIG_SENSORS, **RIG_WINCH)
     data = [(r.theta, r.dtheta, r.measurement) for r in run.samples]
-    return run.x0, data, np.array([r.x for r in run.samples])
+    return run.x0, data, np.array([r.x for r in run.samples]), run.sensors.tare(TARE)[0]
 
 
-def rig_estimator(cls, model: CpppmsModel, **options):
-    """An estimator with the rig's sensors and the study's estimator options."""
-    return cls(model, SENSORS, **{**RIG_ESTIMATOR, **options})
+def rig_estimator(cls, model: CpppmsModel, zero, **options):
+    """An estimator with the rig's sensors, the study's estimator options and the
+    load cells' tare ``zero`` (N)."""
+    est = cls(model, SENSORS, **{**RIG_ESTIMATOR, **options})
+    est.load_cell_zero = zero
+    return est
 
 
 def run_estimator(estimator, data, repeats: int) -> tuple[float, np.ndarray]:
@@ -82,13 +88,13 @@ def rms(errors: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(errors**2, axis=0))
 
 
-def _parts(model: CpppmsModel, x0, data) -> list[tuple[str, float]]:
+def _parts(model: CpppmsModel, x0, data, zero) -> list[tuple[str, float]]:
     """The EKF's model parts alone (compiled, called as the step calls them): the
     prediction with its Jacobian, the measurement with its Jacobian (µs)."""
     from cpppms_ocp.compiled import BufferedFunction, compile_function
     from mpc.estimation import augmented_model
 
-    ekf = rig_estimator(ExtendedKalmanFilter, model)
+    ekf = rig_estimator(ExtendedKalmanFilter, model, zero)
     am = augmented_model(model, ekf.options, ekf.sensors)
     xi = np.r_[x0, np.zeros(ekf.nx - 9)]
     theta, dtheta, _ = data[0]
@@ -205,11 +211,11 @@ def c_time(fn: ca.Function, args, calls: int = 20000) -> tuple[float, np.ndarray
     return float(lines[0]), np.array([float(v) for v in lines[2:]])
 
 
-def algebra_rows(model: CpppmsModel, x0, data) -> tuple[float, float, float]:
+def algebra_rows(model: CpppmsModel, x0, data, zero) -> tuple[float, float, float]:
     """The rig EKF's step and the dense Joseph step timed in C on the same inputs (the
     first rig sample with every reading, the default initial covariance) (µs, µs),
     and how far their states differ, relative to the state's scale."""
-    ekf = rig_estimator(ExtendedKalmanFilter, model, compile=False)
+    ekf = rig_estimator(ExtendedKalmanFilter, model, zero, compile=False)
     k = next(k for k, (_, _, m) in enumerate(data)
              if np.all(np.isfinite(ekf.measurement_vector(m)[1])))  # fmt: skip
     theta, dtheta, m = data[k]
@@ -232,16 +238,17 @@ def main(argv=None) -> int:
     if args.steps < 600 or args.repeats < 1 or args.runs < 2:
         ap.error("--steps must be >= 600, --repeats >= 1, --runs >= 2")
     model = CpppmsModel()
-    x0, data, truth = scenario(model, args.steps)
-    ekf, est_ekf = run_estimator(rig_estimator(ExtendedKalmanFilter, model), data, args.repeats)
-    mhe = rig_estimator(MovingHorizonEstimator, model)
+    x0, data, truth, zero = scenario(model, args.steps)
+    ekf_rig = rig_estimator(ExtendedKalmanFilter, model, zero)
+    ekf, est_ekf = run_estimator(ekf_rig, data, args.repeats)
+    mhe = rig_estimator(MovingHorizonEstimator, model, zero)
     rti, est_mhe = run_estimator(mhe, data, args.repeats)
     short = data[: max(200, args.steps // 10)]
-    converged = rig_estimator(MovingHorizonEstimator, model, mode="converged")
+    converged = rig_estimator(MovingHorizonEstimator, model, zero, mode="converged")
     conv, _ = run_estimator(converged, short, 1)
     c = c_ekf(model)
-    t_seq, t_dense, diff = algebra_rows(model, x0, data)
-    parts = _parts(model, x0, data)
+    t_seq, t_dense, diff = algebra_rows(model, x0, data, zero)
+    parts = _parts(model, x0, data, zero)
     M = mhe.options.horizon
     rows = [
         ["EKF, generated C (PD package bench, 18 states)", f"{c:.1f}", f"{c / ekf:.2f}"],
@@ -264,7 +271,7 @@ def main(argv=None) -> int:
     )
     cons = filter_consistency(
         model, args.runs, args.steps, sensor_options=RIG_SENSORS,
-        estimator_options=RIG_ESTIMATOR, **RIG_WINCH,
+        estimator_options=RIG_ESTIMATOR, tare_samples=TARE, **RIG_WINCH,
     )  # fmt: skip
     lo, hi = cons.nees_band
     ratio = [errs["MHE RTI"][i] / errs["EKF"][i] for i in range(3)]

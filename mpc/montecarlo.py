@@ -87,6 +87,8 @@ ESTIMATION_METRICS = (
     ("estimation_length_error", "m"),
     ("estimation_pressure_error", "Pa"),
     ("estimator_time_median", "µs"),
+    ("estimation_nees", "-"),
+    ("estimation_fault_updates", "steps"),
 )
 
 

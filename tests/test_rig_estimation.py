@@ -225,13 +225,14 @@ def test_a_dead_or_biased_sensor_is_flagged_and_stays_out(fault, kind, size, wit
 @pytest.mark.slow
 def test_the_ekf_is_consistent_on_the_rig():
     """Ten seeded open-loop rig runs of 2 s with the rig study's servos (3 ms lag,
-    20 rad/s), delays, multi-rate sensors and load-cell offsets (estimated), the
-    filter started from its first readings: the time-averaged NEES of the state and
-    the NIS per reading inside their 95 % chi-square bands (measured: NEES 7.42 in
-    [6.56, 11.81], NIS 0.839 in [0.760, 1.272])."""
+    20 rad/s), delays, multi-rate sensors and load-cell offsets (a 200-reading tare
+    before each run, then estimated), the filter started from its first readings:
+    the time-averaged NEES of the state and the NIS per reading inside their 95 %
+    chi-square bands (measured: NEES 6.89 in [6.56, 11.81], NIS 0.928 in [0.760,
+    1.272])."""
     c = filter_consistency(
         MODEL, 10, 2000, sensor_options=RIG_SENSORS, estimator_options=RIG_ESTIMATOR,
-        **RIG_WINCH,
+        tare_samples=200, **RIG_WINCH,
     )  # fmt: skip
     lo, hi = c.nees_band
     assert lo == pytest.approx(6.5647, abs=1e-3) and hi == pytest.approx(11.8136, abs=1e-3)
@@ -284,3 +285,33 @@ def test_the_nmpc_tension_bounds_use_the_estimated_stiffness():
     np.testing.assert_allclose(cmd.tensions, (1 + kappa) * nominal, rtol=1e-12)
     p = MODEL.params
     assert np.all(cmd.tensions >= p.f_min - 1e-6) and np.all(cmd.tensions <= p.f_max + 1e-6)
+
+
+def test_the_tare_finds_the_zero_offsets_and_the_filter_subtracts_them():
+    """``Sensors.tare``: the mean of readings with the cables slack, the offsets to
+    within 4 standard errors, from its own noise stream (the run's readings are the
+    same with and without it). A filter given the zero on readings with offsets is
+    the filter without either, to rounding."""
+    from mpc.estimation import Sensors
+
+    offset = (2.0, -1.5, 1.0, -0.5, 0.0)
+    sensors = Sensors(MODEL, "rig", seed=5, load_cell_offset=offset)
+    zero, se = sensors.tare(400)
+    np.testing.assert_allclose(se, 0.5 / 20.0)
+    assert np.all(np.abs(zero - offset) < 4 * se)
+    np.testing.assert_array_equal(sensors.tare(400)[0], zero)  # seeded
+    with pytest.raises(OptionError, match="samples"):
+        sensors.tare(0)
+    with_offsets = open_loop_rig(MODEL, 200, seed=5, sensor_options={"load_cell_offset": offset})
+    without = open_loop_rig(MODEL, 200, seed=5)
+    tared, plain = ExtendedKalmanFilter(MODEL), ExtendedKalmanFilter(MODEL)
+    tared.load_cell_zero = offset
+    for ekf in (tared, plain):
+        ekf.reset(None)
+    for a, b in zip(with_offsets.samples, without.samples):
+        tared.update(a.theta, a.dtheta, 0.0, a.measurement)
+        plain.update(b.theta, b.dtheta, 0.0, b.measurement)
+    np.testing.assert_allclose(tared.xi, plain.xi, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(tared.load_cell_zero, offset)
+    with pytest.raises(OptionError, match="load_cell_zero"):
+        tared.load_cell_zero = (200.0, 0, 0, 0, 0)

@@ -133,6 +133,16 @@ class MovingHorizonEstimator(AugmentedEstimate):
         self.reset()
 
     # ------------------------------------------------------------------ build
+    @property
+    def load_cell_zero(self) -> np.ndarray:
+        """The load cells' zero offsets (5, N) its EKF subtracts (a tare; see
+        :attr:`ExtendedKalmanFilter.load_cell_zero`)."""
+        return self.ekf.load_cell_zero
+
+    @load_cell_zero.setter
+    def load_cell_zero(self, zero) -> None:
+        self.ekf.load_cell_zero = zero
+
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds of one augmented state (class docstring)."""
         n, A, p = self.nx, self.layout, self.model.params

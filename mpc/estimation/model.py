@@ -279,7 +279,24 @@ class AugmentedEstimate:
             raise unknown_names_error(unknown, type(self).__name__, options_class.names())
         self.model = model
         self.sensors = sensors if sensors is not None else RigSensorOptions()
+        self._zero = np.zeros(5)
         return options_class(**options)
+
+    @property
+    def load_cell_zero(self) -> np.ndarray:
+        """The load cells' zero offsets (5, N) subtracted from their readings before
+        every update: a tare (:meth:`~mpc.estimation.Sensors.tare`); zeros by default.
+        Set it once, before a run (:meth:`reset` keeps it); with
+        ``load_cell_offsets`` the offset states then estimate what the tare left
+        and any drift."""
+        return self._zero.copy()
+
+    @load_cell_zero.setter
+    def load_cell_zero(self, zero) -> None:
+        zero = check_vector("load_cell_zero", zero, 5)
+        if np.any(np.abs(zero) > 100.0):
+            raise OptionError(f"load_cell_zero = {zero.tolist()} N must be within +-100 N")
+        self._zero = zero.copy()
 
     def _init_ranges(self) -> None:
         self._ranges = self.reading_ranges()
@@ -330,6 +347,7 @@ class AugmentedEstimate:
         y = self._y_buf
         try:  # the usual case: arrays of the right sizes, filled in place
             y[0:5] = measurement.tensions
+            y[0:5] -= self._zero
             y[5] = measurement.h1
             y[6] = measurement.pressure
             y[7:10] = measurement.orientation
@@ -340,7 +358,8 @@ class AugmentedEstimate:
         except (ValueError, TypeError):
             pass  # the checks below name what is wrong
         return theta, np.r_[
-            check_vector("measurement.tensions", measurement.tensions, 5, finite=False),
+            check_vector("measurement.tensions", measurement.tensions, 5, finite=False)
+            - self._zero,
             check_vector("measurement.h1", measurement.h1, 1, finite=False),
             check_vector("measurement.pressure", measurement.pressure, 1, finite=False),
             check_vector("measurement.orientation", measurement.orientation, 3, finite=False),

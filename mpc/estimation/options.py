@@ -90,7 +90,7 @@ class EKFOptions:
     accel_sigma: tuple[float, ...] = option((2.0, 2.0, 2.0, 0.5), kind="vector", size=4, gt=0.0)
     pressure_rate_sigma: float = option(2e4, gt=0.0, unit="Pa/s")
     force_rate_sigma: tuple[float, ...] = option(
-        (20.0, 20.0, 20.0, 200.0), kind="vector", size=4, gt=0.0
+        (2.0, 2.0, 2.0, 200.0), kind="vector", size=4, gt=0.0
     )
     pressure_offset_rate_sigma: float = option(2e6, gt=0.0)
     bias_rate_sigma: float = option(1e-3, gt=0.0)

@@ -197,7 +197,7 @@ def filter_consistency(
     model: CpppmsModel, runs: int = 10, steps: int = 2000, *, dt: float = 1e-3,
     first_seed: int = 1, winch_lag: float = 0.0, winch_rate_limit: float | None = None,
     sensor_options: dict | None = None, estimator_options: dict | None = None,
-    level: float = 0.95,
+    tare_samples: int = 0, level: float = 0.95,
 ) -> Consistency:  # fmt: skip
     """The EKF's NEES and NIS over ``runs`` seeded runs of :func:`open_loop_rig`
     (seeds ``first_seed, first_seed + 1, ...``), the filter started from the first
@@ -217,6 +217,9 @@ def filter_consistency(
         The plant's winch servos and the sensors (:func:`open_loop_rig`).
     estimator_options : dict, optional
         :class:`~mpc.estimation.EKFOptions` (``dt`` is ``dt``).
+    tare_samples : int
+        The load cells' calibration before each run (:meth:`Sensors.tare`, that
+        many readings; its mean is the filter's ``load_cell_zero``); 0: none.
     level : float
         Probability of the bands, in (0, 1).
 
@@ -227,6 +230,7 @@ def filter_consistency(
     runs = check_number("runs", runs, ge=2, integer=True)
     steps = check_number("steps", steps, ge=10, integer=True)
     level = check_number("level", level, gt=0.0, lt=1.0)
+    tare_samples = check_number("tare_samples", tare_samples, ge=0, integer=True)
     sensors = RigSensorOptions(**(sensor_options or {}))
     ekf = ExtendedKalmanFilter(model, sensors, **{**(estimator_options or {}), "dt": dt})
     nees, nis, dof = (np.full((runs, steps), np.nan) for _ in range(3))
@@ -236,6 +240,8 @@ def filter_consistency(
             model, steps, dt=dt, seed=first_seed + r, winch_lag=winch_lag,
             winch_rate_limit=winch_rate_limit, sensor_options=sensor_options,
         )  # fmt: skip
+        if tare_samples:
+            ekf.load_cell_zero = rig.sensors.tare(tare_samples)[0]
         ekf.reset(None)
         for k, sample in enumerate(rig.samples):
             report = ekf.update(sample.theta, sample.dtheta, 0.0, sample.measurement)

@@ -317,6 +317,38 @@ class Sensors:
         self._line: deque = deque()
         self._stuck: float | None = None
 
+    def tare(self, samples: int = 200) -> tuple[np.ndarray, np.ndarray]:
+        """A load-cell calibration before the run: ``samples`` readings of each load
+        cell with its cable slack (no tension), their mean and its standard error.
+
+        What a rig does before it tensions its cables: the mean is the zero offset
+        each cell adds (``load_cell_offset``) to within ``load_cell_sigma /
+        sqrt(samples)``; an estimator subtracts it
+        (:attr:`~mpc.estimation.ExtendedKalmanFilter.load_cell_zero`). Its noise is
+        drawn from a stream of its own (seeded by ``seed``): the run's readings are
+        the same with and without a tare.
+
+        Parameters
+        ----------
+        samples : int
+            Readings per cell, >= 1.
+
+        Returns
+        -------
+        (ndarray (5,), ndarray (5,))
+            The zero offsets (N) and their standard errors (N); zeros for the
+            ``"ideal"`` sensors.
+        """
+        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+            raise OptionError(f"samples = {samples!r} must be an int >= 1 (readings per cell)")
+        o = self.options
+        if o is None:
+            return np.zeros(5), np.zeros(5)
+        rng = np.random.default_rng(np.random.SeedSequence(o.seed).spawn(2)[1])
+        sigma = o.load_cell_sigma
+        readings = np.asarray(o.load_cell_offset) + sigma * rng.standard_normal((samples, 5))
+        return readings.mean(axis=0), np.full(5, sigma / math.sqrt(samples))
+
     def exact(self, t: float, x, theta) -> Measurement:
         """The exact values at plant state ``x`` (9) with the winches at ``theta``
         (5): every group sampled and delivered at ``t``.

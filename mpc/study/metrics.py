@@ -61,6 +61,8 @@ ESTIMATION_ROWS = (
     ("max length estimation error", "estimation_length_error", "m"),
     ("max pressure estimation error", "estimation_pressure_error", "Pa"),
     ("estimator update time median", "estimator_time_median", "µs"),
+    ("estimation NEES, time-averaged (95 % band of 9 dof: 2.70-19.02)", "estimation_nees", "-"),
+    ("estimator updates with a sensor fault", "estimation_fault_updates", "steps"),
 )
 
 
@@ -123,6 +125,8 @@ def metrics(res: SimulationResult, params: Params) -> dict[str, Any]:
             estimation_length_error=est["length_error_max"],
             estimation_pressure_error=est["pressure_error_max"],
             estimator_time_median=None if t_us is None else 1e6 * t_us,
+            estimation_nees=est.get("nees_mean"),
+            estimation_fault_updates=est.get("fault_updates", 0),
         )
     return out
 

@@ -88,6 +88,8 @@ def simulate_settings(
             controller.model, sensors=rig, **s.estimator_settings(), dt=s.dt_control,
             measurement="state" if ideal else "sensors",
         )  # fmt: skip
+        if not ideal and s.tare_samples > 0:  # the load cells' calibration before the run
+            extra["estimator"].load_cell_zero = extra["sensors"].tare(s.tare_samples)[0]
     return simulate(
         model,
         controller,

@@ -81,8 +81,9 @@ RIG_SENSORS = {
     "load_cell_offset": (2.0, -1.5, 1.0, -0.5, 0.0),
 }
 #: the rig study's estimator options (under ``[study] estimator_options``): the
-#: load cells' offsets estimated
-RIG_ESTIMATOR = {"load_cell_offsets": True}
+#: load cells' offsets estimated after a tare (``tare_samples``), which leaves them
+#: with a 0.035 N standard error (200 readings of 0.5 N noise): their prior, 0.05 N
+RIG_ESTIMATOR = {"load_cell_offsets": True, "offset_sigma": 0.05}
 
 #: what a controller reads besides the plant (the ``estimator`` key of its spec):
 #: the EKF's or the MHE's (RTI, 10 samples) estimate of the state and the
@@ -320,6 +321,12 @@ class StudySettings:
     valve_dead_zone : float or None
         The plant valve's dead zone (V); ``None``: 0.3 V with the rig's sensors, none
         with the ideal.
+    tare_samples : int
+        On the rig: the load cells' calibration before each run
+        (:meth:`mpc.estimation.Sensors.tare`, that many readings with the cables
+        slack), whose mean the estimators subtract
+        (``load_cell_zero``); 0: none (then set ``estimator_options.offset_sigma`` to
+        the offsets' size, N).
     pose_instants : floats
         The instants of Fig. 19, the platform's poses (s, >= 0, increasing); default
         the paper's 1.6, 3.3, 6.6 and 8.3 s.
@@ -341,6 +348,7 @@ class StudySettings:
     winch_rate_limit: float | None = option(None, gt=0.0, unit="rad/s", none_ok=True)
     hysteresis: float | None = option(None, ge=0.0, lt=0.5, none_ok=True)
     valve_dead_zone: float | None = option(None, ge=0.0, unit="V", none_ok=True)
+    tare_samples: int = option(200, kind="int", ge=0)
     pose_instants: tuple[float, ...] = option(
         (1.6, 3.3, 6.6, 8.3), kind="vector", size=None, ge=0.0, unit="s"
     )
