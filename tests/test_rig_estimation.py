@@ -189,15 +189,22 @@ def test_a_load_cell_offset_is_estimated_with_the_offset_states():
 
 
 def test_a_load_cell_offset_is_flagged_without_the_offset_states():
-    """The same offset without offset states: the NIS monitor flags load cells
-    within 0.5 s (measured: 0.08 s) and the filter goes on with the others. The
-    offset spreads over the cells' innovations through the pose, so the cells named
-    are not necessarily cell 1 (measured: 3 and 4): detection, not isolation; the
-    pose then degrades to 5.0e-4 rad (1.3e-4 without the offset)."""
-    first, report, angle, _ = _rig_run({"load_cell_offset": (2.0, 0, 0, 0, 0)}, steps=1000)
-    assert first is not None and first[0] <= 0.5
-    assert all(name.startswith("load cell") for name in first[1])
-    assert report.status is Status.FAULT and angle < 1e-3
+    """Without offset states a 2 N offset on load cell 1 is flagged by the NIS
+    monitor within 0.5 s: one that appears at 1 s within 0.1 s (measured: 0.06 to
+    0.08 s over three seeds), one there from the start when the monitor's warm-up
+    ends (0.5 s). The filter goes on with the other cells. The offset spreads over
+    the cells' innovations through the pose, so the cell named is not cell 1
+    (measured: 3): the monitor detects, it does not isolate; the pose degrades to
+    4.2e-4 rad (1.3e-4 without the offset)."""
+    for seed in (3, 4):
+        opts = {"fault": "load cell 1", "fault_kind": "offset", "fault_size": 2.0,
+                "fault_time": 1.0}  # fmt: skip
+        first, report, angle, _ = _rig_run(opts, steps=2000, seed=seed)
+        assert first is not None and 1.0 < first[0] <= 1.1, first
+        assert all(name.startswith("load cell") for name in first[1])
+        assert report.status is Status.FAULT and angle < 1e-3
+    first, report, _, _ = _rig_run({"load_cell_offset": (2.0, 0, 0, 0, 0)}, steps=700)
+    assert first is not None and 0.5 <= first[0] <= 0.51
     clean, report, _, _ = _rig_run({}, steps=1000)  # no offset: no alarm
     assert clean is None and report.status is Status.OPTIMAL
 
@@ -228,7 +235,7 @@ def test_the_ekf_is_consistent_on_the_rig():
     20 rad/s), delays, multi-rate sensors and load-cell offsets (a 200-reading tare
     before each run, then estimated), the filter started from its first readings:
     the time-averaged NEES of the state and the NIS per reading inside their 95 %
-    chi-square bands (measured: NEES 6.89 in [6.56, 11.81], NIS 0.928 in [0.760,
+    chi-square bands (measured: NEES 6.72 in [6.56, 11.81], NIS 0.924 in [0.760,
     1.272])."""
     c = filter_consistency(
         MODEL, 10, 2000, sensor_options=RIG_SENSORS, estimator_options=RIG_ESTIMATOR,

@@ -634,6 +634,8 @@ class ExtendedKalmanFilter(AugmentedEstimate):
         if kn % self._check_every:
             return self._flagged
         o = self.options
+        if t - self._t_start < o.fault_warmup - 1e-9:  # the start's transient
+            return False
         silent = t - np.maximum(self._last_seen, self._t_start)
         stale = silent > o.stale + 1e-9
         over = (count >= 5) & (total > self._bound[count]) & ~self._latched

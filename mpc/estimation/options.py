@@ -39,11 +39,12 @@ class EKFOptions:
     force_rate_sigma : 4 floats
         Random-walk rate of the generalised-force offsets (N m/s^0.5, N/s^0.5).
     pressure_offset_rate_sigma : float
-        Random-walk rate of the pressure-rate offset ``d_P`` (Pa/s/s^0.5). The
-        valve's dead zone (0.3 V in the rig study) changes the flow's offset by up
-        to ``0.3 V x dP/dU`` whenever the voltage crosses zero; at 2e5 the NIS
-        monitor judged the pressure sensor faulty on such jumps (closed loop, PD
-        and NMPC), at 2e6 (default) it does not.
+        Random-walk rate of the pressure-rate offset ``d_P`` (Pa/s/s^0.5). It has
+        to follow the valve's dead zone (0.3 V in the rig study: the flow's offset
+        steps by up to ``0.3 V x dP/dU`` whenever the voltage crosses zero) and a
+        flow law 10 % off: at 2e5 the NIS monitor judged the pressure sensor faulty
+        on the dead zone (closed loop, PD and NMPC), at 2e6 on a +-10 % parameter
+        error (the NMPC, Monte-Carlo seed 0); 5e6 by default.
     bias_rate_sigma : float
         Random-walk rate of the IMU rate bias (rad/s/s^0.5).
     initial_sigma : float
@@ -76,6 +77,11 @@ class EKFOptions:
         window, in (0, 0.1).
     stale : float
         A channel with no reading for this long (s) is reported faulty.
+    fault_warmup : float
+        The monitor judges no channel for this long (s) after the filter starts:
+        the innovations of its first instants carry the start's error and the
+        disturbances not yet estimated (a +-10 % parameter error flagged channels
+        within 15 ms otherwise, for good).
     measurement : {"sensors", "state"}
         What the update reads: the sensors' values (13: load cells, support length,
         pressure, IMU orientation and body rates; the encoders drive the model),
@@ -92,7 +98,7 @@ class EKFOptions:
     force_rate_sigma: tuple[float, ...] = option(
         (2.0, 2.0, 2.0, 200.0), kind="vector", size=4, gt=0.0
     )
-    pressure_offset_rate_sigma: float = option(2e6, gt=0.0)
+    pressure_offset_rate_sigma: float = option(5e6, gt=0.0)
     bias_rate_sigma: float = option(1e-3, gt=0.0)
     initial_sigma: float = option(10.0, gt=0.0)
     stiffness_sigma: float = option(0.1, gt=0.0)
@@ -105,6 +111,7 @@ class EKFOptions:
     nis_window: float = option(0.2, gt=0.0, le=10.0, unit="s")
     false_alarm: float = option(1e-6, gt=0.0, lt=0.1)
     stale: float = option(0.1, gt=0.0, unit="s")
+    fault_warmup: float = option(0.5, ge=0.0, unit="s")
     measurement: str = option("sensors", kind="choice", choices=MEASUREMENTS)
     compile: bool | None = option(None, kind="bool", none_ok=True)
 
