@@ -132,6 +132,12 @@ class ControllerOptions:
         [0, 0.1]): the angle commanded leads by ``winch_lag dtheta``, so a ramp
         arrives on time through a first-order lag (:class:`mpc.plant.Plant`); 0
         (default): the servos follow.
+    support_compensation : bool
+        Offset-free only: the cables take up the difference between the support's
+        force at the (estimated) pressure and at its reference (least-norm tension
+        change, within the tension bounds), so a pressure that lags its reference
+        (the valve's dead zone, the slower pneumatics) does not move the head.
+        Default True.
     """
 
     k1: float | None = option(None, gt=0.0, unit="V/Pa", none_ok=True)
@@ -141,6 +147,7 @@ class ControllerOptions:
     offset_free: bool = option(False, kind="bool")
     disturbance_filter: float = option(0.05, ge=0.0, unit="s")
     winch_lag: float = option(0.0, ge=0.0, le=0.1, unit="s")
+    support_compensation: bool = option(True, kind="bool")
 
 
 @options_class
@@ -356,6 +363,15 @@ class AllocatingController:
             with the tensions held (rad/s, docs/spec.md section 6), valve voltage (V).
         """
         model, p = self.model, self.model.params
+        if d is not None and self.options.offset_free and self.options.support_compensation:
+            # the support's force at the estimated pressure, not at its reference:
+            # the cables take up the difference (least-norm, H_c dT = -H_s dF),
+            # within their bounds; the pressure loop is slower than the cables
+            H = model.structure_matrix(q)
+            Hc, Hs = H[:, :5], H[:, 5]
+            dF = model.support_force(q, P) - model.support_force(q, P_r)
+            dT = -ca.mtimes(Hc.T, ca.solve(ca.mtimes(Hc, Hc.T), Hs * dF))
+            T = ca.fmin(ca.fmax(T + dT, p.f_min), p.f_max)
         # (kappa above -0.5: a cable at least half as stiff as the model's)
         T_cmd = T if d is None else T / (1 + ca.fmax(d[DISTURBANCE.kappa], -0.5))
         theta = model.winch_angles(q, dq, T_cmd)
