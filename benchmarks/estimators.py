@@ -160,7 +160,7 @@ static double now(void) {
 static double out0[%(n0)d], out1[%(n1)d];
 int main(void) {
   const double *arg[%(sz_arg)d];
-  double *res[%(sz_res)d];
+  double *res[%(sz_res)d] = {0};  /* outputs after the first two: not computed */
   static casadi_int iw[%(sz_iw)d];
   static double w[%(sz_w)d];
   %(set_args)s
