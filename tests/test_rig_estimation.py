@@ -322,3 +322,29 @@ def test_the_tare_finds_the_zero_offsets_and_the_filter_subtracts_them():
     np.testing.assert_array_equal(tared.load_cell_zero, offset)
     with pytest.raises(OptionError, match="load_cell_zero"):
         tared.load_cell_zero = (200.0, 0, 0, 0, 0)
+
+
+@pytest.mark.parametrize("fault, kind", [("load cell 2", "stuck"), ("support length", "dropped")])
+def test_the_loop_keeps_its_bounds_with_a_dead_sensor(fault, kind):
+    """The offset-free PD on the rig (servos, delays, multi-rate sensors, offsets
+    with a tare, hysteresis, dead zone) with a channel that dies at 1.5 s: the
+    estimator names it, the run ends without divergence, every tension and the
+    pressure within their bounds, the head within 5 mm and 0.01 rad."""
+    from mpc.study import StudySettings, simulate_settings
+
+    s = StudySettings(
+        sensors="rig", t_final=3.0, seed=2, uncertainty="none",
+        sensor_options={"fault": fault, "fault_kind": kind, "fault_time": 1.5},
+    )  # fmt: skip
+    ctrl = PDController(MODEL, level="acceleration", Kp=900.0, Kd=60.0, offset_free=True,
+                        winch_lag=RIG_WINCH["winch_lag"])  # fmt: skip
+    res = simulate_settings(MODEL, ctrl, s, estimator="ekf")
+    assert not res.diverged, res.reason
+    est = res.metadata["estimation"]
+    assert est["fault_channels"] == [fault] and 1.5 <= est["first_fault"] <= 1.7
+    p = MODEL.params
+    T_lo, T_hi = res.metadata["tension_range"]
+    P_lo, P_hi = res.metadata["pressure_range"]
+    assert p.f_min <= T_lo and T_hi <= p.f_max and p.P_min <= P_lo and P_hi <= p.P_max
+    assert np.abs(res.x[:, :3] - res.q_r[:, :3]).max() < 0.01
+    assert np.abs(res.x[:, 3] - res.q_r[:, 3]).max() < 5e-3

@@ -29,13 +29,15 @@ Around the step (Python, :meth:`ExtendedKalmanFilter.update`):
   support length, pressure), not from the plant;
 - **the NIS monitor**: each channel's normalised innovations summed over
   ``nis_window``; above the chi-square bound of that many samples (false-alarm
-  probability ``false_alarm``), or with no reading for ``stale`` seconds, the
-  channel is faulty: left out and named in the report (``Status.FAULT``) while the
-  filter goes on with the other channels. A stale channel is back with its next
-  reading; one whose innovations failed stays out until
-  :meth:`ExtendedKalmanFilter.clear_faults` (or a reset): once left out, a biased
-  channel's innovations shrink as the estimate's covariance grows, and taking it
-  back would let the filter absorb the bias.
+  probability ``false_alarm``), with no reading for ``stale`` seconds, or reading
+  the same value ``stuck_samples`` times in a row, the channel is faulty: left out
+  and named in the report (``Status.FAULT``) while the filter goes on with the
+  other channels. A stale channel is back with its next reading, a marginal NIS
+  failure once its innovations are within the bound; one above ``latch_ratio``
+  times the bound stays out until :meth:`ExtendedKalmanFilter.clear_faults` (or a
+  reset): once left out, a biased channel's innovations shrink as the estimate's
+  covariance grows, and taking it back would let the filter absorb the bias. No
+  channel is judged for ``fault_warmup`` seconds after the start.
 """
 
 from __future__ import annotations
@@ -174,6 +176,10 @@ class ExtendedKalmanFilter(AugmentedEstimate):
         # with the state measured (nearly exact) the innovations are the model's
         # error, not noise: no gate and no monitor
         self._watch = o.measurement == "sensors"
+        #: each reading's sensor noise (its standard deviation): a noisy channel
+        #: never reads the same value twice in a row
+        self._sigma_y = self.sensors.sigmas()[5:] if self._watch else np.zeros(self.n_y)
+        self._noisy = self._sigma_y > 0
         self._gate2 = o.gate**2 if o.gate > 0 and self._watch else math.inf
         self._zeros_y = np.zeros(self.n_y)
         self._ones_y = np.ones(self.n_y)
@@ -299,6 +305,8 @@ class ExtendedKalmanFilter(AugmentedEstimate):
         self._ring_full = np.zeros(self._W, dtype=bool)
         self._flagged = False
         self._last_seen = np.full(ny, -np.inf)
+        self._last_value = np.full(ny, np.nan)  # each channel's last reading
+        self._run = np.zeros(ny, dtype=int)  # and how often in a row it was read
         self._faulty = np.zeros(ny, dtype=bool)
         self._latched = np.zeros(ny, dtype=bool)  # judged inconsistent: until cleared
         self._fault_why: dict[int, str] = {}
@@ -626,6 +634,9 @@ class ExtendedKalmanFilter(AugmentedEstimate):
                 count[fresh] += 1
                 self._ring_full[j] = True
             self._last_seen[fresh] = s.t
+            same = s.y[fresh] == self._last_value[fresh]
+            self._run[fresh] = np.where(same, self._run[fresh] + 1, 1)
+            self._last_value[fresh] = s.y[fresh]
             s.fresh.fill(False)
             s.any_fresh = False
         self.nis.append((nis, dof))
@@ -638,22 +649,32 @@ class ExtendedKalmanFilter(AugmentedEstimate):
             return False
         silent = t - np.maximum(self._last_seen, self._t_start)
         stale = silent > o.stale + 1e-9
-        over = (count >= 5) & (total > self._bound[count]) & ~self._latched
-        faulty = stale | over | self._latched
+        # a noisy channel that reads the same value again and again is stuck
+        stuck = (self._run >= max(o.stuck_samples, 1)) & self._noisy & (o.stuck_samples > 0)
+        bound = self._bound[count]
+        over = (count >= 5) & (total > bound)
+        # a gross failure stays out until clear_faults; a marginal one is judged
+        # again at every check (left out while it fails)
+        self._latched |= over & (total > o.latch_ratio * bound)
+        faulty = stale | stuck | over | self._latched
         if faulty.any():
-            for k in np.flatnonzero(stale | over):
+            for k in np.flatnonzero(faulty):
                 name = self.channel_names[k]
                 if stale[k]:
                     self._fault_why[k] = (
                         f"{name}: no reading for {silent[k]:.3g} s (> stale {o.stale:g} s)"
                     )
-                else:
+                elif stuck[k]:
+                    self._fault_why[k] = (
+                        f"{name}: the same reading {self._last_value[k]:.6g} {self._run[k]} times "
+                        f"in a row (stuck; its noise is {self._sigma_y[k]:.3g})"
+                    )
+                elif over[k] or k not in self._fault_why:
                     self._fault_why[k] = (
                         f"{name}: normalised innovations {total[k]:.4g} over the last "
-                        f"{count[k]} readings > {self._bound[count[k]]:.4g} (chi-square, false "
+                        f"{count[k]} readings > {bound[k]:.4g} (chi-square, false "
                         f"alarm {o.false_alarm:g}); left out"
                     )
-        self._latched |= over
         self._faulty = faulty
         self._flagged = bool(faulty.any())
         return self._flagged

@@ -77,6 +77,13 @@ class EKFOptions:
         window, in (0, 0.1).
     stale : float
         A channel with no reading for this long (s) is reported faulty.
+    stuck_samples : int
+        A noisy channel that delivers the same value this many times in a row is
+        reported stuck (0: no such test).
+    latch_ratio : float
+        A channel whose innovations exceed their bound this many times over stays
+        left out until ``clear_faults`` (a biased channel's innovations shrink once
+        it is left out); one that exceeds it by less is judged again at every check.
     fault_warmup : float
         The monitor judges no channel for this long (s) after the filter starts:
         the innovations of its first instants carry the start's error and the
@@ -111,6 +118,8 @@ class EKFOptions:
     nis_window: float = option(0.2, gt=0.0, le=10.0, unit="s")
     false_alarm: float = option(1e-6, gt=0.0, lt=0.1)
     stale: float = option(0.1, gt=0.0, unit="s")
+    stuck_samples: int = option(10, kind="int", ge=0)
+    latch_ratio: float = option(2.0, ge=1.0)
     fault_warmup: float = option(0.5, ge=0.0, unit="s")
     measurement: str = option("sensors", kind="choice", choices=MEASUREMENTS)
     compile: bool | None = option(None, kind="bool", none_ok=True)
