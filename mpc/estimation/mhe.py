@@ -122,6 +122,11 @@ class MovingHorizonEstimator(AugmentedEstimate):
         self._predict = BufferedFunction(fast(self._parts.step))
         self._gn = BufferedFunction(fast(self.gn_function)) if o.mode == "converged" else None
         self._qp_data = BufferedFunction(fast(self.qp_data_function))
+        # L_0 with L_0^T L_0 = P_0^-1: P_0 = R^T R (Cholesky), L_0 = R^-T
+        P0 = ca.SX.sym("P0", self.nx, self.nx)
+        R0 = ca.chol(0.5 * (P0 + P0.T))
+        L0 = ca.densify(_forward(R0, ca.SX.eye(self.nx)))
+        self._L0 = BufferedFunction(fast(ca.Function("mhe_arrival_weight", [P0], [L0])))
         quiet = {"print_iter": False, "print_header": False, "print_info": False}
         sparsity = {"h": self._H_sparsity, "a": ca.Sparsity(0, self._H_sparsity.size1())}
         self._qp = ca.conic("mhe_qp", "qrqp", sparsity, {**quiet, "error_on_fail": False})
@@ -436,9 +441,10 @@ class MovingHorizonEstimator(AugmentedEstimate):
         return (x + step).reshape(n, M + 1, order="F")
 
     def _arrival_weight(self, P0) -> np.ndarray:
-        """``L_0`` with ``L_0^T L_0 = P_0^-1`` (the inverse of P_0's Cholesky factor)."""
-        C = np.linalg.cholesky(0.5 * (P0 + P0.T))
-        return np.linalg.solve(C, np.eye(self.nx))
+        """``L_0`` with ``L_0^T L_0 = P_0^-1`` (the inverse of P_0's Cholesky factor,
+        one compiled Function)."""
+        L0 = np.asarray(self._L0(np.asarray(P0, dtype=float).ravel(order="F"))[0], dtype=float)
+        return L0.reshape(self.nx, self.nx, order="F")
 
     def window_data(self) -> list[ca.DM]:
         """The last window's data, the inputs after ``X`` of :attr:`rti_function` in
