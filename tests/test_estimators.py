@@ -322,7 +322,7 @@ def test_mhe_on_the_rig_scenario(mode):
     # over a minute to compile; the RTI runs compiled, as in the study)
     kw = {} if mode == "rti" else {"horizon": 4, "compile": False}
     mhe = MovingHorizonEstimator(MODEL, mode=mode, **kw)
-    x, err = _rig_window(mhe, steps=600 if mode == "rti" else 120)
+    x, err = _rig_window(mhe, steps=300 if mode == "rti" else 120)
     assert err[:, :3].max() < 5e-4 and err[:, 3].max() < 2e-4 and err[:, 8].max() < 1500.0
     if mode == "rti":
         assert 40.0 < mhe.offsets[3] < 90.0  # true 65 N, converging

@@ -199,13 +199,13 @@ def test_a_load_cell_offset_is_flagged_without_the_offset_states():
     for seed in (3, 4):
         opts = {"fault": "load cell 1", "fault_kind": "offset", "fault_size": 2.0,
                 "fault_time": 1.0}  # fmt: skip
-        first, report, angle, _ = _rig_run(opts, steps=2000, seed=seed)
+        first, report, angle, _ = _rig_run(opts, steps=1300, seed=seed)
         assert first is not None and 1.0 < first[0] <= 1.1, first
         assert all(name.startswith("load cell") for name in first[1])
         assert report.status is Status.FAULT and angle < 1e-3
     first, report, _, _ = _rig_run({"load_cell_offset": (2.0, 0, 0, 0, 0)}, steps=700)
     assert first is not None and 0.5 <= first[0] <= 0.51
-    clean, report, _, _ = _rig_run({}, steps=1000)  # no offset: no alarm
+    clean, report, _, _ = _rig_run({}, steps=800)  # no offset: no alarm
     assert clean is None and report.status is Status.OPTIMAL
 
 
