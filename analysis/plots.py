@@ -16,10 +16,12 @@ from cpppms_ocp.results import RunRecord
 
 __all__ = [
     "DESIGN_FIGURE_FILES",
+    "PLAN_FIGURE_FILES",
     "STUDY_FIGURE_FILES",
     "WORKSPACE_FIGURE_FILES",
     "design_figure",
     "new_figure",
+    "plan_figure",
     "save_figure",
     "study_figures",
     "workspace_figures",
@@ -37,6 +39,8 @@ STUDY_FIGURE_FILES = (
     "fig18_valve_voltage.png",
     "fig19_poses.png",
 )
+#: the files :func:`plan_figure` writes
+PLAN_FIGURE_FILES = ("plan.png",)
 #: the files :func:`design_figure` writes
 DESIGN_FIGURE_FILES = ("fig4_design.png", "fig4_design.pdf")
 #: the files :func:`workspace_figures` writes
@@ -403,3 +407,57 @@ def workspace_figures(res, out: Path) -> list[str]:
         fig.colorbar(sc, ax=ax, shrink=0.6, label="k_r,min (N m/rad)")
     files += save_figure(fig, out / "fig7_workspace3d", ("png", "pdf"))
     return files
+
+
+@checked_keywords
+def plan_figure(plan, out: Path, *, bounds=None) -> list[str]:
+    """A planned motion over time: the pose, the cable tensions, the pressure and the
+    inputs (winch rates, valve voltage), with the bounds.
+
+    Parameters
+    ----------
+    plan : object
+        Any object with ``t``, ``q``, ``tensions``, ``pressure``, ``v``, ``U`` and
+        ``summary()`` (the trajectory package's plan result).
+    out : Path
+        Output folder.
+    bounds : dict, optional
+        ``f_min``, ``f_max`` (N), ``P_min``, ``P_max`` (Pa) drawn as dashed lines.
+
+    Returns
+    -------
+    list of str
+        The files written.
+    """
+    t = np.asarray(plan.t)
+    fig, axes = new_figure(2, 2, figsize=(11, 7), sharex=True)
+    ax = axes[0, 0]
+    for i, name in enumerate(("alpha", "beta", "gamma")):
+        ax.plot(t, plan.q[:, i], label=f"{name} (rad)")
+    ax.plot(t, plan.q[:, 3], "k--", label="h1 (m)")
+    ax.set_title("pose")
+    ax.legend(fontsize=8)
+    ax = axes[0, 1]
+    for i in range(5):
+        ax.plot(t, plan.tensions[:, i], label=f"T{i + 1}")
+    ax.set_title("cable tensions (N)")
+    ax = axes[1, 0]
+    ax.plot(t, np.asarray(plan.pressure) / 1e3, "C0")
+    ax.set_title("muscle pressure (kPa)")
+    ax = axes[1, 1]
+    tu = t[:-1]
+    for i in range(5):
+        ax.step(tu, plan.v[:, i], where="post", label=f"v{i + 1} (rad/s)")
+    ax.step(tu, plan.U, "k", where="post", label="U_p (V)")
+    ax.set_title("inputs")
+    ax.legend(fontsize=7, ncol=2)
+    if bounds:
+        for key in ("f_min", "f_max"):
+            axes[0, 1].axhline(bounds[key], color="r", ls="--", lw=0.8)
+        for key in ("P_min", "P_max"):
+            axes[1, 0].axhline(bounds[key] / 1e3, color="r", ls="--", lw=0.8)
+    axes[0, 1].legend(fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle(plan.summary(), fontsize=8)
+    return save_figure(fig, Path(out) / "plan.png")

@@ -96,6 +96,12 @@ GRID = _number(int, low=2, strict=False, name="integer >= 2")
 MAP = _number(int, low=3, strict=False, name="integer >= 3")
 
 
+#: the choices of ``cpppms plan`` (mpc.trajectory.OBJECTIVES, SOLVERS, INTEGRATORS)
+PLAN_OBJECTIVES = ("time", "effort", "jerk", "mix")
+PLAN_SOLVERS = ("fatrop", "ipopt")
+PLAN_INTEGRATORS = ("collocation", "rk4")
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors end in one line, ``cpppms: error: ...``, and exit 2."""
 
@@ -250,10 +256,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     cfg.controllers = _with_estimator(cfg.controllers, args.estimator)
     overrides = {
         key: getattr(args, key)
-        for key in ("dt_control", "hold", "uncertainty", "seed", "t_final", "sensors", "t_settle")
+        for key in (
+            "dt_control",
+            "hold",
+            "uncertainty",
+            "seed",
+            "t_final",
+            "sensors",
+            "t_settle",
+            *_REFERENCE_KEYS,
+        )
         if getattr(args, key) is not None
     }
     cfg.study = cfg.study.replace(**overrides)
+    from .model import CpppmsModel
+
+    cfg.study.make_reference(CpppmsModel(cfg.params))  # a bad reference file: before the work
     if args.study == "rates":
         res = run_rates(cfg, args.out, progress=not args.quiet)
         print(res["markdown"])
@@ -376,9 +394,19 @@ def cmd_codegen(args: argparse.Namespace) -> int:
         options = {"offset_free": True}
         if args.controller == "nmpc":
             options.update(OFFSET_FREE_NMPC)
+    reference = None
+    if args.reference is not None or args.reference_file is not None:
+        from .references import make_reference
+
+        start = 1.0 if args.reference_start is None else args.reference_start
+        reference = make_reference(
+            args.reference or "plan", h1=model.params.h1_nominal, file=args.reference_file,
+            t_step=start,
+        )  # fmt: skip
     files = export_controller(
-        args.controller, args.out, model=model, options=options, prefix=args.prefix, dt=args.dt
-    )
+        args.controller, args.out, model=model, options=options, prefix=args.prefix, dt=args.dt,
+        reference=reference,
+    )  # fmt: skip
     print(f"wrote {len(files)} files to {args.out}; build with: make -C {args.out}")
     return 0
 
@@ -388,6 +416,7 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     from mpc.study import DEFAULT_CONTROLLERS, ControllerSpec, StudyConfig
 
     from .executor import make_executor
+    from .model import CpppmsModel
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
     specs = {**{n: ControllerSpec.of(s) for n, s in DEFAULT_CONTROLLERS.items()}, **cfg.controllers}
@@ -403,9 +432,10 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         chosen[full] = specs[full]
     chosen = _with_estimator(chosen, args.estimator)
     study = cfg.study
-    for key in ("t_final", "sensors", "t_settle"):
+    for key in ("t_final", "sensors", "t_settle", *_REFERENCE_KEYS):
         if getattr(args, key) is not None:
             study = study.replace(**{key: getattr(args, key)})
+    study.make_reference(CpppmsModel(cfg.params))  # a bad reference file: before the work
     perturb = load_perturb(args.perturb)
     check_out(args.out, files=SWEEP_FILES, folders=("runs",))
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
@@ -476,6 +506,71 @@ def cmd_pose(args: argparse.Namespace) -> int:
     check_out(str(out.parent), "--out")
     print(f"wrote {pose_figure(model, q, out)[0]}")
     return 0
+
+
+def _pose_arg(text: str) -> np.ndarray:
+    """An argparse type: four comma-separated numbers (rad, rad, rad, m)."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not four numbers ALPHA,BETA,GAMMA,H1"
+        ) from None
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be four finite numbers ALPHA,BETA,GAMMA,H1"
+        )
+    return np.array(values)
+
+
+_pose_arg.__name__ = "pose"
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from analysis.plots import PLAN_FIGURE_FILES, plan_figure
+    from analysis.view import animate_run
+    from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver, shortest_min_jerk
+
+    from .model import CpppmsModel
+
+    figures = () if args.no_figures else PLAN_FIGURE_FILES + ("plan.gif",)
+    folders = ("min_jerk",) if args.compare_min_jerk else ()
+    check_out(args.out, files=("plan.npz", "plan.json", *figures), folders=folders)
+    model = CpppmsModel(_load_params(args.config))
+    start = model.check_q(args.start if args.start is not None else model.home, "--from")
+    target = model.check_q(args.to, "--to")
+    settings = {
+        key: getattr(args, key)
+        for key in ("intervals", "objective", "duration", "solver", "integrator", "tension_margin")
+        if getattr(args, key) is not None
+    }
+    if args.no_compile:
+        settings["compile"] = False
+    options = TrajectoryOptions(**settings)
+    solver = TrajectorySolver(TrajectoryOcp(model, options))
+    res = solver.solve(start, target)
+    print(res.summary())
+    if res.active:
+        print("active bounds: " + ", ".join(f"{k} ({n} nodes)" for k, n in res.active.items()))
+    out = Path(args.out)
+    files = res.save(out)
+    if res.status.ok and not args.no_figures:
+        p = model.params
+        bounds = {"f_min": p.f_min, "f_max": p.f_max, "P_min": p.P_min, "P_max": p.P_max}
+        files += plan_figure(res, out, bounds=bounds)
+        speedup = max(res.duration / 3.0, 1e-3)  # a 3 s animation
+        files += animate_run(res, out / "plan.gif", model=model, speedup=speedup, fps=20)
+    if args.compare_min_jerk and res.status.ok:
+        t0 = time.perf_counter()
+        d_mj, mj = shortest_min_jerk(model, start, target, options)
+        files += mj.save(out / "min_jerk")
+        print(
+            f"shortest bound-feasible minimum-jerk step: {d_mj:.4f} s "
+            f"({time.perf_counter() - t0:.1f} s of bisection); "
+            f"min-time vs bound-feasible min-jerk: {res.duration / d_mj:.2f}"
+        )
+    print(f"written: {', '.join(files)}")
+    return 0 if res.status.ok else 1
 
 
 def _report(res, out, figures) -> int:
@@ -554,6 +649,24 @@ def _add_allocate(sub) -> None:
     p.set_defaults(func=cmd_allocate)
 
 
+_REFERENCE_KEYS = ("reference", "reference_file", "reference_start")
+
+
+def _reference_args(p) -> None:
+    p.add_argument(
+        "--reference", choices=("circle", "nod", "shake", "tilt", "step", "plan"),
+        help="the reference (default circle, eq. 54; plan: --reference-file)",
+    )  # fmt: skip
+    p.add_argument(
+        "--reference-file", dest="reference_file",
+        help="a folder written by cpppms plan (with --reference plan)",
+    )  # fmt: skip
+    p.add_argument(
+        "--reference-start", dest="reference_start", type=NONNEGATIVE,
+        help="when a step or a plan starts (s, default 1)",
+    )  # fmt: skip
+
+
 def _estimation_args(p) -> None:
     """``--sensors``, ``--estimator``, ``--t-settle`` of ``compare`` and ``montecarlo``."""
     p.add_argument(
@@ -602,6 +715,7 @@ def _add_compare(sub) -> None:
         help="eq. 55 model uncertainty draws (default per_step)",
     )  # fmt: skip
     _estimation_args(p)
+    _reference_args(p)
     p.add_argument("--seed", type=NATURAL, help="seed of the uncertainty and the noise (default 0)")
     p.add_argument(
         "--t-final", dest="t_final", type=POSITIVE, help="duration (s, at most 3600; default 10)"
@@ -705,6 +819,7 @@ def _add_codegen(sub) -> None:
         "with (nmpc, with the study's offset-free weights)",
     )
     p.add_argument("--config", help="TOML file with a [params] table")
+    _reference_args(p)
     p.set_defaults(func=cmd_codegen)
 
 
@@ -759,9 +874,41 @@ def _add_montecarlo(sub) -> None:
         "--t-final", dest="t_final", type=POSITIVE, help="duration (s, at most 3600; default 10)"
     )
     _estimation_args(p)
+    _reference_args(p)
     p.add_argument("--config", help="TOML file with a [params] table")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_montecarlo)
+
+
+def _add_plan(sub) -> None:
+    """The ``plan`` subcommand (its choices are mpc.trajectory's, checked by a test;
+    not imported here, so that the parser builds fast)."""
+    p = sub.add_parser("plan", help="an optimal motion between two poses at rest (trajectory OCP)")
+    p.add_argument("--to", required=True, type=_pose_arg, help="target pose ALPHA,BETA,GAMMA,H1")
+    p.add_argument(
+        "--from", dest="start", type=_pose_arg, help="start pose ALPHA,BETA,GAMMA,H1 (default home)"
+    )
+    p.add_argument("--objective", choices=PLAN_OBJECTIVES, help="default time")
+    p.add_argument("--duration", type=POSITIVE, help="fixed duration (s; needed by effort, jerk)")
+    p.add_argument("--intervals", type=COUNT, help="shooting intervals (default 50)")
+    p.add_argument("--solver", choices=PLAN_SOLVERS, help="default fatrop")
+    p.add_argument("--integrator", choices=PLAN_INTEGRATORS, help="default collocation")
+    p.add_argument(
+        "--tension-margin", dest="tension_margin", type=NONNEGATIVE,
+        help="margin inside [f_min, f_max] (N, default 15)",
+    )  # fmt: skip
+    p.add_argument(
+        "--compare-min-jerk", dest="compare_min_jerk", action="store_true",
+        help="also bisect the shortest minimum-jerk step that keeps every bound",
+    )  # fmt: skip
+    p.add_argument("--config", help="TOML file with a [params] table")
+    p.add_argument("--out", required=True, help="folder for plan.npz, plan.json and figures")
+    p.add_argument("--no-figures", action="store_true", help="write the plan only")
+    p.add_argument(
+        "--no-compile", dest="no_compile", action="store_true",
+        help="interpreted derivatives (no C compiler; the first compile takes minutes)",
+    )  # fmt: skip
+    p.set_defaults(func=cmd_plan)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -783,6 +930,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_montecarlo,
         _add_animate,
         _add_pose,
+        _add_plan,
     ):
         add(sub)
     return parser

@@ -7,17 +7,19 @@ NMPC (which evaluates it inside its OCP) and the C export.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from .compiled import BufferedFunction
-from .errors import OptionError
+from .errors import ModelInputError, OptionError
 from .options import check_number, checked_keywords
 
-__all__ = ["REFERENCES", "Reference", "make_reference"]
+__all__ = ["REFERENCES", "Reference", "load_plan_arrays", "make_reference", "plan_reference"]
 
 #: batch sizes whose mapped Function a Reference keeps
 _MAX_MAPS = 8
@@ -83,18 +85,21 @@ def make_reference(
     target=None,
     t_step: float = 1.0,
     duration: float = 0.5,
+    file=None,
 ) -> Reference:
     """Build a reference trajectory.
 
     Parameters
     ----------
-    name : {"circle", "nod", "shake", "tilt", "step"}
+    name : {"circle", "nod", "shake", "tilt", "step", "plan"}
         ``"circle"``: eq. 54, the neck-exercise circle
         ``alpha = 0, beta = A sin(2 pi t / period), gamma = A cos(2 pi t / period)``
         with A = pi/6 and period 10 s by default (pi t / 5 in the paper).
         ``"nod"``: pitch ``beta = A sin(2 pi t / period)``; ``"shake"``: yaw alpha;
         ``"tilt"``: roll gamma. ``"step"``: from the home pose to ``target`` (4,)
         with a minimum-jerk transition of ``duration`` s starting at ``t_step`` s.
+        ``"plan"``: a plan written by ``cpppms plan`` (:func:`plan_reference` of
+        its nodes) starting at ``t_step`` s.
     h1 : float
         Support length held by the periodic references (m).
     amplitude : float
@@ -107,6 +112,8 @@ def make_reference(
         Start time of the step (s).
     duration : float
         Duration of the step's transition (s), > 0.
+    file : path-like, optional
+        ``"plan"``: the plan's folder (or its ``plan.npz``).
 
     Returns
     -------
@@ -128,6 +135,13 @@ def make_reference(
             raise OptionError(f"target = {target!r} must be 4 numbers (rad, rad, rad, m)") from None
         if not np.all(np.isfinite(target)):
             raise OptionError(f"target = {target.tolist()} must be finite")
+    if name == "plan":
+        if file is None:
+            raise OptionError("reference 'plan' needs file= (a folder written by cpppms plan)")
+        arrays = load_plan_arrays(file)
+        return plan_reference(*arrays, t_start=t_step, source=str(file))
+    if file is not None:
+        raise OptionError(f"file= is only valid with reference 'plan', not {name!r}")
     t = ca.SX.sym("t")
     w = 2 * math.pi / period
     A = amplitude
@@ -153,4 +167,114 @@ def make_reference(
     return Reference(name, fn, desc)
 
 
-REFERENCES: tuple[str, ...] = ("circle", "nod", "shake", "tilt", "step")
+REFERENCES: tuple[str, ...] = ("circle", "nod", "shake", "tilt", "step", "plan")
+
+#: the quintic Hermite basis in power form: row j gives the coefficients of s^j of
+#: [p0, h v0, h^2 a0, h^2 a1, h v1, p1]
+_HERMITE5 = np.array(
+    [
+        [1, 0, 0, 0, 0, 0],
+        [0, 1, 0, 0, 0, 0],
+        [0, 0, 0.5, 0, 0, 0],
+        [-10, -6, -1.5, 0.5, -4, 10],
+        [15, 8, 1.5, -1, 7, -15],
+        [-6, -3, -0.5, 0.5, -3, 6],
+    ]
+)
+
+
+@checked_keywords
+def plan_reference(times, q, dq, ddq, *, t_start: float = 0.0, source: str = "") -> Reference:
+    """A reference through planned nodes: quintic Hermite pieces matching ``q``,
+    ``dq`` and ``ddq`` at every node (so ``dq_r`` and ``ddq_r`` are the exact
+    derivatives of ``q_r``, continuous), the first node held before ``t_start`` and
+    the last after the plan's end.
+
+    Parameters
+    ----------
+    times : array (n,)
+        Node times from the plan's start (s), increasing, ``n >= 2``.
+    q, dq, ddq : array (n, 4)
+        Pose, rates and accelerations at the nodes.
+    t_start : float
+        When the plan starts (s).
+    source : str
+        Where the plan came from (for the description).
+
+    Returns
+    -------
+    Reference
+    """
+    times = np.asarray(times, dtype=float).ravel()
+    n = times.size
+    arrays = []
+    for label, a in (("q", q), ("dq", dq), ("ddq", ddq)):
+        a = np.asarray(a, dtype=float)
+        if a.shape != (n, 4):
+            raise ModelInputError(f"plan {label} has shape {a.shape}, expected ({n}, 4)")
+        if not np.all(np.isfinite(a)):
+            raise ModelInputError(f"plan {label} is not finite")
+        arrays.append(a)
+    if n < 2 or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+        raise ModelInputError(f"plan times must be >= 2 increasing finite values, got {n}")
+    q, dq, ddq = arrays
+    t_start = check_number("t_start", t_start, unit="s")
+    h = np.diff(times)
+    # power-form coefficients per interval and coordinate: (n - 1, 6, 4)
+    data = np.stack(
+        [q[:-1], h[:, None] * dq[:-1], h[:, None] ** 2 * ddq[:-1],
+         h[:, None] ** 2 * ddq[1:], h[:, None] * dq[1:], q[1:]], axis=1,
+    )  # fmt: skip
+    coef = np.einsum("ji,kil->kjl", _HERMITE5, data)
+    t = ca.SX.sym("t")
+    tau = ca.fmin(ca.fmax(t - t_start - times[0], 0), times[-1] - times[0]) + times[0]
+    # the interval's start, length and coefficients, selected by a chain of if_else
+    sel = ca.DM(np.r_[times[-2], h[-1], coef[-1].ravel()])
+    chosen = ca.SX(sel)
+    for k in range(n - 3, -1, -1):
+        row = ca.DM(np.r_[times[k], h[k], coef[k].ravel()])
+        chosen = ca.if_else(tau < times[k + 1], row, chosen)
+    s = (tau - chosen[0]) / chosen[1]
+    c = ca.reshape(chosen[2:], 4, 6)  # column j: the coefficients of s^j
+    powers = ca.vertcat(*[s**j for j in range(6)])
+    q_r = c @ powers
+    dq_r = ca.jacobian(q_r, t)
+    ddq_r = ca.jacobian(dq_r, t)
+    fn = ca.Function("reference_plan", [t], [q_r, dq_r, ddq_r], ["t"], ["q_r", "dq_r", "ddq_r"])
+    duration = times[-1] - times[0]
+    where = f" from {source}" if source else ""
+    desc = f"plan{where}: {n} nodes over {duration:.4g} s starting at t = {t_start} s"
+    return Reference("plan", fn, desc)
+
+
+def load_plan_arrays(path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(t, q, dq, ddq)`` of a plan folder written by ``cpppms plan`` (or its
+    ``plan.npz``); a plan whose status is not ``optimal`` is refused.
+
+    Parameters
+    ----------
+    path : path-like
+        The plan's folder or its ``plan.npz``.
+
+    Raises
+    ------
+    ModelInputError
+        A missing file or array, or a plan that is not optimal.
+    """
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent
+    npz, meta = folder / "plan.npz", folder / "plan.json"
+    for f in (npz, meta):
+        if not f.is_file():
+            raise ModelInputError(f"plan file {f} not found (a folder written by cpppms plan)")
+    try:
+        status = json.loads(meta.read_text()).get("status")
+    except (OSError, ValueError) as exc:
+        raise ModelInputError(f"{meta}: not a plan's JSON ({exc})") from None
+    if status != "optimal":
+        raise ModelInputError(f"{folder}: the plan's status is {status!r}, not 'optimal'")
+    with np.load(npz) as data:
+        for k in ("t", "q", "dq", "ddq"):
+            if k not in data:
+                raise ModelInputError(f"{npz}: missing array {k!r}")
+        return tuple(np.asarray(data[k], dtype=float) for k in ("t", "q", "dq", "ddq"))

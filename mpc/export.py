@@ -160,6 +160,7 @@ def export_controller(
     options: dict | None = None,
     prefix: str | None = None,
     dt: float = 1e-3,
+    reference=None,
 ) -> list[str]:
     """Write the C package for ``controller`` into ``out``.
 
@@ -178,6 +179,9 @@ def export_controller(
         Name prefix of every C symbol; default ``cpppms_<controller>``.
     dt : float
         Control step of the demo and of the generated plant step (s).
+    reference : Reference, optional
+        The reference the package generates (``<prefix>_reference_fn``, its demo's);
+        default the eq. 54 circle (e.g. a plan: ``make_reference("plan", file=...)``).
 
     Returns
     -------
@@ -191,12 +195,15 @@ def export_controller(
     if controller == "nmpc":
         from .nmpc.export import export_nmpc
 
-        return export_nmpc(out, model=model, options=options, prefix=prefix, dt=dt)
+        return export_nmpc(
+            out, model=model, options=options, prefix=prefix, dt=dt, reference=reference
+        )
     model = model or CpppmsModel()
     cls = SlidingModeController if controller == "smc" else PDController
     ctrl = cls(model, **{**(options or {}), "compile": False})
     name = check_prefix(prefix or f"cpppms_{controller}")
-    reference = make_reference("circle", h1=model.params.h1_nominal)
+    if reference is None:
+        reference = make_reference("circle", h1=model.params.h1_nominal)
     ekf = ExtendedKalmanFilter(model, dt=dt, compile=False)
     roles = ("controller_step", "allocator", "forward_dynamics", "structure_matrix",
              "cable_lengths")  # fmt: skip

@@ -118,6 +118,10 @@ SAMPLES = {
     "pkg": None,
     "text": "",
     "context": {},
+    "plan": None,
+    "dq": None,
+    "ddq": None,
+    "target": (0.0, 0.0, 0.0, 0.4),
 }
 
 

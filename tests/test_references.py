@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -5,9 +7,25 @@ from cpppms_ocp import OptionError
 from cpppms_ocp.references import REFERENCES, make_reference
 
 
+def _reference(name, tmp_path):
+    """``make_reference(name)``; "plan" reads a plan folder (a minimum-jerk step's
+    nodes, as ``cpppms plan`` writes them)."""
+    if name != "plan":
+        return make_reference(name, target=[0.1, 0.2, -0.1, 0.42])
+    t = np.linspace(0.0, 2.0, 21)
+    s = t / 2.0
+    delta = np.array([0.1, 0.2, -0.1, 0.02])
+    q = np.array([0, 0, 0, 0.4]) + np.outer(s**3 * (10 - 15 * s + 6 * s**2), delta)
+    dq = np.outer(30 * s**2 * (1 - s) ** 2 / 2.0, delta)
+    ddq = np.outer(60 * s * (1 - s) * (1 - 2 * s) / 4.0, delta)
+    np.savez(tmp_path / "plan.npz", t=t, q=q, dq=dq, ddq=ddq)
+    (tmp_path / "plan.json").write_text(json.dumps({"status": "optimal"}))
+    return make_reference("plan", file=tmp_path, t_step=1.0)
+
+
 @pytest.mark.parametrize("name", REFERENCES)
-def test_rates_are_derivatives(name):
-    ref = make_reference(name, target=[0.1, 0.2, -0.1, 0.42])
+def test_rates_are_derivatives(name, tmp_path):
+    ref = _reference(name, tmp_path)
     h = 1e-5
     for t in (0.3, 1.2, 3.7):
         q0, dq0, ddq0 = ref(t)
@@ -42,10 +60,10 @@ def test_bad_reference_raises():
 
 
 @pytest.mark.parametrize("name", REFERENCES)
-def test_buffered_evaluation_equals_the_function(name):
+def test_buffered_evaluation_equals_the_function(name, tmp_path):
     """In-place evaluation (dense outputs) equals the Function, whose constant
     coordinates are structural zeros."""
-    ref = make_reference(name, target=[0.1, 0.2, -0.1, 0.42])
+    ref = _reference(name, tmp_path)
     times = [0.0, 0.7, 1.3, 2.9]
     qs, dqs, ddqs = ref.sample(times)
     for i, t in enumerate(times):

@@ -79,6 +79,7 @@ def export_nmpc(
     options: dict | None = None,
     prefix: str | None = None,
     dt: float = 1e-3,
+    reference=None,
 ) -> list[str]:
     """Write the C package of the NMPC's RTI into ``out``.
 
@@ -98,6 +99,9 @@ def export_nmpc(
         Name prefix of every C symbol; default ``cpppms_nmpc``.
     dt : float
         Control step of the safety filter and of the demo's plant step (s).
+    reference : Reference, optional
+        The reference the package generates (its demo's); default the eq. 54
+        circle.
 
     Returns
     -------
@@ -115,7 +119,8 @@ def export_nmpc(
     )
     if abs(round(ctrl.dt / dt) * dt - ctrl.dt) > 1e-12:
         raise OptionError(f"the NMPC's dt = {ctrl.dt} s must be a whole multiple of dt = {dt} s")
-    reference = make_reference("circle", h1=model.params.h1_nominal)
+    if reference is None:
+        reference = make_reference("circle", h1=model.params.h1_nominal)
     ocp = ctrl.ocp
     ekf = ExtendedKalmanFilter(model, dt=dt, compile=False)
     pkg = CPackage(

@@ -237,6 +237,21 @@ class NMPCOcp:
             names,
             ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
         )
+        # the same QP data with the gradient corrected by the exact adjoint of the
+        # stage's rows [z_next; path] at multipliers lam (mpc.nmpc.solvers.SQPSolver):
+        # g + (J_exact - J_qp)' lam, J_qp the frozen-Jacobian sensitivities above
+        lam = ca.SX.sym("lam", nx + 12)
+        y_rows = ca.vertcat(z_next, zs)
+        C_zu_full = ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B))
+        J_qp = ca.vertcat(ca.horzcat(A, B, ca.DM.zeros(nx, ns)), ca.horzcat(C_zu_full, Gs))
+        corr = ca.jtimes(y_rows, y, lam, True) - ca.mtimes(J_qp.T, lam)
+        self.stage_sqp = ca.Function(
+            "nmpc_stage_sqp",
+            [*ins, lam],
+            [z_next, A, B, zs, C_zu_full, Gs, Jr.T @ Jr, Jr.T @ res + lin + corr],
+            [*names, "lam"],
+            ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
+        )
         # the same stage in HPIPM's OCP-QP layout, dense and column-major
         # (mpc.nmpc.native): x = dz, u = [du, ds]; rows of the path on z_{k+1}
         C_zu_s = ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B))
@@ -368,9 +383,24 @@ class NMPCOcp:
 
     def _rti_data(self) -> None:
         """The QP of one real-time iteration, assembled in one Function."""
+        self.rti_data = self._qp_data(adjoint=False)
+        self.H_sparsity, self.A_sparsity = self._sparsity
+
+    def sqp_data(self) -> ca.Function:
+        """``(w, p, lam) -> (H, g, A, G)``: :attr:`rti_data` with the gradient
+        corrected by the exact adjoint of the rows at their multipliers ``lam``
+        (:class:`~mpc.nmpc.solvers.SQPSolver`)."""
+        return self._qp_data(adjoint=True)
+
+    def _qp_data(self, adjoint: bool) -> ca.Function:
         N, nx, nu, ns, nstage = self.layout
         X, REF = self.X, self.REF
-        zn, A, B, path, C_zu, C_s, Hs, gs = self.stage_qp.map(N)(*self.stage_args)
+        if adjoint:
+            lam = ca.MX.sym("lam", N * (nx + 12))
+            stage_out = self.stage_sqp.map(N)(*self.stage_args, ca.reshape(lam, nx + 12, N))
+        else:
+            stage_out = self.stage_qp.map(N)(*self.stage_args)
+        zn, A, B, path, C_zu, C_s, Hs, gs = stage_out
         H_N, g_N, _ = self.terminal(X[:, N], REF[:, N])
         H = ca.diagcat(*ca.horzsplit(Hs, nstage), H_N)
         grad = ca.vertcat(ca.vec(gs), g_N)
@@ -390,10 +420,15 @@ class NMPCOcp:
             row_blocks.append(ca.horzcat(*[b for b in blocks_pth if b.size2() > 0]))
         Aqp = ca.vertcat(*row_blocks)
         G = ca.vec(ca.vertcat(zn - X[:, 1:], path))
-        self.rti_data = ca.Function(
+        self._sparsity = H.sparsity(), Aqp.sparsity()
+        if adjoint:
+            return ca.Function(
+                "nmpc_sqp_data", [self.w, self.par, lam], [H, grad, Aqp, G],
+                ["w", "p", "lam"], ["H", "g", "A", "G"],
+            )  # fmt: skip
+        return ca.Function(
             "nmpc_rti_data", [self.w, self.par], [H, grad, Aqp, G], ["w", "p"], ["H", "g", "A", "G"]
         )
-        self.H_sparsity, self.A_sparsity = H.sparsity(), Aqp.sparsity()
 
     def hpipm_structure(self) -> dict:
         """HPIPM's OCP dimensions of the QP: stage k holds ``[z_k, u_k, s_k]``; its

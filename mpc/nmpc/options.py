@@ -8,7 +8,7 @@ from cpppms_ocp.options import option, options_class
 
 __all__ = ["HESSIANS", "INNER_LOOPS", "MODES", "QP_MODES", "QP_SOLVERS", "NMPCOptions"]
 
-Mode = Literal["rti", "ipopt"]
+Mode = Literal["rti", "sqp", "ipopt"]
 QPSolver = Literal["osqp", "qpoases", "hpipm", "qrqp"]
 Hessian = Literal["exact", "limited-memory"]
 Inner = Literal["plan", "tension", "none"]
@@ -28,8 +28,11 @@ class NMPCOptions:
         Number of stages N (>= 2).
     dt : float
         Sampling step and stage length (s), > 0.
-    mode : {"rti", "ipopt"}
-        One Gauss-Newton QP per sample, or IPOPT to convergence.
+    mode : {"rti", "sqp", "ipopt"}
+        One Gauss-Newton QP per sample (the real-time iteration); the same QPs
+        iterated to convergence with the exact adjoint correction (the converged NMPC
+        in milliseconds, :class:`~mpc.nmpc.solvers.SQPSolver`); or IPOPT to
+        convergence.
     qp_solver : {"hpipm", "osqp", "qpoases", "qrqp"}
         QP backend of the RTI mode (HPIPM: Riccati interior point on the stage
         structure).
@@ -56,7 +59,14 @@ class NMPCOptions:
         [0, (P_max - P_min) / 2). The default 1 kPa covers the drift within a control
         interval.
     max_iter : int
-        IPOPT iteration limit (>= 1).
+        IPOPT's and the SQP's iteration limit (>= 1).
+    nlp_tol : float
+        IPOPT's tolerance, > 0.
+    sqp_tol : float
+        The SQP stops when its step's largest entry (scaled variables) is below this,
+        > 0.
+    sqp_qp_tol : float
+        HPIPM's tolerance on every residual within the SQP, > 0.
     hessian : {"exact", "limited-memory"}
         IPOPT's Hessian of the Lagrangian.
     expand_nlp : bool
@@ -129,6 +139,9 @@ class NMPCOptions:
     tension_margin: float = option(10.0, ge=0.0, unit="N")
     pressure_margin: float = option(1e3, ge=0.0, unit="Pa")
     max_iter: int = option(50, kind="int", ge=1)
+    nlp_tol: float = option(1e-6, gt=0.0)
+    sqp_tol: float = option(1e-7, gt=0.0)
+    sqp_qp_tol: float = option(1e-8, gt=0.0)
     hessian: str = option("exact", kind="choice", choices=HESSIANS)
     expand_nlp: bool = option(False, kind="bool")
     compile: bool | None = option(None, kind="bool", none_ok=True)

@@ -6,7 +6,11 @@
 - :class:`NativeRTISolver`: the same iteration as generated C on HPIPM's OCP QP
   (:class:`~mpc.nmpc.native.NativeRTI`): the QP data and the QP in one call;
 - :class:`IpoptSolver`: the sample's NLP (:meth:`~mpc.nmpc.ocp.NMPCOcp.nlp`) to
-  convergence with IPOPT, warm-started from the shifted plan and its multipliers.
+  convergence with IPOPT, warm-started from the shifted plan and its multipliers;
+- :class:`SQPSolver`: the same NLP to convergence by a sequential QP (the RTI's
+  Gauss-Newton QP through HPIPM, its gradient corrected by the exact adjoint of the
+  constraints, so that its fixed point is the NLP's KKT point), warm-started from
+  the shifted plan and multipliers: the converged NMPC in milliseconds.
 
 Each returns a :class:`SampleSolve`: the new plan, the iterations, a
 :class:`~cpppms_ocp.results.Status` with the solver's own word, and whether the step
@@ -34,6 +38,7 @@ __all__ = [
     "IpoptSolver",
     "NativeRTISolver",
     "QPSolver",
+    "SQPSolver",
     "SampleSolve",
     "SampleSolver",
     "hpipm_status",
@@ -240,7 +245,7 @@ class IpoptSolver(SampleSolver):
             "print_level": 0,
             "sb": "yes",
             "max_iter": options.max_iter,
-            "tol": 1e-6,
+            "tol": options.nlp_tol,
             # exact Hessian: 5-8 iterations per sample; limited-memory needed 200 and
             # more on the same samples. Through the mapped stage Functions (MX) by
             # default: expanding the whole NLP to SX is about 2x faster per iteration
@@ -283,6 +288,99 @@ class IpoptSolver(SampleSolver):
         return SampleSolve(w, int(st.get("iter_count", 0)), status, message, True)
 
 
+class SQPSolver(SampleSolver):
+    """The sample's NLP to convergence by adjoint-corrected Gauss-Newton SQP.
+
+    Each iteration solves the RTI's QP (Gauss-Newton Hessian, the stage
+    sensitivities with the Jacobian frozen over the stage, HPIPM on the OCP
+    structure) at the current plan, with the gradient ``g + (J' - A') lam``: ``J' lam``
+    the exact adjoint of the constraints (one reverse sweep) and ``A' lam`` the QP's
+    own, at the multipliers ``lam`` of the last QP. At a fixed point (step zero) the
+    NLP's KKT conditions hold exactly, whatever the Hessian and ``A`` approximate
+    (an inexact-Jacobian SQP with adjoint correction, Bock et al. 2007), so it
+    converges to IPOPT's solution. It stops when the step's largest entry (scaled
+    variables) is below ``sqp_tol``, or at ``max_iter`` iterations.
+
+    Parameters
+    ----------
+    ocp : NMPCOcp
+        The OCP.
+    options : NMPCOptions
+        ``sqp_tol``, ``max_iter`` and the QP's ``sqp_qp_tol``.
+    compiled : bool
+        Compile the QP data Function.
+    """
+
+    def __init__(self, ocp: NMPCOcp, options: NMPCOptions, compiled: bool):
+        self.ocp, self.options = ocp, options
+        data = ocp.sqp_data()
+        self._data = compile_function(data, flags=("-O3", "-march=native")) if compiled else data
+        self._step_map = compile_function(ocp.step_map) if compiled else ocp.step_map
+        tol = options.sqp_qp_tol
+        qp_opts: dict[str, Any] = {"error_on_fail": False, **ocp.hpipm_structure()}
+        qp_opts["hpipm"] = {
+            "iter_max": 25, "mode": "speed", "res_g_max": tol, "res_b_max": tol,
+            "res_d_max": tol, "res_m_max": tol,
+        }  # fmt: skip
+        with quiet_stdout():
+            self._qp = ca.conic(
+                "nmpc_sqp_qp", "hpipm", {"h": ocp.H_sparsity, "a": ocp.A_sparsity}, qp_opts
+            )
+        self._rows_per_stage = ocp.nx + 12
+        self.reset()
+
+    def reset(self) -> None:
+        self._lam = None
+        self.last_iterations = self.last_qp_iterations = 0
+
+    def _shifted(self, lam: np.ndarray) -> np.ndarray:
+        """Multipliers of the last sample shifted by one stage (the last repeated)."""
+        r = self._rows_per_stage
+        out = lam.copy()
+        out[:-r] = lam[r:]
+        return out
+
+    def solve(self, w_lin, par, lbw, ubw) -> SampleSolve:
+        o, ocp = self.options, self.ocp
+        ng = len(ocp.lbg)
+        lam_g = np.zeros(ng) if self._lam is None else self._shifted(self._lam[0])
+        lam_x = 0.0 if self._lam is None else self._lam[1]
+        w = np.array(w_lin, dtype=float)
+        # the shifted plan's new last state: the prediction from the stage before it
+        N, nx, nu, ns, nst = ocp.layout
+        last = (N - 1) * nst
+        z_end = self._step_map(w[last : last + nx], w[last + nx : last + nx + nu])
+        w[N * nst :] = np.array(z_end.full() if hasattr(z_end, "full") else z_end).ravel()
+        status, message, it, qp_iters = Status.ITERATION_LIMIT, "max_iter", 0, 0
+        for it in range(1, o.max_iter + 1):
+            H, grad, A, G = interrupts.call(self._data, w, par, lam_g)
+            Gv = np.array(G.full()).ravel()
+            sol = interrupts.call(
+                self._qp, h=H, g=grad, a=A, lba=ocp.lbg - Gv, uba=ocp.ubg - Gv,
+                lbx=lbw - w, ubx=ubw - w, x0=0.0, lam_a0=lam_g, lam_x0=lam_x,
+            )  # fmt: skip
+            st = self._qp.stats()
+            qp_iters += int(st.get("iter_count", 0) or 0)
+            dw = np.array(sol["x"].full()).ravel()
+            if not np.all(np.isfinite(dw)):
+                return SampleSolve(w, it, Status.SOLVER_FAILED, "qp_failed", False)
+            if not st.get("success", False):
+                qp_status, qp_message = hpipm_status(st.get("return_status", -1))
+                if qp_status is Status.SOLVER_FAILED:
+                    self._lam = None
+                    return SampleSolve(w, it, qp_status, f"qp: {qp_message}", False)
+            w = w + dw
+            lam_g = np.array(sol["lam_a"].full()).ravel()
+            lam_x = np.array(sol["lam_x"].full()).ravel()
+            if np.max(np.abs(dw)) <= o.sqp_tol:
+                status, message = Status.OPTIMAL, "optimal"
+                break
+        self._lam = (lam_g, lam_x)
+        self.last_iterations = it
+        self.last_qp_iterations = qp_iters
+        return SampleSolve(w, it, status, message, True)
+
+
 def make_solver(ocp: NMPCOcp, options: NMPCOptions, compiled: bool) -> SampleSolver:
     """The solver ``options`` ask for: IPOPT (``mode="ipopt"``), the C step (RTI
     with HPIPM, a compiler and ``generated_step``), or the QP through ``conic``.
@@ -302,6 +400,8 @@ def make_solver(ocp: NMPCOcp, options: NMPCOptions, compiled: bool) -> SampleSol
     """
     if options.mode == "ipopt":
         return IpoptSolver(ocp, options)
+    if options.mode == "sqp":
+        return SQPSolver(ocp, options, compiled)
     if compiled and options.qp_solver == "hpipm" and options.generated_step:
         return NativeRTISolver(ocp, options)
     return QPSolver(ocp, options, compiled)

@@ -13,7 +13,6 @@ from cpppms_ocp.errors import OptionError
 from cpppms_ocp.io import atomic_write_json, atomic_write_text
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
-from cpppms_ocp.references import make_reference
 
 from ..estimation import ESTIMATOR_KINDS, Sensors
 from ..plant import Plant
@@ -93,7 +92,7 @@ def simulate_settings(
     return simulate(
         model,
         controller,
-        make_reference(s.reference, h1=model.params.h1_nominal),
+        s.make_reference(model),
         options=s.simulation(seed=run_seed, t_settle=settle, progress=progress, label=label),
         **extra,
     )

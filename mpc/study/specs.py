@@ -289,6 +289,10 @@ class StudySettings:
         Seed of the uncertainty draws, >= 0.
     reference : str
         Reference name (:data:`cpppms_ocp.references.REFERENCES`).
+    reference_file : str or None
+        The plan a ``"plan"`` reference follows (a folder written by ``cpppms plan``).
+    reference_start : float
+        When a ``"step"`` or ``"plan"`` reference starts moving (s), >= 0.
     substep : float
         RK4 substep of the plant (s), > 0.
     sensors : {"ideal", "rig"}
@@ -339,6 +343,8 @@ class StudySettings:
     uncertainty: str = option("per_step", kind="choice", choices=UNCERTAINTIES)
     seed: int = option(0, kind="int", ge=0)
     reference: str = option("circle", kind="choice", choices=REFERENCES)
+    reference_file: str | None = option(None, kind="any", none_ok=True)
+    reference_start: float = option(1.0, ge=0.0, unit="s")
     substep: float = option(DEFAULT_SUBSTEP, gt=0.0, unit="s")
     sensors: str = option("ideal", kind="choice", choices=SENSOR_KINDS)
     t_settle: float | None = option(None, ge=0.0, le=60.0, unit="s", none_ok=True)
@@ -353,7 +359,24 @@ class StudySettings:
         (1.6, 3.3, 6.6, 8.3), kind="vector", size=None, ge=0.0, unit="s"
     )
 
+    def make_reference(self, model):
+        """The run's :class:`~cpppms_ocp.references.Reference`."""
+        from cpppms_ocp.references import make_reference
+
+        return make_reference(
+            self.reference, h1=model.params.h1_nominal, t_step=self.reference_start,
+            file=self.reference_file,
+        )  # fmt: skip
+
     def _check(self) -> None:
+        if self.reference == "plan" and not self.reference_file:
+            raise OptionError("reference = 'plan' needs reference_file (a cpppms plan folder)")
+        if self.reference_file is not None and self.reference != "plan":
+            raise OptionError(
+                f"reference_file is only read with reference = 'plan', not {self.reference!r}"
+            )
+        if self.reference_file is not None and not isinstance(self.reference_file, str):
+            raise OptionError(f"reference_file = {self.reference_file!r} must be a path")
         t = self.pose_instants
         if any(b <= a for a, b in zip(t, t[1:])):
             raise OptionError(f"pose_instants = {list(t)} s must increase")

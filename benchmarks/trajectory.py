@@ -1,0 +1,209 @@
+"""Trajectory OCPs and the converged NMPC, in one run (docs/trajectory.md).
+
+1. Minimum-time motion from home to ``--target`` (default beta = 0.4 rad, h1 = 0.38 m,
+   at rest at both ends) on ``--intervals`` (50) intervals, and the shortest quintic
+   minimum-jerk step of the same motion that keeps every bound (bisection,
+   :func:`mpc.trajectory.shortest_min_jerk`, same intervals, margins and limits):
+   their durations and ratio; then the NMPC (5 ms, N = 40) tracks the minimum-time
+   plan on the plant.
+2. IPOPT and fatrop on the same OCP (the minimum-time problem above) at N = 50, 100,
+   200: wall time of the solve, iterations, objective; the ratio fatrop / IPOPT and
+   the objectives' relative difference. IPOPT gets the stage-wise exact derivatives
+   compiled; CasADi's fatrop interface takes no user derivatives, so fatrop
+   evaluates the NLP expanded to SX (interpreted): the same transcription, each
+   solver with what its interface accepts.
+3. The NMPC (N = 20, 10 ms) on the eq. 54 circle in closed loop with mode ``"sqp"``
+   (the converged NMPC) for ``--samples`` samples; the same measured states then go
+   to the IPOPT mode (exact Hessian, its tolerance 1e-6, as the study runs it) and
+   to the IPOPT mode at tolerance 1e-10 (the converged reference): median
+   milliseconds per sample, and the largest difference of the first input
+   (rad/s, V) against the reference.
+
+Usage::
+
+    python benchmarks/trajectory.py [--samples 10] [--out FILE]
+
+The last three lines are ``min-time vs bound-feasible min-jerk: X.XX`` (duration
+ratio), ``ratio fatrop/ipopt N=100: X.XX`` and ``converged NMPC N=20 median ms: X.XX,
+vs ipopt mode: X.XX`` (the IPOPT mode's median ms per sample on the same states).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import emit, machine_line, markdown_table  # noqa: E402
+
+from cpppms_ocp import CpppmsModel, make_reference  # noqa: E402
+
+
+def plans(model, target, intervals):
+    from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver, shortest_min_jerk
+
+    opts = TrajectoryOptions(intervals=intervals, solver="ipopt")
+    fast = TrajectorySolver(TrajectoryOcp(model, opts)).solve(model.home, target)
+    t0 = time.perf_counter()
+    d_mj, mj = shortest_min_jerk(model, model.home, target, opts)
+    t_mj = time.perf_counter() - t0
+    return fast, d_mj, mj, t_mj
+
+
+def track(model, plan, folder):
+    """The NMPC (5 ms, N = 40: the plan's intervals are 3.6 ms) on the plant along the
+    plan, started 0.5 s into the run: max angle error (rad), tension and pressure
+    envelopes."""
+    from mpc.nmpc import NMPCController
+    from mpc.simulate import simulate
+
+    plan.save(folder)
+    ref = make_reference("plan", file=folder, t_step=0.5)
+    ctrl = NMPCController(model, dt=0.005, horizon=40)
+    run = simulate(model, ctrl, ref, t_final=1.5)
+    err = np.abs(run.q - run.q_r)
+    return {
+        "status": run.status.value, "angle": float(err[:, :3].max()),
+        "length": float(err[:, 3].max()), "T": (float(run.tensions.min()),
+        float(run.tensions.max())), "P": (float(run.pressure.min()), float(run.pressure.max())),
+    }  # fmt: skip
+
+
+def solver_table(model, target, sizes):
+    from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver
+
+    rows, ratio = [], {}
+    for N in sizes:
+        res = {}
+        for solver in ("ipopt", "fatrop"):
+            t0 = time.perf_counter()
+            s = TrajectorySolver(
+                TrajectoryOcp(model, TrajectoryOptions(intervals=N, solver=solver))
+            )
+            build = time.perf_counter() - t0
+            r = s.solve(model.home, target)
+            res[solver] = (r, build)
+        ri, rf = res["ipopt"][0], res["fatrop"][0]
+        ratio[N] = rf.solve_time / ri.solve_time
+        rel = abs(rf.objective - ri.objective) / abs(ri.objective)
+        rows.append([
+            N, f"{ri.solve_time:.2f}", ri.iterations, f"{rf.solve_time:.2f}", rf.iterations,
+            f"{ratio[N]:.2f}", f"{ri.objective:.8f}", f"{rel:.1e}",
+            f"{ri.status.value}/{rf.status.value}",
+            f"{res['ipopt'][1]:.0f}/{res['fatrop'][1]:.0f}",
+        ])  # fmt: skip
+    header = ["N", "IPOPT s", "it", "fatrop s", "it", "fatrop/IPOPT", "objective (s)",
+              "rel. diff", "status", "build s (I/F)"]  # fmt: skip
+    return markdown_table(header, rows), ratio
+
+
+def converged_nmpc(model, samples):
+    from mpc.nmpc import NMPCController
+    from mpc.simulate import simulate
+
+    ref = make_reference("circle", h1=model.params.h1_nominal)
+    sqp = NMPCController(model, mode="sqp", inner="none")
+    states, times = [], []
+    orig = sqp.solve_sample
+
+    def record(t, x, reference):
+        states.append(np.array(x, dtype=float))
+        times.append(float(t))
+        return orig(t, x, reference)
+
+    sqp.solve_sample = record
+    simulate(model, sqp, ref, t_final=samples * sqp.dt - 1e-9)
+    sqp_ms = np.array(sqp.solve_times()) * 1e3
+    iters = [s.iterations for s in sqp.stats]
+    sqp2 = NMPCController(model, mode="sqp", inner="none")
+    ipopt = NMPCController(model, mode="ipopt", inner="none")
+    tight = NMPCController(model, mode="ipopt", inner="none", nlp_tol=1e-10)
+    u = {"sqp": [], "ipopt": [], "tight": []}
+    ipopt_ms = []
+    nx, nu = sqp2.ocp.nx, sqp2.ocp.nu
+    for t, x in zip(times, states):
+        for name, c in (("sqp", sqp2), ("ipopt", ipopt), ("tight", tight)):
+            t0 = time.perf_counter()
+            c.solve_sample(t, x, ref)
+            if name == "ipopt":
+                ipopt_ms.append((time.perf_counter() - t0) * 1e3)
+            u[name].append(c.plan[nx : nx + nu])
+    d_sqp = np.max(np.abs(np.array(u["sqp"]) - np.array(u["tight"])))
+    d_ipopt = np.max(np.abs(np.array(u["ipopt"]) - np.array(u["tight"])))
+    rows = [
+        ["sqp (closed loop)", f"{np.median(sqp_ms):.2f}", f"{np.percentile(sqp_ms, 90):.2f}",
+         f"{np.median(iters):.0f}", f"{d_sqp:.1e}"],
+        ["ipopt (tol 1e-6)", f"{np.median(ipopt_ms):.1f}", f"{np.percentile(ipopt_ms, 90):.1f}",
+         "", f"{d_ipopt:.1e}"],
+    ]  # fmt: skip
+    header = ["mode", "median ms", "p90 ms", "iterations", "max |u0 - u0(ipopt 1e-10)|"]
+    return markdown_table(header, rows), float(np.median(sqp_ms)), float(np.median(ipopt_ms))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--samples", type=int, default=10, help="NMPC samples (default 10)")
+    ap.add_argument("--intervals", type=int, default=50, help="plan intervals (default 50)")
+    ap.add_argument("--sizes", default="50,100,200", help="N of the solver table")
+    ap.add_argument("--target", default="0,0.4,0,0.38", help="ALPHA,BETA,GAMMA,H1")
+    ap.add_argument("--out", help="write the report (markdown) here")
+    args = ap.parse_args(argv)
+    model = CpppmsModel()
+    target = np.array([float(v) for v in args.target.split(",")])
+    sizes = [int(n) for n in args.sizes.split(",")]
+
+    fast, d_mj, mj, t_mj = plans(model, target, args.intervals)
+    ratio_time = fast.duration / d_mj
+    plan_rows = [
+        ["minimum time", f"{fast.duration:.4f}", fast.status.value, *fast.check["tension_range"],
+         *np.asarray(fast.check["pressure_range"]) / 1e3, f"{fast.solve_time:.1f}"],
+        ["min-jerk step (bisection)", f"{d_mj:.4f}", mj.status.value, *mj.check["tension_range"],
+         *np.asarray(mj.check["pressure_range"]) / 1e3, f"{t_mj:.1f}"],
+    ]  # fmt: skip
+    plan_rows = [[f"{v:.1f}" if isinstance(v, float) else v for v in r] for r in plan_rows]
+    t_plan = markdown_table(
+        ["motion", "duration s", "status", "T min (N, 10x)", "T max", "P min (kPa)", "P max",
+         "solve s"], plan_rows,
+    )  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = track(model, fast, Path(tmp) / "plan")
+    p = model.params
+    t_track = (
+        f"NMPC (dt 5 ms, N 40) tracking the minimum-time plan on the plant: {tr['status']}, "
+        f"max angle error {tr['angle']:.2e} rad, max length error {tr['length']:.2e} m, "
+        f"tensions {tr['T'][0]:.1f}-{tr['T'][1]:.1f} N (bounds {p.f_min:g}-{p.f_max:g}), "
+        f"pressure {tr['P'][0] / 1e3:.1f}-{tr['P'][1] / 1e3:.1f} kPa "
+        f"(bounds {p.P_min / 1e3:g}-{p.P_max / 1e3:g})"
+    )
+    t_solvers, ratio = solver_table(model, target, sizes)
+    t_nmpc, sqp_ms, ipopt_ms = converged_nmpc(model, args.samples)
+    key = 100 if 100 in ratio else sizes[0]
+    lines = [
+        machine_line(),
+        "",
+        f"Plans home -> {target.tolist()} on {args.intervals} intervals (checked at 10x):",
+        t_plan,
+        "",
+        t_track,
+        "",
+        "IPOPT and fatrop on the same minimum-time OCP:",
+        t_solvers,
+        "",
+        f"NMPC N = 20 on the circle, {args.samples} samples (same states for every mode):",
+        t_nmpc,
+        "",
+        f"min-time vs bound-feasible min-jerk: {ratio_time:.2f}",
+        f"ratio fatrop/ipopt N={key}: {ratio[key]:.2f}",
+        f"converged NMPC N=20 median ms: {sqp_ms:.2f}, vs ipopt mode: {ipopt_ms:.2f}",
+    ]
+    emit("\n".join(lines), args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

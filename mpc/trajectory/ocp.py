@@ -1,0 +1,481 @@
+"""The trajectory OCP on the full smooth model, separate from its solver
+(docs/trajectory.md).
+
+- State ``x = [z, T]`` (15): ``z = [q, dq, P / P_mean, theta]`` (14) as the NMPC's
+  (winch angles integrated from rate inputs), and the duration ``T`` (s) as a
+  constant state, so a free end time keeps the stage structure (``T_{k+1} = T_k``).
+- Input ``u = [v (5, rad/s), U_p (V)]``, held over each interval; with collocation
+  the stage's input also holds the states at its ``d`` collocation points.
+- Dynamics: ``dz/dt = [CpppmsModel.ode_smooth(x, [theta, U_p]) (scaled), v]``, over
+  an interval of ``h = T / N``: Gauss-Legendre collocation of degree ``d`` (default)
+  or ``substeps`` explicit RK4 steps.
+- Boundary conditions: at rest at both ends: ``q = q_start`` (``q_target``),
+  ``dq = 0`` and ``ddq = 0`` (the forces balanced; the tensions and the pressure
+  of that equilibrium are free).
+- Path constraints at every node and collocation point: the taut-cable tensions in
+  ``[f_min + m, f_max - m]``, the pressure in ``[P_min + m, P_max - m]``, the pose in
+  the workspace box and the muscle's valid range, the rates; ``|v_i| <= v_max``,
+  ``|U_p| <= U_max`` on the inputs.
+- Objectives: minimum time, effort, jerk, a weighted mix, plus a user's stage cost.
+
+Transcription: stage-wise ``w = [x_0, u_0, x_1, u_1, ..., x_N]``; the rows of stage k
+are its gap ``x_{k+1} - F(x_k, u_k)`` first (the form fatrop's structure detection
+needs), then its own rows; parameters ``p = [q_start (4), q_target (4), T_fixed]``.
+The same NLP goes to IPOPT and to fatrop (:class:`~mpc.trajectory.TrajectorySolver`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import casadi as ca
+import numpy as np
+
+from cpppms_ocp.compiled import compile_function
+from cpppms_ocp.errors import OptionError
+from cpppms_ocp.model import CpppmsModel
+from cpppms_ocp.options import checked_keywords
+
+from .options import TrajectoryOptions
+
+__all__ = ["PATHS", "TrajectoryOcp", "min_jerk_profile"]
+
+#: how the pose may move between the ends: freely, or pinned to the quintic
+#: minimum-jerk step (the classical reference, for comparisons)
+PATHS = ("free", "min-jerk")
+#: weight of the pose's distance from the minimum-jerk step (path "min-jerk"; 1/(rad^2 s))
+PIN_WEIGHT = 1e8
+
+
+def min_jerk_profile(s):
+    """The quintic minimum-jerk transition ``10 s^3 - 15 s^4 + 6 s^5`` (0 -> 1 at
+    rest, zero acceleration at both ends).
+
+    Parameters
+    ----------
+    s : float, array or casadi expression
+        Normalised time ``t / T`` in [0, 1].
+    """
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+class TrajectoryOcp:
+    """Stage functions, transcription, bounds and layout of a trajectory OCP.
+
+    Parameters
+    ----------
+    model : CpppmsModel
+        The model (its smooth ODE and parameters).
+    options : TrajectoryOptions, optional
+        Intervals, objective, integrator, margins and limits.
+    stage_cost : callable, optional
+        ``stage_cost(s) -> casadi.SX`` (scalar), integrated over time: ``s`` is a
+        dict of SX symbols ``q, dq, ddq`` (4), ``P`` (Pa), ``theta``, ``v`` (5),
+        ``U`` (V), ``T`` (5, the taut-law tensions, N) and ``duration`` (s).
+    path : {"free", "min-jerk"}
+        ``"min-jerk"`` pulls the pose at every node onto the quintic minimum-jerk
+        step from start to target over the duration (weight :data:`PIN_WEIGHT`, far
+        above the effort's): whether the step can be followed within every bound
+        for a given duration (:func:`~mpc.trajectory.shortest_min_jerk`).
+
+    Attributes
+    ----------
+    N, nx, nu, nz, nstage, nw, n_par : int
+        Intervals, state (15), stage input, model state (14), variables per stage,
+        all variables, parameters (9).
+    scale : ndarray (14,)
+        ``[q, dq, P, theta] = scale * z``.
+    stage0, stage, terminal : casadi.Function
+        ``(x, u, p, tau) -> (x_next, rows, cost)`` of the first and the other
+        stages (``tau = k / N``), ``(x, p) -> rows`` of the last node.
+    dynamics : casadi.Function
+        ``(z, u) -> dz/dt`` (scaled, u the 6 physical inputs).
+    acceleration, tension : casadi.Function
+        ``z -> ddq`` (rad/s^2, m/s^2) and ``z -> T`` (N, taut law) at a state.
+    lbw, ubw, lbg, ubg : ndarray
+        Variable and row bounds; ``equality`` flags the equality rows.
+    """
+
+    @checked_keywords
+    def __init__(
+        self,
+        model: CpppmsModel,
+        options: TrajectoryOptions | None = None,
+        *,
+        stage_cost: Callable[[dict], ca.SX] | None = None,
+        path: str = "free",
+    ):
+        if not isinstance(model, CpppmsModel):
+            raise TypeError(f"model must be a CpppmsModel, got {type(model).__name__}")
+        options = TrajectoryOptions() if options is None else options
+        if not isinstance(options, TrajectoryOptions):
+            raise TypeError(f"options must be TrajectoryOptions, got {type(options).__name__}")
+        if path not in PATHS:
+            raise OptionError(f"path = {path!r} is not valid; valid paths: {', '.join(PATHS)}")
+        if options.objective in ("effort", "jerk") and options.duration is None:
+            raise OptionError(
+                f"objective = {options.objective!r} needs a fixed duration (s); "
+                "set duration, or use objective 'time' or 'mix'"
+            )
+        if options.objective == "mix" and options.duration is None and options.w_time == 0:
+            raise OptionError("objective 'mix' with a free duration needs w_time > 0 (1/s)")
+        if stage_cost is not None and not callable(stage_cost):
+            raise TypeError("stage_cost must be a callable taking a dict of SX symbols")
+        lo, hi = options.duration_bounds
+        if not lo < hi:
+            raise OptionError(f"duration_bounds = {options.duration_bounds} s must be increasing")
+        if np.any(np.asarray(options.q_min) >= np.asarray(options.q_max)):
+            raise OptionError(f"q_min = {options.q_min} must be below q_max = {options.q_max}")
+        self.model, self.options, self.path = model, options, path
+        self.N = int(options.intervals)
+        self.nz, self.nx = 14, 15
+        self.d = options.degree if options.integrator == "collocation" else 0
+        self.nu = 6 + self.nz * self.d
+        self.nstage = self.nx + self.nu
+        self.nw = self.N * self.nstage + self.nx
+        self.n_par = 9
+        p = model.params
+        keep = 1.0 - options.input_margin
+        self.U_max = keep * float(options.U_max if options.U_max is not None else p.U_max)
+        self.v_max = keep * options.v_max
+        self.scale = np.ones(self.nz)
+        self.scale[8] = p.P_mean
+        self._stage_cost = stage_cost
+        self._functions()
+        self._bounds()
+
+    # ------------------------------------------------------------------ model
+    def _functions(self) -> None:
+        m, o = self.model, self.options
+        nz = self.nz
+        z, u6 = ca.SX.sym("z", nz), ca.SX.sym("u", 6)
+        Dz = ca.DM(self.scale)
+        xa = Dz * z
+        dx = m.ode_smooth(xa[:9], ca.vertcat(xa[9:], u6[5]))
+        f = ca.vertcat(dx, u6[:5]) / Dz
+        self.dynamics = ca.Function("traj_dynamics", [z, u6], [f], ["z", "u"], ["dz"])
+        acc = ca.substitute(f[4:8], u6, ca.DM.zeros(6))  # ddq depends on z only
+        self.acceleration = ca.Function("traj_acceleration", [z], [acc], ["z"], ["ddq"])
+        T_taut = m.tensions_taut(xa[:4], xa[4:8], xa[9:])
+        self.tension = ca.Function("traj_tension", [z], [T_taut], ["z"], ["T"])
+        jerk = ca.jtimes(acc, z, f)
+        self.jerk = ca.Function("traj_jerk", [z, u6], [jerk], ["z", "u"], ["dddq"])
+
+        # the integrand: effort, jerk, the user's cost
+        effort = ca.sumsqr(u6[:5] / self.v_max) + (u6[5] / self.U_max) ** 2
+        dur = ca.SX.sym("duration")
+        user = ca.SX(0)
+        if self._stage_cost is not None:
+            symbols = {
+                "q": xa[:4], "dq": xa[4:8], "ddq": acc, "P": xa[8], "theta": xa[9:],
+                "v": u6[:5], "U": u6[5], "T": T_taut, "duration": dur,
+            }  # fmt: skip
+            user = self._stage_cost(symbols)
+            if not isinstance(user, (ca.SX, float, int)) or ca.SX(user).numel() != 1:
+                raise OptionError("stage_cost must return a scalar casadi.SX expression")
+            user = ca.SX(user)
+        w_effort = {"time": o.w_regularization, "effort": 1.0, "jerk": 0.0, "mix": o.w_effort}
+        if self.path == "min-jerk":  # following the step is what counts, not the effort
+            w_effort = dict.fromkeys(w_effort, 1e-6)
+        w_jerk = {"time": 0.0, "effort": 0.0, "jerk": o.w_jerk, "mix": o.w_jerk}
+        L = w_effort[o.objective] * effort + w_jerk[o.objective] * ca.sumsqr(jerk) + user
+        self.integrand = ca.Function("traj_integrand", [z, u6, dur], [L])
+        self.w_time = {"time": 1.0, "effort": 0.0, "jerk": 0.0, "mix": o.w_time}[o.objective]
+
+        # one interval of length h = T / N
+        x, T = ca.SX.sym("x", self.nx), None
+        u = ca.SX.sym("u", self.nu)
+        z0, T = x[:nz], x[nz]
+        uu = u[:6]
+        h = T / self.N
+        cost = ca.SX(0)
+        rows: list[ca.SX] = []
+        if self.d:
+            tau = ca.collocation_points(self.d, "legendre")
+            C, D, B = ca.collocation_coeff(tau)
+            Zc = ca.reshape(u[6:], nz, self.d)
+            Z = ca.horzcat(z0, Zc)
+            zdot = Z @ C
+            for j in range(self.d):
+                rows.append(h * self.dynamics(Zc[:, j], uu) - zdot[:, j])
+                cost += h * B[j] * self.integrand(Zc[:, j], uu, T)
+            z_end = Z @ D
+            T_rows = [self.tension(z0)] + [self.tension(Zc[:, j]) for j in range(self.d)]
+        else:
+            hs = h / o.substeps
+            zz = z0
+            for _ in range(o.substeps):
+                k1 = self.dynamics(zz, uu)
+                k2 = self.dynamics(zz + hs / 2 * k1, uu)
+                k3 = self.dynamics(zz + hs / 2 * k2, uu)
+                k4 = self.dynamics(zz + hs * k3, uu)
+                zz = zz + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            z_end = zz
+            cost += h * self.integrand(z0, uu, T)
+            T_rows = [self.tension(z0)]
+        self.n_colloc_rows = nz * self.d
+        x_next = ca.vertcat(z_end, T)
+        par = ca.SX.sym("p", self.n_par)
+        q_s, q_t, T_fix = par[:4], par[4:8], par[8]
+        tk = ca.SX.sym("tau")  # k / N
+        rest = ca.vertcat(z0[:4] - q_s, z0[4:8], self.acceleration(z0))
+        pin = z0[:4] - (q_s + (q_t - q_s) * min_jerk_profile(tk))
+        fixed = o.duration is not None or self.path == "min-jerk"
+        first = rows + T_rows + [rest] + ([T - T_fix] if fixed else [])
+        middle = rows + T_rows
+        if self.path == "min-jerk":  # the pose pulled onto the step at every node
+            cost += h * PIN_WEIGHT * ca.sumsqr(pin)
+        names = ["x", "u", "p", "tau"], ["x_next", "rows", "cost"]
+        self.stage0 = ca.Function(
+            "traj_stage0", [x, u, par, tk], [x_next, ca.vertcat(*first), cost + self.w_time * T],
+            *names,
+        )  # fmt: skip
+        self.stage = ca.Function(
+            "traj_stage", [x, u, par, tk], [x_next, ca.vertcat(*middle), cost], *names
+        )
+        zN = x[:nz]
+        end = ca.vertcat(self.tension(zN), zN[:4] - q_t, zN[4:8], self.acceleration(zN))
+        self.terminal = ca.Function("traj_terminal", [x, par], [end], ["x", "p"], ["rows"])
+        self.n_tension_rows = 5 * len(T_rows)
+        self.fixed_duration = fixed
+
+    # ---------------------------------------------------------------- bounds
+    def _bounds(self) -> None:
+        p, o, N = self.model.params, self.options, self.N
+        h_lo, h_hi = p.h1_range
+        q_lo = np.array(o.q_min, dtype=float)
+        q_hi = np.array(o.q_max, dtype=float)
+        q_lo[3] = max(q_lo[3], h_lo + 1e-3)
+        q_hi[3] = min(q_hi[3], h_hi - 1e-3)
+        self.q_lo, self.q_hi = q_lo, q_hi
+        dq = np.array(o.dq_max, dtype=float)
+        P_lo = (p.P_min + o.pressure_margin) / p.P_mean
+        P_hi = (p.P_max - o.pressure_margin) / p.P_mean
+        if not P_lo < P_hi:
+            raise OptionError(
+                f"pressure_margin = {o.pressure_margin} Pa leaves no pressure range "
+                f"(P in [{p.P_min}, {p.P_max}] Pa)"
+            )
+        f_lo, f_hi = p.f_min + o.tension_margin, p.f_max - o.tension_margin
+        if not f_lo < f_hi:
+            raise OptionError(
+                f"tension_margin = {o.tension_margin} N leaves no tension range "
+                f"(T in [{p.f_min}, {p.f_max}] N)"
+            )
+        self.f_lo, self.f_hi, self.P_lo, self.P_hi = f_lo, f_hi, P_lo * p.P_mean, P_hi * p.P_mean
+        z_lo = np.r_[q_lo, -dq, P_lo, -np.inf * np.ones(5)]
+        z_hi = np.r_[q_hi, dq, P_hi, np.inf * np.ones(5)]
+        T_lo, T_hi = o.duration_bounds
+        x_lo, x_hi = np.r_[z_lo, T_lo], np.r_[z_hi, T_hi]
+        u_lo = np.r_[-self.v_max * np.ones(5), -self.U_max, np.tile(z_lo, self.d)]
+        u_hi = np.r_[self.v_max * np.ones(5), self.U_max, np.tile(z_hi, self.d)]
+        self.lbw = np.r_[np.tile(np.r_[x_lo, u_lo], N), x_lo]
+        self.ubw = np.r_[np.tile(np.r_[x_hi, u_hi], N), x_hi]
+        self.z_lo, self.z_hi = z_lo, z_hi
+
+        def rows(n_eq_colloc, n_T, n_eq_after):
+            lo = np.r_[np.zeros(n_eq_colloc), f_lo * np.ones(n_T), np.zeros(n_eq_after)]
+            hi = np.r_[np.zeros(n_eq_colloc), f_hi * np.ones(n_T), np.zeros(n_eq_after)]
+            eq = [True] * n_eq_colloc + [False] * n_T + [True] * n_eq_after
+            return lo, hi, eq
+
+        gap = (np.zeros(self.nx), np.zeros(self.nx), [True] * self.nx)
+        nc, nT = self.n_colloc_rows, self.n_tension_rows
+        first = rows(nc, nT, 12 + (1 if self.fixed_duration else 0))
+        middle = rows(nc, nT, 0)
+        last = rows(0, 5, 12)
+        lbg, ubg, eq = [], [], []
+        for k in range(N):
+            for part in (gap, first if k == 0 else middle):
+                lbg.append(part[0])
+                ubg.append(part[1])
+                eq += part[2]
+        lbg.append(last[0])
+        ubg.append(last[1])
+        eq += last[2]
+        self.lbg, self.ubg, self.equality = np.concatenate(lbg), np.concatenate(ubg), eq
+
+    # ------------------------------------------------------------- transcription
+    def nlp(self) -> dict:
+        """The NLP ``{"x", "p", "f", "g"}`` over ``w`` (stage-wise; see the module)."""
+        N, nx, nstage = self.N, self.nx, self.nstage
+        w = ca.MX.sym("w", self.nw)
+        par = ca.MX.sym("p", self.n_par)
+        g, f = [], 0
+        for k in range(N):
+            xk = w[k * nstage : k * nstage + nx]
+            uk = w[k * nstage + nx : (k + 1) * nstage]
+            x1 = w[(k + 1) * nstage : (k + 1) * nstage + nx]
+            stage = self.stage0 if k == 0 else self.stage
+            x_next, rows, cost = stage(xk, uk, par, k / N)
+            g += [x1 - x_next, rows]
+            f += cost
+        g.append(self.terminal(w[N * nstage :], par))
+        return {"x": w, "p": par, "f": f, "g": ca.vertcat(*g)}
+
+    def derivatives(self, compiled: bool = False) -> dict[str, ca.Function]:
+        """The NLP's derivatives assembled from the stages' (exact; each stage's
+        Jacobian and Hessian built once in SX, compiled with ``compiled``: the same
+        libraries serve every number of intervals): ``{"grad_f", "jac_g",
+        "hess_lag"}`` with the signatures of ``casadi.nlpsol``'s options of those
+        names."""
+        N, nx, nstage, nw = self.N, self.nx, self.nstage, self.nw
+        w = ca.MX.sym("w", nw)
+        par = ca.MX.sym("p", self.n_par)
+        lam_f = ca.MX.sym("lam_f")
+        ng = len(self.lbg)
+        lam_g = ca.MX.sym("lam_g", ng)
+        jac0, grad0, hess0 = _stage_derivatives(self.stage0, "traj_stage0")
+        jac, grad, hess = _stage_derivatives(self.stage, "traj_stage")
+        zt = ca.SX.sym("x", nx)
+        pt = ca.SX.sym("p", self.n_par)
+        lt = ca.SX.sym("lam", self.terminal.numel_out(0))
+        end = self.terminal(zt, pt)
+        jac_t = ca.Function("traj_terminal_jac", [zt, pt], [ca.jacobian(end, zt)])
+        hess_t = ca.Function(
+            "traj_terminal_hess", [zt, pt, lt], [ca.triu(ca.hessian(ca.dot(lt, end), zt)[0])]
+        )
+        if compiled:
+            fns = [jac0, grad0, hess0, jac, grad, hess, jac_t, hess_t]
+            jac0, grad0, hess0, jac, grad, hess, jac_t, hess_t = (
+                compile_function(f, flags=("-O1",)) for f in fns
+            )
+        n0 = nx + self.stage0.numel_out(1)
+        n1 = nx + self.stage.numel_out(1)
+        # per-stage blocks, the middle stages through one map
+        xs = [w[k * nstage : k * nstage + nx] for k in range(N + 1)]
+        us = [w[k * nstage + nx : (k + 1) * nstage] for k in range(N)]
+        taus = ca.DM([[k / N for k in range(1, N)]])
+        X1, U1 = ca.horzcat(*xs[1:N]), ca.horzcat(*us[1:])
+        J0 = jac0(xs[0], us[0], par, 0.0)
+        Jm = jac.map(N - 1)(X1, U1, ca.repmat(par, 1, N - 1), taus)
+        c0, g0 = grad0(xs[0], us[0], par, 0.0)
+        cm, gm = grad.map(N - 1)(X1, U1, ca.repmat(par, 1, N - 1), taus)
+        offs = [0, n0] + [n0 + k * n1 for k in range(1, N)]
+        lam_rows = [lam_g[offs[k] : offs[k] + (n0 if k == 0 else n1)] for k in range(N)]
+        L = ca.horzcat(*lam_rows[1:])
+        H0 = hess0(xs[0], us[0], par, 0.0, lam_f, lam_rows[0][:nx], lam_rows[0][nx:])
+        Hm = hess.map(N - 1)(X1, U1, ca.repmat(par, 1, N - 1), taus, lam_f, L[:nx, :], L[nx:, :])
+        Ht = hess_t(xs[N], par, lam_g[offs[N] :])
+        eye = ca.MX(ca.DM.eye(nx))
+        blocks, hblocks = [], [H0]
+        for k in range(N):
+            Jk = J0 if k == 0 else Jm[:, (k - 1) * nstage : k * nstage]
+            n_rows = n0 if k == 0 else n1
+            # rows of stage k: gap x_{k+1} - x_next (columns of stage k: -J of x_next,
+            # of x_{k+1}: I), then its own rows
+            left, right = k * nstage, nw - (k + 1) * nstage - nx
+            gap = ca.horzcat(*[b for b in (ca.MX(nx, left), -Jk[:nx, :], eye, ca.MX(nx, right))
+                               if b.size2() > 0])  # fmt: skip
+            own_blocks = (ca.MX(n_rows - nx, left), Jk[nx:, :],
+                          ca.MX(n_rows - nx, nw - (k + 1) * nstage))  # fmt: skip
+            own = ca.horzcat(*[b for b in own_blocks if b.size2() > 0])
+            blocks += [gap, own]
+            if k > 0:
+                hblocks.append(Hm[:, (k - 1) * nstage : k * nstage])
+        blocks.append(ca.horzcat(ca.MX(self.terminal.numel_out(0), N * nstage), jac_t(xs[N], par)))
+        hblocks.append(Ht)
+        nlp = self.nlp()
+        g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(w, par)
+        f = c0 + ca.sum2(cm)
+        gradient = ca.vertcat(g0, ca.vec(gm), ca.MX.zeros(nx))
+        grad_f = ca.Function("traj_grad_f", [w, par], [f, gradient], ["x", "p"], ["f", "grad_f_x"])
+        jac_g = ca.Function(
+            "traj_jac_g", [w, par], [g, ca.vertcat(*blocks)], ["x", "p"], ["g", "jac_g_x"]
+        )
+        hess_lag = ca.Function(
+            "traj_hess_lag", [w, par, lam_f, lam_g], [ca.diagcat(*hblocks)],
+            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
+        )  # fmt: skip
+        return {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
+
+    def pinned_pose(self, start, target) -> np.ndarray:
+        """The minimum-jerk step's pose at the nodes (N + 1, 4)."""
+        s = min_jerk_profile(np.linspace(0.0, 1.0, self.N + 1))
+        start, target = np.asarray(start, float), np.asarray(target, float)
+        return start + np.outer(s, target - start)
+
+    def parameters(self, start, target, duration=None) -> np.ndarray:
+        """``p = [q_start, q_target, T_fixed]`` (the duration 0 when free)."""
+        T = self.options.duration if duration is None else duration
+        return np.r_[np.asarray(start, float), np.asarray(target, float), T or 0.0]
+
+    def unpack(self, w) -> dict[str, np.ndarray]:
+        """The plan's nodes from ``w``: ``z`` (N + 1, 14, scaled), ``u`` (N, 6),
+        ``duration`` (s)."""
+        w = np.asarray(w, dtype=float).ravel()
+        N, nx, nstage = self.N, self.nx, self.nstage
+        stages = w[: N * nstage].reshape(N, nstage)
+        X = np.vstack([stages[:, :nx], w[N * nstage :]])
+        return {"z": X[:, : self.nz], "u": stages[:, nx : nx + 6], "duration": float(X[0, -1]),
+                "colloc": stages[:, nx + 6 :]}  # fmt: skip
+
+    def pack(self, z, u, duration, colloc=None) -> np.ndarray:
+        """``w`` from nodes (inverse of :meth:`unpack`; the collocation states default
+        to their interval's first node)."""
+        N, nz = self.N, self.nz
+        z, u = np.asarray(z, float).reshape(N + 1, nz), np.asarray(u, float).reshape(N, 6)
+        if colloc is None:
+            colloc = np.tile(z[:N], (1, self.d)) if self.d else np.zeros((N, 0))
+        T = np.full((N + 1, 1), float(duration))
+        X = np.hstack([z, T])
+        stages = np.hstack([X[:N], u, np.asarray(colloc, float).reshape(N, nz * self.d)])
+        return np.r_[stages.ravel(), X[N]]
+
+    def guess(self, start, target, duration: float) -> np.ndarray:
+        """A first guess: the minimum-jerk step from start to target over ``duration``,
+        each node at the tensions and pressure the real-time allocation gives for its
+        inverse dynamics (the winch angles by the inverse cable law), the winch rates
+        by differences."""
+        from cpppms_ocp.allocation import Allocator
+
+        m, p, N = self.model, self.model.params, self.N
+        s = np.linspace(0.0, 1.0, N + 1)
+        start, target = np.asarray(start, float), np.asarray(target, float)
+        delta = target - start
+        q = start + np.outer(min_jerk_profile(s), delta)
+        ds = 30 * s**2 * (1 - s) ** 2 / duration
+        dds = 60 * s * (1 - s) * (1 - 2 * s) / duration**2
+        dq, ddq = np.outer(ds, delta), np.outer(dds, delta)
+        alloc = Allocator(m, "realtime")
+        theta, P = np.zeros((N + 1, 5)), np.full(N + 1, p.P_mean)
+        for k in range(N + 1):
+            tau = np.asarray(m.inverse_dynamics(q[k], dq[k], ddq[k])).ravel()
+            res = alloc.solve(q[k], dq[k], tau, strict=False)
+            T = np.clip(np.asarray(res.tensions, float), self.f_lo, self.f_hi)
+            theta[k] = np.asarray(m.winch_angles(q[k], dq[k], T)).ravel()
+            if np.isfinite(res.pressure):
+                P[k] = np.clip(res.pressure, self.P_lo, self.P_hi)
+        z = np.hstack([q, dq, P[:, None] / p.P_mean, theta])
+        v = np.clip(
+            np.diff(theta, axis=0) / (duration / N), -self.options.v_max, self.options.v_max
+        )
+        u = np.hstack([v, np.zeros((N, 1))])
+        return self.pack(z, u, duration)
+
+
+def _stage_derivatives(stage: ca.Function, name: str) -> tuple[ca.Function, ...]:
+    """The Jacobian of a stage's rows ``[x_next; rows]`` in ``(x, u)``, its cost and
+    gradient, and the upper triangle of the Hessian of its Lagrangian
+    ``sigma cost - lam_gap' x_next + lam_rows' rows`` (SX, built once)."""
+    x, u, p, tau = (
+        ca.SX.sym(n, stage.sparsity_in(i)) for i, n in enumerate(["x", "u", "p", "tau"])
+    )
+    x_next, rows, cost = stage(x, u, p, tau)
+    v = ca.vertcat(x, u)
+    sigma = ca.SX.sym("sigma")
+    lam_gap, lam_rows = ca.SX.sym("lam_gap", x_next.numel()), ca.SX.sym("lam_rows", rows.numel())
+    lag = sigma * cost - ca.dot(lam_gap, x_next) + ca.dot(lam_rows, rows)
+    jac = ca.Function(
+        f"{name}_jac", [x, u, p, tau], [ca.jacobian(ca.vertcat(x_next, rows), v)],
+        ["x", "u", "p", "tau"], ["J"],
+    )  # fmt: skip
+    grad = ca.Function(
+        f"{name}_grad", [x, u, p, tau], [cost, ca.gradient(cost, v)],
+        ["x", "u", "p", "tau"], ["cost", "grad"],
+    )  # fmt: skip
+    hess = ca.Function(
+        f"{name}_hess", [x, u, p, tau, sigma, lam_gap, lam_rows], [ca.triu(ca.hessian(lag, v)[0])],
+        ["x", "u", "p", "tau", "sigma", "lam_gap", "lam_rows"], ["H"],
+    )  # fmt: skip
+    return jac, grad, hess

@@ -1,0 +1,292 @@
+"""The trajectory OCP (mpc.trajectory) and the converged NMPC (mode "sqp").
+
+Small problems (few intervals, interpreted derivatives) so the suite stays fast; the
+full-size claims are measured by benchmarks/trajectory.py (docs/trajectory.md).
+"""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from cpppms_ocp import CpppmsModel, make_reference
+from cpppms_ocp.cli import PLAN_INTEGRATORS, PLAN_OBJECTIVES, PLAN_SOLVERS, main
+from cpppms_ocp.errors import ModelInputError, OptionError, SolverError
+from cpppms_ocp.references import plan_reference
+from cpppms_ocp.results import Status
+from mpc.trajectory import (
+    INTEGRATORS,
+    OBJECTIVES,
+    SOLVERS,
+    TrajectoryOcp,
+    TrajectoryOptions,
+    TrajectorySolver,
+    load_plan,
+)
+
+MODEL = CpppmsModel()
+HOME = MODEL.home
+TARGET = np.array([0.0, 0.2, 0.0, 0.39])
+
+
+@pytest.fixture(scope="module")
+def small_plan():
+    opts = TrajectoryOptions(intervals=10, solver="ipopt", compile=False)
+    solver = TrajectorySolver(TrajectoryOcp(MODEL, opts))
+    return solver, solver.solve(HOME, TARGET)
+
+
+def test_plan_reference_reproduces_a_quintic_exactly():
+    # known answer: quintic Hermite pieces through a quintic's q, dq, ddq are the quintic
+    t = np.linspace(0.0, 1.0, 6)
+
+    def f(t):
+        return np.stack([t**5 - 2 * t**3, 0.3 * t**4, 0.1 * t**2, 0.4 + 0 * t], -1)
+
+    def df(t):
+        return np.stack([5 * t**4 - 6 * t**2, 1.2 * t**3, 0.2 * t, 0 * t], -1)
+
+    def ddf(t):
+        return np.stack([20 * t**3 - 12 * t, 3.6 * t**2, 0.2 + 0 * t, 0 * t], -1)
+
+    ref = plan_reference(t, f(t), df(t), ddf(t), t_start=0.5)
+    tt = np.random.default_rng(0).uniform(0.0, 1.0, 25)
+    q, dq, ddq = ref.sample(tt + 0.5)
+    np.testing.assert_allclose(q, f(tt), atol=1e-12)
+    np.testing.assert_allclose(dq, df(tt), atol=1e-11)
+    np.testing.assert_allclose(ddq, ddf(tt), atol=1e-9)
+    q0, dq0, _ = ref(0.0)  # before the start: the first node at rest
+    np.testing.assert_allclose(q0, f(np.zeros(1))[0])
+    np.testing.assert_allclose(dq0, 0.0)
+
+
+def test_plan_reference_rejects_bad_nodes():
+    t = np.linspace(0, 1, 3)
+    q = np.zeros((3, 4))
+    with pytest.raises(ModelInputError, match="increasing"):
+        plan_reference(t[::-1], q, q, q)
+    with pytest.raises(ModelInputError, match="shape"):
+        plan_reference(t, q[:2], q, q)
+    with pytest.raises(OptionError, match="file="):
+        make_reference("plan")
+
+
+def test_assembled_derivatives_equal_casadis_own():
+    # the stage-wise Jacobian, gradient and Hessian against CasADi's AD of the whole NLP
+    ocp = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4))
+    nlp = ocp.nlp()
+    ref = ca.nlpsol("r", "ipopt", nlp, {"print_time": False, "ipopt": {"print_level": 0}})
+    mine = ocp.derivatives()
+    rng = np.random.default_rng(1)
+    w = ocp.guess(HOME, TARGET, 0.3) + 1e-2 * rng.standard_normal(ocp.nw)
+    p = ocp.parameters(HOME, TARGET)
+    lam = rng.standard_normal(len(ocp.lbg))
+    pairs = [
+        ("nlp_grad_f", "grad_f", (w, p)),
+        ("nlp_jac_g", "jac_g", (w, p)),
+        ("nlp_hess_l", "hess_lag", (w, p, 0.7, lam)),
+    ]
+    for theirs, ours, args in pairs:
+        a = ref.get_function(theirs)(*args)
+        b = mine[ours](*args)
+        a = a[-1] if isinstance(a, (list, tuple)) else a
+        b = b[-1] if isinstance(b, (list, tuple)) else b
+        A, B = np.array(ca.DM(a).full()), np.array(ca.DM(b).full())
+        assert np.max(np.abs(A - B)) <= 1e-9 * (1 + np.max(np.abs(A))), ours
+
+
+def test_min_time_plan_is_at_rest_within_bounds(small_plan):
+    _, res = small_plan
+    p = MODEL.params
+    assert res.status is Status.OPTIMAL, res.message
+    np.testing.assert_allclose(res.q[0], HOME, atol=1e-7)
+    np.testing.assert_allclose(res.q[-1], TARGET, atol=1e-7)
+    np.testing.assert_allclose(res.dq[[0, -1]], 0.0, atol=1e-7)
+    np.testing.assert_allclose(res.ddq[[0, -1]], 0.0, atol=1e-5)
+    lo, hi = res.check["tension_range"]
+    assert p.f_min <= lo and hi <= p.f_max
+    assert p.P_min <= res.check["pressure_range"][0] <= res.check["pressure_range"][1] <= p.P_max
+    assert 0.02 < res.duration < 1.0
+    assert res.objective >= res.duration  # time plus a non-negative regularisation
+    # the plan re-integrated at 10x: its nodes within the collocation's accuracy
+    assert res.check["max_node_error"] < 1e-2
+    # its own reference: the nodes' rates are the derivative of the pose
+    ref = res.reference(t_start=0.2)
+    q, dq, _ = ref.sample(res.t + 0.2)
+    np.testing.assert_allclose(q, res.q, atol=1e-12)
+    np.testing.assert_allclose(dq, res.dq, atol=1e-10)
+
+
+def test_a_longer_fixed_duration_costs_less_effort():
+    # limit case: minimum effort at a fixed duration falls as the duration grows
+    # (intervals of 15-20 ms: the cable modes, about 46 Hz, need them short)
+    opts = TrajectoryOptions(intervals=16, objective="effort", duration=0.25, compile=False,
+                             solver="ipopt")  # fmt: skip
+    solver = TrajectorySolver(TrajectoryOcp(MODEL, opts))
+    short = solver.solve(HOME, TARGET, duration=0.25)
+    long = solver.solve(HOME, TARGET, duration=0.32, initial=short)
+    assert short.status.ok and long.status.ok, (short.message, long.message)
+    assert long.duration == pytest.approx(0.32)
+    assert long.objective < short.objective
+
+
+def test_fatrop_and_ipopt_agree_on_the_same_ocp(small_plan):
+    _, res = small_plan
+    opts = TrajectoryOptions(intervals=10, solver="fatrop", compile=False)
+    fat = TrajectorySolver(TrajectoryOcp(MODEL, opts)).solve(HOME, TARGET)
+    assert fat.status is Status.OPTIMAL, fat.message
+    assert fat.objective == pytest.approx(res.objective, rel=1e-6)
+
+
+def test_unreachable_targets_name_the_bound():
+    solver = TrajectorySolver(
+        TrajectoryOcp(MODEL, TrajectoryOptions(intervals=6, solver="ipopt", compile=False))
+    )
+    far = solver.solve(HOME, [0.0, 0.9, 0.0, 0.38])
+    assert far.status is Status.INFEASIBLE
+    assert "cable" in far.message and "N" in far.message
+    assert far.t.size == 0  # not a plan
+    with pytest.raises(SolverError):
+        far.reference()
+    out = solver.solve(HOME, [1.2, 0.0, 0.0, 0.4])
+    assert out.status is Status.INFEASIBLE and "workspace" in out.message
+
+
+def test_plan_round_trip_and_reference_file(small_plan, tmp_path):
+    _, res = small_plan
+    res.save(tmp_path / "p")
+    back = load_plan(tmp_path / "p")
+    np.testing.assert_array_equal(back.q, res.q)
+    assert back.status is res.status and back.check == res.check
+    ref = make_reference("plan", file=tmp_path / "p", t_step=0.1)
+    np.testing.assert_allclose(ref(0.1 + res.duration)[0], res.q[-1], atol=1e-12)
+    meta = json.loads((tmp_path / "p" / "plan.json").read_text())
+    meta["status"] = "infeasible"
+    (tmp_path / "p" / "plan.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelInputError, match="not 'optimal'"):
+        make_reference("plan", file=tmp_path / "p")
+
+
+def test_bad_options_and_inputs_are_named():
+    with pytest.raises(OptionError, match="duration"):
+        TrajectoryOcp(MODEL, TrajectoryOptions(objective="jerk"))
+    with pytest.raises(OptionError, match="objective"):
+        TrajectoryOptions(objective="fast")
+    with pytest.raises(OptionError, match="path"):
+        TrajectoryOcp(MODEL, path="spline")
+    solver = TrajectorySolver(
+        TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4, solver="ipopt", compile=False))
+    )
+    with pytest.raises(ModelInputError, match="target"):
+        solver.solve(HOME, [0.0, np.nan, 0.0, 0.4])
+
+
+def test_user_stage_cost_enters_the_objective():
+    seen = {}
+
+    def cost(s):
+        seen.update(s)
+        return 1e-3 * ca.sumsqr(s["T"] / 100.0)
+
+    ocp = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4), stage_cost=cost)
+    assert {"q", "dq", "ddq", "P", "theta", "v", "U", "T", "duration"} <= set(seen)
+    plain = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4))
+    z = np.r_[HOME, np.zeros(4), 1.0, np.zeros(5)]
+    u = np.zeros(6)
+    a = float(ocp.integrand(z, u, 0.2))
+    b = float(plain.integrand(z, u, 0.2))
+    T = np.asarray(ocp.tension(z)).ravel()
+    assert a - b == pytest.approx(1e-3 * np.sum((T / 100.0) ** 2))
+
+
+def test_cli_choices_are_the_packages():
+    assert PLAN_OBJECTIVES == OBJECTIVES
+    assert PLAN_SOLVERS == SOLVERS
+    assert PLAN_INTEGRATORS == INTEGRATORS
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--to", "0,0.4,0"], "four"),
+        (["--to", "0,0.4,0,0.38", "--objective", "fast"], "invalid choice"),
+        (["--to", "0,0.4,0,0.38", "--objective", "jerk"], "duration"),
+    ],
+)
+def test_cli_plan_bad_input_is_one_line(args, needle, tmp_path, capsys):
+    try:
+        code = main(["plan", *args, "--out", str(tmp_path / "o")])
+    except SystemExit as exc:  # argparse's own checks
+        code = exc.code
+    assert code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cpppms: error:") and needle in lines[0]
+    assert not (tmp_path / "o").exists()  # nothing written
+
+
+def test_cli_plan_writes_a_plan_and_its_figures(tmp_path, capsys):
+    out = tmp_path / "plan"
+    code = main(["plan", "--to", "0,0.2,0,0.39", "--intervals", "8", "--solver", "ipopt",
+                 "--no-compile", "--out", str(out)])  # fmt: skip
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "optimal" in text
+    for name in ("plan.npz", "plan.json", "plan.png", "plan.gif"):
+        assert (out / name).is_file(), name
+    assert make_reference("plan", file=out).name == "plan"
+    # the C export generates the plan as its reference (the package's demo follows it)
+    pkg = tmp_path / "pkg"
+    code = main(["codegen", "--controller", "pd", "--reference", "plan", "--reference-file",
+                 str(out), "--out", str(pkg)])  # fmt: skip
+    assert code == 0
+    assert f"plan from {out}" in (pkg / "README.md").read_text()
+
+
+@pytest.mark.slow
+def test_converged_nmpc_matches_ipopt():
+    # the SQP's fixed point is the NLP's KKT point: its first input equals IPOPT's
+    ref = make_reference("circle")
+    q, dq, _ = ref(0.0)
+    x = np.r_[q, dq, MODEL.params.P_mean]
+    first = {}
+    for mode, extra in (("sqp", {"sqp_tol": 1e-9}), ("ipopt", {"nlp_tol": 1e-10})):
+        ctrl = MODEL_NMPC(mode, extra)
+        ctrl.solve_sample(0.0, x, ref)
+        first[mode] = ctrl.plan[ctrl.ocp.nx : ctrl.ocp.nx + ctrl.ocp.nu]
+        assert ctrl.stats[-1].status is Status.OPTIMAL
+    np.testing.assert_allclose(first["sqp"], first["ipopt"], atol=1e-6)
+
+
+def MODEL_NMPC(mode, extra):
+    from mpc.nmpc import NMPCController
+
+    return NMPCController(MODEL, mode=mode, horizon=20, inner="none", **extra)
+
+
+@pytest.mark.slow
+def test_study_runs_the_converged_nmpc_on_a_plan(small_plan, tmp_path):
+    # the study: a saved plan as its reference, the NMPC in its converged mode
+    from mpc.study import StudyConfig, run_compare
+
+    _, res = small_plan
+    res.save(tmp_path / "plan")
+    cfg = StudyConfig.from_mapping(
+        {
+            "study": {
+                "t_final": 0.4, "reference": "plan", "reference_file": str(tmp_path / "plan"),
+                "reference_start": 0.1, "uncertainty": "none", "pose_instants": [0.1, 0.2],
+            },
+            "controllers": {
+                "nmpc (sqp)": {"kind": "nmpc", "mode": "sqp", "horizon": 20}
+            },
+        }
+    )  # fmt: skip
+    out = run_compare(cfg)
+    m = out.metrics["nmpc (sqp)"]
+    assert not m["diverged"]
+    p = MODEL.params
+    assert p.f_min <= m["min_tension"] and m["max_tension"] <= p.f_max
+    assert m["max_angle_error"] < 2e-3
+    with pytest.raises(OptionError, match="reference_file"):
+        cfg.study.replace(reference="circle")
