@@ -7,8 +7,9 @@
    their durations and ratio; then the NMPC (5 ms, N = 40) tracks the minimum-time
    plan on the plant.
 2. IPOPT and fatrop on the same OCP (the minimum-time problem above) at N = 50, 100,
-   200: wall time of the solve, iterations, objective; the ratio fatrop / IPOPT and
-   the objectives' relative difference. IPOPT gets the stage-wise exact derivatives
+   200 (both at tolerance 1e-9, at most 400 iterations): wall time of the solve,
+   iterations, objective; the ratio fatrop / IPOPT and the objectives' relative
+   difference. IPOPT gets the stage-wise exact derivatives
    compiled; CasADi's fatrop interface takes no user derivatives, so fatrop
    evaluates the NLP expanded to SX (interpreted): the same transcription, each
    solver with what its interface accepts.
@@ -88,6 +89,8 @@ def solver_table(model, target, sizes):
             build = time.perf_counter() - t0
             r = s.solve(model.home, target)
             res[solver] = (r, build)
+            print(f"  N = {N} {solver}: {r.solve_time:.2f} s, {r.iterations} iterations, "
+                  f"{r.status.value}", file=sys.stderr, flush=True)  # fmt: skip
         ri, rf = res["ipopt"][0], res["fatrop"][0]
         ratio[N] = rf.solve_time / ri.solve_time
         rel = abs(rf.objective - ri.objective) / abs(ri.objective)
@@ -116,7 +119,14 @@ def converged_nmpc(model, samples):
         times.append(float(t))
         return orig(t, x, reference)
 
-    sqp.solve_sample = record
+    orig_reset = sqp.reset
+
+    def reset():  # the simulator's trial step before the run is forgotten: so is its state
+        states.clear()
+        times.clear()
+        orig_reset()
+
+    sqp.solve_sample, sqp.reset = record, reset
     simulate(model, sqp, ref, t_final=samples * sqp.dt - 1e-9)
     sqp_ms = np.array(sqp.solve_times()) * 1e3
     iters = [s.iterations for s in sqp.stats]

@@ -19,7 +19,14 @@ from .compiled import BufferedFunction
 from .errors import ModelInputError, OptionError
 from .options import check_number, checked_keywords
 
-__all__ = ["REFERENCES", "Reference", "load_plan_arrays", "make_reference", "plan_reference"]
+__all__ = [
+    "REFERENCES",
+    "Reference",
+    "load_plan_arrays",
+    "make_reference",
+    "plan_files",
+    "plan_reference",
+]
 
 #: batch sizes whose mapped Function a Reference keeps
 _MAX_MAPS = 8
@@ -247,6 +254,28 @@ def plan_reference(times, q, dq, ddq, *, t_start: float = 0.0, source: str = "")
     return Reference("plan", fn, desc)
 
 
+def plan_files(path) -> tuple[Path, Path, Path]:
+    """``(folder, plan.npz, plan.json)`` of a plan's folder (or of its ``plan.npz``).
+
+    Parameters
+    ----------
+    path : path-like
+        The plan's folder or its ``plan.npz``.
+
+    Raises
+    ------
+    ModelInputError
+        When either file is missing.
+    """
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent
+    npz, meta = folder / "plan.npz", folder / "plan.json"
+    for f in (npz, meta):
+        if not f.is_file():
+            raise ModelInputError(f"plan file {f} not found (a folder written by cpppms plan)")
+    return folder, npz, meta
+
+
 def load_plan_arrays(path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(t, q, dq, ddq)`` of a plan folder written by ``cpppms plan`` (or its
     ``plan.npz``); a plan whose status is not ``optimal`` is refused.
@@ -261,12 +290,7 @@ def load_plan_arrays(path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
     ModelInputError
         A missing file or array, or a plan that is not optimal.
     """
-    path = Path(path)
-    folder = path if path.is_dir() else path.parent
-    npz, meta = folder / "plan.npz", folder / "plan.json"
-    for f in (npz, meta):
-        if not f.is_file():
-            raise ModelInputError(f"plan file {f} not found (a folder written by cpppms plan)")
+    folder, npz, meta = plan_files(path)
     try:
         status = json.loads(meta.read_text()).get("status")
     except (OSError, ValueError) as exc:

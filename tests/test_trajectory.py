@@ -261,7 +261,9 @@ def test_converged_nmpc_matches_ipopt():
 def MODEL_NMPC(mode, extra):
     from mpc.nmpc import NMPCController
 
-    return NMPCController(MODEL, mode=mode, horizon=20, inner="none", **extra)
+    # interpreted (compile=False): the suite does not wait for the compile of the
+    # SQP's data (the benchmark times the compiled one)
+    return NMPCController(MODEL, mode=mode, horizon=20, inner="none", compile=False, **extra)
 
 
 @pytest.mark.slow
@@ -278,7 +280,7 @@ def test_study_runs_the_converged_nmpc_on_a_plan(small_plan, tmp_path):
                 "reference_start": 0.1, "uncertainty": "none", "pose_instants": [0.1, 0.2],
             },
             "controllers": {
-                "nmpc (sqp)": {"kind": "nmpc", "mode": "sqp", "horizon": 20}
+                "nmpc (sqp)": {"kind": "nmpc", "mode": "sqp", "horizon": 20, "compile": False}
             },
         }
     )  # fmt: skip

@@ -140,7 +140,7 @@ class NMPCOptions:
     pressure_margin: float = option(1e3, ge=0.0, unit="Pa")
     max_iter: int = option(50, kind="int", ge=1)
     nlp_tol: float = option(1e-6, gt=0.0)
-    sqp_tol: float = option(1e-7, gt=0.0)
+    sqp_tol: float = option(1e-8, gt=0.0)
     sqp_qp_tol: float = option(1e-8, gt=0.0)
     hessian: str = option("exact", kind="choice", choices=HESSIANS)
     expand_nlp: bool = option(False, kind="bool")

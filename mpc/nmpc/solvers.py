@@ -314,7 +314,7 @@ class SQPSolver(SampleSolver):
     def __init__(self, ocp: NMPCOcp, options: NMPCOptions, compiled: bool):
         self.ocp, self.options = ocp, options
         data = ocp.sqp_data()
-        self._data = compile_function(data, flags=("-O3", "-march=native")) if compiled else data
+        data = compile_function(data, flags=("-O3", "-march=native")) if compiled else data
         self._step_map = compile_function(ocp.step_map) if compiled else ocp.step_map
         tol = options.sqp_qp_tol
         qp_opts: dict[str, Any] = {"error_on_fail": False, **ocp.hpipm_structure()}
@@ -323,9 +323,24 @@ class SQPSolver(SampleSolver):
             "res_d_max": tol, "res_m_max": tol,
         }  # fmt: skip
         with quiet_stdout():
-            self._qp = ca.conic(
+            qp = ca.conic(
                 "nmpc_sqp_qp", "hpipm", {"h": ocp.H_sparsity, "a": ocp.A_sparsity}, qp_opts
             )
+        # one iteration in one call (the QP data stay CasADi matrices between the two):
+        # (w, p, lam, lam_x, lbw, ubw) -> (dw, lam, lam_x); the QP's stats are the call's
+        w, par = ca.MX.sym("w", ocp.nw), ca.MX.sym("p", ocp.n_par)
+        lam, lam_x = ca.MX.sym("lam", len(ocp.lbg)), ca.MX.sym("lam_x", ocp.nw)
+        lbw, ubw = ca.MX.sym("lbw", ocp.nw), ca.MX.sym("ubw", ocp.nw)
+        H, grad, A, G = data(w, par, lam)
+        sol = qp(
+            h=H, g=grad, a=A, lba=ocp.lbg - G, uba=ocp.ubg - G, lbx=lbw - w, ubx=ubw - w,
+            lam_a0=lam, lam_x0=lam_x,
+        )  # fmt: skip
+        self._iterate = ca.Function(
+            "nmpc_sqp_iteration", [w, par, lam, lam_x, lbw, ubw],
+            [sol["x"], sol["lam_a"], sol["lam_x"]],
+            ["w", "p", "lam", "lam_x", "lbw", "ubw"], ["dw", "lam_next", "lam_x_next"],
+        )  # fmt: skip
         self._rows_per_stage = ocp.nx + 12
         self.reset()
 
@@ -344,7 +359,7 @@ class SQPSolver(SampleSolver):
         o, ocp = self.options, self.ocp
         ng = len(ocp.lbg)
         lam_g = np.zeros(ng) if self._lam is None else self._shifted(self._lam[0])
-        lam_x = 0.0 if self._lam is None else self._lam[1]
+        lam_x = np.zeros(ocp.nw) if self._lam is None else self._lam[1]
         w = np.array(w_lin, dtype=float)
         # the shifted plan's new last state: the prediction from the stage before it
         N, nx, nu, ns, nst = ocp.layout
@@ -353,16 +368,12 @@ class SQPSolver(SampleSolver):
         w[N * nst :] = np.array(z_end.full() if hasattr(z_end, "full") else z_end).ravel()
         status, message, it, qp_iters = Status.ITERATION_LIMIT, "max_iter", 0, 0
         for it in range(1, o.max_iter + 1):
-            H, grad, A, G = interrupts.call(self._data, w, par, lam_g)
-            Gv = np.array(G.full()).ravel()
-            sol = interrupts.call(
-                self._qp, h=H, g=grad, a=A, lba=ocp.lbg - Gv, uba=ocp.ubg - Gv,
-                lbx=lbw - w, ubx=ubw - w, x0=0.0, lam_a0=lam_g, lam_x0=lam_x,
-            )  # fmt: skip
-            st = self._qp.stats()
+            dw, lam_new, lam_x_new = interrupts.call(self._iterate, w, par, lam_g, lam_x, lbw, ubw)
+            st = self._iterate.stats()
             qp_iters += int(st.get("iter_count", 0) or 0)
-            dw = np.array(sol["x"].full()).ravel()
+            dw = np.array(dw.full()).ravel()
             if not np.all(np.isfinite(dw)):
+                self._lam = None
                 return SampleSolve(w, it, Status.SOLVER_FAILED, "qp_failed", False)
             if not st.get("success", False):
                 qp_status, qp_message = hpipm_status(st.get("return_status", -1))
@@ -370,8 +381,8 @@ class SQPSolver(SampleSolver):
                     self._lam = None
                     return SampleSolve(w, it, qp_status, f"qp: {qp_message}", False)
             w = w + dw
-            lam_g = np.array(sol["lam_a"].full()).ravel()
-            lam_x = np.array(sol["lam_x"].full()).ravel()
+            lam_g = np.array(lam_new.full()).ravel()
+            lam_x = np.array(lam_x_new.full()).ravel()
             if np.max(np.abs(dw)) <= o.sqp_tol:
                 status, message = Status.OPTIMAL, "optimal"
                 break

@@ -18,7 +18,6 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -30,7 +29,7 @@ from cpppms_ocp.compiled import have_compiler, quiet_stdout
 from cpppms_ocp.errors import ModelInputError, SolverError
 from cpppms_ocp.io import atomic_savez, atomic_write_json, json_default
 from cpppms_ocp.options import checked_keywords
-from cpppms_ocp.references import Reference, plan_reference
+from cpppms_ocp.references import Reference, plan_files, plan_reference
 from cpppms_ocp.results import Result, Status, save_folder
 
 from .ocp import TrajectoryOcp
@@ -215,13 +214,11 @@ def load_plan(path) -> PlanResult:
     ModelInputError
         Missing files, or arrays of inconsistent shapes.
     """
-    path = Path(path)
-    folder = path if path.is_dir() else path.parent
-    npz, meta_file = folder / "plan.npz", folder / "plan.json"
-    for f in (npz, meta_file):
-        if not f.is_file():
-            raise ModelInputError(f"plan file {f} not found (a folder written by cpppms plan)")
-    meta = json.loads(meta_file.read_text())
+    _, npz, meta_file = plan_files(path)
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, ValueError) as exc:
+        raise ModelInputError(f"{meta_file}: not a plan's JSON ({exc})") from None
     if meta.get("format") != "cpppms-plan-1":
         raise ModelInputError(f"{meta_file}: format {meta.get('format')!r} is not cpppms-plan-1")
     with np.load(npz) as data:
