@@ -152,8 +152,8 @@ def test_a_run_does_not_depend_on_the_previous_one(model):
 def test_bad_options_raise(model):
     with pytest.raises(OptionError, match=r"unknown option\(s\) \['horizn'\] for NMPCController"):
         NMPCController(model, horizn=10)
-    with pytest.raises(OptionError, match=r"mode = 'sqp' is not valid; valid: rti, ipopt"):
-        NMPCController(model, mode="sqp")
+    with pytest.raises(OptionError, match=r"mode = 'newton' is not valid; valid: rti, sqp, ipopt"):
+        NMPCController(model, mode="newton")
     with pytest.raises(OptionError, match=r"horizon = 1 must be an integer >= 2"):
         NMPCController(model, horizon=1)
     with pytest.raises(OptionError, match=r"qp_solver = 'gurobi' is not valid"):

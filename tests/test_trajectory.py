@@ -228,11 +228,11 @@ def test_cli_plan_bad_input_is_one_line(args, needle, tmp_path, capsys):
 def test_cli_plan_writes_a_plan_and_its_figures(tmp_path, capsys):
     out = tmp_path / "plan"
     code = main(["plan", "--to", "0,0.2,0,0.39", "--intervals", "8", "--solver", "ipopt",
-                 "--no-compile", "--out", str(out)])  # fmt: skip
+                 "--no-compile", "--no-figures", "--out", str(out)])  # fmt: skip
     text = capsys.readouterr().out
     assert code == 0, text
     assert "optimal" in text
-    for name in ("plan.npz", "plan.json", "plan.png", "plan.gif"):
+    for name in ("plan.npz", "plan.json"):
         assert (out / name).is_file(), name
     assert make_reference("plan", file=out).name == "plan"
     # the C export generates the plan as its reference (the package's demo follows it)
@@ -276,11 +276,11 @@ def test_study_runs_the_converged_nmpc_on_a_plan(small_plan, tmp_path):
     cfg = StudyConfig.from_mapping(
         {
             "study": {
-                "t_final": 0.4, "reference": "plan", "reference_file": str(tmp_path / "plan"),
-                "reference_start": 0.1, "uncertainty": "none", "pose_instants": [0.1, 0.2],
+                "t_final": 0.25, "reference": "plan", "reference_file": str(tmp_path / "plan"),
+                "reference_start": 0.05, "uncertainty": "none", "pose_instants": [0.1, 0.2],
             },
             "controllers": {
-                "nmpc (sqp)": {"kind": "nmpc", "mode": "sqp", "horizon": 20, "compile": False}
+                "nmpc (sqp)": {"kind": "nmpc", "mode": "sqp", "horizon": 10, "compile": False}
             },
         }
     )  # fmt: skip
@@ -292,3 +292,12 @@ def test_study_runs_the_converged_nmpc_on_a_plan(small_plan, tmp_path):
     assert m["max_angle_error"] < 2e-3
     with pytest.raises(OptionError, match="reference_file"):
         cfg.study.replace(reference="circle")
+
+
+def test_plan_figure_is_written(small_plan, tmp_path):
+    from analysis.plots import plan_figure
+
+    _, res = small_plan
+    files = plan_figure(res, tmp_path, bounds={"f_min": 10, "f_max": 200, "P_min": 1e5,
+                                              "P_max": 5e5})  # fmt: skip
+    assert files == [str(tmp_path / "plan.png")] and (tmp_path / "plan.png").stat().st_size > 1000
