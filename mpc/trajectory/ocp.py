@@ -429,6 +429,9 @@ class TrajectoryOcp:
         by differences."""
         from cpppms_ocp.allocation import Allocator
 
+        if getattr(self, "_guess_allocator", None) is None:  # built once, on first use
+            self._guess_allocator = Allocator(self.model, "realtime")
+        alloc = self._guess_allocator
         m, p, N = self.model, self.model.params, self.N
         s = np.linspace(0.0, 1.0, N + 1)
         start, target = np.asarray(start, float), np.asarray(target, float)
@@ -437,7 +440,6 @@ class TrajectoryOcp:
         ds = 30 * s**2 * (1 - s) ** 2 / duration
         dds = 60 * s * (1 - s) * (1 - 2 * s) / duration**2
         dq, ddq = np.outer(ds, delta), np.outer(dds, delta)
-        alloc = Allocator(m, "realtime")
         theta, P = np.zeros((N + 1, 5)), np.full(N + 1, p.P_mean)
         for k in range(N + 1):
             tau = np.asarray(m.inverse_dynamics(q[k], dq[k], ddq[k])).ravel()

@@ -278,6 +278,8 @@ class TrajectorySolver:
         with quiet_stdout():
             self._nlp = ca.nlpsol("trajectory_nlp", o.solver, nlp, opts)
         self._fine = _fine_check_function(ocp)
+        # the static pre-check's allocation (the largest smallest margin), built once
+        self._margin_allocator = Allocator(ocp.model, "nlp", objective="margin")
         self._accel = ocp.acceleration.map(ocp.N + 1)
         self._tension = ocp.tension.map(ocp.N + 1)
 
@@ -340,7 +342,7 @@ class TrajectorySolver:
                         f"{name} {_COORD[i]} = {q[i]:.4g} {_UNIT[i]} is outside the workspace "
                         f"[{ocp.q_lo[i]:.4g}, {ocp.q_hi[i]:.4g}] {_UNIT[i]}"
                     )
-        alloc = _margin_allocator(m)
+        alloc = self._margin_allocator
         for name, q in (("start", start), ("target", target)):
             tau = np.array(m.inverse_dynamics(q, np.zeros(4), np.zeros(4)).full()).ravel()
             res = alloc.solve(q, np.zeros(4), tau, strict=False)
@@ -488,17 +490,6 @@ class TrajectorySolver:
 
 
 # ---------------------------------------------------------------- helpers
-def _margin_allocator(model):
-    key = id(model)
-    cached = _ALLOCATORS.get(key)
-    if cached is None or cached[0] is not model:
-        cached = _ALLOCATORS[key] = (model, Allocator(model, "nlp", objective="margin"))
-    return cached[1]
-
-
-_ALLOCATORS: dict[int, tuple] = {}
-
-
 def _fine_check_function(ocp: TrajectoryOcp) -> ca.Function:
     """``(Z0 (14 x N), U (6 x N), h) -> (Z (14 x N R), T (5 x N R))``: the state
     and the plant's tensions every ``h`` from every node under its interval's input,
