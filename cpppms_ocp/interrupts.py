@@ -27,10 +27,18 @@ import os
 import signal
 import sys
 import threading
+import time
 
 __all__ = ["announce", "call", "check", "clear", "deadline", "install", "interrupted"]
 
-_state = {"tripped": False, "grace": None, "timer": None, "message": "", "announced": False}
+_state = {"tripped": False, "grace": None, "timer": None, "message": "", "announced": False,
+          "first": None}
+
+#: seconds an interrupt may be deferred out of CasADi's argument conversion: after
+#: that it is raised wherever it lands (the wrappers and the CLI turn the conversion
+#: error it may cause into a KeyboardInterrupt), so a loop whose Python time is mostly
+#: conversion cannot defer it forever
+_DEFER = 0.05
 _lock = threading.Lock()
 
 
@@ -43,6 +51,9 @@ def _handler(signum, frame):
     if _state["announced"]:  # the command is ending: nothing more to interrupt
         return
     _state["tripped"] = True
+    now = time.monotonic()
+    if _state["first"] is None:
+        _state["first"] = now
     grace = _state["grace"]
     if grace is not None and _state["timer"] is None:
         timer = threading.Timer(grace, _hard_exit)
@@ -50,7 +61,8 @@ def _handler(signum, frame):
         _state["timer"] = timer
         timer.start()
     code = frame.f_code if frame is not None else None
-    if code is not None and _CASADI in code.co_filename and code.co_name != "call":
+    deferrable = now - _state["first"] < _DEFER
+    if deferrable and code is not None and _CASADI in code.co_filename and code.co_name != "call":
         # inside CasADi's argument conversion: deliver it again in 5 ms, once the
         # conversion is over (an evaluation, "call", is interrupted at once: CasADi
         # stops the solver and check() raises when it returns)
@@ -117,6 +129,7 @@ def interrupted() -> bool:
 def clear() -> None:
     """Forget a handled interrupt (after its ``KeyboardInterrupt`` was handled)."""
     _state["tripped"] = False
+    _state["first"] = None
 
 
 def check() -> None:

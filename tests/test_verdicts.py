@@ -387,9 +387,12 @@ def test_a_failed_runs_error_cell_is_one_line(tmp_path):
 # ------------------------------------------------------------------ 2. Ctrl-C
 LOOP = textwrap.dedent(
     """
+    import faulthandler
+    import signal
     import sys
     import numpy as np
     from cpppms_ocp import Allocator, CpppmsModel
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test's post-mortem
     model = CpppmsModel()
     alloc = Allocator(model, sys.argv[1])
     w = np.array([60.0, -60.0, 40.0, 600.0])  # infeasible: the least-violation solve
@@ -414,6 +417,9 @@ def _interrupt(cmd, delay, cwd):
     try:
         _, err = proc.communicate(timeout=10)
     except subprocess.TimeoutExpired:
+        if cmd[1] == "-c":  # where it hangs: every thread's stack on stderr
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(0.5)
         proc.kill()
         _, err = proc.communicate()
     return proc.returncode, time.perf_counter() - t0, err
@@ -430,7 +436,7 @@ def test_ctrl_c_ends_every_command_within_a_second(tmp_path):
         method = "realtime" if i % 2 else "nlp"
         code, dt, err = _interrupt([sys.executable, "-c", LOOP, method], rng.uniform(0.0, 1.0),
                                    tmp_path)  # fmt: skip
-        assert code == 130 and dt < 1.0, (method, code, dt, err[-300:])
+        assert code == 130 and dt < 1.0, (method, code, dt, err[-3000:])
     for i in range(20):
         cmd = ["cpppms", "compare", "--t-final", "2", "--quiet", "--out", str(tmp_path / f"c{i}")]
         code, dt, err = _interrupt(cmd, rng.uniform(0.0, 4.0), tmp_path)
