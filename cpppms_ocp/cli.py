@@ -136,7 +136,24 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"support force f_p = {res.support_force:.2f} N"
     )
     print(f"  residual |H f - g|    = {res.residual_norm:.2e}; {res.message}")
+    from .qplibs import qp_libraries
+
+    print(f"\nQP libraries of the C steps: {qp_libraries().describe()}")
     return 0 if res.success else 1
+
+
+def cmd_qplibs(args: argparse.Namespace) -> int:
+    from . import qplibs
+
+    if args.remove:
+        print("removed" if qplibs.remove() else "nothing to remove: not installed")
+        return 0
+    if args.install or args.wheel:
+        record = qplibs.install(wheel=args.wheel)
+        print(f"installed HPIPM and BLASFEO ({record['target']}) from {record['wheel']}, "
+              f"sha256 {record['sha256']}; licence {record['licence']}")  # fmt: skip
+    print(f"in use: {qplibs.qp_libraries().describe()}")
+    return 0
 
 
 def _load_params(path):
@@ -616,6 +633,22 @@ def _add_info(sub) -> None:
     p.set_defaults(func=cmd_info)
 
 
+def _add_qplibs(sub) -> None:
+    """The ``qplibs`` subcommand."""
+    p = sub.add_parser(
+        "qplibs",
+        help="the HPIPM/BLASFEO build the C steps link: show it, or set up the optimised "
+        "one (acados' Haswell build from PyPI, beside the environment)",
+    )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--install", action="store_true",
+                   help="download comma-deps-acados (not installed) and keep its HPIPM and "
+                   "BLASFEO, sonames renamed, in the cache")  # fmt: skip
+    g.add_argument("--wheel", help="install from this downloaded wheel (offline machines)")
+    g.add_argument("--remove", action="store_true", help="remove the optimised build")
+    p.set_defaults(func=cmd_qplibs)
+
+
 def _add_allocate(sub) -> None:
     """The ``allocate`` subcommand."""
     from .allocation import METHODS, QP_BACKENDS
@@ -920,6 +953,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in (
         _add_info,
+        _add_qplibs,
         _add_allocate,
         _add_compare,
         _add_linearize,

@@ -90,10 +90,23 @@ def patch_generated_c(source: str) -> str:
 HPIPM_STATUS = {0: "optimal", 1: "max_iter", 2: "min_step", 3: "nan"}
 
 
-def hpipm_link_args() -> tuple[str, ...]:
-    """Compiler arguments for the HPIPM and BLASFEO libraries shipped with CasADi."""
-    root = os.path.dirname(ca.__file__)
-    return (f"-I{root}/include", f"-L{root}", "-lhpipm", "-lblasfeo", f"-Wl,-rpath,{root}")
+def hpipm_link_args(libraries=None) -> tuple[str, ...]:
+    """Compiler arguments for HPIPM and BLASFEO (headers, libraries, rpath).
+
+    Parameters
+    ----------
+    libraries : QPLibraries, optional
+        The build (:class:`cpppms_ocp.qplibs.QPLibraries`); by default the selected
+        one (:func:`cpppms_ocp.qplibs.qp_libraries`: an optimised build when it is set
+        up and the CPU has what it needs, else CasADi's).
+
+    Returns
+    -------
+    tuple of str
+    """
+    from .qplibs import qp_libraries
+
+    return (libraries or qp_libraries()).link_args()
 
 
 # CasADi runtime functions of sqpmethod with qrqp whose parameters go unused
@@ -474,38 +487,58 @@ def makefile_context(pkg: CPackage, *, programs: Sequence[tuple[str, str]],
     )
 
 
-def bundle_hpipm(out: str | os.PathLike) -> list[str]:
-    """Copy the HPIPM and BLASFEO libraries and headers CasADi ships into the
-    package (``lib/``, ``include/``), so it builds and runs wherever it is copied.
+def bundle_hpipm(out: str | os.PathLike, libraries=None) -> list[str]:
+    """Copy HPIPM and BLASFEO (libraries and headers) into the package (``lib/``,
+    ``include/``), so it builds and runs wherever it is copied: ``libraries``
+    (:class:`cpppms_ocp.qplibs.QPLibraries`), by default the selected ones; CasADi's
+    build or the optimised one's package folder (its original sonames: a package
+    never loads CasADi). ``lib/BUILD`` names the build.
 
     Parameters
     ----------
     out : path-like
         The package folder.
+    libraries : QPLibraries, optional
+        Which build.
 
     Returns
     -------
     list of str
         The files written.
     """
-    root = Path(ca.__file__).parent
+    from .qplibs import qp_libraries
+
+    libraries = libraries or qp_libraries()
+    if libraries.package_dir is None:  # CasADi's
+        root = Path(ca.__file__).parent
+        copies = (
+            (root / "libhpipm.so", "libhpipm.so"),
+            (root / "libblasfeo.so.0", "libblasfeo.so.0"),  # libhpipm's NEEDED
+            (root / "libblasfeo.so.0", "libblasfeo.so"),  # the linker's -lblasfeo
+        )
+        headers = [h for h in sorted((root / "include").glob("*.h"))
+                   if h.name.startswith(("hpipm", "blasfeo"))]  # fmt: skip
+    else:
+        lib_dir = libraries.package_dir / "lib"
+        copies = (
+            (lib_dir / "libhpipm.so", "libhpipm.so"),
+            (lib_dir / "libblasfeo.so", "libblasfeo.so"),  # libhpipm's NEEDED
+            (lib_dir / "libblasfeo.so", "libblasfeo.so.0"),
+        )
+        headers = [h for d in libraries.include_dirs for h in sorted(d.glob("*.h"))]
     out = Path(out)
     lib, inc = out / "lib", out / "include"
     lib.mkdir(parents=True, exist_ok=True)
     inc.mkdir(parents=True, exist_ok=True)
     files = []
-    for src_name, dst_name in (
-        ("libhpipm.so", "libhpipm.so"),
-        ("libblasfeo.so.0", "libblasfeo.so.0"),  # libhpipm's NEEDED
-        ("libblasfeo.so.0", "libblasfeo.so"),  # the linker's -lblasfeo
-    ):
-        src = root / src_name
+    for src, dst_name in copies:
         if not src.exists():
-            raise RuntimeError(f"CasADi {ca.__version__} ships no {src_name} at {root}")
+            raise RuntimeError(f"{libraries.source} has no {src.name} at {src.parent}")
         atomic_write_bytes(lib / dst_name, src.read_bytes())
         files.append(str(lib / dst_name))
-    for header in sorted((root / "include").glob("*.h")):
-        if header.name.startswith(("hpipm", "blasfeo")):
-            atomic_write_bytes(inc / header.name, header.read_bytes())
-            files.append(str(inc / header.name))
+    for header in headers:
+        atomic_write_bytes(inc / header.name, header.read_bytes())
+        files.append(str(inc / header.name))
+    atomic_write_text(lib / "BUILD", f"{libraries.describe()}\nsource: {libraries.source}\n")
+    files.append(str(lib / "BUILD"))
     return files

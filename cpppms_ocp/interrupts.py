@@ -31,8 +31,14 @@ import time
 
 __all__ = ["announce", "call", "check", "clear", "deadline", "install", "interrupted"]
 
-_state = {"tripped": False, "grace": None, "timer": None, "message": "", "announced": False,
-          "first": None}
+_state = {
+    "tripped": False,
+    "grace": None,
+    "timer": None,
+    "message": "",
+    "announced": False,
+    "first": None,
+}
 
 #: seconds an interrupt may be deferred out of CasADi's argument conversion: after
 #: that it is raised wherever it lands (the wrappers and the CLI turn the conversion

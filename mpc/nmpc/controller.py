@@ -426,4 +426,8 @@ class NMPCController:
     def describe(self) -> dict[str, Any]:
         """Options (for logs and reports)."""
         o = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.options.to_dict().items()}
-        return {"controller": "nmpc", **o}
+        out = {"controller": "nmpc", **o}
+        native = getattr(self, "native", None)
+        if native is not None:  # which HPIPM/BLASFEO the C step links
+            out["qp_libraries"] = native.libraries.describe()
+        return out

@@ -26,10 +26,11 @@
     C, timing; ``make`` builds them with
     ``gcc -std=c99 -O2 -Wall -Wextra -Werror`` against HPIPM and BLASFEO.
 ``lib/``, ``include/``
-    The HPIPM and BLASFEO that CasADi ships, copied into the package
-    (:func:`cpppms_ocp.codegen.bundle_hpipm`): the package builds and runs wherever
-    it is copied (rpath ``$ORIGIN/lib``); ``make HPIPM_DIR=/path`` links another
-    build.
+    The HPIPM and BLASFEO the package links, copied into it
+    (:func:`cpppms_ocp.codegen.bundle_hpipm`; the optimised build when it is set up
+    and the CPU has what it needs, else CasADi's; ``lib/BUILD`` names it): the
+    package builds and runs wherever it is copied (rpath ``$ORIGIN/lib``);
+    ``make HPIPM_DIR=/path`` links another build.
 ``template_context.json``
     The template and the context of every rendered file (templates in
     ``mpc/nmpc/templates/``).
@@ -54,6 +55,7 @@ from cpppms_ocp.codegen import (
 from cpppms_ocp.errors import OptionError
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
+from cpppms_ocp.qplibs import qp_libraries as select_qp_libraries
 from cpppms_ocp.references import make_reference
 from cpppms_ocp.results import Layout
 
@@ -80,6 +82,7 @@ def export_nmpc(
     prefix: str | None = None,
     dt: float = 1e-3,
     reference=None,
+    qp_libraries: str | None = None,
 ) -> list[str]:
     """Write the C package of the NMPC's RTI into ``out``.
 
@@ -102,6 +105,11 @@ def export_nmpc(
     reference : Reference, optional
         The reference the package generates (its demo's); default the eq. 54
         circle.
+    qp_libraries : {"auto", "generic", "optimised"}, optional
+        The HPIPM/BLASFEO build copied into the package
+        (:func:`cpppms_ocp.qplibs.qp_libraries`; default ``$CPPPMS_QP_LIBRARIES``,
+        else ``auto``: the optimised build when it is set up and the CPU has what it
+        needs).
 
     Returns
     -------
@@ -112,6 +120,7 @@ def export_nmpc(
     for key, fixed in (("mode", "rti"), ("qp_solver", "hpipm")):
         if options.get(key, fixed) != fixed:
             raise OptionError(f"the NMPC C export needs {key} = {fixed!r}, got {options[key]!r}")
+    libraries = select_qp_libraries(qp_libraries)
     model = model or CpppmsModel()
     name = prefix or "cpppms_nmpc"
     ctrl = NMPCController(
@@ -166,6 +175,7 @@ def export_nmpc(
         f_min=p.f_min,
         f_max=p.f_max,
         functions=pkg.function_context(["plan_filter", "tensions_fn", "winch_angles_fn"]),
+        qp_build=libraries.describe(),
     )
     row = Layout([("theta0", 5), ("x", 9), ("ref", 8 * (ocp.N + 1))])
     harness = pkg.context(
@@ -184,7 +194,7 @@ def export_nmpc(
                 ("demo", "demo"), ("bench", "bench"))  # fmt: skip
     objects = (f"{name}_rti", f"{name}_ekf", f"{name}_plant")
     files = {
-        **rti_files(pkg, ocp, o, (f"{name}_casadi.h",)),
+        **rti_files(pkg, ocp, o, (f"{name}_casadi.h",), libraries),
         f"{name}.h": TemplateFile(TEMPLATES / "nmpc.h.in", api),
         f"{name}.c": TemplateFile(TEMPLATES / "nmpc.c.in", api),
         **ekf_files(pkg, ekf, o.disturbance_filter),
@@ -201,4 +211,4 @@ def export_nmpc(
         ),
         "README.md": TemplateFile(TEMPLATES / "nmpc_README.md.in", api),
     }
-    return pkg.write(out, files) + bundle_hpipm(out)
+    return pkg.write(out, files) + bundle_hpipm(out, libraries)

@@ -33,6 +33,7 @@ import numpy as np
 
 from cpppms_ocp.codegen import CPackage, TemplateFile, hpipm_link_args, layout_context
 from cpppms_ocp.compiled import compile_sources
+from cpppms_ocp.qplibs import qp_libraries
 
 from .ocp import REPORT, NMPCOcp
 from .options import NMPCOptions
@@ -65,8 +66,9 @@ def _bounds(ocp: NMPCOcp) -> dict[str, np.ndarray]:
 
 
 def rti_context(
-    pkg: CPackage, ocp: NMPCOcp, options: NMPCOptions, headers: tuple[str, ...]
-) -> dict:
+    pkg: CPackage, ocp: NMPCOcp, options: NMPCOptions, headers: tuple[str, ...],
+    libraries=None,
+) -> dict:  # fmt: skip
     """The context of ``rti.h.in`` and ``rti.c.in`` (``mpc/nmpc/templates/``).
 
     Parameters
@@ -80,13 +82,19 @@ def rti_context(
         The QP options (``qp_*``).
     headers : tuple of str
         The headers of the generated Functions.
+    libraries : QPLibraries, optional
+        The HPIPM/BLASFEO build (default the selected one): its condensing horizon
+        when ``options.qp_cond_horizon`` is None.
 
     Returns
     -------
     dict
     """
     N = ocp.N
-    cond = int(options.qp_cond_horizon)
+    cond = options.qp_cond_horizon
+    if cond is None:
+        cond = (libraries or qp_libraries()).cond_horizon
+    cond = int(cond)
     if cond >= N:
         cond = 0  # N blocks of one stage: the OCP itself
     fns = pkg.function_context(["stage", "terminal", "report"])
@@ -128,12 +136,12 @@ def rti_context(
 
 
 def rti_files(pkg: CPackage, ocp: NMPCOcp, options: NMPCOptions,
-              headers: tuple[str, ...]) -> dict[str, TemplateFile]:  # fmt: skip
+              headers: tuple[str, ...], libraries=None) -> dict[str, TemplateFile]:  # fmt: skip
     """``<prefix>_rti.h`` and ``<prefix>_rti.c``.
 
     Parameters
     ----------
-    pkg, ocp, options, headers
+    pkg, ocp, options, headers, libraries
         As for :func:`rti_context`.
 
     Returns
@@ -141,7 +149,7 @@ def rti_files(pkg: CPackage, ocp: NMPCOcp, options: NMPCOptions,
     dict
         File name to template and context.
     """
-    context = rti_context(pkg, ocp, options, headers)
+    context = rti_context(pkg, ocp, options, headers, libraries)
     return {
         f"{pkg.name}_rti.h": TemplateFile(TEMPLATES / "rti.h.in", context),
         f"{pkg.name}_rti.c": TemplateFile(TEMPLATES / "rti.c.in", context),
@@ -201,9 +209,14 @@ class NativeRTI:
                 files = pkg.generate(Path(tmp))
                 sources.update({Path(f).name: Path(f).read_text() for f in files})
         headers = tuple(f"{p.file}.h" for p in packages)
+        #: the HPIPM and BLASFEO the step links (:func:`cpppms_ocp.qplibs.qp_libraries`)
+        self.libraries = qp_libraries()
         every = CPackage(name, functions)  # the sizes of all three, for the step's arrays
-        sources.update(CPackage.render(rti_files(every, ocp, options, headers)))
-        self.library = compile_sources(name, sources, link=hpipm_link_args())
+        files = rti_files(every, ocp, options, headers, self.libraries)
+        #: the partial condensing horizon in use (0: none)
+        self.cond_horizon = int(files[f"{name}_rti.c"].context["cond"])
+        sources.update(CPackage.render(files))
+        self.library = compile_sources(name, sources, link=hpipm_link_args(self.libraries))
         so = ctypes.CDLL(str(self.library))
         dptr = ctypes.POINTER(ctypes.c_double)
         create, step = getattr(so, f"{name}_rti_create"), getattr(so, f"{name}_rti_step")

@@ -90,9 +90,11 @@ class NMPCOptions:
         HPIPM's IPM mode.
     qp_warm_start : bool
         Start HPIPM's IPM from the last QP's solution (the C step; default cold).
-    qp_cond_horizon : int
+    qp_cond_horizon : int or None
         Partial condensing of the C step's QP to this many stages (HPIPM's
-        ``part_cond``); 0 (default) or >= N: none.
+        ``part_cond``); 0 or >= N: none; ``None`` (default): the measured best of
+        the HPIPM/BLASFEO build the step links
+        (:attr:`cpppms_ocp.qplibs.QPLibraries.cond_horizon`).
     initial_guess : {"reference", "state"}
         The first plan: along the reference with the allocation's winch angles, or
         the measured state held over the horizon (what the C export does).
@@ -153,7 +155,7 @@ class NMPCOptions:
     qp_tol_comp: float = option(1e-6, gt=0.0)
     qp_mode: str = option("speed", kind="choice", choices=QP_MODES)
     qp_warm_start: bool = option(False, kind="bool")
-    qp_cond_horizon: int = option(0, kind="int", ge=0)
+    qp_cond_horizon: int | None = option(None, kind="int", ge=0, none_ok=True)
     initial_guess: str = option("reference", kind="choice", choices=("reference", "state"))
     inner: str = option("plan", kind="choice", choices=INNER_LOOPS)
     offset_free: bool = option(False, kind="bool")

@@ -1,0 +1,210 @@
+"""The optimised HPIPM/BLASFEO beside CasADi's (cpppms_ocp.qplibs, docs/qp-libraries.md):
+soname renaming, selection, both load orders in one process, the exported package."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from cpppms_ocp import qplibs
+from cpppms_ocp.errors import CpppmsError, OptionError
+
+CASADI = Path(ca.__file__).resolve().parent
+
+
+def test_sonames_are_renamed_in_place_and_the_copy_loads(tmp_path):
+    """The rewrite agrees with binutils' readelf, keeps the file's size, and the
+    renamed copy loads beside the original (two sonames, two libraries)."""
+    import ctypes
+
+    lib = tmp_path / "libx.so"
+    shutil.copy(CASADI / "libhpipm.so", lib)
+    before = qplibs.sonames(lib)
+    assert before["soname"] == ["libhpipm.so"] and "libblasfeo.so.0" in before["needed"]
+    size = lib.stat().st_size
+    n = qplibs.rename_sonames(
+        lib, {"libhpipm.so": "libcphpm.so", "libblasfeo.so.0": "libcpblasf.so.0"}
+    )
+    assert n == 2 and lib.stat().st_size == size
+    after = qplibs.sonames(lib)
+    assert after["soname"] == ["libcphpm.so"] and "libcpblasf.so.0" in after["needed"]
+    if shutil.which("readelf"):
+        out = subprocess.run(["readelf", "-d", str(lib)], capture_output=True, text=True).stdout
+        assert "Library soname: [libcphpm.so]" in out and "[libcpblasf.so.0]" in out
+    shutil.copy(CASADI / "libblasfeo.so.0", tmp_path / "libcpblas.so.0")
+    qplibs.rename_sonames(tmp_path / "libcpblas.so.0", {"libblasfeo.so.0": "libcpblasf.so.0"})
+    ctypes.CDLL(str(tmp_path / "libcpblas.so.0"), mode=ctypes.RTLD_GLOBAL)
+    assert hasattr(ctypes.CDLL(str(lib)), "d_ocp_qp_ipm_solve")
+    with pytest.raises(ValueError, match="must have the length"):
+        qplibs.rename_sonames(lib, {"libcphpm.so": "libfoo.so"})
+    with pytest.raises(CpppmsError, match="not a 64-bit"):
+        qplibs.sonames(CASADI / "include" / "hpipm_d_ocp_qp.h")
+
+
+def test_the_selection_says_why(tmp_path, monkeypatch):
+    monkeypatch.setenv("CPPPMS_CACHE", str(tmp_path))
+    qplibs.qp_libraries.cache_clear()
+    try:
+        monkeypatch.setenv(qplibs.ENV, "fast")
+        with pytest.raises(OptionError, match="'fast' is not one of: auto, generic, optimised"):
+            qplibs.qp_libraries()
+        monkeypatch.delenv(qplibs.ENV)
+        libs = qplibs.qp_libraries()  # nothing installed in this cache
+        assert libs.kind == "generic" and libs.target == "GENERIC"
+        assert "not installed" in libs.reason and libs.package_dir is None
+        with pytest.raises(CpppmsError, match="optimised, but the optimised libraries are not"):
+            qplibs.qp_libraries("optimised")
+        # a record whose build needs a feature this CPU lacks: CasADi's, with the reason
+        root = qplibs._root(tmp_path)
+        root.mkdir(parents=True)
+        (root / "record.json").write_text(json.dumps(
+            {"wheel": "w.whl", "version": "0", "sha256": "0" * 64, "target": "X64_TEST",
+             "needs": ["AVX2", "NOSUCHFEATURE"]}))  # fmt: skip
+        qplibs.qp_libraries.cache_clear()  # the selection is made once per process
+        libs = qplibs.qp_libraries()
+        assert libs.kind == "generic"
+        assert "lacks NOSUCHFEATURE, which the X64_TEST build needs" in libs.reason
+        with pytest.raises(CpppmsError, match="lacks NOSUCHFEATURE"):
+            qplibs.qp_libraries("optimised")
+        assert qplibs.qp_libraries("generic").reason == f"forced by {qplibs.ENV}=generic"
+    finally:
+        qplibs.qp_libraries.cache_clear()
+
+
+@pytest.fixture(scope="module")
+def optimised():
+    """The optimised build, set up in the project's cache (downloaded once)."""
+    if sys.platform != "linux":
+        pytest.skip("the optimised build is set up on Linux only")
+    if qplibs.installed() is None:
+        try:
+            qplibs.install()
+        except CpppmsError as exc:  # no registry on this machine
+            if "pip download" in str(exc):
+                pytest.skip(str(exc))
+            raise
+    qplibs.qp_libraries.cache_clear()
+    libs = qplibs.qp_libraries()
+    if libs.kind != "optimised":
+        pytest.skip(libs.reason)
+    return libs
+
+
+def test_install_records_the_build(optimised):
+    record = qplibs.installed()
+    assert record["target"] == optimised.target == "X64_INTEL_HASWELL"
+    assert record["needs"] == ["AVX2", "FMA"] and "BSD-2-Clause" in record["licence"]
+    for old, new in qplibs.RENAMED.items():
+        names = qplibs.sonames(optimised.link_dir / new)
+        assert names["soname"] == [new] and not set(names["needed"]) & set(qplibs.RENAMED)
+        assert qplibs.sonames(optimised.package_dir / "lib" / old)["soname"] == [old]
+    assert "optimised HPIPM/BLASFEO (X64_INTEL_HASWELL)" in optimised.describe()
+
+
+RUN = textwrap.dedent(
+    """
+    import json, sys
+    import casadi as ca
+    import numpy as np
+
+    def conic():  # the NMPC's QP through CasADi's HPIPM plugin (CasADi's libhpipm.so)
+        from cpppms_ocp import CpppmsModel
+        from cpppms_ocp.references import make_reference
+        from mpc import simulate
+        from mpc.nmpc import NMPCController
+
+        model = CpppmsModel()
+        ctrl = NMPCController(model, horizon=10, inner="none", qp_solver="hpipm",
+                              generated_step=False, compile=False)
+        assert ctrl.native is None
+        res = simulate(model, ctrl, make_reference("circle"), 0.05, 1e-3, uncertainty="none")
+        return np.asarray(res.U).tolist()
+
+    def nmpc():  # the RTI step in C on the selected build, 30 samples of eq. 54
+        from cpppms_ocp import CpppmsModel
+        from cpppms_ocp.references import make_reference
+        from mpc import simulate
+        from mpc.nmpc import NMPCController
+
+        model = CpppmsModel()
+        ctrl = NMPCController(model, horizon=10, inner="none", qp_cond_horizon=int(sys.argv[2]))
+        plans = []
+        run = ctrl.native.run
+        def record():
+            code = run()
+            plans.append(ctrl.native.w.tolist())
+            return code
+        ctrl.native.run = record
+        simulate(model, ctrl, make_reference("circle"), 0.3, 1e-3, uncertainty="none")
+        return ctrl.native.libraries.kind, plans
+
+    first = sys.argv[1]
+    x = conic() if first == "casadi" else None
+    kind, plans = nmpc()
+    x = x if x is not None else conic()
+    print(json.dumps({"kind": kind, "plans": plans, "x": x}))
+    """
+)
+
+
+def _run(first, cond, kind):
+    env = {**os.environ, qplibs.ENV: kind}
+    proc = subprocess.run([sys.executable, "-c", RUN, first, str(cond)], env=env,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cond", [0, 5])
+def test_one_process_any_load_order(optimised, cond):
+    """CasADi's HPIPM plugin (the NMPC's QP through ca.conic) and the step on the
+    optimised build in one process, in both load orders: no crash; the plugin's
+    closed loop is the same in every run; the step's plans are bitwise the same in
+    both orders; against the generic build's (forced off by the variable), every
+    applied input and the state it leads to agree to 1e-9 and every entry of every
+    plan to 1e-8 (the last stage's inputs of the cold first QP differ most: 2e-9 to
+    4e-9; HPIPM's tolerances are 1e-5 to 1e-7)."""
+    generic = _run("casadi", cond, "generic")
+    assert generic["kind"] == "generic"
+    runs = []
+    for first in ("casadi", "step"):
+        got = _run(first, cond, "optimised")
+        assert got["kind"] == "optimised"
+        assert np.abs(np.subtract(got["x"], generic["x"])).max() < 1e-12
+        a, b = np.array(got["plans"]), np.array(generic["plans"])
+        assert a.shape == b.shape and a.shape[0] >= 30
+        nx, nu = 14, 7  # a stage: the state, then the inputs and the slack
+        assert np.abs(a - b)[:, nx : 2 * nx + nu].max() < 1e-9, first
+        assert np.abs(a - b).max() < 1e-8, (first, np.abs(a - b).max())
+        runs.append(a)
+    assert np.array_equal(runs[0], runs[1])
+
+
+@pytest.mark.slow
+def test_the_package_on_the_optimised_build_builds_anywhere(optimised, tmp_path):
+    """Exported with the optimised build for each condensing code path, copied
+    elsewhere: builds with -Werror and runs its demo; lib/BUILD names the build."""
+    from mpc.nmpc.export import export_nmpc
+
+    for cond in (0, 5):
+        out = tmp_path / f"pkg{cond}"
+        export_nmpc(out, options={"horizon": 10, "qp_cond_horizon": cond},
+                    qp_libraries="optimised")  # fmt: skip
+        moved = tmp_path / "elsewhere" / f"pkg{cond}"
+        shutil.copytree(out, moved)
+        shutil.rmtree(out)
+        assert "X64_INTEL_HASWELL" in (moved / "lib" / "BUILD").read_text()
+        assert qplibs.sonames(moved / "lib" / "libhpipm.so")["soname"] == ["libhpipm.so"]
+        make = subprocess.run(["make", "-j2", "-C", str(moved)], capture_output=True, text=True)
+        assert make.returncode == 0, make.stderr[-3000:]
+        assert "-Werror" in (moved / "Makefile").read_text()
+        demo = subprocess.run([str(moved / "demo")], capture_output=True, text=True, timeout=300)
+        assert demo.returncode == 0 and "QPs not optimal 0" in demo.stdout, demo.stdout[-500:]
