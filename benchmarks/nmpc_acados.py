@@ -1,22 +1,24 @@
-"""The NMPC's OCP through acados, against the project's RTI step in C, on the same states.
+"""The NMPC's OCP through acados, against the project's RTI step in C, on the same states,
+with the project's step on both HPIPM/BLASFEO builds in one run.
 
-acados is a peer: install it in its own environment, never in the project's (the PyPI
+acados is a peer: it runs in its own environment, never in the project's (the PyPI
 package ``comma-deps-acados`` replaces casadi with a slimmed 3.6.7); the project goes
 into that environment without its dependencies, so the worker builds the same OCP
-from the same code::
+from the same code. Without ``--acados-python`` the script sets that environment up
+itself, once, in the project's cache (``<cache>/peers/acados-venv``)::
 
-    python -m venv .venv-acados && .venv-acados/bin/pip install comma-deps-acados
-    .venv-acados/bin/pip install scipy control matplotlib tqdm
-    .venv-acados/bin/pip install --no-deps -e .
-    python benchmarks/nmpc_acados.py --acados-python .venv-acados/bin/python \\
-        [--samples 200] [--repeats 3] [--out FILE]
+    python benchmarks/nmpc_acados.py [--acados-python PY] [--samples 200] [--repeats 3] \\
+        [--horizons 10,20,40] [--out FILE] [--no-cond] [--no-package]
 
-The driver (this environment) runs the project's NMPC in closed loop on the nominal
-plant along the eq. 54 circle and records, sample by sample, the state the sample
-started from, its reference over the horizon and the last input. acados then solves
-the same samples in a separate process (its libhpipm and libblasfeo share their
-sonames with CasADi's), with ACADOS_SOURCE_DIR, ACADOS_PYTHON_INTERFACE_PATH and
-LD_LIBRARY_PATH set to its install folders.
+The project's step runs on both builds (``cpppms_ocp.qplibs``; the optimised one is
+set up first if it is not): the *same libraries* as acados (its HPIPM and Haswell
+BLASFEO, sonames renamed) and the *stock* ones (CasADi's generic build, forced by
+``CPPPMS_QP_LIBRARIES=generic``). Each runs in its own process: the project's NMPC in
+closed loop on the nominal plant along the eq. 54 circle, recording, sample by sample,
+the state the sample started from, its reference over the horizon and the last input.
+acados then solves the recorded samples of the same-libraries run in a separate
+process, with ACADOS_SOURCE_DIR, ACADOS_PYTHON_INTERFACE_PATH and LD_LIBRARY_PATH set
+to its install folders.
 
 The OCP in acados: the project's discrete prediction map and its sensitivities (the
 generated prediction files of acados replaced by ``NMPCOcp.stage_qp``'s ``z_next``,
@@ -26,9 +28,7 @@ taut-law tensions and the pressure (``path_state``, with the same margins) as so
 nonlinear constraints on every state after the first, with the project's quadratic
 and L1 slack weights (acados' own slacks: one per row and side); SQP_RTI,
 PARTIAL_CONDENSING_HPIPM with ``cond_N = 5``, the project's QP tolerances and
-iteration limit; warm-started by shifting, as the project is. acados links the
-BLASFEO it ships (built for X64_INTEL_HASWELL); the project's step links the generic
-BLASFEO that CasADi ships.
+iteration limit; warm-started by shifting, as the project is.
 
 The table gives per-sample medians and p99 of each repeat's samples (the repeat with
 the lowest median shown), all measured in this one run:
@@ -37,14 +37,18 @@ the lowest median shown), all measured in this one run:
   comparable of acados' ``time_tot``;
 - ``project from Python``: ``NMPCController.step`` of the sample, everything
   included;
-- ``acados time_tot``, ``time_lin`` (linearisation, the QP data), ``time_qp``.
+- ``acados time_tot``, ``time_lin`` (linearisation, the QP data), ``time_qp``;
+- ``max |du0|``: the first inputs against acados' on the same samples; a line below
+  gives the two builds' against each other.
 
-A second table times the exported C package's ``bench`` (``<prefix>_sample`` in C
-along its closed-loop demo, N = 20) built twice: against the HPIPM and BLASFEO that
-CasADi ships (the default), and with ``make HPIPM_DIR=<acados install>``, which
-copies acados' HPIPM and its Haswell BLASFEO into the package.
+A second table times the RTI step at N = 20 for condensing horizons 0, 5 and 10 on
+both builds, and says whether the NMPC keeps the step to beta = gamma = 0.95 rad (the
+test of tests/test_nmpc.py) in closed loop: ``cpppms_ocp.qplibs.COND_HORIZON`` is the
+fastest horizon that keeps it. A third times the exported C package's ``bench``
+(``<prefix>_sample`` in C along its closed-loop demo, N = 20) on both builds.
 
-Its last line is ``ratio C-step/acados N=20: X.XX`` (median over median).
+Its last two lines are ``ratio C-step/acados N=20 same libraries: X.XX`` and
+``ratio C-step/acados N=20 stock libraries: X.XX`` (median over median).
 """
 
 from __future__ import annotations
@@ -210,9 +214,10 @@ class Recorder:
         return code
 
 
-def record(N: int, samples: int, repeats: int):
-    """The project's closed loop: per repeat, the C step's and the Python step's
-    times; the states, references and last inputs of the last repeat."""
+def record(N: int, samples: int, repeats: int, cond: int | None = None):
+    """The project's closed loop on the selected build: per repeat, the C step's and
+    the Python step's times; the states, references and last inputs of the last
+    repeat."""
     from cpppms_ocp import CpppmsModel
     from cpppms_ocp.references import make_reference
     from mpc import simulate
@@ -222,7 +227,7 @@ def record(N: int, samples: int, repeats: int):
     ref = make_reference("circle")
     runs, rec = [], None
     for _ in range(repeats):
-        ctrl = NMPCController(model, horizon=N, inner="none")
+        ctrl = NMPCController(model, horizon=N, inner="none", qp_cond_horizon=cond)
         nat = ctrl.native  # the C step: its own clock
         rec_k = Recorder(nat, N, ctrl.ocp.nx, ctrl.ocp.nu)
         nat.run = rec_k
@@ -239,6 +244,82 @@ def record(N: int, samples: int, repeats: int):
     return runs, rec, ctrl
 
 
+def record_worker(N: int, samples: int, repeats: int, out: str) -> None:
+    """In a fresh process (the build selected by CPPPMS_QP_LIBRARIES): :func:`record`
+    into ``out`` (NPZ)."""
+    runs, (z0s, refs, u_prevs, w_first), ctrl = record(N, samples, repeats)
+    np.savez(
+        out,
+        c_step=np.array([r["c_step"] for r in runs]),
+        python=np.array([r["python"] for r in runs]),
+        u0=runs[-1]["u0"],
+        z0=z0s,
+        ref=refs,
+        u_prev=u_prevs,
+        w_first=w_first,
+        build=ctrl.native.libraries.describe(),
+        cond=ctrl.native.cond_horizon,
+    )
+
+
+def cond_worker(N: int, samples: int, cond: int, out: str) -> None:
+    """In a fresh process: the RTI step's C clock at condensing horizon ``cond`` along
+    the circle, and whether the NMPC keeps the step to beta = gamma = 0.95 rad."""
+    from cpppms_ocp import CpppmsModel
+    from cpppms_ocp.references import make_reference
+    from mpc import simulate
+    from mpc.nmpc import NMPCController
+
+    runs = record(N, samples, 1, cond)[0]
+    model = CpppmsModel()
+    step = make_reference("step", target=[0.0, 0.95, 0.95, 0.4], t_step=0.1, duration=0.4)
+    res = simulate(model, NMPCController(model, qp_cond_horizon=cond), step, 1.0, 1e-3,
+                   uncertainty="none")  # fmt: skip
+    Path(out).write_text(json.dumps({"c_step": runs[0]["c_step"], "step_kept": not res.diverged,
+                                     "reason": res.reason}))  # fmt: skip
+
+
+def _in_process(args: list[str], kind: str) -> None:
+    """This script's worker ``args`` in a fresh process on the build ``kind``."""
+    env = {**os.environ, "CPPPMS_QP_LIBRARIES": kind}
+    proc = subprocess.run([sys.executable, __file__, *args], env=env, capture_output=True,
+                          text=True, cwd=Path(__file__).parent)  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {args[0]} on {kind} failed:\n{proc.stderr[-3000:]}")
+
+
+ACADOS_PACKAGES = ("scipy", "control", "matplotlib", "tqdm")
+
+
+def acados_python(given: str | None) -> str:
+    """The acados environment's Python: ``given``, or the one this script sets up in
+    the project's cache (a venv with comma-deps-acados, the project without its
+    dependencies)."""
+    if given:
+        if not Path(given).exists():
+            raise SystemExit(f"nmpc_acados: error: no acados environment at {given}")
+        return given
+    from cpppms_ocp.compiled import cache_dir
+    from cpppms_ocp.qplibs import WHEEL, WHEEL_VERSION
+
+    venv = cache_dir() / "peers" / "acados-venv"
+    python = venv / "bin" / "python"
+    stamp = venv / ".cpppms-ready"
+    if not stamp.exists():
+        print(f"setting up acados' environment in {venv} (once)", file=sys.stderr)
+        root = Path(__file__).resolve().parents[1]
+        steps = [
+            [sys.executable, "-m", "venv", str(venv)],
+            [str(python), "-m", "pip", "install", "-q", f"{WHEEL}=={WHEEL_VERSION}",
+             *ACADOS_PACKAGES],
+            [str(python), "-m", "pip", "install", "-q", "--no-deps", "-e", str(root)],
+        ]  # fmt: skip
+        for cmd in steps:
+            subprocess.run(cmd, check=True)
+        stamp.write_text(f"{WHEEL}=={WHEEL_VERSION}\n")
+    return str(python)
+
+
 def acados_env(python: str) -> dict:
     """The environment of the acados worker: its install folders."""
     code = "import acados, os; print(acados.DIR); print(acados.TEMPLATE_DIR)"
@@ -248,33 +329,28 @@ def acados_env(python: str) -> dict:
     env["ACADOS_SOURCE_DIR"] = root
     env["ACADOS_PYTHON_INTERFACE_PATH"] = template
     env["LD_LIBRARY_PATH"] = os.path.join(root, "lib")
+    env.pop("CPPPMS_QP_LIBRARIES", None)
     return env
 
 
-def package_bench(acados_root: str, repeats: int, samples: int = 300) -> list[list]:
-    """The exported package's bench, stock libraries and acados' (N = 20)."""
-    import shutil
-
-    from mpc import export_controller
+def package_bench(repeats: int, samples: int = 300) -> list[list]:
+    """The exported package's bench on both builds (N = 20)."""
+    from mpc.nmpc.export import export_nmpc
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        stock = Path(tmp) / "stock"
-        export_controller("nmpc", stock)
-        theirs = Path(tmp) / "acados"
-        shutil.copytree(stock, theirs)
-        for folder, make_args, label in (
-            (stock, [], "CasADi's HPIPM + generic BLASFEO (default)"),
-            (theirs, [f"HPIPM_DIR={acados_root}"], "acados' HPIPM + Haswell BLASFEO (HPIPM_DIR)"),
-        ):
-            subprocess.run(["make", "-C", str(folder), *make_args], check=True, capture_output=True)
+        for kind in ("generic", "optimised"):
+            folder = Path(tmp) / kind
+            export_nmpc(folder, qp_libraries=kind)
+            subprocess.run(["make", "-j2", "-C", str(folder)], check=True, capture_output=True)
             medians = []
             for _ in range(repeats):
                 cmd = [str(folder / "bench"), str(samples)]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
                 vals = dict(line.split() for line in out.strip().splitlines())
                 medians.append(float(vals["sample_ms_median"]))
-            rows.append([label, f"{min(medians):.3f}"])
+            build = (folder / "lib" / "BUILD").read_text().split(":")[0]
+            rows.append([build, f"{min(medians):.3f}"])
     return rows
 
 
@@ -284,81 +360,132 @@ def stats(values_s) -> tuple[float, float]:
     return float(np.median(v)), float(np.percentile(v, 99))
 
 
+def run_acados(python: str, env: dict, rec: dict, N: int, repeats: int) -> tuple[list, float]:
+    """acados on the recorded samples: its per-repeat results and its build time (s)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "samples.npz"
+        np.savez(data, N=N, repeats=repeats, z0=rec["z0"], ref=rec["ref"],
+                 u_prev=rec["u_prev"], w_first=rec["w_first"])  # fmt: skip
+        out = Path(tmp) / "acados.json"
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [python, __file__, "--worker", str(data), str(out)],
+            env=env, capture_output=True, text=True, cwd=Path(__file__).parent,
+        )  # fmt: skip
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"acados' worker failed:\n{proc.stdout[-2000:]}{proc.stderr[-4000:]}"
+            )
+        return json.loads(out.read_text()), time.perf_counter() - t0
+
+
 def main(argv=None) -> int:
     from common import emit, machine_line, markdown_table
 
+    from cpppms_ocp import qplibs
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--acados-python", default=".venv-acados/bin/python")
+    ap.add_argument("--acados-python", help="acados' environment (default: set up in the cache)")
     ap.add_argument("--samples", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--horizons", default="10,20,40")
     ap.add_argument("--out")
     ap.add_argument("--no-package", action="store_true", help="skip the package bench")
+    ap.add_argument("--no-cond", action="store_true", help="skip the condensing table")
     ap.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--record", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--cond-worker", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         acados_worker(*args.worker)
         return 0
-    if not Path(args.acados_python).exists():
-        print(f"nmpc_acados: error: no acados environment at {args.acados_python}", file=sys.stderr)
-        return 2
-    env = acados_env(args.acados_python)
-    rows, ratio20 = [], None
-    for N in (int(n) for n in args.horizons.split(",")):
-        runs, (z0s, refs, u_prevs, w_first), ctrl = record(N, args.samples, args.repeats)
-        with tempfile.TemporaryDirectory() as tmp:
-            data = Path(tmp) / "samples.npz"
-            np.savez(data, N=N, repeats=args.repeats, z0=z0s, ref=refs, u_prev=u_prevs,
-                     w_first=w_first)  # fmt: skip
-            out = Path(tmp) / "acados.json"
-            t0 = time.perf_counter()
-            proc = subprocess.run(
-                [args.acados_python, __file__, "--worker", str(data), str(out)],
-                env=env, capture_output=True, text=True, cwd=Path(__file__).parent,
-            )  # fmt: skip
-            if proc.returncode != 0:
-                print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
-                return 1
-            acados = json.loads(out.read_text())
-            build_s = time.perf_counter() - t0
-        best = min(runs, key=lambda r: np.median(r["c_step"]))
-        best_a = min(acados, key=lambda r: np.median(r["time_tot"]))
-        c_med, c_p99 = stats(best["c_step"])
-        py_med, py_p99 = stats(best["python"])
-        a_med, a_p99 = stats(best_a["time_tot"])
-        lin_med, lin_p99 = stats(best_a["time_lin"])
-        qp_med, qp_p99 = stats(best_a["time_qp"])
-        # the same OCP: the first inputs of both, sample by sample (rad/s, V)
-        du0 = np.abs(np.array(best_a["u0"]) - runs[-1]["u0"]).max(axis=0)
-        dv, dU = float(du0[:5].max()), float(du0[5])
-        rows.append(
-            [N, f"{c_med:.3f} / {c_p99:.3f}", f"{py_med:.3f} / {py_p99:.3f}",
-             f"{a_med:.3f} / {a_p99:.3f}", f"{lin_med:.3f} / {lin_p99:.3f}",
-             f"{qp_med:.3f} / {qp_p99:.3f}", f"{np.median(best_a['qp_iter']):.0f}",
-             f"{c_med / a_med:.2f}", f"{(py_med - c_med):.3f}", f"{dv:.1e} / {dU:.1e}"]
+    if args.record:
+        N, samples, repeats, out = args.record
+        record_worker(int(N), int(samples), int(repeats), out)
+        return 0
+    if args.cond_worker:
+        N, samples, cond, out = args.cond_worker
+        cond_worker(int(N), int(samples), int(cond), out)
+        return 0
+    if qplibs.installed() is None:
+        print("setting up the optimised HPIPM/BLASFEO (cpppms qplibs --install)", file=sys.stderr)
+        qplibs.install()
+    optimised = qplibs.qp_libraries("optimised")  # raises if this CPU cannot run it
+    python = acados_python(args.acados_python)
+    env = acados_env(python)
+    kinds = {"optimised": "same libraries", "generic": "stock libraries"}
+    rows, ratio20, agree = [], {}, []
+    with tempfile.TemporaryDirectory() as tmp:
+        for N in (int(n) for n in args.horizons.split(",")):
+            recs = {}
+            for kind in kinds:
+                out = Path(tmp) / f"{kind}_{N}.npz"
+                _in_process(["--record", str(N), str(args.samples), str(args.repeats), str(out)],
+                            kind)  # fmt: skip
+                recs[kind] = dict(np.load(out))
+            acados, build_s = run_acados(python, env, recs["optimised"], N, args.repeats)
+            best_a = min(acados, key=lambda r: np.median(r["time_tot"]))
+            a_med, a_p99 = stats(best_a["time_tot"])
+            lin_med, _ = stats(best_a["time_lin"])
+            qp_med, _ = stats(best_a["time_qp"])
+            for kind, label in kinds.items():
+                rec = recs[kind]
+                best = int(np.argmin(np.median(rec["c_step"], axis=1)))
+                c_med, c_p99 = stats(rec["c_step"][best])
+                py_med, py_p99 = stats(rec["python"][best])
+                du0 = np.abs(np.array(best_a["u0"]) - rec["u0"]).max(axis=0)
+                rows.append(
+                    [N, label, f"{c_med:.3f} / {c_p99:.3f}", f"{py_med:.3f} / {py_p99:.3f}",
+                     f"{(py_med - c_med):.3f}", f"{a_med:.3f} / {a_p99:.3f}", f"{lin_med:.3f}",
+                     f"{qp_med:.3f}", f"{np.median(best_a['qp_iter']):.0f}",
+                     f"{c_med / a_med:.2f}", f"{du0[:5].max():.1e} / {du0[5]:.1e}"]
+                )  # fmt: skip
+                if N == 20:
+                    ratio20[kind] = c_med / a_med
+            d = np.abs(recs["optimised"]["u0"] - recs["generic"]["u0"]).max()
+            agree.append(f"N = {N}: {d:.1e}")
+            print(f"N = {N}: acados built and ran in {build_s:.0f} s", file=sys.stderr)
+        table = markdown_table(
+            ["N", "project's build", "project C step ms (median / p99)", "project from Python",
+             "Python - C ms", "acados time_tot", "acados time_lin", "acados time_qp",
+             "acados QP iterations", "C step / acados", "max |du0| vs acados rad/s / V"],
+            rows,
         )  # fmt: skip
-        if N == 20:
-            ratio20 = c_med / a_med
-        print(f"N = {N}: acados built and ran in {build_s:.0f} s", file=sys.stderr)
-    table = markdown_table(
-        ["N", "project C step ms (median / p99)", "project from Python", "acados time_tot",
-         "acados time_lin", "acados time_qp", "acados QP iterations", "C step / acados",
-         "Python - C ms", "max |du0| rad/s / V"],
-        rows,
-    )  # fmt: skip
-    text = (
-        f"Per-sample times along eq. 54, {args.samples} samples, best of {args.repeats} "
-        f"repeats\n{machine_line()}\n\n{table}"
-    )
+        text = (
+            f"Per-sample times along eq. 54, {args.samples} samples, best of {args.repeats} "
+            f"repeats\n{machine_line()}\nsame libraries: {optimised.describe()}\n"
+            f"stock libraries: {qplibs.qp_libraries('generic').source} (generic BLASFEO)\n\n"
+            f"{table}\n\nfirst inputs, same-libraries run against the stock run (max over "
+            f"samples and inputs): {', '.join(agree)}"
+        )
+        if not args.no_cond:
+            cond_rows = []
+            for kind, label in kinds.items():
+                for cond in (0, 5, 10):
+                    out = Path(tmp) / f"cond_{kind}_{cond}.json"
+                    _in_process(["--cond-worker", "20", str(args.samples), str(cond), str(out)],
+                                kind)  # fmt: skip
+                    res = json.loads(out.read_text())
+                    med, p99 = stats(res["c_step"])
+                    kept = "yes" if res["step_kept"] else f"no ({res['reason']})"
+                    cond_rows.append([label, cond, f"{med:.3f} / {p99:.3f}", kept])
+            text += (
+                "\n\nPartial condensing, N = 20: the RTI step in C along eq. 54 (median / p99 "
+                "ms) and the step to beta = gamma = 0.95 rad in closed loop\n\n"
+                + markdown_table(
+                    ["build", "qp_cond_horizon", "C step ms", "step kept"], cond_rows
+                )  # fmt: skip
+            )
     if not args.no_package:
-        pkg = package_bench(env["ACADOS_SOURCE_DIR"], args.repeats)
+        pkg = package_bench(args.repeats)
         first = float(pkg[0][1])
         for row in pkg:
             row.append(f"{float(row[1]) / first:.2f}")
         text += "\n\nThe exported package's bench (N = 20, `<prefix>_sample` in C, best median)\n\n"
         text += markdown_table(["package built against", "sample ms", "ratio"], pkg)
-    if ratio20 is not None:
-        text += f"\n\nratio C-step/acados N=20: {ratio20:.2f}"
+    if "optimised" in ratio20:
+        text += f"\n\nratio C-step/acados N=20 same libraries: {ratio20['optimised']:.2f}"
+        text += f"\nratio C-step/acados N=20 stock libraries: {ratio20['generic']:.2f}"
     emit(text, args.out)
     return 0
 

@@ -170,3 +170,59 @@ def test_bad_options_raise(model):
         NMPCController(model, pressure_margin=-1)
     with pytest.raises(OptionError, match=r"max_iter = 0 must be an integer >= 1"):
         NMPCController(model, mode="ipopt", max_iter=0)
+
+
+def test_stage_sensitivities_are_the_w_method_of_the_docs(model):
+    """The stage's (z_next, A, B) (structured solve, repeated squaring) against the
+    documented W-method computed densely with numpy from the model's own Jacobian,
+    at seeded random states: equal to 1e-10; the winch angles' rows against central
+    finite differences of z_next (there the frozen J is exact)."""
+    import casadi as ca
+
+    from mpc.nmpc.ocp import DISTURBANCE, NMPCOcp
+    from mpc.nmpc.options import NMPCOptions
+
+    ocp = NMPCOcp(model, NMPCOptions(horizon=5))
+    nx, nu, n = ocp.nx, ocp.nu, ocp.options.substeps
+    hs = ocp.dt / n
+    z, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+    Dz = ca.DM(ocp.scale)
+    xa = Dz * z
+    d0 = ca.DM.zeros(DISTURBANCE.size)
+    F = ca.vertcat(model.ode_disturbed(xa[:9], ca.vertcat(xa[9:], u[5]), d0), u[:5]) / Dz
+    FJ = ca.Function("FJ", [z, u], [F, ca.jacobian(F, z), ca.jacobian(F, u)])
+    zeros = (np.zeros(ocp.ns), np.zeros(ocp.nref), np.zeros(nu), 0.0)
+    rng = np.random.default_rng(27)
+    theta0 = np.array(model.winch_angles(model.home, np.zeros(4),
+                                         np.full(5, model.params.f_mean))).ravel()  # fmt: skip
+    for _ in range(3):
+        q = model.home + rng.normal(0, [0.1, 0.1, 0.1, 0.01])
+        z0 = np.r_[q, rng.normal(0, 0.2, 4), 1.0 + rng.normal(0, 0.05),
+                   theta0 + rng.normal(0, 0.01, 5)]  # fmt: skip
+        u0 = np.r_[rng.normal(0, 0.5, 5), rng.uniform(-2, 2)]
+        out = ocp.stage_qp(z0, u0, *zeros)
+        z_next, A, B = (np.array(o) for o in out[:3])
+        _, Jz, Ju = (np.array(o) for o in FJ(z0, u0))
+        K = np.linalg.solve(np.eye(nx) - 0.5 * hs * Jz, np.hstack([Jz, Ju]))
+        Kz, Ku = K[:, :nx], K[:, nx:]
+        zi = z0.copy()
+        for _ in range(n):
+            Fi = np.array(FJ(zi, u0)[0]).ravel()
+            zi = zi + hs * (Fi + 0.5 * hs * Kz @ Fi)
+        Ad = np.eye(nx) + hs * Kz
+        A_ref = np.linalg.matrix_power(Ad, n)
+        B_ref = sum(np.linalg.matrix_power(Ad, k) for k in range(n)) @ (hs * Ku)
+        np.testing.assert_allclose(z_next.ravel(), zi, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(B[:, :nu], B_ref, rtol=0, atol=1e-10)
+        # finite differences of the map: the winch angles' rows are exact (theta' = v:
+        # theta_next = theta + dt v, whatever J), A and B there equal the map's Jacobian
+        step = ca.Function("step", [z, u], [ocp.stage_qp(z, u, *zeros)[0]])
+        h = 1e-6
+        fd_A = np.column_stack([(np.array(step(z0 + h * e, u0)) - np.array(step(z0 - h * e, u0)))
+                                .ravel() / (2 * h) for e in np.eye(nx)])  # fmt: skip
+        fd_B = np.column_stack([(np.array(step(z0, u0 + h * e)) - np.array(step(z0, u0 - h * e)))
+                                .ravel() / (2 * h) for e in np.eye(nu)])  # fmt: skip
+        np.testing.assert_allclose(A[9:], fd_A[9:], atol=1e-8)
+        np.testing.assert_allclose(B[9:, :nu], fd_B[9:], atol=1e-8)
+        np.testing.assert_allclose(B[9:, :5], ocp.dt * np.eye(5), atol=1e-12)

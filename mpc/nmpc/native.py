@@ -216,7 +216,9 @@ class NativeRTI:
         #: the partial condensing horizon in use (0: none)
         self.cond_horizon = int(files[f"{name}_rti.c"].context["cond"])
         sources.update(CPackage.render(files))
-        self.library = compile_sources(name, sources, link=hpipm_link_args(self.libraries))
+        self.library = compile_sources(
+            name, sources, flags=("-O3", "-march=native"), link=hpipm_link_args(self.libraries)
+        )
         so = ctypes.CDLL(str(self.library))
         dptr = ctypes.POINTER(ctypes.c_double)
         create, step = getattr(so, f"{name}_rti_create"), getattr(so, f"{name}_rti_step")

@@ -39,6 +39,48 @@ __all__ = ["REPORT", "NMPCOcp", "shift_plan"]
 REPORT = Layout([("tension_violation", 1), ("pressure_violation", 1), ("T1", 5), ("P1", 1)])
 
 
+def _w_solve(Jz, Ju, c: float):
+    """``M^-1 [Jz, Ju]`` with ``M = I - c Jz``, on the structure of the augmented
+    state z = [q, dq, P, theta] (4, 4, 1, 5): q' = dq (rows of Jz for q: [0, I, 0, 0]),
+    theta' = v (rows zero). Then ``X_theta = R_theta``, ``X_q = R_q + c X_dq``, and
+    the rows of dq and P give a 5 x 5 system in (X_dq, X_P) (a Schur complement;
+    the 14 x 14 solve otherwise). Falls back to the full solve for another structure."""
+    nx = Jz.shape[0]
+    R = ca.horzcat(Jz, Ju)
+    rows_q = Jz[0:4, :]
+    structured = (
+        nx == 14
+        and rows_q.is_constant()
+        and np.array_equal(np.array(ca.DM(rows_q)), np.hstack([np.zeros((4, 4)), np.eye(4),
+                                                                np.zeros((4, 6))]))
+        and Jz[9:, :].nnz() == 0
+    )  # fmt: skip
+    if not structured:
+        sol = ca.solve(ca.DM.eye(nx) - c * Jz, R)
+        return sol[:, :nx], sol[:, nx:]
+    JW = Jz[4:9, :]  # the rows of dq and P
+    JWq, JWv, JWp, JWt = JW[:, 0:4], JW[:, 4:8], JW[:, 8:9], JW[:, 9:14]
+    S = ca.DM.eye(5) - c * ca.horzcat(c * JWq + JWv, JWp)
+    rhs = R[4:9, :] + c * (JWq @ R[0:4, :] + JWt @ R[9:14, :])
+    XW = ca.solve(S, rhs)
+    Xv = XW[0:4, :]
+    X = ca.vertcat(R[0:4, :] + c * Xv, XW, R[9:14, :])
+    return X[:, :nx], X[:, nx:]
+
+
+def _power_and_sum(Ad, Bd, n: int):
+    """``(Ad^n, (Ad^(n-1) + ... + Ad + I) Bd)`` by repeated squaring: for even n,
+    ``Ad^n = (Ad^(n/2))^2`` and ``S_n Bd = S_(n/2) Bd + Ad^(n/2) S_(n/2) Bd``; for odd
+    n, ``S_n Bd = Bd + Ad S_(n-1) Bd`` (about log2(n) matrix products instead of n)."""
+    if n == 1:
+        return Ad, Bd
+    if n % 2:
+        P, SB = _power_and_sum(Ad, Bd, n - 1)
+        return Ad @ P, Bd + Ad @ SB
+    P, SB = _power_and_sum(Ad, Bd, n // 2)
+    return P @ P, SB + P @ SB
+
+
 class NMPCOcp:
     """Stage functions, transcription, bounds and layout of the NMPC's OCP.
 
@@ -124,7 +166,8 @@ class NMPCOcp:
         ``K = M^-1 J`` and ``K_u = M^-1 dF/du``; since ``M^-1 = I + hs/2 K``, the later
         steps need no further solve. Sensitivities with J held over the stage (an
         inexact-Jacobian RTI; the residual z_next is exact):
-        ``A = Ad^n, B = (Ad^(n-1) + ... + I) hs K_u``.
+        ``A = Ad^n, B = (Ad^(n-1) + ... + I) hs K_u`` (by repeated squaring,
+        :func:`_power_and_sum`).
         """
         m, nx = self.model, self.nx
         xa = Dz * z
@@ -132,20 +175,14 @@ class NMPCOcp:
         Jz, Ju = ca.jacobian(Fz, z), ca.jacobian(Fz, u)
         n_sub = self.options.substeps
         hs = self.dt / n_sub
-        Mz = ca.DM.eye(nx) - 0.5 * hs * Jz
-        sol = ca.solve(Mz, ca.horzcat(Jz, Ju))
-        K, Ku = sol[:, :nx], sol[:, nx:]
+        K, Ku = _w_solve(Jz, Ju, 0.5 * hs)
         dd = ca.SX.sym("d", DISTURBANCE.size)
         F_of = ca.Function("F", [z, u, dd], [ca.substitute(Fz, d, dd) if d.is_symbolic() else Fz])
         z_next = z
         for _ in range(n_sub):
             Fi = F_of(z_next, u, d)
             z_next = z_next + hs * (Fi + 0.5 * hs * (K @ Fi))
-        Ad = ca.DM.eye(nx) + hs * K
-        Bd = hs * Ku
-        A, B = Ad, Bd
-        for _ in range(n_sub - 1):
-            A, B = Ad @ A, Ad @ B + Bd
+        A, B = _power_and_sum(ca.DM.eye(nx) + hs * K, hs * Ku, n_sub)
         return z_next, A, B
 
     def _path(self, s, Dz, kappa):
