@@ -4,6 +4,7 @@ runtime state (plan, multipliers, winch state) of one closed loop."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -305,11 +306,17 @@ class NMPCController:
         )  # fmt: skip
 
     def _inputs_hold(self, u0: np.ndarray) -> bool:
-        """The posed input bounds (winch rates, valve voltage) hold on ``u0``."""
+        """The posed input bounds (winch rates, valve voltage) hold on ``u0`` (to
+        1e-6 of each bound's size)."""
+        lo, hi = self._input_box
+        return bool((u0 - lo).min() >= 0.0) and bool((hi - u0).min() >= 0.0)  # NaN: False
+
+    @functools.cached_property
+    def _input_box(self) -> tuple[np.ndarray, np.ndarray]:
         nx, nu = self.ocp.nx, self.ocp.nu
         lo, hi = self.ocp.lbw[nx : nx + nu], self.ocp.ubw[nx : nx + nu]
         slack = 1e-6 * (1.0 + np.abs(hi))
-        return bool(np.all(u0 >= lo - slack) and np.all(u0 <= hi + slack))
+        return lo - slack, hi + slack
 
     def _horizon_function(self, reference):
         """A compiled ``times (N + 1) -> [q_r; dq_r] (8 x (N + 1))`` of ``reference``
