@@ -25,6 +25,7 @@ import numpy as np
 from common import emit, machine_line, markdown_table
 
 from cpppms_ocp import CpppmsModel
+from cpppms_ocp.qplibs import qp_libraries
 from cpppms_ocp.references import make_reference
 from mpc import simulate
 from mpc.nmpc import NMPCController
@@ -101,7 +102,8 @@ def main(argv=None) -> int:
     )
     emit(
         f"NMPC solve time per sample (dt = 10 ms): RTI {args.samples} samples, IPOPT "
-        f"{args.ipopt_samples}\n{machine_line()}\n\n{table}",
+        f"{args.ipopt_samples}\n{machine_line()}\nQP libraries: {qp_libraries().describe()}"
+        f"\n\n{table}",
         args.out,
     )
     return 0

@@ -30,13 +30,14 @@ and L1 slack weights (acados' own slacks: one per row and side); SQP_RTI,
 PARTIAL_CONDENSING_HPIPM with ``cond_N = 5``, the project's QP tolerances and
 iteration limit; warm-started by shifting, as the project is.
 
-The table gives per-sample medians and p99 of each repeat's samples (the repeat with
-the lowest median shown), all measured in this one run:
+The table gives per-sample medians and p99 of each repeat's samples (for each column
+the repeat with the lowest median), all measured in this one run:
 
 - ``project C step``: ``<prefix>_rti_step``'s own clock (QP data and QP), the
   comparable of acados' ``time_tot``;
 - ``project from Python``: ``NMPCController.step`` of the sample, everything
-  included;
+  included, timed in a closed loop of its own without the recorder (the same
+  samples: the loop is deterministic);
 - ``acados time_tot``, ``time_lin`` (linearisation, the QP data), ``time_qp``;
 - ``max |du0|``: the first inputs against acados' on the same samples; a line below
   gives the two builds' against each other.
@@ -227,13 +228,17 @@ def record(N: int, samples: int, repeats: int, cond: int | None = None):
     ref = make_reference("circle")
     runs, rec = [], None
     for _ in range(repeats):
+        # the step from Python as a user runs it: no recorder (its copies are not the
+        # step's); then the same closed loop again, recorded, for the C clock
+        plain = NMPCController(model, horizon=N, inner="none", qp_cond_horizon=cond)
+        simulate(model, plain, ref, samples * plain.dt, 1e-3, uncertainty="none")
+        py = [s.solve_time for s in plain.stats]
         ctrl = NMPCController(model, horizon=N, inner="none", qp_cond_horizon=cond)
         nat = ctrl.native  # the C step: its own clock
         rec_k = Recorder(nat, N, ctrl.ocp.nx, ctrl.ocp.nu)
         nat.run = rec_k
         simulate(model, ctrl, ref, samples * ctrl.dt, 1e-3, uncertainty="none")
         n = len(ctrl.stats)  # simulate's trial step before the run is not one of them
-        py = [s.solve_time for s in ctrl.stats]
         runs.append({"c_step": rec_k.c_times[-n:], "python": py, "u0": np.array(rec_k.u0s[-n:])})
         rec = (
             np.array(rec_k.z0s[-n:]),
@@ -432,7 +437,8 @@ def main(argv=None) -> int:
                 rec = recs[kind]
                 best = int(np.argmin(np.median(rec["c_step"], axis=1)))
                 c_med, c_p99 = stats(rec["c_step"][best])
-                py_med, py_p99 = stats(rec["python"][best])
+                best_py = int(np.argmin(np.median(rec["python"], axis=1)))  # its own best
+                py_med, py_p99 = stats(rec["python"][best_py])
                 du0 = np.abs(np.array(best_a["u0"]) - rec["u0"]).max(axis=0)
                 rows.append(
                     [N, label, f"{c_med:.3f} / {c_p99:.3f}", f"{py_med:.3f} / {py_p99:.3f}",
