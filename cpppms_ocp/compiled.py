@@ -189,7 +189,8 @@ def compile_sources(
     others are headers beside them) into one shared library.
 
     Each object is cached by the hash of its source, the local headers it includes,
-    the compiler, its flags and the CasADi version, so a large generated file that
+    the compiler, its flags, the CasADi version and (for a source that includes a
+    header from outside ``sources``) the include folders, so a large generated file that
     does not change is compiled once however the others change; the library is
     cached by the hash of its objects and the link arguments.
 
@@ -216,11 +217,14 @@ def compile_sources(
         raise RuntimeError(f"no C compiler {cc!r} on the PATH; install gcc or set CC")
     includes = [a for a in link if a.startswith("-I")]
     tag = " ".join((cc, *flags, *includes)).encode() + ca.__version__.encode()
+    bare = " ".join((cc, *flags)).encode() + ca.__version__.encode()
     objects = []
     obj_dir = cache_dir() / "objects"
     obj_dir.mkdir(exist_ok=True)
     for fname in sorted(f for f in sources if f.endswith(".c")):
-        digest = hashlib.sha256(tag + b"\0" + sources[fname].encode())
+        # the include folders matter only to a source with a header from outside
+        external = any(h not in sources for h in _INCLUDE.findall(sources[fname]))
+        digest = hashlib.sha256((tag if external else bare) + b"\0" + sources[fname].encode())
         for header in sorted(set(_INCLUDE.findall(sources[fname]))):
             if header in sources:
                 digest.update(header.encode() + b"\0" + sources[header].encode())

@@ -194,7 +194,8 @@ def test_the_package_on_the_optimised_build_builds_anywhere(optimised, tmp_path)
     elsewhere: builds with -Werror and runs its demo; lib/BUILD names the build."""
     from mpc.nmpc.export import export_nmpc
 
-    for cond in (0, 5):
+    built = None
+    for cond in (5, 0):
         out = tmp_path / f"pkg{cond}"
         export_nmpc(out, options={"horizon": 10, "qp_cond_horizon": cond},
                     qp_libraries="optimised")  # fmt: skip
@@ -203,8 +204,17 @@ def test_the_package_on_the_optimised_build_builds_anywhere(optimised, tmp_path)
         shutil.rmtree(out)
         assert "X64_INTEL_HASWELL" in (moved / "lib" / "BUILD").read_text()
         assert qplibs.sonames(moved / "lib" / "libhpipm.so")["soname"] == ["libhpipm.so"]
+        if built is not None:  # objects of byte-identical sources are reused (make: newer)
+            for obj in built.glob("*.o"):
+                src = obj.with_suffix(".c")
+                if (moved / src.name).read_bytes() == src.read_bytes():
+                    shutil.copy2(obj, moved / obj.name)
+                    os.utime(moved / obj.name)
         make = subprocess.run(["make", "-j2", "-C", str(moved)], capture_output=True, text=True)
         assert make.returncode == 0, make.stderr[-3000:]
         assert "-Werror" in (moved / "Makefile").read_text()
+        if built is not None:  # the condensing switch is in the RTI step, rebuilt
+            assert "_rti.c" in make.stdout
         demo = subprocess.run([str(moved / "demo")], capture_output=True, text=True, timeout=300)
         assert demo.returncode == 0 and "QPs not optimal 0" in demo.stdout, demo.stdout[-500:]
+        built = moved
