@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import fcntl
 import hashlib
 import logging
 import os
@@ -112,6 +113,20 @@ def have_compiler(cc: str | None = None) -> bool:
 
 
 @checked_keywords
+@contextlib.contextmanager
+def _one_compiler(target: Path):
+    """Hold an exclusive lock beside ``target`` while it is made: a second process
+    that needs the same file waits for the first instead of compiling it again (its
+    caller checks again whether the file exists). Interruptible by Ctrl-C."""
+    lock = target.parent / f".{target.name}.lock"
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def compile_function(
     function: ca.Function,
     *,
@@ -157,20 +172,27 @@ def compile_function(
     key = hashlib.sha256(source + " ".join((cc, *flags, *link)).encode() + ca.__version__.encode())
     lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
     if not lib.exists():
-        _announce(name, source.count(b"\n"))
-        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-            src = Path(tmp) / f"{name}.c"
-            src.write_bytes(source)
-            out = Path(tmp) / lib.name
-            proc = subprocess.run(
-                [cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), *link, "-lm"],
-                capture_output=True,
-                text=True,
-            )
-            if proc.returncode != 0:
-                raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
-            os.replace(out, lib)  # atomic: concurrent processes never load a partial file
+        with _one_compiler(lib):
+            if not lib.exists():
+                _compile_function_source(name, source, lib, cc, flags, link)
     return ca.external(name, str(lib)) if load else lib
+
+
+def _compile_function_source(name, source, lib, cc, flags, link) -> None:
+    """:func:`compile_function`'s compile of ``source`` into ``lib`` (atomic)."""
+    _announce(name, source.count(b"\n"))
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+        src = Path(tmp) / f"{name}.c"
+        src.write_bytes(source)
+        out = Path(tmp) / lib.name
+        proc = subprocess.run(
+            [cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), *link, "-lm"],
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling {name} failed:\n{proc.stderr}")
+        os.replace(out, lib)  # atomic: concurrent processes never load a partial file
 
 
 _INCLUDE = re.compile(r'^#include "([^"]+)"', re.MULTILINE)
@@ -230,28 +252,40 @@ def compile_sources(
                 digest.update(header.encode() + b"\0" + sources[header].encode())
         obj = obj_dir / f"{Path(fname).stem}_{digest.hexdigest()[:16]}.o"
         if not obj.exists():
-            _announce(f"{name} ({fname})", sources[fname].count("\n"))
-            with tempfile.TemporaryDirectory(dir=obj_dir) as tmp:
-                for other, text in sources.items():
-                    (Path(tmp) / other).write_text(text)
-                out = Path(tmp) / obj.name
-                cmd = [cc, *flags, "-fPIC", f"-I{tmp}", *includes, "-c", str(Path(tmp) / fname)]
-                proc = subprocess.run([*cmd, "-o", str(out)], capture_output=True, text=True)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"compiling {fname} of {name} failed:\n{proc.stderr}")
-                os.replace(out, obj)  # atomic: concurrent processes never see a partial file
+            with _one_compiler(obj):
+                if not obj.exists():
+                    _compile_object(name, fname, sources, obj, cc, flags, includes)
         objects.append(obj)
     key = hashlib.sha256(" ".join([*(o.name for o in objects), *link]).encode())
     lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
     if not lib.exists():
-        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-            out = Path(tmp) / lib.name
-            cmd = [cc, *flags, "-shared", *map(str, objects), "-o", str(out), *link, "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"linking {name} failed:\n{proc.stderr}")
-            os.replace(out, lib)
+        with _one_compiler(lib):
+            if not lib.exists():
+                with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+                    out = Path(tmp) / lib.name
+                    cmd = [cc, *flags, "-shared", *map(str, objects), "-o", str(out), *link,
+                           "-lm"]  # fmt: skip
+                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    if proc.returncode != 0:
+                        raise RuntimeError(f"linking {name} failed:\n{proc.stderr}")
+                    os.replace(out, lib)
     return lib
+
+
+def _compile_object(name, fname, sources, obj, cc, flags, includes) -> None:
+    """:func:`compile_sources`' compile of ``fname`` into ``obj`` (atomic: concurrent
+    processes never see a partial file)."""
+    _announce(f"{name} ({fname})", sources[fname].count("\n"))
+    obj_dir = obj.parent
+    with tempfile.TemporaryDirectory(dir=obj_dir) as tmp:
+        for other, text in sources.items():
+            (Path(tmp) / other).write_text(text)
+        out = Path(tmp) / obj.name
+        cmd = [cc, *flags, "-fPIC", f"-I{tmp}", *includes, "-c", str(Path(tmp) / fname)]
+        proc = subprocess.run([*cmd, "-o", str(out)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling {fname} of {name} failed:\n{proc.stderr}")
+        os.replace(out, obj)
 
 
 class BufferedFunction:
