@@ -112,7 +112,6 @@ def have_compiler(cc: str | None = None) -> bool:
     return shutil.which(cc or os.environ.get("CC", "gcc")) is not None
 
 
-@checked_keywords
 @contextlib.contextmanager
 def _one_compiler(target: Path):
     """Hold an exclusive lock beside ``target`` while it is made: a second process
@@ -127,6 +126,7 @@ def _one_compiler(target: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+@checked_keywords
 def compile_function(
     function: ca.Function,
     *,
