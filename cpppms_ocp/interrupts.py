@@ -174,7 +174,7 @@ def call(fn, *args, **arguments):
 
 
 @contextlib.contextmanager
-def deadline(grace: float = 0.7, message: str = "cpppms: interrupted"):
+def deadline(grace: float = 0.5, message: str = "cpppms: interrupted"):
     """Within the block, a SIGINT ends the process within ``grace`` seconds even if
     a C call holds it (``message`` on stderr, exit code 130); the usual
     ``KeyboardInterrupt`` unwinds it first when it can.

@@ -163,7 +163,7 @@ def _run(first, cond, kind):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cond", [0, 5])
+@pytest.mark.parametrize("cond", [5])  # partial condensing: where the HPIPM versions differ
 def test_one_process_any_load_order(optimised, cond):
     """CasADi's HPIPM plugin (the NMPC's QP through ca.conic) and the step on the
     optimised build in one process, in both load orders: no crash; the plugin's
