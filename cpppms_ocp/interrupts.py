@@ -22,6 +22,7 @@ allocations were all swallowed). This module keeps the interrupt:
 from __future__ import annotations
 
 import _thread
+import atexit
 import contextlib
 import os
 import signal
@@ -38,6 +39,7 @@ _state = {
     "message": "",
     "announced": False,
     "first": None,
+    "again": None,
 }
 
 #: seconds an interrupt may be deferred out of CasADi's argument conversion: after
@@ -45,7 +47,7 @@ _state = {
 #: error it may cause into a KeyboardInterrupt), so a loop whose Python time is mostly
 #: conversion cannot defer it forever
 _DEFER = 0.05
-_lock = threading.Lock()
+_lock = threading.RLock()  # the SIGINT handler may run while the main thread holds it
 
 
 #: CasADi's Python module: an interrupt raised while its wrappers convert arguments
@@ -72,11 +74,42 @@ def _handler(signum, frame):
         # inside CasADi's argument conversion: deliver it again in 5 ms, once the
         # conversion is over (an evaluation, "call", is interrupted at once: CasADi
         # stops the solver and check() raises when it returns)
-        again = threading.Timer(0.005, _thread.interrupt_main, (signal.SIGINT,))
+        _cancel_redelivery()
+        again = threading.Timer(0.005, _redeliver)
         again.daemon = True
+        _state["again"] = again
         again.start()
         return
+    _cancel_redelivery()
     raise KeyboardInterrupt
+
+
+def _redeliver() -> None:
+    """The deferred interrupt, unless it was raised meanwhile (a pending one must not
+    fire into an interpreter that is ending: that aborted the process)."""
+    with _lock:
+        if _state["again"] is None or _state["announced"] or _exiting:
+            return
+        _state["again"] = None
+    _thread.interrupt_main(signal.SIGINT)
+
+
+def _cancel_redelivery() -> None:
+    """Forget a deferred interrupt that has not fired (it is being raised now)."""
+    with _lock:
+        again, _state["again"] = _state["again"], None
+    if again is not None:
+        again.cancel()
+
+
+_exiting = False
+
+
+@atexit.register
+def _at_exit() -> None:
+    global _exiting
+    _exiting = True
+    _cancel_redelivery()
 
 
 def _hard_exit() -> None:
@@ -94,6 +127,7 @@ def announce() -> None:
     """Write the deadline's message on stderr, once (the main thread when it unwinds
     in time, else the deadline's timer); from then on the process is ending, and a
     further Ctrl-C is ignored (no traceback while it shuts down)."""
+    _cancel_redelivery()
     with _lock:
         if _state["announced"] or not _state["message"]:
             return
@@ -142,6 +176,7 @@ def check() -> None:
     """Raise ``KeyboardInterrupt`` if a SIGINT arrived (and was swallowed by a solver)
     since the last :func:`clear`."""
     if _state["tripped"]:
+        _cancel_redelivery()
         raise KeyboardInterrupt
 
 
@@ -166,9 +201,11 @@ def call(fn, *args, **arguments):
         out = fn(*args, **arguments)
     except Exception:
         if _state["tripped"]:
+            _cancel_redelivery()
             raise KeyboardInterrupt from None
         raise
     if _state["tripped"]:
+        _cancel_redelivery()
         raise KeyboardInterrupt
     return out
 
