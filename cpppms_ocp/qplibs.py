@@ -56,6 +56,7 @@ __all__ = [
     "install",
     "installed",
     "qp_libraries",
+    "remove",
     "rename_sonames",
     "sonames",
 ]
@@ -403,7 +404,18 @@ def install(
 
 
 def remove(cache: str | os.PathLike | None = None) -> bool:
-    """Remove the optimised libraries; whether there were any."""
+    """Remove the optimised libraries.
+
+    Parameters
+    ----------
+    cache : path-like, optional
+        The cache folder (``cpppms_ocp.compiled.cache_dir()`` by default).
+
+    Returns
+    -------
+    bool
+        Whether there were any.
+    """
     root = _root(cache)
     if not root.exists():
         return False
