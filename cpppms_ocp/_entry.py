@@ -24,7 +24,11 @@ def main() -> int:
     from cpppms_ocp import interrupts
 
     interrupts.install()
-    return cli_main()
+    code = cli_main()
+    if code == 130 and interrupts.interrupted():
+        # an interrupted command ends here, without the interpreter's finalisation
+        interrupts.exit_interrupted(130)
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -30,7 +30,16 @@ import sys
 import threading
 import time
 
-__all__ = ["announce", "call", "check", "clear", "deadline", "install", "interrupted"]
+__all__ = [
+    "announce",
+    "call",
+    "check",
+    "clear",
+    "deadline",
+    "exit_interrupted",
+    "install",
+    "interrupted",
+]
 
 _state = {
     "tripped": False,
@@ -114,13 +123,31 @@ def _at_exit() -> None:
 
 def _hard_exit() -> None:
     """The process did not end within the grace period: end it."""
+    announce()
+    exit_interrupted()
+
+
+def exit_interrupted(code: int = 130) -> None:
+    """End the process now with ``code``: worker processes terminated, the standard
+    streams flushed, and no interpreter finalisation (the console script's way out
+    of an interrupted command: in 1 of 20 interrupted ``cpppms compare`` runs the
+    teardown of CasADi's objects aborted with "Fatal Python error: PyThreadState_Get"
+    after the command had ended).
+
+    Parameters
+    ----------
+    code : int
+        The exit code.
+    """
     import multiprocessing
 
     for child in multiprocessing.active_children():
         with contextlib.suppress(Exception):
             child.terminate()
-    announce()
-    os._exit(130)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def announce() -> None:

@@ -410,7 +410,13 @@ def _interrupt(cmd, delay, cwd):
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=cwd)  # fmt: skip
     if cmd[1] == "-c":
-        assert proc.stdout.readline().strip() == "ready"
+        line = proc.stdout.readline().strip()
+        if line != "ready":  # it ended before its loop began: say how
+            proc.kill()
+            _, err = proc.communicate()
+            raise AssertionError(
+                f"child ended before its loop ({line!r}, code {proc.returncode}): {err[-3000:]}"
+            )
     time.sleep(delay)
     t0 = time.perf_counter()
     proc.send_signal(signal.SIGINT)
