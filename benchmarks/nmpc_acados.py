@@ -135,7 +135,7 @@ def acados_worker(data_file: str, out_file: str) -> None:
     os.chdir(build)
     json_file = f"{model.name}.json"
     AcadosOcpSolver.generate(ocp, json_file=json_file)
-    zeros = (ca.SX.zeros(ocp_p.ns), ca.SX.zeros(8), ca.SX.zeros(nu), 0)
+    zeros = (ca.SX.zeros(ocp_p.ns), ca.SX.zeros(8), ca.SX.zeros(nu), 0, ca.SX.zeros(nx))
     z_next, A, B = ocp_p.stage_qp(z, u, *zeros)[:3]
     jac_ut_xt = ca.vertcat(B.T, A.T)  # acados' layout: d phi / d [u; x], transposed
     model_dir = Path(ocp.code_export_directory) / f"{model.name}_model"

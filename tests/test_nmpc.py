@@ -117,6 +117,38 @@ def test_rti_step_in_c_matches_the_casadi_plugin(model, cond, offset_free):
         x = x + np.r_[x[4:8], np.zeros(5)] * 0.01  # a new state each sample
 
 
+def test_soft_rows_are_hpipms_own_slacks_and_the_plugins_variables(model):
+    """Where the path rows cannot hold (the platform thrown at 2-4 rad/s and the
+    muscle 80 kPa under P_min), the C step's HPIPM soft constraints (6 rows on x_k,
+    one slack per row and side, weights w_slack and w_slack_l1) and CasADi's plugin
+    on the sparse QP (12 slacks per stage as variables) give the same plan, slacks
+    included: several tension rows and the pressure's relaxed on both sides of the
+    law; each slack is the linearised row's violation, and zero where it holds."""
+    gen = NMPCController(model, horizon=8, inner="none", **TIGHT)
+    plug = NMPCController(model, horizon=8, inner="none", compile=False, **TIGHT)
+    ocp = gen.ocp
+    N, nx, nu, ns, nst = ocp.layout
+    assert ns == 12
+    q, dq, _ = NOD(0.0)
+    p = model.params
+    x = np.concatenate([q, dq + np.array([4.0, -4.0, 3.0, 0.6]), [p.P_min - 8e4]])
+    gen.step(0.0, x, NOD)
+    plug.step(0.0, x, NOD)
+    slacks = np.array([gen.plan[k * nst + nx + nu : (k + 1) * nst] for k in range(N)])
+    np.testing.assert_allclose(gen.plan, plug.plan, rtol=0, atol=1e-9)
+    assert slacks.min() >= -1e-12 and slacks.max() > 0.1
+    assert (slacks > 1e-6).sum() >= 3  # several rows relaxed, each by its own slack
+    # a row is relaxed on one side at most, and only near or beyond that bound (the
+    # rows are linearised at the last plan: one RTI step from a cold plan)
+    lb, ub = ocp.path_state_bounds()
+    h = np.array([np.array(ocp.path_state(gen.plan[(k + 1) * nst : (k + 1) * nst + nx])).ravel()
+                  for k in range(N)])  # fmt: skip
+    lo, hi = slacks[:, :6] > 1e-6, slacks[:, 6:] > 1e-6
+    assert not np.any(lo & hi)
+    assert np.all(h[lo] < lb[np.nonzero(lo)[1]] + 0.3)
+    assert np.all(h[hi] > ub[np.nonzero(hi)[1]] - 0.3)
+
+
 def test_rti_step_in_c_at_the_default_tolerances(model):
     """At the RTI's default tolerances the two agree to those tolerances."""
     gen = NMPCController(model, horizon=8, inner="none")
@@ -191,7 +223,7 @@ def test_stage_sensitivities_are_the_w_method_of_the_docs(model):
     d0 = ca.DM.zeros(DISTURBANCE.size)
     F = ca.vertcat(model.ode_disturbed(xa[:9], ca.vertcat(xa[9:], u[5]), d0), u[:5]) / Dz
     FJ = ca.Function("FJ", [z, u], [F, ca.jacobian(F, z), ca.jacobian(F, u)])
-    zeros = (np.zeros(ocp.ns), np.zeros(ocp.nref), np.zeros(nu), 0.0)
+    zeros = (np.zeros(ocp.ns), np.zeros(ocp.nref), np.zeros(nu), 0.0, np.zeros(nx))
     rng = np.random.default_rng(27)
     theta0 = np.array(model.winch_angles(model.home, np.zeros(4),
                                          np.full(5, model.params.f_mean))).ravel()  # fmt: skip

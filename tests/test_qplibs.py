@@ -169,9 +169,10 @@ def test_one_process_any_load_order(optimised, cond):
     optimised build in one process, in both load orders: no crash; the plugin's
     closed loop is the same in every run; the step's plans are bitwise the same in
     both orders; against the generic build's (forced off by the variable), every
-    applied input and the state it leads to agree to 1e-9 and every entry of every
-    plan to 1e-8 (the last stage's inputs of the cold first QP differ most: 2e-9 to
-    4e-9; HPIPM's tolerances are 1e-5 to 1e-7)."""
+    applied input and the state it leads to agree to 1e-9, every state of every plan
+    to 1e-8 (measured 3e-9), and the inputs of the plan's tail, which the cost
+    determines weakly, to 1e-6 (measured 4e-7 for the last valve voltage; HPIPM's
+    tolerances are 1e-5 to 1e-7)."""
     generic = _run("casadi", cond, "generic")
     assert generic["kind"] == "generic"
     runs = []
@@ -181,9 +182,12 @@ def test_one_process_any_load_order(optimised, cond):
         assert np.abs(np.subtract(got["x"], generic["x"])).max() < 1e-12
         a, b = np.array(got["plans"]), np.array(generic["plans"])
         assert a.shape == b.shape and a.shape[0] >= 30
-        nx, nu = 14, 7  # a stage: the state, then the inputs and the slack
-        assert np.abs(a - b)[:, nx : 2 * nx + nu].max() < 1e-9, first
-        assert np.abs(a - b).max() < 1e-8, (first, np.abs(a - b).max())
+        nx, nst = 14, 32  # a stage: the state, the 6 inputs, the 12 slacks
+        d = np.abs(a - b)
+        assert d[:, nx : nx + 6].max() < 1e-9 and d[:, nst : nst + nx].max() < 1e-9, first
+        states = np.concatenate([d[:, k * nst : k * nst + nx] for k in range(11)], axis=1)
+        assert states.max() < 1e-8, (first, states.max())
+        assert d.max() < 1e-6, (first, d.max())  # the inputs of the horizon's tail
         runs.append(a)
     assert np.array_equal(runs[0], runs[1])
 

@@ -7,11 +7,13 @@ setters; then HPIPM's Riccati interior point, optionally after partial condensin
 
 - Dimensions as they are: the initial state is eliminated (``nx_0 = 0``: the plan
   starts at the measured state, so its step is zero); no state bounds; the 6 inputs
-  and the slack bounded (``nbu = 7``, the slack's missing upper bound masked out); the
-  12 path rows of the state each stage reaches as general constraints, each masked
-  on its infinite side (so 5 + 1 lower and 5 + 1 upper rows count, not 24). The slack
-  is the OCP's own: one per stage, shared by its rows (as in the NLP and the other QP
-  backends).
+  bounded (``nbu = 6``); the 6 two-sided path rows (5 taut-law tensions, the
+  pressure) on the states ``x_1 .. x_N`` as general constraints (``C`` on the state,
+  no ``D``), and with ``soft=True`` all 6 soft: HPIPM's own slacks, one per row and
+  side (``ns = 6``; ``Zl = Zu = w_slack``, ``zl = zu = w_slack_l1``, slacks >= 0),
+  as acados formulates them. The NLP and the other QP backends solve the same OCP
+  with the slacks as variables (:mod:`mpc.nmpc.ocp`); the step writes HPIPM's slacks
+  into the plan's ``s_k``.
 - Memory and workspace are created once per solver (``<prefix>_rti_create``, the
   one place that allocates); ``<prefix>_rti_step`` allocates nothing.
 - Options (fixed when the C is generated, from :class:`NMPCOptions`): iteration
@@ -49,19 +51,24 @@ HPIPM_MODES = {"speed_abs": "SPEED_ABS", "speed": "SPEED", "balance": "BALANCE",
 
 def _bounds(ocp: NMPCOcp) -> dict[str, np.ndarray]:
     """Constant bounds of one stage in HPIPM's layout; infinite sides masked (0)."""
-    nx, nu, ns = ocp.nx, ocp.nu, ocp.ns
-    lbu = ocp.lbw[nx : nx + nu + ns]
-    ubu = ocp.ubw[nx : nx + nu + ns]
+    nx, nu = ocp.nx, ocp.nu
+    lbu = ocp.lbw[nx : nx + nu]
+    ubu = ocp.ubw[nx : nx + nu]
+    lg, ug = ocp.path_state_bounds()
     out = {
         "lbu": np.where(np.isfinite(lbu), lbu, 0.0),
         "ubu": np.where(np.isfinite(ubu), ubu, 0.0),
         "lbu_mask": np.isfinite(lbu).astype(float),
         "ubu_mask": np.isfinite(ubu).astype(float),
-        "lg": np.where(np.isfinite(ocp.path_lb), ocp.path_lb, 0.0),
-        "ug": np.where(np.isfinite(ocp.path_ub), ocp.path_ub, 0.0),
-        "lg_mask": np.isfinite(ocp.path_lb).astype(float),
-        "ug_mask": np.isfinite(ocp.path_ub).astype(float),
+        "lg": np.where(np.isfinite(lg), lg, 0.0),
+        "ug": np.where(np.isfinite(ug), ug, 0.0),
+        "lg_mask": np.isfinite(lg).astype(float),
+        "ug_mask": np.isfinite(ug).astype(float),
     }
+    o = ocp.options
+    if ocp.ns:  # the soft rows' weights, per slack (HPIPM's Zl, Zu, zl, zu)
+        out["Z"] = np.full(len(lg), float(o.w_slack))
+        out["z"] = np.full(len(lg), float(o.w_slack_l1))
     return out
 
 
@@ -103,9 +110,8 @@ def rti_context(
         N=N,
         nx=ocp.nx,
         nu=ocp.nu,
-        ns=ocp.ns,
-        nuh=ocp.nu + ocp.ns,
-        ng=len(ocp.path_lb),
+        ns=len(ocp.path_state_bounds()[0]) if ocp.ns else 0,
+        ng=len(ocp.path_state_bounds()[0]),
         nstage=ocp.nstage,
         nw=ocp.nw,
         nref=ocp.nref,
@@ -115,9 +121,9 @@ def rti_context(
         cond=cond,
         report=layout_context(REPORT),
         work={
-            # the stage function's arguments (6) and results (11) at least
-            "n_arg": max(max(f["n_arg"] for f in fns), 6),
-            "n_res": max(max(f["n_res"] for f in fns), 11),
+            # the stage function's arguments (5) and results (10) at least
+            "n_arg": max(max(f["n_arg"] for f in fns), 5),
+            "n_res": max(max(f["n_res"] for f in fns), 10),
             "n_iw": max(f["n_iw"] for f in fns),
             "n_w": max(f["n_w"] for f in fns),
         },

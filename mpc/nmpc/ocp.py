@@ -13,11 +13,13 @@
 - Constraints on the state reached by every stage (stages 1..N):
   ``f_min + m <= T_i <= f_max - m`` on the taut-cable law (``m`` =
   ``tension_margin``), ``P_min <= P <= P_max``; ``|U_p| <= U_max``,
-  ``|v_i| <= v_max`` on every input. ``soft=True`` relaxes the path rows by one
-  slack per stage, so the QP is always feasible.
+  ``|v_i| <= v_max`` on every input. ``soft=True`` relaxes every path row on each
+  side by its own slack (quadratic weight ``w_slack``, L1 weight ``w_slack_l1``, as
+  acados' and HPIPM's soft constraints), so the QP is always feasible. The rows sit
+  on the states ``z_1 .. z_N`` of the plan; the initial state is eliminated.
 
-Transcription: stage-wise variables ``w = [z_0, u_0, s_0, z_1, ..., z_N]`` (``s_k``
-relaxes the path rows of ``z_{k+1}``), parameters ``p = [z_0, vec(ref), u_prev]``.
+Transcription: stage-wise variables ``w = [z_0, u_0, s_0, z_1, ..., z_N]`` (``s_k``,
+12, relaxes the path rows of ``z_{k+1}``), parameters ``p = [z_0, vec(ref), u_prev]``.
 Every attribute of :class:`NMPCOcp` is public: the controller, the C export and the
 benchmarks read the same description.
 """
@@ -141,7 +143,7 @@ class NMPCOcp:
         #: a stage's reference: [q_r (4), dq_r (4)], and with ``offset_free`` the
         #: disturbance d (6) of CpppmsModel.ode_disturbed (DISTURBANCE)
         self.nref = 8 + DISTURBANCE.size if options.offset_free else 8
-        self.ns = 1 if options.soft else 0  # one slack per stage: its largest violation
+        self.ns = 12 if options.soft else 0  # one slack per path row and side
         self.nstage = self.nx + self.nu + self.ns
         self.nw = self.N * self.nstage + self.nx
         p = model.params
@@ -186,24 +188,29 @@ class NMPCOcp:
         return z_next, A, B
 
     def _path(self, s, Dz, kappa):
-        """Path rows on the state reached at the end of a stage, on the taut-cable
-        law: affine in theta, equal to the tension wherever it is >= f_min > 0, and
-        never with a vanishing gradient (the smoothed law is flat for a slack cable,
-        from where a Gauss-Newton step cannot return). The tensions are the cables'
-        ``(1 + kappa)`` times the model's (offset-free: the estimated stiffness)."""
+        """Path rows on a state reached by a stage, on the taut-cable law: affine in
+        theta, equal to the tension wherever it is >= f_min > 0, and never with a
+        vanishing gradient (the smoothed law is flat for a slack cable, from where a
+        Gauss-Newton step cannot return). The tensions are the cables' ``(1 + kappa)``
+        times the model's (offset-free: the estimated stiffness).
+
+        Rows ``[h + s_l, h - s_u]`` with ``h = [T_hat (5), P]``: one slack per row and
+        side (``s = [s_l (6), s_u (6)]``, HPIPM's and acados' soft constraints), zero
+        when ``soft=False``."""
         m, p, o = self.model, self.model.params, self.options
         zp = ca.SX.sym("zp", self.nx)
         xp = Dz * zp
         T_hat = (1 + kappa) * m.tensions_taut(xp[:4], xp[4:8], xp[9:]) / p.f_mean
-        sl = s if self.ns else ca.DM.zeros(1)
-        path_expr = ca.vertcat(T_hat + sl, T_hat - sl, zp[8] + sl, zp[8] - sl)
+        h = ca.vertcat(T_hat, zp[8])
+        sl, su = (s[:6], s[6:]) if self.ns else (ca.DM.zeros(6), ca.DM.zeros(6))
+        path_expr = ca.vertcat(h + sl, h - su)
         fmin = (p.f_min + o.tension_margin) / p.f_mean
         fmax = (p.f_max - o.tension_margin) / p.f_mean
         Pmin = (p.P_min + o.pressure_margin) / p.P_mean
         Pmax = (p.P_max - o.pressure_margin) / p.P_mean
-        self.path_lb = np.array([fmin] * 5 + [-np.inf] * 5 + [Pmin, -np.inf])
-        self.path_ub = np.array([np.inf] * 5 + [fmax] * 5 + [np.inf, Pmax])
-        return zp, path_expr
+        self.path_lb = np.array([fmin] * 5 + [Pmin] + [-np.inf] * 6)
+        self.path_ub = np.array([np.inf] * 6 + [fmax] * 5 + [Pmax])
+        return zp, path_expr, h
 
     def _stage_functions(self) -> None:
         """SX Functions of one stage (built once): prediction, path rows, residuals."""
@@ -218,7 +225,7 @@ class NMPCOcp:
         d = ref[8:] if self.options.offset_free else ca.DM.zeros(DISTURBANCE.size)
         kappa = d[DISTURBANCE.kappa]
         z_next, A, B = self._prediction(z, u, Dz, d)
-        zp, path_expr = self._path(s, Dz, kappa)
+        zp, path_expr, h = self._path(s, Dz, kappa)
         path_rows = ca.Function("path_rows", [zp, s, ref], [path_expr])
         Gz = ca.jacobian(path_expr, zp)
         Gs = ca.jacobian(path_expr, s)
@@ -256,68 +263,71 @@ class NMPCOcp:
         self.terminal_residual = ca.Function(
             "nmpc_terminal_residual", [z, ref], [term], ["z", "ref"], ["r"]
         )
-        ins, names = [z, u, s, ref, up, c0], ["z", "u", "s", "ref", "u_prev", "c0"]
-        zs = ca.substitute(path_expr, zp, z_next)
+        # the slacks s_k of stage k relax the rows of the plan's next state z1 = z_{k+1}
+        z1 = ca.SX.sym("z1", nx)
+        ins = [z, u, s, ref, up, c0, z1]
+        names = ["z", "u", "s", "ref", "u_prev", "c0", "z1"]
+        # the rows of z1 linearised at z1, on this stage's variables through the QP's
+        # own dynamics dz1 = A dz + B du + (z_next - z1): the same QP as the rows on dz1
+        # (mpc.nmpc.native puts them there, as HPIPM's soft constraints)
+        G1 = ca.substitute(Gz, zp, z1)
+        zs = path_rows(z1, s, ref) + ca.mtimes(G1, z_next - z1)
+        C_zu = ca.mtimes(G1, ca.horzcat(A, B))
+        H_y, g_y = Jr.T @ Jr, Jr.T @ res + lin
         self.stage_qp = ca.Function(
             "nmpc_stage_qp",
             ins,
-            [
-                z_next,
-                A,
-                B,
-                zs,
-                ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B)),
-                Gs,
-                Jr.T @ Jr,
-                Jr.T @ res + lin,
-            ],
+            [z_next, A, B, zs, C_zu, Gs, H_y, g_y],
             names,
             ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
         )
         # the same QP data with the gradient corrected by the exact adjoint of the
         # stage's rows [z_next; path] at multipliers lam (mpc.nmpc.solvers.SQPSolver):
-        # g + (J_exact - J_qp)' lam, J_qp the frozen-Jacobian sensitivities above
+        # g + (J_exact - J_qp)' lam, J_qp the frozen-Jacobian sensitivities above (the
+        # rows' derivative in z1 vanishes where the stage's gap is closed)
         lam = ca.SX.sym("lam", nx + 12)
         y_rows = ca.vertcat(z_next, zs)
-        C_zu_full = ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B))
-        J_qp = ca.vertcat(ca.horzcat(A, B, ca.DM.zeros(nx, ns)), ca.horzcat(C_zu_full, Gs))
+        J_qp = ca.vertcat(ca.horzcat(A, B, ca.DM.zeros(nx, ns)), ca.horzcat(C_zu, Gs))
         corr = ca.jtimes(y_rows, y, lam, True) - ca.mtimes(J_qp.T, lam)
         self.stage_sqp = ca.Function(
             "nmpc_stage_sqp",
             [*ins, lam],
-            [z_next, A, B, zs, C_zu_full, Gs, Jr.T @ Jr, Jr.T @ res + lin + corr],
+            [z_next, A, B, zs, C_zu, Gs, H_y, g_y + corr],
             [*names, "lam"],
             ["z_next", "A", "B", "path", "C_zu", "C_s", "H", "g"],
         )
         # the same stage in HPIPM's OCP-QP layout, dense and column-major
-        # (mpc.nmpc.native): x = dz, u = [du, ds]; rows of the path on z_{k+1}
-        C_zu_s = ca.mtimes(ca.substitute(Gz, zp, z_next), ca.horzcat(A, B))
-        H_y, g_y = Jr.T @ Jr, Jr.T @ res + lin
+        # (mpc.nmpc.native): x = dz, u = du; the slacks are HPIPM's own (soft rows
+        # C dz + h in [lb - s_l, ub + s_u]), so they drop out of the stage's cost here;
+        # the rows C, h are those of the stage's own state z (stage 0's are not used:
+        # its state is eliminated)
+        no_s = ca.DM.zeros(ns)
+        Ch = ca.jacobian(h, zp)
+        H_zu, g_zu = ca.substitute([H_y[: nx + nu, : nx + nu], g_y[: nx + nu]], [s], [no_s])
         self.stage_hpipm = ca.Function(
             "nmpc_stage_hpipm",
-            ins,
+            [z, u, ref, up, c0],
             [
                 z_next,
                 A,
-                ca.horzcat(B, ca.DM.zeros(nx, ns)),
-                H_y[:nx, :nx],
-                H_y[nx:, :nx],
-                H_y[nx:, nx:],
-                g_y[:nx],
-                g_y[nx:],
-                C_zu_s[:, :nx],
-                ca.horzcat(C_zu_s[:, nx:], Gs),
-                zs,
+                B,
+                H_zu[:nx, :nx],
+                H_zu[nx:, :nx],
+                H_zu[nx:, nx:],
+                g_zu[:nx],
+                g_zu[nx:],
+                ca.substitute(Ch, zp, z),
+                ca.substitute(h, zp, z),
             ],
-            names,
-            ["z_next", "A", "B", "Q", "S", "R", "q", "r", "C", "D", "path"],
+            ["z", "u", "ref", "u_prev", "c0"],
+            ["z_next", "A", "B", "Q", "S", "R", "q", "r", "C", "path"],
         )
         self.stage_hpipm = dense_function(self.stage_hpipm)
         # IPOPT differentiates the same map exactly
         self.stage_nlp = ca.Function(
             "nmpc_stage_nlp",
             ins,
-            [z_next, path_rows(z_next, s, ref), stage_cost],
+            [z_next, path_rows(z1, s, ref), stage_cost],
             names,
             ["z_next", "path", "cost"],
         )
@@ -330,7 +340,11 @@ class NMPCOcp:
         )
         self.terminal_hpipm = dense_function(
             ca.Function(
-                "nmpc_terminal_hpipm", [z, ref], [Jt.T @ Jt, Jt.T @ term], ["z", "ref"], ["Q", "q"]
+                "nmpc_terminal_hpipm",
+                [z, ref],
+                [Jt.T @ Jt, Jt.T @ term, ca.substitute(Ch, zp, z), ca.substitute(h, zp, z)],
+                ["z", "ref"],
+                ["Q", "q", "C", "path"],
             )
         )
         # the prediction map, for users and for peers' formulations (benchmarks)
@@ -363,7 +377,7 @@ class NMPCOcp:
         self.par = ca.vertcat(x0, ca.vec(REF), u_prev)
         self.n_par = int(self.par.numel())
         C0 = ca.DM([[1.0] + [0.0] * (N - 1)])
-        self.stage_args = [X[:, :N], U, S, REF[:, :N], ca.repmat(u_prev, 1, N), C0]
+        self.stage_args = [X[:, :N], U, S, REF[:, :N], ca.repmat(u_prev, 1, N), C0, X[:, 1:]]
 
         lbw, ubw = -np.inf * np.ones(nw), np.inf * np.ones(nw)
         for k in range(N):
@@ -406,8 +420,7 @@ class NMPCOcp:
 
     def path_state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds (6,) of :attr:`path_state`: the margins applied."""
-        lb, ub = self.path_lb, self.path_ub
-        return np.r_[lb[:5], lb[10]], np.r_[ub[5:10], ub[11]]
+        return self.path_lb[:6].copy(), self.path_ub[6:].copy()
 
     def nlp(self) -> dict:
         """The NLP ``{"x", "p", "f", "g"}`` over ``w`` (rows: per stage, the dynamics,
