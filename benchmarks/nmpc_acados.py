@@ -27,7 +27,7 @@ generated prediction files of acados replaced by ``NMPCOcp.stage_qp``'s ``z_next
 taut-law tensions and the pressure (``path_state``, with the same margins) as soft
 nonlinear constraints on every state after the first, with the project's quadratic
 and L1 slack weights (acados' own slacks: one per row and side); SQP_RTI,
-PARTIAL_CONDENSING_HPIPM with ``cond_N = 5``, the project's QP tolerances and
+PARTIAL_CONDENSING_HPIPM with ``cond_N = 5``, the project's HPIPM mode, QP tolerances and
 iteration limit; warm-started by shifting, as the project is.
 
 The table gives per-sample medians and p99 of each repeat's samples (for each column
@@ -126,7 +126,7 @@ def acados_worker(data_file: str, out_file: str) -> None:
     s.hessian_approx = "GAUSS_NEWTON"
     s.qp_solver = "PARTIAL_CONDENSING_HPIPM"
     s.qp_solver_cond_N = min(5, N)
-    s.hpipm_mode = "SPEED"
+    s.hpipm_mode = o.qp_mode.upper()  # the project's own HPIPM mode
     s.qp_solver_iter_max = o.qp_iter_max
     s.qp_solver_tol_stat, s.qp_solver_tol_eq = o.qp_tol_stat, o.qp_tol_eq
     s.qp_solver_tol_ineq, s.qp_solver_tol_comp = o.qp_tol_ineq, o.qp_tol_comp

@@ -75,9 +75,11 @@ LICENCE = "BSD-2-Clause (HPIPM and BLASFEO, Copyright Gianluca Frison and contri
 
 #: the NMPC's partial condensing horizon by build: the fastest of 0 (none), 5 and 10
 #: for the RTI step at N = 20 among those that keep the step to beta = gamma =
-#: 0.95 rad in closed loop (benchmarks/nmpc_acados.py, table "condensing": with either
-#: build, 5 and 10 lose that step, HPIPM at its iteration limit)
-COND_HORIZON = {"generic": 0, "optimised": 0}
+#: 0.95 rad in closed loop (benchmarks/nmpc_acados.py, table "condensing"; HPIPM's
+#: soft rows in SPEED_ABS mode keep it at every horizon on both builds; 10 was the
+#: fastest on the optimised build in 3 of 3 runs, 0.52-0.55 ms against 0.55-0.57 ms
+#: uncondensed, and by the median of 3 on the generic one, 0.96 against 0.99 ms)
+COND_HORIZON = {"generic": 10, "optimised": 10}
 
 #: BLASFEO's target features (``TARGET_NEED_FEATURE_*``) as /proc/cpuinfo names them
 _CPU_FLAG = {"AVX2": "avx2", "FMA": "fma", "AVX": "avx", "SSE3": "pni", "AVX512F": "avx512f"}

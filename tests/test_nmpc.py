@@ -69,6 +69,30 @@ def test_keeps_tensions_in_bounds_where_pd_cannot(model, nmpc):
     assert max(s.pressure_violation for s in nmpc.stats) < 5e3
 
 
+@pytest.mark.slow
+def test_a_stalled_qp_is_solved_again_in_robust_mode(model):
+    """On the step to beta = gamma = 0.95 rad, HPIPM's SPEED mode stalls (min_step)
+    on some samples' QPs; the C step solves those again in ROBUST mode, and no
+    sample then reports min_step. Without the fallback they do, and report it."""
+    ref = make_reference("step", target=[0.0, 0.95, 0.95, 0.4], t_step=0.1, duration=0.4)
+    messages = {}
+    for fallback in (False, True):
+        ctrl = NMPCController(model, qp_cond_horizon=0, qp_mode="speed", qp_fallback=fallback)
+        assert ctrl.generated
+        res = simulate(model, ctrl, ref, 0.5, 1e-3, uncertainty="none",
+                       max_alloc_failures=10**6)  # fmt: skip
+        assert not res.diverged, res.reason
+        messages[fallback] = [s.message for s in ctrl.stats]
+    stalled = [k for k, m in enumerate(messages[False]) if m == "min_step"]
+    assert len(stalled) >= 3, messages[False]
+    assert "min_step" not in messages[True]
+    # the stalled samples of the first run's opening, solved again: optimal or at
+    # the limit (the second solve's own word), never the stall
+    first = stalled[0]
+    assert messages[True][:first] == messages[False][:first]
+    assert messages[True][first] in ("optimal", "max_iter")
+
+
 def test_rti_and_ipopt_agree_on_an_easy_reference(model):
     """Same OCP (N = 5), the first sample from the reference: RTI's Gauss-Newton step
     and IPOPT's converged solution give nearly the same first command."""
@@ -85,7 +109,13 @@ def test_rti_and_ipopt_agree_on_an_easy_reference(model):
     np.testing.assert_allclose(a.tensions, b.tensions, rtol=1e-2)
 
 
-TIGHT = {**{f"qp_tol_{k}": 1e-10 for k in ("stat", "eq", "ineq", "comp")}, "qp_iter_max": 100}
+# converged tightly: HPIPM's SPEED mode checks its residuals at every iteration (the
+# default SPEED_ABS exits on its own, cheaper test: both QPs agree to 4e-8 there)
+TIGHT = {
+    **{f"qp_tol_{k}": 1e-10 for k in ("stat", "eq", "ineq", "comp")},
+    "qp_iter_max": 100,
+    "qp_mode": "speed",
+}
 
 
 @pytest.mark.parametrize("cond, offset_free", [(0, False), (4, False), (0, True)])
@@ -158,7 +188,8 @@ def test_rti_step_in_c_at_the_default_tolerances(model):
         a, b = gen.step(0.01 * k, x, NOD), plug.step(0.01 * k, x, NOD)
         np.testing.assert_allclose(a.dtheta, b.dtheta, rtol=1e-3, atol=1e-4)
         assert gen.stats[-1].status == plug.stats[-1].status == "optimal"
-        assert abs(gen.stats[-1].iterations - plug.stats[-1].iterations) <= 2
+        # the C step's QP (HPIPM's soft rows, no state boxes) is no harder
+        assert gen.stats[-1].iterations <= plug.stats[-1].iterations + 2
         x = x + np.r_[x[4:8], np.zeros(5)] * 0.01
 
 

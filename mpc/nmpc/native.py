@@ -136,6 +136,7 @@ def rti_context(
             "tol_ineq": o.qp_tol_ineq,
             "tol_comp": o.qp_tol_comp,
             "warm_start": int(o.qp_warm_start),
+            "fallback": bool(o.qp_fallback),
             "blocks": cond or N,
         },
     )

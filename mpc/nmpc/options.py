@@ -86,10 +86,18 @@ class NMPCOptions:
         HPIPM's tolerances on the stationarity, equality, inequality and
         complementarity residuals, > 0 (an RTI needs a good step, not 1e-8
         optimality of one linearisation).
-    qp_mode : {"speed", "speed_abs", "balance", "robust"}
-        HPIPM's IPM mode.
+    qp_mode : {"speed_abs", "speed", "balance", "robust"}
+        HPIPM's IPM mode (default ``"speed_abs"``: on the step to beta = gamma =
+        0.95 rad, 81-87 % of its QPs end optimal and none stalls, against 12-16 %
+        and 22-31 stalls of 101 in ``"speed"``, with the same iterations on the
+        circle and cheaper ones; benchmarks/nmpc_acados.py gives acados the same).
     qp_warm_start : bool
         Start HPIPM's IPM from the last QP's solution (the C step; default cold).
+    qp_fallback : bool
+        The C step solves a QP again in HPIPM's ROBUST mode (iterative refinement,
+        the same limit and tolerances) when its IPM stalls (HPIPM's ``min_step``:
+        its iterate is no step); the sample reports the second solve's status and
+        both solves' iterations (default True).
     qp_cond_horizon : int or None
         Partial condensing of the C step's QP to this many stages (HPIPM's
         ``part_cond``); 0 or >= N: none; ``None`` (default): the measured best of
@@ -153,8 +161,9 @@ class NMPCOptions:
     qp_tol_eq: float = option(1e-7, gt=0.0)
     qp_tol_ineq: float = option(1e-7, gt=0.0)
     qp_tol_comp: float = option(1e-6, gt=0.0)
-    qp_mode: str = option("speed", kind="choice", choices=QP_MODES)
+    qp_mode: str = option("speed_abs", kind="choice", choices=QP_MODES)
     qp_warm_start: bool = option(False, kind="bool")
+    qp_fallback: bool = option(True, kind="bool")
     qp_cond_horizon: int | None = option(None, kind="int", ge=0, none_ok=True)
     initial_guess: str = option("reference", kind="choice", choices=("reference", "state"))
     inner: str = option("plan", kind="choice", choices=INNER_LOOPS)
