@@ -18,13 +18,16 @@ def _starting(signum, frame):
 def main() -> int:
     """Run ``cpppms`` (the console script)."""
     previous = signal.signal(signal.SIGINT, _starting)
+    from cpppms_ocp import interrupts
     from cpppms_ocp.cli import main as cli_main
 
     signal.signal(signal.SIGINT, previous)
-    from cpppms_ocp import interrupts
-
-    interrupts.install()
-    code = cli_main()
+    try:
+        interrupts.install()
+        code = cli_main()
+    except KeyboardInterrupt:  # one that landed outside the command's own handling
+        os.write(2, b"cpppms: interrupted\n")
+        interrupts.exit_interrupted(130)
     if code == 130 and interrupts.interrupted():
         # an interrupted command ends here, without the interpreter's finalisation
         interrupts.exit_interrupted(130)

@@ -970,6 +970,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _compile_notices() -> None:
+    """One line on stderr per long compile, before the work."""
+    import logging
+
+    notices = logging.getLogger("cpppms_ocp.compile")
+    if not notices.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("cpppms: %(message)s"))
+        notices.addHandler(handler)
+        notices.setLevel(logging.INFO)
+        notices.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``cpppms`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code.
 
@@ -989,20 +1002,12 @@ def main(argv: list[str] | None = None) -> int:
     -------
     int
     """
-    import logging
-
     from . import interrupts
 
-    notices = logging.getLogger("cpppms_ocp.compile")
-    if not notices.handlers:  # one line per long compile, before the work
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("cpppms: %(message)s"))
-        notices.addHandler(handler)
-        notices.setLevel(logging.INFO)
-        notices.propagate = False
     try:
         try:
             with interrupts.deadline(message="cpppms: interrupted"):
+                _compile_notices()
                 args = build_parser().parse_args(argv)
                 return int(args.func(args) or 0)
         except Exception:
