@@ -107,7 +107,8 @@ class NMPCOcp:
     lbg, ubg : ndarray
         Bounds of the per-stage rows: dynamics (nx zeros), then the 12 path rows.
     path_lb, path_ub : ndarray (12,)
-        Bounds of one stage's path rows (scaled tensions and pressure).
+        Bounds of one stage's path rows ``[h + s_l (6), h - s_u (6)]``, ``h`` the
+        scaled taut-law tensions and pressure.
     stage_qp, stage_nlp, terminal : casadi.Function
         One stage's QP data (Gauss-Newton), NLP pieces, the terminal cost.
     step_map : casadi.Function
