@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 import os
 import shutil
@@ -590,6 +591,90 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0 if res.status.ok else 1
 
 
+RECORD_FORMATS = ("csv", "npz")
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from mpc.estimation import Sensors
+    from mpc.identification import CommandPlayback, load_commands, record_experiment, save_record
+    from mpc.montecarlo import ALIASES, load_perturb, perturbed_params
+    from mpc.plant import Plant
+    from mpc.study import DEFAULT_CONTROLLERS, ControllerSpec, StudyConfig
+
+    from .io import atomic_savez, atomic_write_json
+    from .model import CpppmsModel
+
+    cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    specs = {**{n: ControllerSpec.of(s) for n, s in DEFAULT_CONTROLLERS.items()}, **cfg.controllers}
+    name = ALIASES.get(args.controller, args.controller)
+    if name == "nmpc" and "nmpc" not in specs:
+        specs["nmpc"] = ControllerSpec(kind="nmpc")
+    if name not in specs:
+        raise ValueError(
+            f"unknown controller {args.controller!r}; valid: {', '.join(ALIASES)} or a "
+            "configured name"
+        )
+    perturb = load_perturb(args.perturb) if args.perturb or args.param_error is None else {}
+    if args.param_error is not None:
+        perturb = {k: args.param_error for k in (perturb or load_perturb(None))}
+    record_file = f"record.{args.format}"
+    check_out(args.out, files=(record_file, "truth.npz", "truth.json"))
+    played = load_commands(args.commands) if args.commands else None
+    duration = args.duration
+    if duration is None:
+        duration = 10.0 if played is None else float(played.t[-1] - played.t[0])
+    nominal = CpppmsModel(cfg.params)
+    study = cfg.study
+    for key in _REFERENCE_KEYS:
+        if getattr(args, key) is not None:
+            study = study.replace(**{key: getattr(args, key)})
+    reference = study.make_reference(nominal)
+    true_params, factors = perturbed_params(cfg.params, perturb, args.seed)
+    truth_model = CpppmsModel(true_params)
+    unmodelled = {
+        "hysteresis": args.hysteresis,
+        "valve_dead_zone": args.dead_zone,
+        "winch_lag": args.winch_lag,
+        "winch_rate_limit": args.winch_rate_limit,
+    }
+    plant = Plant(truth_model, **unmodelled)
+    if args.sensors == "rig":  # the rig's sensors of the config's [sensors] table, seeded
+        rig = study.rig_sensor_options().replace(seed=args.seed).to_dict()
+        sensors = Sensors(truth_model, "rig", **rig)
+    else:
+        sensors = Sensors(truth_model, "ideal")
+    if played is not None:
+        p0 = played.channel("pressure")[:1]  # the record's first pressure, if it has one
+        p0 = float(p0[0]) if p0.size and np.isfinite(p0[0]) else None
+        name, controller = "commands", CommandPlayback(nominal, played.t, played.commands, p0)
+    else:
+        controller = specs[name].build(nominal)
+    meta = {"controller": name, "reference": study.reference, "seed": args.seed, **unmodelled}
+    if played is not None:
+        meta["commands"] = str(args.commands)
+    rec, truth = record_experiment(truth_model, controller, reference, duration,
+                                   sensors=sensors, plant=plant, metadata=meta)  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = [save_record(out / record_file, rec)]
+    atomic_savez(out / "truth.npz", t=rec.t, x=truth["x"])
+    atomic_write_json(out / "truth.json", {
+        "params": dataclasses.asdict(true_params), "factors": factors,
+        "perturb": perturb, "unmodelled": unmodelled,
+        "outcome": truth["result"].status.value,
+    })  # fmt: skip
+    files += [str(out / "truth.npz"), str(out / "truth.json")]
+    res = truth["result"]
+    along = (
+        f"commands from {args.commands}"
+        if played is not None
+        else f"{name} along " + (study.reference)
+    )
+    print(f"{rec.t.size} rows over {rec.t[-1] - rec.t[0]:.3f} s, {along}: {res.status.value}")
+    print(f"written: {', '.join(files)}")
+    return 0 if not res.diverged else 1
+
+
 def _report(res, out, figures) -> int:
     """Print a result's summary; with ``out``, save its data and figures there."""
     print(res.summary())
@@ -944,6 +1029,47 @@ def _add_plan(sub) -> None:
     p.set_defaults(func=cmd_plan)
 
 
+def _add_record(sub) -> None:
+    """The ``record`` subcommand: an experiment record of the simulated rig."""
+    p = sub.add_parser("record", help="record an excitation on the simulated rig, with its truth")
+    p.add_argument(
+        "--controller", default="nmpc",
+        help="smc-tuned, pd-tuned, nmpc or a configured name (default nmpc: it keeps every "
+        "bound under a +-10 %% parameter error)",
+    )  # fmt: skip
+    p.add_argument(
+        "--commands", help="raw commands to replay open loop instead of a controller: a record "
+        "or a table of t [s], theta 1..5 [rad], dtheta 1..5 [rad/s], U [V] (CSV or NPZ)",
+    )  # fmt: skip
+    p.add_argument("--duration", type=POSITIVE,
+                   help="seconds recorded (default 10, or the commands' span)")  # fmt: skip
+    p.add_argument("--sensors", choices=("rig", "ideal"), default="rig", help="default rig")
+    p.add_argument(
+        "--perturb", help="TOML of fractions, e.g. E = 0.1 (default: +-10 %% on E, k_s, m_u, a, "
+        "b, A_e)",
+    )  # fmt: skip
+    p.add_argument(
+        "--param-error", dest="param_error", type=NONNEGATIVE,
+        help="one fraction for every perturbed parameter (0: the nominal plant)",
+    )  # fmt: skip
+    p.add_argument("--seed", type=NATURAL, default=0, help="seed of the error and the sensors")
+    p.add_argument(
+        "--hysteresis", type=NONNEGATIVE, default=0.0,
+        help="the muscle's Bouc-Wen half-height (fraction of its force, default 0)",
+    )  # fmt: skip
+    p.add_argument("--dead-zone", dest="dead_zone", type=NONNEGATIVE, default=0.0,
+                   help="the valve's dead zone (V, default 0)")  # fmt: skip
+    p.add_argument("--winch-lag", dest="winch_lag", type=NONNEGATIVE, default=0.0,
+                   help="the winch servos' first-order lag (s, default 0)")  # fmt: skip
+    p.add_argument("--winch-rate-limit", dest="winch_rate_limit", type=POSITIVE,
+                   help="the winches' largest rate (rad/s; needs --winch-lag)")  # fmt: skip
+    p.add_argument("--format", choices=RECORD_FORMATS, default="csv", help="default csv")
+    _reference_args(p)
+    p.add_argument("--config", help="TOML file with [params], [study], [controllers.*]")
+    p.add_argument("--out", required=True, help="folder for record.csv|npz, truth.npz, truth.json")
+    p.set_defaults(func=cmd_record)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``cpppms`` argument parser, one subcommand per ``_add_<name>``."""
     from ._version import __version__
@@ -965,6 +1091,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_animate,
         _add_pose,
         _add_plan,
+        _add_record,
     ):
         add(sub)
     return parser

@@ -122,6 +122,7 @@ SAMPLES = {
     "dq": None,
     "ddq": None,
     "target": (0.0, 0.0, 0.0, 0.4),
+    "duration": 1.0,
 }
 
 
