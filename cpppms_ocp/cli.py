@@ -675,6 +675,35 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0 if not res.diverged else 1
 
 
+IDENTIFY_FILES = ("identification.json", "estimates.md", "fit_channels.png", "intervals.png")
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from mpc.identification import identify, load_record
+    from mpc.identification.parameters import parameter_set
+    from mpc.study import StudyConfig
+
+    cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    parameter_set(args.params, cfg.params)  # the names, before any work
+    check_out(args.out, files=IDENTIFY_FILES)
+    if args.write_params:
+        check_out(str(Path(args.write_params).parent or "."), "--write-params")
+        if Path(args.write_params).is_dir():
+            raise OptionError(f"--write-params {args.write_params} is a folder")
+    record = load_record(args.data)
+    res = identify(record, args.params, model_params=cfg.params, loss=args.loss,
+                   huber=args.huber, segment=args.segment, max_iter=args.max_iter)  # fmt: skip
+    print(res.summary())
+    files = res.save(args.out)
+    if args.write_params:
+        if res.status.ok:
+            files.append(res.write_params(args.write_params))
+        else:
+            print(f"not written: {args.write_params} (the fit is {res.status.value})")
+    print(f"written: {', '.join(files)}")
+    return 0 if res.status.ok else 1
+
+
 def _report(res, out, figures) -> int:
     """Print a result's summary; with ``out``, save its data and figures there."""
     print(res.summary())
@@ -1070,6 +1099,30 @@ def _add_record(sub) -> None:
     p.set_defaults(func=cmd_record)
 
 
+def _add_identify(sub) -> None:
+    """The ``identify`` subcommand: parameters from an experiment record."""
+    p = sub.add_parser("identify", help="identify the rig's parameters from a record")
+    p.add_argument("data", help="a record (CSV or NPZ, docs/identification.md)")
+    p.add_argument(
+        "--params", required=True,
+        help="comma-separated: model fields (E, mu, R_p, h2, m_u, a, b, k_s, h10, P0, P_s, "
+        "A_e) and groups (stiffness, winch_offset, load_cell_offset, load_cell_gain, "
+        "imu_rate_bias, dead_zone; one member as load_cell_offset_3)",
+    )  # fmt: skip
+    p.add_argument("--loss", choices=("least_squares", "huber"), default="least_squares",
+                   help="huber: residuals beyond --huber sigmas count linearly")  # fmt: skip
+    p.add_argument("--huber", type=POSITIVE, default=3.0, help="Huber threshold (sigmas)")
+    p.add_argument("--segment", type=POSITIVE, default=0.05,
+                   help="multiple-shooting segment (s, default 0.05)")  # fmt: skip
+    p.add_argument("--max-iter", dest="max_iter", type=_number(int, low=0, name="integer >= 1"),
+                   default=30, help="Gauss-Newton iterations per horizon (default 30)")  # fmt: skip
+    p.add_argument("--write-params", dest="write_params",
+                   help="write the identified [params] table here (TOML)")  # fmt: skip
+    p.add_argument("--config", help="TOML file with [params]: the model and the start")
+    p.add_argument("--out", required=True, help="folder for the estimates and figures")
+    p.set_defaults(func=cmd_identify)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``cpppms`` argument parser, one subcommand per ``_add_<name>``."""
     from ._version import __version__
@@ -1092,6 +1145,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_pose,
         _add_plan,
         _add_record,
+        _add_identify,
     ):
         add(sub)
     return parser

@@ -380,7 +380,7 @@ class CpppmsModel:
         p, q = self.params, v.q
         geo = cable_geometry(q, p)
         v.R, v.r_OC, v.r_OB, v.S, v.s = geo["R"], geo["r_OC"], geo["r_OB"], geo["S"], geo["s"]
-        v.r_OE = v.r_OC + v.R @ ca.DM([0.0, 0.0, p.h2])
+        v.r_OE = v.r_OC + v.R @ ca.vertcat(0.0, 0.0, p.h2)
         v.J_t = ca.jacobian(v.r_OE, q)
         # angular velocity: skew(omega) = dR/dt R^T  ->  column k = vee(dR/dq_k R^T)
         cols = []
@@ -394,7 +394,7 @@ class CpppmsModel:
     def _rigid_body(self, v) -> None:
         """Spec section 2 (docs/spec.md), Lagrange: M, c + g, H by virtual work."""
         p, q, dq, R = self.params, v.q, v.dq, v.R
-        I_E = ca.diag(ca.DM(p.inertia))
+        I_E = ca.diag(ca.vertcat(*p.inertia))
         I_world = R @ I_E @ R.T
         M = p.m_u * v.J_t.T @ v.J_t + v.J_r.T @ I_world @ v.J_r
         v.M = 0.5 * (M + M.T)

@@ -43,6 +43,9 @@ class Status(str, enum.Enum):
     FAULT = "fault"
     """A sensor was judged faulty (its readings inconsistent with the others or
     missing for too long): an estimator goes on without it and names it."""
+    UNIDENTIFIABLE = "unidentifiable"
+    """The data cannot separate the parameters asked for (the Fisher information is
+    rank-deficient): no fit is reported; the combinations are named."""
 
     @property
     def ok(self) -> bool:

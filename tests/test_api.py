@@ -123,6 +123,8 @@ SAMPLES = {
     "ddq": None,
     "target": (0.0, 0.0, 0.0, 0.4),
     "duration": 1.0,
+    "record": None,
+    "names": "E",
 }
 
 

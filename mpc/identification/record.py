@@ -504,10 +504,18 @@ def record_experiment(plant_model, controller, reference, duration: float, *,
             if 0 <= k < n and abs(t[k] - taken[g]) < 0.25 * dt:
                 cols = groups == g
                 channels[k, cols] = v[cols]
-    commands = np.column_stack([res.theta, res.dtheta, res.U])
+    # the angles applied at each row: a held sample has run on by its rate since the
+    # controller's instant (the simulator's feed-forward hold), so row k holds
+    # theta + dtheta * since and the rate; the interval to the next row then applies
+    # theta_k + dtheta_k (t - t_k), as on the plant
+    every = 1 if controller.sample_time is None else round(controller.sample_time / dt)
+    since = (np.arange(n) % every) * dt
+    theta = np.asarray(res.theta) + np.asarray(res.dtheta) * since[:, None]
+    commands = np.column_stack([theta, res.dtheta, res.U])
     o = sensors.options
     meta = {
         "sensors": sensors.kind,
+        "sigmas": dict(zip(CHANNELS, o.sigmas().tolist())) if o is not None else None,
         "periods": dict(zip(SENSOR_GROUPS, o.periods)) if o is not None else None,
         "seed": o.seed if o is not None else None,
         "dt": dt,
