@@ -3,6 +3,7 @@ the Gauss-Newton derivatives against finite differences, recovery of a simulated
 rig's parameters within their intervals, the identifiability report, the CLI."""
 
 import dataclasses
+import re
 import subprocess
 
 import numpy as np
@@ -204,3 +205,19 @@ def test_cpppms_identify_writes_estimates_and_a_params_table(rig_record, tmp_pat
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1
     assert bad.stderr.startswith("cpppms: error: unknown parameter 'bogus'")
     assert not (tmp_path / "x").exists()
+
+
+def test_every_force_and_the_load_cells_common_gain_scale_together(rig_record):
+    """Without one absolute force the record cannot tell a common scale of every
+    force (mass and inertia, spring, muscle, valve area, cable stiffness) from the
+    load cells' common gain: the combination is named, with every member equal in
+    relative terms."""
+    rec, _ = rig_record
+    res = identify(rec, "m_u,E,k_s,a,b,A_e,load_cell_gain")
+    assert res.status is Status.UNIDENTIFIABLE
+    combo = res.identifiability["combinations"][0]
+    coef = {m.group(2): float(m.group(1)) for m in re.finditer(r"([+-]\d\.\d\d) (\w+)", combo)}
+    for name in ("m_u", "E", "k_s", "b", "A_e"):
+        assert abs(abs(coef[name]) - 1) < 0.1, (name, combo)
+    for i in range(1, 6):
+        assert abs(coef[f"load_cell_gain_{i}"] + np.sign(coef["E"])) < 0.1, combo

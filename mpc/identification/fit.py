@@ -709,16 +709,15 @@ def identify(
         )
         return _result(Status.UNIDENTIFIABLE, message, pars, p, ident, lin, m, 0, t_start, [],
                        record, sig, base, strict)  # fmt: skip
-    # a growing horizon: the first second, then twice as long, ..., the whole record,
+    # a growing horizon: the first second, then three times as long, ..., the whole record,
     # each fit starting from the last one's parameters and states (the new segments'
     # states from the measurements): far from the answer, a long record's first
     # Gauss-Newton step leaves the region where its linearisation holds
-    per_second = max(1, round(1.0 / (dt * rows)))
     stages = []
-    ns = per_second
-    while ns < n_seg:
+    ns = max(1, round(1.0 / (dt * rows)))
+    while ns * 3 < n_seg:
         stages.append(ns)
-        ns *= 2
+        ns *= 3
     stages.append(n_seg)
     X, total = X_all[: stages[0]].copy(), 0
     for k, ns in enumerate(stages):
@@ -787,18 +786,24 @@ def _identifiability(lin, D, n_seg, n_p, prior_H, pars) -> dict:
         std = 1 / math.sqrt(lam[i]) if lam[i] > 0 else math.inf
         if not (tiny[i] or std > 0.1):
             continue
-        v = V[:, i] / np.max(np.abs(V[:, i]))
+        # the direction in each parameter's display unit (a model field's relative
+        # change; a gain's own): a common factor on all forces reads as equal terms
+        v = V[:, i] * np.array([q.scale / q.display for q in pars])
+        v = v / np.max(np.abs(v))
         terms = [
             f"{v[j]:+.2f} {pars[j].name}"
             for j in np.argsort(-np.abs(v), kind="stable")
             if abs(v[j]) >= 0.05
         ]
         if tiny[i]:
-            what = "not separable"
+            what = "not separable;"
         else:
-            what = f"std {std:.2g}" + (" > 1: not determined" if std > 1 else "")
+            what = f"std {std:.2g}" + (" > 1: not determined," if std > 1 else ",")
         loose += bool(tiny[i] or std > 1)
-        combos.append(f"{' '.join(terms)} ({what}, in units of each parameter's scale)")
+        combos.append(
+            f"{' '.join(terms)} ({what} relative changes; offsets, biases and "
+            "the dead zone in units of their scale)"
+        )
     cond = lam_max / float(lam.min()) if lam.min() > 0 else math.inf
     return {"rank": rank, "size": n_p, "undetermined": loose, "condition": cond,
             "eigenvalues": lam.tolist(), "combinations": combos,

@@ -57,6 +57,13 @@ class IdentParameter:
         Its typical size (the fit's scaling and the identifiability report's unit).
     lower, upper : float
         Its bounds.
+
+    Notes
+    -----
+    :attr:`display` is the unit the identifiability report writes combinations in:
+    a model field's nominal magnitude (a relative change), 1 for the dimensionless
+    groups (``stiffness``, ``load_cell_gain``: their own relative change), the
+    scale otherwise.
     """
 
     name: str
@@ -67,6 +74,13 @@ class IdentParameter:
     scale: float
     lower: float
     upper: float
+
+    @property
+    def display(self) -> float:
+        """The unit of this parameter in a reported combination (see Notes)."""
+        if self.group in ("stiffness", "load_cell_gain"):
+            return 1.0
+        return self.scale
 
 
 def parameter_names() -> list[str]:
