@@ -666,17 +666,25 @@ def identify(
             full_step = max(float(np.max(np.abs(dX / _X_SCALE))),
                             float(np.max(np.abs(dp / p_scale))))  # fmt: skip
             gap_max = float(np.max(np.abs(gaps(X, lin[0])))) if X.shape[0] > 1 else 0.0
-            if full_step < tol and gap_max < tol:  # the Gauss-Newton step is nil: converged
+            # the cost's predicted decrease along the step (its directional derivative)
+            slope_cost = float(np.sum(lin[3][:, :9] * dX) + np.sum(lin[3][:, 9:] @ dp))
+            slope_cost += float(prior_terms(p)[1] @ dp)
+            cost0 = lin[4] + prior_terms(p)[0]
+            # converged: the step is nil, or it would lower the cost by no more than
+            # 1e-10 of itself (directions the data barely fix move without gain)
+            flat = abs(slope_cost) <= 1e-10 * max(cost0, 1.0)
+            if gap_max < tol and (full_step < tol or flat):
+                what = f"step {full_step:.1e}" if full_step < tol else (
+                    f"predicted decrease {-slope_cost:.1e}")  # fmt: skip
                 return X, p, lin, Status.OPTIMAL, (
-                    f"converged (step {full_step:.1e}, gaps {gap_max:.1e})"), it - 1  # fmt: skip
+                    f"converged ({what}, gaps {gap_max:.1e})"), it - 1  # fmt: skip
             if it > iters:
                 break
             # l1 merit: cost + mu * sum |gaps| (scaled), mu above the multipliers;
             # Armijo backtracking along the Gauss-Newton direction
             mu = max(mu, 1.5 * float(np.max(np.abs(nu))) if nu.size else 1.0)
-            merit = lin[4] + prior_terms(p)[0] + mu * gap0
-            slope = float(np.sum(lin[3][:, :9] * dX) + np.sum(lin[3][:, 9:] @ dp))
-            slope += float(prior_terms(p)[1] @ dp) - mu * gap0
+            merit = cost0 + mu * gap0
+            slope = slope_cost - mu * gap0
             accepted, alpha = False, 1.0
             for _ in range(30):
                 p_new = np.clip(p + alpha * dp, lower, upper)
@@ -689,12 +697,19 @@ def identify(
                     accepted = True
                     break
                 alpha *= 0.5
+            if not accepted and gap_max < tol and -slope_cost <= 1e-7 * max(cost0, 1.0):
+                return X, p, lin, Status.OPTIMAL, (  # no decrease left above rounding
+                    f"converged to rounding (predicted decrease {-slope_cost:.1e}, gaps "
+                    f"{gap_max:.1e})"), it - 1  # fmt: skip
             if not accepted:
                 return X, p, lin, Status.SOLVER_FAILED, (
                     "no step decreased the cost (a local minimum at a bound, or the model "
                     "cannot follow the record)"), it  # fmt: skip
             X, p = X_new, p_new
             _TRACE.append((X.shape[0], it, c_new, m_new, alpha, full_step, mu))
+            # Levenberg-Marquardt: a step cut short damps the next one (directions the
+            # data barely fix, far from the answer); a full step undamps it
+            lam = min(lam * 10.0, 1e2) if alpha < 0.25 else max(lam / 10.0, 1e-8)
             lin = linearise(X, p)
         return X, p, lin, status, message, iters
 
@@ -719,16 +734,13 @@ def identify(
         stages.append(ns)
         ns *= 3
     stages.append(n_seg)
+    # (a first horizon's fit need not converge: it only brings the next one near)
     X, total = X_all[: stages[0]].copy(), 0
     for k, ns in enumerate(stages):
         X = np.vstack([X, X_all[X.shape[0] : ns]])
         last = k == len(stages) - 1
-        X, p, lin, status, message, its = gauss_newton(X, p, max_iter)
+        X, p, lin, status, message, its = gauss_newton(X, p, max_iter if last else 10)
         total += its
-        if status is Status.SOLVER_FAILED or (not last and status is not Status.OPTIMAL):
-            if not last:
-                message = f"on the first {ns * rows * dt:g} s: {message}"
-            break
     if status is Status.OPTIMAL:
         message = f"converged in {total} iterations over {len(stages)} horizons ({message})"
     active = [p_.name for p_, v in zip(pars, p)
