@@ -134,7 +134,10 @@ RUN = textwrap.dedent(
         from mpc.nmpc import NMPCController
 
         model = CpppmsModel()
-        ctrl = NMPCController(model, horizon=10, inner="none", qp_cond_horizon=int(sys.argv[2]))
+        tol = {f"qp_tol_{k}": float(sys.argv[3]) for k in ("stat", "eq", "ineq", "comp")}
+        tight = {"qp_iter_max": 200, **tol} if float(sys.argv[3]) > 0 else {}
+        ctrl = NMPCController(model, horizon=10, inner="none", qp_cond_horizon=int(sys.argv[2]),
+                              **tight)
         plans = []
         run = ctrl.native.run
         def record():
@@ -154,9 +157,9 @@ RUN = textwrap.dedent(
 )
 
 
-def _run(first, cond, kind):
+def _run(first, cond, kind, tol=0.0):
     env = {**os.environ, qplibs.ENV: kind}
-    proc = subprocess.run([sys.executable, "-c", RUN, first, str(cond)], env=env,
+    proc = subprocess.run([sys.executable, "-c", RUN, first, str(cond), str(tol)], env=env,
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -172,7 +175,8 @@ def test_one_process_any_load_order(optimised, cond):
     applied input and the state it leads to agree to 1e-9, every state of every plan
     to 1e-8 (measured 3e-9), and the inputs of the plan's tail, which the cost
     determines weakly, to 1e-6 (measured 4e-7 for the last valve voltage; HPIPM's
-    tolerances are 1e-5 to 1e-7)."""
+    tolerances are 1e-5 to 1e-7); with the QP solved to 1e-12 on both builds every
+    entry of every plan agrees to 1e-8."""
     generic = _run("casadi", cond, "generic")
     assert generic["kind"] == "generic"
     runs = []
@@ -190,6 +194,11 @@ def test_one_process_any_load_order(optimised, cond):
         assert d.max() < 1e-6, (first, d.max())  # the inputs of the horizon's tail
         runs.append(a)
     assert np.array_equal(runs[0], runs[1])
+    # the tail's difference is HPIPM's tolerance: solved to 1e-12 on both builds, every
+    # entry of every plan agrees to 1e-8 (measured 5e-11)
+    a = np.array(_run("step", cond, "optimised", 1e-12)["plans"])
+    b = np.array(_run("step", cond, "generic", 1e-12)["plans"])
+    assert a.shape == b.shape and np.abs(a - b).max() < 1e-8, np.abs(a - b).max()
 
 
 @pytest.mark.slow
