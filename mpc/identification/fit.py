@@ -94,6 +94,10 @@ class _Functions:
         y = ca.vertcat((1 + lc_gain) * T + lc_off, x[3], x[8], x[:3],
                        pm.body_rates(x[:4], x[4:8]) + bias)  # fmt: skip
         hj = ca.Function("ident_h", [x, th, P], [y, ca.jacobian(y, x), ca.jacobian(y, P)])
+        #: ``q -> d omega_b / d dq`` (3 x 4): the IMU's rates in dq (initial states)
+        self.rates_matrix = ca.Function(
+            "rates_matrix", [x[:4]], [ca.jacobian(pm.body_rates(x[:4], x[4:8]), x[4:8])]
+        )
         if compile_c:
             from cpppms_ocp.compiled import compile_function
 
@@ -713,7 +717,8 @@ def identify(
             lin = linearise(X, p)
         return X, p, lin, status, message, iters
 
-    X_all = _initial_states(fns_rates(base), t, Y, rows, base)
+    _TRACE.clear()  # diagnostics of this fit only
+    X_all = _initial_states(fns.rates_matrix, t, Y, rows, base)
     p = np.array([p_.nominal for p_ in pars])
     # identifiability first, on the whole record at the starting point
     lin = linearise(X_all, p)
