@@ -29,7 +29,9 @@ carry the licence, and the installed folder keeps them).
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
+import fcntl
 import functools
 import hashlib
 import json
@@ -140,6 +142,55 @@ class QPLibraries:
     def describe(self) -> str:
         """One line: ``optimised (X64_INTEL_HASWELL): <reason>``."""
         return f"{self.kind} HPIPM/BLASFEO ({self.target}): {self.reason}"
+
+    def check_loaded(self) -> None:
+        """Raise if this process holds one of these libraries' sonames from another file.
+
+        The dynamic loader binds a ``NEEDED`` soname to an object already loaded
+        under that soname, whatever its file: a step compiled against this build
+        would then run another build's code (other struct sizes, other kernels) and
+        crash. Call it after loading a step.
+
+        Raises
+        ------
+        CpppmsError
+            Naming the soname, the file in use and the file this build expects.
+        """
+        if sys.platform != "linux":
+            return
+        for lib in self.libraries:
+            path = self.link_dir / lib
+            if not path.exists():
+                continue
+            name = (sonames(path)["soname"] or [lib])[0]
+            loaded = _loaded_file(name)
+            expected = self.link_dir / name
+            if not expected.exists():
+                expected = path
+            if loaded is not None and os.path.realpath(loaded) != os.path.realpath(expected):
+                raise CpppmsError(
+                    f"{name} is already loaded in this process from {loaded}, not from "
+                    f"{expected} ({self.kind} {self.target} build, which the C step was "
+                    f"compiled against): the step would run the other library's code; "
+                    f"run it in a process that does not load {loaded}"
+                )
+
+
+class _LinkMap(ctypes.Structure):
+    _fields_ = [("l_addr", ctypes.c_void_p), ("l_name", ctypes.c_char_p)]
+
+
+def _loaded_file(soname: str) -> str | None:
+    """The file of the object loaded under ``soname`` in this process, or ``None``."""
+    try:
+        handle = ctypes.CDLL(soname, mode=os.RTLD_NOLOAD | os.RTLD_LOCAL)._handle
+    except OSError:
+        return None  # not loaded
+    libc = ctypes.CDLL(None)
+    link = ctypes.POINTER(_LinkMap)()
+    if libc.dlinfo(ctypes.c_void_p(handle), 2, ctypes.byref(link)) != 0:  # RTLD_DI_LINKMAP
+        return None
+    return link.contents.l_name.decode() if link.contents.l_name else None
 
 
 # ----------------------------------------------------------------------------- ELF
@@ -397,12 +448,28 @@ def install(
             "renamed": RENAMED,
         }
         (stage / "record.json").write_text(json.dumps(record, indent=1) + "\n")
-        old = tmp / "old"
-        if root.exists():
-            os.replace(root, old)
-        os.replace(stage, root)  # the folder appears whole, or not at all
+        with open(root.parent / f".{root.name}.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one install at a time, across processes
+            try:
+                if not _same_files(stage, root):  # an intact same build stays put
+                    old = tmp / "old"
+                    if root.exists():
+                        os.replace(root, old)
+                    os.replace(stage, root)  # the folder appears whole, or not at all
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
     qp_libraries.cache_clear()
     return record
+
+
+def _same_files(a: Path, b: Path) -> bool:
+    """Whether two folders hold the same files with the same bytes."""
+    if not b.is_dir():
+        return False
+    files = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
+    if files != {p.relative_to(b) for p in b.rglob("*") if p.is_file()}:
+        return False
+    return all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
 
 
 def remove(cache: str | os.PathLike | None = None) -> bool:

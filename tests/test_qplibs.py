@@ -22,28 +22,30 @@ CASADI = Path(ca.__file__).resolve().parent
 def test_sonames_are_renamed_in_place_and_the_copy_loads(tmp_path):
     """The rewrite agrees with binutils' readelf, keeps the file's size, and the
     renamed copy loads beside the original (two sonames, two libraries)."""
-    import ctypes
-
     lib = tmp_path / "libx.so"
     shutil.copy(CASADI / "libhpipm.so", lib)
     before = qplibs.sonames(lib)
     assert before["soname"] == ["libhpipm.so"] and "libblasfeo.so.0" in before["needed"]
     size = lib.stat().st_size
     n = qplibs.rename_sonames(
-        lib, {"libhpipm.so": "libcphpm.so", "libblasfeo.so.0": "libcpblasf.so.0"}
+        lib, {"libhpipm.so": "libzzhpm.so", "libblasfeo.so.0": "libzzblasf.so.0"}
     )
     assert n == 2 and lib.stat().st_size == size
     after = qplibs.sonames(lib)
-    assert after["soname"] == ["libcphpm.so"] and "libcpblasf.so.0" in after["needed"]
+    assert after["soname"] == ["libzzhpm.so"] and "libzzblasf.so.0" in after["needed"]
     if shutil.which("readelf"):
         out = subprocess.run(["readelf", "-d", str(lib)], capture_output=True, text=True).stdout
-        assert "Library soname: [libcphpm.so]" in out and "[libcpblasf.so.0]" in out
-    shutil.copy(CASADI / "libblasfeo.so.0", tmp_path / "libcpblas.so.0")
-    qplibs.rename_sonames(tmp_path / "libcpblas.so.0", {"libblasfeo.so.0": "libcpblasf.so.0"})
-    ctypes.CDLL(str(tmp_path / "libcpblas.so.0"), mode=ctypes.RTLD_GLOBAL)
-    assert hasattr(ctypes.CDLL(str(lib)), "d_ocp_qp_ipm_solve")
+        assert "Library soname: [libzzhpm.so]" in out and "[libzzblasf.so.0]" in out
+    shutil.copy(CASADI / "libblasfeo.so.0", tmp_path / "libzzblas.so.0")
+    qplibs.rename_sonames(tmp_path / "libzzblas.so.0", {"libblasfeo.so.0": "libzzblasf.so.0"})
+    # loaded in a child: RTLD_GLOBAL would leave BLASFEO's symbols in this worker
+    load = (f"import ctypes; ctypes.CDLL({str(tmp_path / 'libzzblas.so.0')!r}, "
+            f"mode=ctypes.RTLD_GLOBAL); print(hasattr(ctypes.CDLL({str(lib)!r}), "
+            f"'d_ocp_qp_ipm_solve'))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", load], capture_output=True, text=True)
+    assert out.stdout.strip() == "True", out.stderr
     with pytest.raises(ValueError, match="must have the length"):
-        qplibs.rename_sonames(lib, {"libcphpm.so": "libfoo.so"})
+        qplibs.rename_sonames(lib, {"libzzhpm.so": "libfoo.so"})
     with pytest.raises(CpppmsError, match="not a 64-bit"):
         qplibs.sonames(CASADI / "include" / "hpipm_d_ocp_qp.h")
 
@@ -148,7 +150,32 @@ RUN = textwrap.dedent(
         simulate(model, ctrl, make_reference("circle"), 0.3, 1e-3, uncertainty="none")
         return ctrl.native.libraries.kind, plans
 
+    def preload(what):  # CasADi's generic libraries, renamed, loaded with RTLD_GLOBAL
+        import ctypes, pathlib, shutil, tempfile
+        from cpppms_ocp import qplibs
+
+        here, tmp = pathlib.Path(ca.__file__).resolve().parent, pathlib.Path(tempfile.mkdtemp())
+        blas = tmp / "libzzblasf.so.0"  # BLASFEO's symbols in the global scope
+        shutil.copyfile(here / "libblasfeo.so.0", blas)
+        qplibs.rename_sonames(blas, {"libblasfeo.so.0": "libzzblasf.so.0"})
+        ctypes.CDLL(str(blas), mode=ctypes.RTLD_GLOBAL)
+        if what == "soname":  # a generic HPIPM under the optimised copy's soname
+            hp = tmp / "libcphpm.so"
+            shutil.copyfile(here / "libhpipm.so", hp)
+            qplibs.rename_sonames(hp, {"libhpipm.so": "libcphpm.so",
+                                       "libblasfeo.so.0": "libzzblasf.so.0"})
+            ctypes.CDLL(str(hp), mode=ctypes.RTLD_GLOBAL)
+
     first = sys.argv[1]
+    if first in ("global", "soname"):
+        preload(first)
+        if first == "soname":
+            from cpppms_ocp.errors import CpppmsError
+            try:
+                nmpc()
+            except CpppmsError as exc:
+                print(json.dumps({"error": str(exc)}))
+                sys.exit(0)
     x = conic() if first == "casadi" else None
     kind, plans = nmpc()
     x = x if x is not None else conic()
@@ -199,6 +226,40 @@ def test_one_process_any_load_order(optimised, cond):
     a = np.array(_run("step", cond, "optimised", 1e-12)["plans"])
     b = np.array(_run("step", cond, "generic", 1e-12)["plans"])
     assert a.shape == b.shape and np.abs(a - b).max() < 1e-8, np.abs(a - b).max()
+
+
+def test_a_second_install_keeps_an_intact_build_and_repairs_a_damaged_one(optimised, tmp_path):
+    """Installing the same build again (another worker, another shell) leaves an intact
+    folder where it is, so steps being built against it never see it missing; a
+    damaged file is replaced."""
+    qplibs.install(tmp_path)
+    root = qplibs._root(tmp_path)
+    lib = root / "renamed" / "libcphpm.so"
+    inode = lib.stat().st_ino
+    try:
+        qplibs.install(tmp_path)
+        assert lib.stat().st_ino == inode
+        lib.write_bytes(lib.read_bytes()[:-1])
+        qplibs.install(tmp_path)
+        assert lib.stat().st_ino != inode
+        assert lib.read_bytes() == (optimised.link_dir / "libcphpm.so").read_bytes()
+    finally:
+        qplibs.qp_libraries.cache_clear()
+
+
+def test_a_foreign_build_in_the_process_is_refused_or_kept_out(optimised):
+    """Another build's libraries loaded with RTLD_GLOBAL before the step: CasADi's
+    generic BLASFEO (other soname, same symbols) does not take the optimised HPIPM's
+    calls (the step's scope comes first, RTLD_DEEPBIND: the plans are bitwise those
+    of a clean process; loaded without it they differ by 2e-11, the generic kernels);
+    a generic HPIPM under the optimised copy's soname, which the loader would bind
+    the step to (a crash in CI), is refused with the files named."""
+    clean = _run("step", 5, "optimised")
+    kept = _run("global", 5, "optimised")
+    assert kept["kind"] == "optimised" and np.array_equal(kept["plans"], clean["plans"])
+    refused = _run("soname", 5, "optimised")
+    assert "libcphpm.so is already loaded in this process from" in refused["error"]
+    assert str(optimised.link_dir / "libcphpm.so") in refused["error"]
 
 
 @pytest.mark.slow

@@ -28,6 +28,7 @@ same source, rendered from ``mpc/nmpc/templates/rti.c.in``.
 from __future__ import annotations
 
 import ctypes
+import os
 import tempfile
 from pathlib import Path
 
@@ -44,6 +45,14 @@ __all__ = ["TEMPLATES", "NativeRTI", "rti_context", "rti_files", "rti_functions"
 
 #: the folder of the NMPC's templates
 TEMPLATES = Path(__file__).resolve().parent / "templates"
+
+#: how the step's library is loaded: its own scope (the step, the HPIPM and BLASFEO it
+#: links) ahead of the process's global one (``RTLD_DEEPBIND``, glibc), so a BLASFEO
+#: or HPIPM that something else loaded with ``RTLD_GLOBAL`` (another build, same
+#: symbol names) cannot take the calls of the one the step was compiled against: it
+#: did, in a test worker that had loaded CasADi's generic BLASFEO globally, and the
+#: optimised HPIPM's first solve crashed inside the generic kernels
+LOAD_MODE = os.RTLD_LOCAL | getattr(os, "RTLD_DEEPBIND", 0)
 
 #: HPIPM's ``enum hpipm_mode`` by option value
 HPIPM_MODES = {"speed_abs": "SPEED_ABS", "speed": "SPEED", "balance": "BALANCE", "robust": "ROBUST"}
@@ -226,7 +235,8 @@ class NativeRTI:
         self.library = compile_sources(
             name, sources, flags=("-O3", "-march=native"), link=hpipm_link_args(self.libraries)
         )
-        so = ctypes.CDLL(str(self.library))
+        so = ctypes.CDLL(str(self.library), mode=LOAD_MODE)
+        self.libraries.check_loaded()
         dptr = ctypes.POINTER(ctypes.c_double)
         create, step = getattr(so, f"{name}_rti_create"), getattr(so, f"{name}_rti_step")
         self._free, self._residuals = (
