@@ -290,6 +290,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .model import CpppmsModel
 
     cfg.study.make_reference(CpppmsModel(cfg.params))  # a bad reference file: before the work
+    if args.plant:
+        cfg.plant = _load_params(args.plant)
     if args.study == "rates":
         res = run_rates(cfg, args.out, progress=not args.quiet)
         print(res["markdown"])
@@ -455,6 +457,23 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
             study = study.replace(**{key: getattr(args, key)})
     study.make_reference(CpppmsModel(cfg.params))  # a bad reference file: before the work
     perturb = load_perturb(args.perturb)
+    plant = _load_params(args.plant) if args.plant else cfg.plant
+    identify = None
+    if args.identify:
+        from mpc.identification import load_commands
+        from mpc.identification.parameters import parameter_set
+        from mpc.montecarlo import identify_settings
+
+        parameter_set(args.identify, cfg.params)  # the names, before any work
+        identify = {"params": args.identify}
+        if args.identify_duration is not None:
+            identify["duration"] = args.identify_duration
+        if args.identify_excitation and args.identify_excitation != "circle":
+            load_commands(args.identify_excitation)  # a bad file: before the work
+            identify["excitation"] = str(Path(args.identify_excitation).resolve())
+        identify_settings(identify)
+    elif args.identify_duration is not None or args.identify_excitation:
+        raise OptionError("--identify-duration and --identify-excitation need --identify")
     check_out(args.out, files=SWEEP_FILES, folders=("runs",))
     with make_executor(args.workers, args.scheduler, args.dask_local) as ex:
         res = run_montecarlo(
@@ -467,6 +486,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
             study=study,
             base_seed=args.seed,
             progress=not args.quiet,
+            plant=plant,
+            identify=identify,
         )
     print(
         f"Monte-Carlo: {args.runs} runs per controller on {res.executor}, "
@@ -601,7 +622,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from mpc.plant import Plant
     from mpc.study import DEFAULT_CONTROLLERS, ControllerSpec, StudyConfig
 
-    from .io import atomic_savez, atomic_write_json
+    from .io import atomic_savez, atomic_write_json, atomic_write_text
     from .model import CpppmsModel
 
     cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
@@ -618,7 +639,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.param_error is not None:
         perturb = {k: args.param_error for k in (perturb or load_perturb(None))}
     record_file = f"record.{args.format}"
-    check_out(args.out, files=(record_file, "truth.npz", "truth.json"))
+    check_out(args.out, files=(record_file, "truth.npz", "truth.json", "truth.toml"))
     played = load_commands(args.commands) if args.commands else None
     duration = args.duration
     if duration is None:
@@ -663,7 +684,10 @@ def cmd_record(args: argparse.Namespace) -> int:
         "perturb": perturb, "unmodelled": unmodelled,
         "outcome": truth["result"].status.value,
     })  # fmt: skip
-    files += [str(out / "truth.npz"), str(out / "truth.json")]
+    toml = [ln for ln in true_params.to_toml().splitlines() if not ln.startswith("#")]
+    head = "# the plant's parameters of this record (cpppms record)"
+    atomic_write_text(out / "truth.toml", "\n".join([head, "[params]", *toml]) + "\n")
+    files += [str(out / "truth.npz"), str(out / "truth.json"), str(out / "truth.toml")]
     res = truth["result"]
     along = (
         f"commands from {args.commands}"
@@ -841,6 +865,8 @@ def _add_compare(sub) -> None:
     """The ``compare`` subcommand."""
     p = sub.add_parser("compare", help="the comparison study (Table III, Figs. 11-18)")
     p.add_argument("--config", help="TOML file with [params], [study], [controllers.*]")
+    p.add_argument("--plant", help="TOML file with a [params] table: the plant's (the "
+                   "controllers keep --config's, e.g. identified ones)")  # fmt: skip
     p.add_argument("--out", help="folder for the table, figures and runs")
     p.add_argument(
         "--study",
@@ -1022,7 +1048,17 @@ def _add_montecarlo(sub) -> None:
     )
     _estimation_args(p)
     _reference_args(p)
-    p.add_argument("--config", help="TOML file with a [params] table")
+    p.add_argument("--config", help="TOML file with [params] (the controllers') and [study]")
+    p.add_argument("--plant", help="TOML file with a [params] table: the plant the errors are "
+                   "drawn around (default --config's)")  # fmt: skip
+    p.add_argument("--identify", metavar="PARAMS",
+                   help="identify each run's plant first (these parameters, e.g. "
+                   "E,h2,a,b,k_s,A_e) and run the controllers on the identified model")  # fmt: skip
+    p.add_argument("--identify-duration", dest="identify_duration", type=POSITIVE,
+                   help="seconds of the identification's record (default 10)")  # fmt: skip
+    p.add_argument("--identify-excitation", dest="identify_excitation",
+                   help="'circle' (default: the NMPC along eq. 54) or a commands file "
+                   "(cpppms excite's commands.csv)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_montecarlo)
 
@@ -1095,7 +1131,8 @@ def _add_record(sub) -> None:
     p.add_argument("--format", choices=RECORD_FORMATS, default="csv", help="default csv")
     _reference_args(p)
     p.add_argument("--config", help="TOML file with [params], [study], [controllers.*]")
-    p.add_argument("--out", required=True, help="folder for record.csv|npz, truth.npz, truth.json")
+    p.add_argument("--out", required=True,
+                   help="folder for record.csv|npz, truth.npz, truth.json, truth.toml")  # fmt: skip
     p.set_defaults(func=cmd_record)
 
 

@@ -135,6 +135,7 @@ def compile_function(
     patch: Callable[[str], str] | None = None,
     link: tuple[str, ...] = (),
     load: bool = True,
+    with_jacobian: bool = False,
 ) -> ca.Function | Path:
     """Compile ``function`` to a shared library (cached) and load it.
 
@@ -152,6 +153,9 @@ def compile_function(
         Extra compiler arguments after the source: include folders and libraries.
     load : bool
         Return the loaded Function (default) or the path of the library.
+    with_jacobian : bool
+        Also compile its Jacobian (``jac_<name>``, CasADi's convention): the loaded
+        Function's derivatives are then compiled too.
 
     Returns
     -------
@@ -165,6 +169,8 @@ def compile_function(
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         cg.add(function)
+        if with_jacobian:
+            cg.add(function.jacobian())
         src_path = Path(cg.generate(tmp + os.sep))
         source = src_path.read_bytes()
     if patch is not None:

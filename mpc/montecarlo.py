@@ -210,6 +210,9 @@ class MonteCarloTask:
         The study's settings (:meth:`mpc.study.StudySettings.to_dict`).
     perturbation : dict
         The factor of each perturbed parameter.
+    identify : dict
+        Empty, or the controller's model is identified on the run's plant first
+        (:data:`IDENTIFY_DEFAULTS`; :func:`identify_on_plant`).
     fail : str or None
         Test hook: the task raises this message.
     die : bool
@@ -224,6 +227,7 @@ class MonteCarloTask:
     nominal: dict = field(default_factory=dict)
     study: dict = field(default_factory=dict)
     perturbation: dict = field(default_factory=dict)
+    identify: dict = field(default_factory=dict)
     fail: str | None = None
     die: bool = False
 
@@ -260,19 +264,139 @@ def run_task(task: MonteCarloTask) -> dict[str, Any]:
     nominal = Params.from_mapping(task.nominal)
     plant = Params.from_mapping(task.params)
     spec = ControllerSpec.of(task.spec)
-    ck = json.dumps([task.nominal, task.spec], sort_keys=True)
-    controller = _cached(ck, lambda: spec.build(CpppmsModel(nominal)))
-    controller.reset()
     pk = json.dumps(task.params, sort_keys=True)
     plant_model = _cached(pk, lambda: CpppmsModel(plant))
     settings = StudySettings(**task.study)
+    found = None
+    if task.identify:  # the controller's model: identified on this plant first
+        found = identify_on_plant(plant_model, nominal, settings, int(task.seed), task.identify)
+        if found["status"] != "optimal":
+            raise RuntimeError(f"identification: {found['status']}: {found['message']}")
+        model_params = Params.from_mapping(found["params"])
+        controller = spec.build(CpppmsModel(model_params))
+    else:
+        ck = json.dumps([task.nominal, task.spec], sort_keys=True)
+        controller = _cached(ck, lambda: spec.build(CpppmsModel(nominal)))
+    controller.reset()
     res = simulate_settings(
         plant_model, controller, settings, seed=int(task.seed), estimator=spec.estimator
     )
     out = metrics(res, plant)
+    if found is not None:
+        out["identified"] = {k: found[k] for k in ("estimates", "relative_error", "seconds")}
     out["wall_time"] = time.perf_counter() - t0
     out["worker_pid"] = os.getpid()
     return out
+
+
+#: the identification of a run's plant (``MonteCarloTask.identify``): the parameters,
+#: the record's length (s), its excitation (``"circle"``: the NMPC on the nominal
+#: model along the eq. 54 circle; or a commands file, e.g. ``cpppms excite``'s,
+#: replayed open loop), the loss, on the rig's sensors and the plant's realism
+IDENTIFY_DEFAULTS: dict[str, Any] = {
+    "params": "E,h2,a,b,k_s,A_e",
+    "duration": 10.0,
+    "excitation": "circle",
+    "loss": "huber",
+}
+
+
+def identify_settings(identify: dict | None) -> dict[str, Any]:
+    """:data:`IDENTIFY_DEFAULTS` updated by ``identify`` (unknown keys raise).
+
+    Parameters
+    ----------
+    identify : dict or None
+        Overrides.
+
+    Returns
+    -------
+    dict
+    """
+    out = dict(IDENTIFY_DEFAULTS)
+    unknown = sorted(set(identify or {}) - set(out))
+    if unknown:
+        raise OptionError(
+            f"identify: unknown key(s) {unknown}; valid: {', '.join(IDENTIFY_DEFAULTS)}"
+        )
+    out.update(identify or {})
+    if not (isinstance(out["duration"], (int, float)) and 0 < out["duration"] <= 3600):
+        raise OptionError(f"identify duration = {out['duration']!r} s must be in (0, 3600]")
+    return out
+
+
+def identify_on_plant(plant_model, nominal: Params, settings, seed: int,
+                      identify: dict) -> dict[str, Any]:  # fmt: skip
+    """Record an excitation on the plant and identify the controller's model from it.
+
+    The record runs on the rig's sensors (seeded with ``seed``) and on the plant
+    with the study's realism (:meth:`~mpc.study.StudySettings.plant_realism`:
+    hysteresis, dead zone, winch servos), none of which the identified model has.
+
+    Parameters
+    ----------
+    plant_model : CpppmsModel
+        The plant.
+    nominal : Params
+        The model the identification starts from (and the excitation's controller's).
+    settings : StudySettings
+        The study's settings (the plant's realism, the rig's sensors).
+    seed : int
+        The sensors' seed.
+    identify : dict
+        :func:`identify_settings`.
+
+    Returns
+    -------
+    dict
+        ``status``, ``message``, ``params`` (the identified model,
+        :meth:`Params.to_dict`), ``estimates``, ``relative_error`` (against the
+        plant) and ``seconds``.
+    """
+    from cpppms_ocp.model import CpppmsModel
+    from cpppms_ocp.references import make_reference
+
+    from .estimation import Sensors
+    from .identification import CommandPlayback, load_commands, record_experiment
+    from .identification import identify as fit
+    from .plant import Plant
+
+    t0 = time.perf_counter()
+    ident = identify_settings(identify)
+    model = CpppmsModel(nominal)
+    sensors = Sensors(
+        plant_model, "rig", **settings.rig_sensor_options().replace(seed=seed).to_dict()
+    )
+    plant = Plant(plant_model, **settings.plant_options().to_dict())
+    if ident["excitation"] == "circle":
+        from .nmpc import NMPCController
+
+        controller, reference = NMPCController(model), make_reference("circle")
+    else:
+        played = load_commands(ident["excitation"])
+        p0 = played.channel("pressure")[:1]
+        p0 = float(p0[0]) if p0.size and np.isfinite(p0[0]) else None
+        controller = CommandPlayback(model, played.t, played.commands, p0)
+        reference = make_reference("step")  # at rest at home: where the commands start
+    rec, truth = record_experiment(plant_model, controller, reference, float(ident["duration"]),
+                                   sensors=sensors, plant=plant)  # fmt: skip
+    if truth["result"].diverged:
+        return {
+            "status": "diverged", "message": truth["result"].summary(), "params": {},
+            "estimates": {}, "relative_error": {}, "seconds": time.perf_counter() - t0,
+        }  # fmt: skip
+    res = fit(rec, ident["params"], model_params=nominal, loss=ident["loss"])
+    p = plant_model.params
+    est = {n: res.estimate(n) for n in res.names}
+    rel = {n: float(v / getattr(p, n) - 1) for n, v in est.items() if getattr(p, n, 0)}
+    return {
+        "status": res.status.value,
+        "message": res.message,
+        "params": res.params.to_dict() if res.status.value == "optimal" else {},
+        "estimates": est,
+        "relative_error": rel,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 # ----------------------------------------------------------------------------- driver
@@ -488,6 +612,8 @@ def run_montecarlo(
     base_seed: int = 0,
     progress: bool = False,
     extra_tasks: list[dict[str, Any]] | None = None,
+    plant: Params | None = None,
+    identify: dict | None = None,
 ) -> MonteCarloResult:
     """Run ``runs`` seeds for every controller; resume from ``out`` if it has results.
 
@@ -515,6 +641,12 @@ def run_montecarlo(
         Show a tqdm progress bar.
     extra_tasks : list of MonteCarloTask or dict, optional
         Further prepared tasks (tests inject failures through it).
+    plant : Params, optional
+        The plant's parameters the perturbations are drawn around (default
+        ``nominal``): a rig whose model the controllers have from an identification.
+    identify : dict, optional
+        Identify each run's plant first, and run the controller on the identified
+        model (:data:`IDENTIFY_DEFAULTS` updated by it; ``{}`` the defaults).
 
     Returns
     -------
@@ -523,7 +655,9 @@ def run_montecarlo(
     if not (isinstance(runs, int) and runs >= 1):
         raise OptionError(f"runs = {runs!r} must be an integer >= 1")
     nominal = nominal or Params()
+    base = plant or nominal
     perturb = DEFAULT_PERTURB if perturb is None else check_perturb(perturb)
+    ident = identify_settings(identify) if identify is not None else {}
     from .study import StudySettings
 
     if study is None:
@@ -541,10 +675,10 @@ def run_montecarlo(
     for name, spec in controllers.items():
         for i in range(runs):
             seed = base_seed + i
-            plant, factors = perturbed_params(nominal, perturb, seed)
+            truth, factors = perturbed_params(base, perturb, seed)
             task = MonteCarloTask(
-                key="", controller=name, spec=spec, seed=seed, params=plant.to_dict(),
-                nominal=nominal.to_dict(), study=s, perturbation=factors,
+                key="", controller=name, spec=spec, seed=seed, params=truth.to_dict(),
+                nominal=nominal.to_dict(), study=s, perturbation=factors, identify=ident,
             )  # fmt: skip
             config = {**task.config(), "perturb": dict(perturb), "version": __version__}
             tasks.append(dataclasses.replace(task, key=run_key(name, seed, config)))

@@ -61,43 +61,71 @@ _DEFAULT_SIGMAS = dict(zip(CHANNELS, RigSensorOptions().sigmas().tolist()))
 _X_SCALE = np.array([0.1, 0.1, 0.1, 0.01, 1.0, 1.0, 1.0, 0.1, 1e5])
 
 
+def model_functions(params: Params, pars: list[IdentParameter]) -> dict[str, ca.Function]:
+    """The model of a fit, with its parameters ``pars`` as one symbol ``p``.
+
+    Parameters
+    ----------
+    params : Params
+        The other values.
+    pars : list of IdentParameter
+        The parameters (:func:`~mpc.identification.parameters.parameter_set`).
+
+    Returns
+    -------
+    dict
+        ``f``: ``(x (9), theta (5), U, p) -> (dx/dt, d/dx, d/dp)``, the ODE with the
+        winch offsets and the valve's dead zone applied to the commands; ``h``:
+        ``(x, theta, p) -> (y, dy/dx, dy/dp)``, the fitted channels
+        (:data:`FIT_CHANNELS`) with the load cells' gains and offsets and the IMU's
+        rate bias; ``rates_matrix``: ``q -> d omega_b / d dq`` (3 x 4).
+    """
+    model_names = [p.name for p in pars if p.group in SYMBOLIC_FIELDS]
+    pm = ParametricModel(params, model_names)
+    n_p = len(pars)
+    P = ca.SX.sym("p", n_p)
+
+    def member(group, size):
+        v = [ca.SX(0.0)] * size
+        for i, p in enumerate(pars):
+            if p.group == group:
+                v[p.index] = P[i]
+        return ca.vertcat(*v)
+
+    p_model = ca.vertcat(*[P[i] for i, p in enumerate(pars) if p.group in SYMBOLIC_FIELDS])
+    kappa = member("stiffness", 5)
+    offset = member("winch_offset", 5)
+    lc_off, lc_gain = member("load_cell_offset", 5), member("load_cell_gain", 5)
+    bias = member("imu_rate_bias", 3)
+    dz = member("dead_zone", 1)
+    x = ca.SX.sym("x", 9)
+    th, U = ca.SX.sym("theta", 5), ca.SX.sym("U")
+    u_eff = ca.vertcat(th + offset, U - ca.fmin(ca.fmax(U, -dz), dz))
+    f = pm.ode(x, u_eff, p_model, kappa)
+    fj = ca.Function("ident_f", [x, th, U, P], [f, ca.jacobian(f, x), ca.jacobian(f, P)],
+                     ["x", "theta", "U", "p"], ["f", "f_x", "f_p"])  # fmt: skip
+    T = pm.tensions(x[:4], x[4:8], th + offset, p_model, kappa)
+    y = ca.vertcat((1 + lc_gain) * T + lc_off, x[3], x[8], x[:3],
+                   pm.body_rates(x[:4], x[4:8]) + bias)  # fmt: skip
+    hj = ca.Function("ident_h", [x, th, P], [y, ca.jacobian(y, x), ca.jacobian(y, P)],
+                     ["x", "theta", "p"], ["y", "y_x", "y_p"])  # fmt: skip
+    rates = ca.Function(
+        "rates_matrix", [x[:4]], [ca.jacobian(pm.body_rates(x[:4], x[4:8]), x[4:8])]
+    )
+    return {"f": fj, "h": hj, "rates_matrix": rates}
+
+
 class _Functions:
     """The compiled row, segment and map Functions of one problem's sizes."""
 
     def __init__(self, params: Params, pars: list[IdentParameter], dt: float, n_sub: int,
                  rows: int, compile_c: bool):  # fmt: skip
-        model_names = [p.name for p in pars if p.group in SYMBOLIC_FIELDS]
-        pm = ParametricModel(params, model_names)
+        fns = model_functions(params, pars)
+        fj, hj = fns["f"], fns["h"]
         n_p = len(pars)
         nz = 9 + n_p
-        P = ca.SX.sym("p", n_p)
-
-        def member(group, size):
-            v = [ca.SX(0.0)] * size
-            for i, p in enumerate(pars):
-                if p.group == group:
-                    v[p.index] = P[i]
-            return ca.vertcat(*v)
-
-        p_model = ca.vertcat(*[P[i] for i, p in enumerate(pars) if p.group in SYMBOLIC_FIELDS])
-        kappa = member("stiffness", 5)
-        offset = member("winch_offset", 5)
-        lc_off, lc_gain = member("load_cell_offset", 5), member("load_cell_gain", 5)
-        bias = member("imu_rate_bias", 3)
-        dz = member("dead_zone", 1)
-        x = ca.SX.sym("x", 9)
-        th, U = ca.SX.sym("theta", 5), ca.SX.sym("U")
-        u_eff = ca.vertcat(th + offset, U - ca.fmin(ca.fmax(U, -dz), dz))
-        f = pm.ode(x, u_eff, p_model, kappa)
-        fj = ca.Function("ident_f", [x, th, U, P], [f, ca.jacobian(f, x), ca.jacobian(f, P)])
-        T = pm.tensions(x[:4], x[4:8], th + offset, p_model, kappa)
-        y = ca.vertcat((1 + lc_gain) * T + lc_off, x[3], x[8], x[:3],
-                       pm.body_rates(x[:4], x[4:8]) + bias)  # fmt: skip
-        hj = ca.Function("ident_h", [x, th, P], [y, ca.jacobian(y, x), ca.jacobian(y, P)])
         #: ``q -> d omega_b / d dq`` (3 x 4): the IMU's rates in dq (initial states)
-        self.rates_matrix = ca.Function(
-            "rates_matrix", [x[:4]], [ca.jacobian(pm.body_rates(x[:4], x[4:8]), x[4:8])]
-        )
+        self.rates_matrix = fns["rates_matrix"]
         if compile_c:
             from cpppms_ocp.compiled import compile_function
 

@@ -296,6 +296,7 @@ def write_study(result: StudyResult, out: Path, figures: bool = True) -> list[st
             "study": result.config.study.to_dict(),
             "controllers": result.config.controller_dicts(),
             "params": result.config.params.to_dict(),
+            "plant": result.config.plant_params.to_dict(),
         },
     )
     files.append(str(out / "metrics.json"))

@@ -99,17 +99,18 @@ def simulate_settings(
 
 
 def _run_all(cfg: StudyConfig, overrides: dict[str, Any], progress: bool):
-    model = CpppmsModel(cfg.params)
+    model = CpppmsModel(cfg.params)  # the controllers'
+    plant = model if cfg.plant is None else CpppmsModel(cfg.plant)
     s = cfg.study.replace(**overrides)
     specs = check_specs(cfg.controllers, s)
     runs, mets = {}, {}
     for name, spec in specs.items():
         res = simulate_settings(
-            model, spec.build(model), s, progress=progress, estimator=spec.estimator, label=name
+            plant, spec.build(model), s, progress=progress, estimator=spec.estimator, label=name
         )
         res.metadata["label"] = name
         runs[name] = res
-        mets[name] = metrics(res, cfg.params)
+        mets[name] = metrics(res, cfg.plant_params)
     return runs, mets
 
 

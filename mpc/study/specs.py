@@ -430,7 +430,11 @@ class StudyConfig:
     Attributes
     ----------
     params : Params
-        The plant's and the controllers' parameters.
+        The controllers' model's parameters, and the plant's unless ``plant`` is set.
+    plant : Params or None
+        The plant's parameters when they differ from the model's (a rig whose
+        parameters were identified: ``params`` the identified ones, ``plant`` the
+        rig's); the ``[plant]`` table.
     study : StudySettings
         Duration, control step, hold, uncertainty, seed, reference.
     controllers : dict
@@ -440,6 +444,7 @@ class StudyConfig:
 
     params: Params = field(default_factory=Params)
     study: StudySettings = field(default_factory=StudySettings)
+    plant: Params | None = None
     controllers: dict[str, ControllerSpec] = field(
         default_factory=lambda: copy.deepcopy(DEFAULT_CONTROLLERS)
     )
@@ -450,26 +455,33 @@ class StudyConfig:
             for name, spec in self.controllers.items()
         }
 
+    @property
+    def plant_params(self) -> Params:
+        """The plant's parameters (``plant``, else ``params``)."""
+        return self.plant if self.plant is not None else self.params
+
     def controller_dicts(self) -> dict[str, dict[str, Any]]:
         """The controllers as their tables (``ControllerSpec.to_dict``)."""
         return {name: spec.to_dict() for name, spec in self.controllers.items()}
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> StudyConfig:
-        """Load ``[params]``, ``[study]``, ``[sensors]`` and ``[controllers.NAME]`` from
-        a TOML file."""
+        """Load ``[params]``, ``[plant]``, ``[study]``, ``[sensors]`` and
+        ``[controllers.NAME]`` from a TOML file."""
         return cls.from_mapping(load_toml(path), source=str(path))
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "config") -> StudyConfig:
         """Build from a mapping of the tables; unknown tables and keys raise
         :class:`~cpppms_ocp.errors.OptionError` naming ``source``."""
-        unknown = sorted(set(data) - {"params", "study", "sensors", "controllers"})
+        unknown = sorted(set(data) - {"params", "plant", "study", "sensors", "controllers"})
         if unknown:
             raise OptionError(
-                f"{source}: unknown table(s) {unknown}; valid: params, study, sensors, controllers"
+                f"{source}: unknown table(s) {unknown}; valid: params, plant, study, sensors, "
+                f"controllers"
             )
         params = Params.from_mapping(table(data, "params", source))
+        plant = Params.from_mapping(table(data, "plant", source)) if "plant" in data else None
         study = StudySettings.from_mapping(table(data, "study", source), owner=f"{source}: [study]")
         sensors = table(data, "sensors", source)
         if sensors:
@@ -487,4 +499,4 @@ class StudyConfig:
             if not isinstance(c, dict):
                 raise OptionError(f"{source}: [controllers.{name}] must be a table, got {c!r}")
             specs[name] = ControllerSpec.of(c, f"{source}: controller {name!r}")
-        return cls(params=params, study=study, controllers=specs)
+        return cls(params=params, study=study, controllers=specs, plant=plant)
