@@ -1160,6 +1160,53 @@ def _add_identify(sub) -> None:
     p.set_defaults(func=cmd_identify)
 
 
+def _add_excite(sub) -> None:
+    """The ``excite`` subcommand: the optimal excitation for an identification."""
+    p = sub.add_parser("excite", help="the optimal excitation for identifying parameters")
+    p.add_argument("--params", required=True,
+                   help="comma-separated, as identify's (e.g. E,h2,a,b,k_s,A_e)")  # fmt: skip
+    p.add_argument("--duration", type=POSITIVE, default=10.0, help="seconds (default 10)")
+    p.add_argument("--periods", type=COUNT, default=1,
+                   help="repeat a period of duration/periods (default 1)")  # fmt: skip
+    p.add_argument("--intervals", type=COUNT, default=100,
+                   help="intervals of one period (default 100)")  # fmt: skip
+    p.add_argument("--degree", type=COUNT, default=2, help="collocation degree (default 2)")
+    p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="default D")
+    p.add_argument("--robust", type=NONNEGATIVE, default=0.1,
+                   help="parameter error the bounds survive, relative (default 0.1)")  # fmt: skip
+    p.add_argument("--max-iter", dest="max_iter", type=COUNT, default=300,
+                   help="IPOPT iterations (default 300)")  # fmt: skip
+    p.add_argument("--format", choices=("csv", "npz"), default="csv",
+                   help="the commands table's format (default csv)")  # fmt: skip
+    p.add_argument("--config", help="TOML file with [params] (the model) and [sensors]")
+    p.add_argument("--out", required=True,
+                   help="folder for commands.csv|npz, plan.npz|json, design.json|md")  # fmt: skip
+    p.set_defaults(func=cmd_excite)
+
+
+def cmd_excite(args: argparse.Namespace) -> int:
+    from mpc.identification.design import DesignOptions, design_excitation
+    from mpc.identification.parameters import parameter_set
+    from mpc.study import StudyConfig
+
+    cfg = StudyConfig.from_toml(args.config) if args.config else StudyConfig()
+    parameter_set(args.params, cfg.params)  # the names, before any work
+    options = DesignOptions(duration=args.duration, periods=args.periods,
+                            intervals=args.intervals, degree=args.degree,
+                            criterion=args.criterion, robust=args.robust,
+                            max_iter=args.max_iter)  # fmt: skip
+    files = (f"commands.{args.format}", "plan.npz", "plan.json", "design.json", "design.md")
+    check_out(args.out, files=files)
+    res = design_excitation(args.params, cfg.params, options=options,
+                            sensors=cfg.study.rig_sensor_options())  # fmt: skip
+    print(res.summary())
+    if res.check:
+        print(f"simulator check: {res.check['message']}")
+    written = res.save(args.out, format=args.format)
+    print(f"written: {', '.join(written)}")
+    return 0 if res.status.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``cpppms`` argument parser, one subcommand per ``_add_<name>``."""
     from ._version import __version__
@@ -1183,6 +1230,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_plan,
         _add_record,
         _add_identify,
+        _add_excite,
     ):
         add(sub)
     return parser

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cpppms_ocp import OptionError, Params
+from cpppms_ocp.errors import ModelInputError
 from cpppms_ocp.results import Status
 from mpc.estimation.sensors import RigSensorOptions
 from mpc.identification import load_commands, parameter_set
@@ -74,16 +75,20 @@ def test_the_criteria_are_kiefers(criterion):
 @pytest.fixture(scope="module")
 def small_design():
     return design_excitation("a,b,A_e", duration=1.0, intervals=8, max_iter=150,
-                             compile=False, criterion_change=1e-3)  # fmt: skip
+                             compile=False, criterion_change=1e-3, w_smooth=0.0)  # fmt: skip
 
 
 def test_a_design_keeps_its_bounds_and_raises_the_information(small_design):
-    """Solved (IPOPT's verdict, every row within 1e-8 of its bounds): the tensions,
-    pressure and inputs inside their margins at every node, the start and end at
-    rest, and more information than the starting multisine (the criterion below
-    its value there)."""
+    """Solved by IPOPT (every row within 1e-8 of its bounds): the tensions, pressure
+    and inputs inside their margins at every node, the start and end at rest, and
+    more information than the starting multisine (the criterion below its value
+    there); the simulator's check decides the verdict (this grid of 0.125 s is too
+    coarse for the cables' modes: the simulator leaves the design, and says so)."""
     d = small_design
-    assert d.status is Status.OPTIMAL, d.message
+    assert d.check, d.message
+    assert (d.status is Status.OPTIMAL) == d.check["ok"]
+    if not d.check["ok"]:
+        assert d.message.startswith("the simulator leaves the design")
     tr, _ = _transcription(NOMINAL, "a,b,A_e", intervals=8)
     o = d.options
     U_max = (1 - o.input_margin) * NOMINAL.U_max
@@ -116,6 +121,10 @@ def test_a_designs_files_are_what_record_and_the_references_read(small_design, t
     t, cmd = small_design.commands()
     assert np.allclose(played.t, t) and np.allclose(played.commands, cmd)
     assert played.channel("pressure")[0] == pytest.approx(small_design.x[0, 8])
+    if small_design.status is not Status.OPTIMAL:  # a plan is read only when it holds
+        with pytest.raises(ModelInputError, match="status is 'solver_failed', not 'optimal'"):
+            make_reference("plan", file=str(tmp_path), t_step=0.0)
+        return
     ref = make_reference("plan", file=str(tmp_path), t_step=0.0)
     q, dq, _ = ref(0.5)
     k = int(np.argmin(np.abs(small_design.t - 0.5)))
@@ -133,3 +142,27 @@ def test_bad_design_options_name_the_valid_values():
         design_excitation("a,zeta", compile=False)
     with pytest.raises(OptionError, match="tension_margin"):
         design_excitation("a", tension_margin=200.0, compile=False)
+
+
+def test_cpppms_excite_writes_a_design_or_says_why_not(tmp_path):
+    """The CLI: a short design's files and its verdict line (exit 0 only when it is
+    optimal and the simulator keeps it); a bad parameter ends in one line, exit 2,
+    nothing written."""
+    import subprocess
+
+    out = tmp_path / "d"
+    proc = subprocess.run(["cpppms", "excite", "--params", "A_e", "--duration", "0.5",
+                           "--intervals", "6", "--max-iter", "40", "--out", str(out)],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode in (0, 1), proc.stderr
+    assert "D-optimal excitation of 0.5 s" in proc.stdout
+    import json
+
+    status = json.loads((out / "design.json").read_text())["status"]
+    assert (proc.returncode == 0) == (status == "optimal")
+    for f in ("commands.csv", "plan.npz", "plan.json", "design.md"):
+        assert (out / f).is_file()
+    bad = subprocess.run(["cpppms", "excite", "--params", "A_e,zeta", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "zeta" in bad.stderr
+    assert not (tmp_path / "x").exists()

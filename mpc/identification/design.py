@@ -90,6 +90,11 @@ class DesignOptions:
     w_effort : float
         Weight of the mean squared scaled input (``v / v_max``, ``U / U_max``), >= 0:
         it keeps the optimum smooth where the information is flat.
+    w_smooth : float
+        Weight of the mean squared step of the scaled inputs from one interval to
+        the next, >= 0: steps excite the cables' fast modes, which the collocation
+        grid does not resolve (:meth:`ExcitationDesign.simulator_check` measures
+        what it misses).
     tension_margin : float
         ``f_min + m <= T_i <= f_max - m`` (N), >= 0: room for the plant's parameter
         error (the design is made on the nominal model).
@@ -113,6 +118,13 @@ class DesignOptions:
         ``cpppms record --commands`` starts from when the table gives none).
     return_to_start : bool
         End at rest at the start pose.
+    periods : int
+        The excitation repeats a period of ``duration / periods`` that many times:
+        the OCP is over one period, which ends where it started (at rest at the
+        start pose, with the start's pressure and winch angles), and the
+        information is ``periods`` times the period's (the carry-over of a
+        parameter error from one period into the next neglected). Short periods
+        make the OCP small.
     robust : float
         The designed parameters' error the bounds must survive, relative (0: none):
         the tensions, the pressure and the pose keep their bounds moved by
@@ -150,6 +162,7 @@ class DesignOptions:
     criterion: str = option("D", kind="choice", choices=CRITERIA)
     e_power: int = option(8, kind="choice", choices=(2, 4, 8, 16))
     w_effort: float = option(1e-3, ge=0.0)
+    w_smooth: float = option(0.1, ge=0.0)
     tension_margin: float = option(20.0, ge=0.0, unit="N")
     pressure_margin: float = option(5e3, ge=0.0, unit="Pa")
     v_max: float = option(30.0, gt=0.0, unit="rad/s")
@@ -161,6 +174,7 @@ class DesignOptions:
     q_start: tuple[float, ...] | None = option(None, kind="vector", size=4, none_ok=True)
     P_start: float | None = option(None, gt=0.0, none_ok=True, unit="Pa")
     return_to_start: bool = option(True, kind="bool")
+    periods: int = option(1, kind="int", ge=1, le=1000)
     robust: float = option(0.1, ge=0.0, le=0.5)
     dt_record: float = option(1e-3, gt=0.0, le=1.0, unit="s")
     tol: float = option(1e-4, gt=0.0)
@@ -172,6 +186,8 @@ class DesignOptions:
     compile: bool | None = option(None, kind="bool", none_ok=True)
 
     def _check(self) -> None:
+        if self.periods > 1 and not self.return_to_start:
+            raise OptionError(f"periods = {self.periods} needs return_to_start = True")
         if np.any(np.asarray(self.q_min) >= np.asarray(self.q_max)):
             raise OptionError(f"q_min = {self.q_min} must be below q_max = {self.q_max}")
 
@@ -232,8 +248,8 @@ class ExcitationDesign(Result):
     Attributes
     ----------
     status : Status
-        ``OPTIMAL`` only when IPOPT converged, every value is finite and every row
-        holds (1e-6).
+        ``OPTIMAL`` only when IPOPT converged, every value is finite, every row
+        holds (1e-6) and the simulator keeps the design (:attr:`check`).
     message : str
         The largest predicted interval, or why it failed.
     iterations : int
@@ -242,6 +258,9 @@ class ExcitationDesign(Result):
         Wall time of the design (s).
     active : dict
         The input and pressure bounds the design rides (within 1 %).
+    check : dict
+        :meth:`simulator_check` of a solved design (status OPTIMAL only if it
+        holds).
     parameters : list of IdentParameter
         The parameters it is designed for.
     criterion : str
@@ -286,6 +305,66 @@ class ExcitationDesign(Result):
     predicted_intervals: np.ndarray = field(default_factory=lambda: np.zeros(0))
     value: float = float("nan")
     options: Any = None
+    check: dict = field(default_factory=dict)
+
+    def simulator_check(self, params: Params | None = None, *, q_tol: float = 5e-3) -> dict:
+        """The commands (one period) run on the project's simulator (RK4, 0.25 ms) at
+        ``params`` (default the paper's): the largest pose deviation from the
+        design's nodes, and the tensions and pressure against their bounds.
+
+        Parameters
+        ----------
+        params : Params, optional
+            The model.
+        q_tol : float
+            The largest pose deviation (rad, m) the design may have from the
+            simulator: beyond it the collocation grid is too coarse for the model.
+
+        Returns
+        -------
+        dict
+            ``ok``, ``message``, ``pose_deviation`` (4), ``tension`` and ``pressure``
+            ranges.
+        """
+        from cpppms_ocp.references import make_reference
+
+        from ..simulate import simulate
+        from .record import CommandPlayback
+
+        params = Params() if params is None else params
+        model = CpppmsModel(params)
+        t, cmd = self.commands()
+        T1 = float(self.t[-1])
+        keep = t <= T1 + 1e-12
+        ctrl = CommandPlayback(model, t[keep], cmd[keep], float(self.x[0, 8]))
+        dt = self.options.dt_record
+        res = simulate(model, ctrl, make_reference("step", h1=float(self.x[0, 3])), T1, dt,
+                       dt_log=dt, uncertainty="none", progress=False)  # fmt: skip
+        q, T, P = np.asarray(res.q), np.asarray(res.tensions), np.asarray(res.pressure)
+        idx = np.clip(np.rint(self.t / dt).astype(int), 0, q.shape[0] - 1)
+        dev = np.abs(q[idx] - self.x[:, :4]).max(axis=0)
+        problems = []
+        if res.diverged:
+            problems.append(f"the run stopped: {res.reason}")
+        if dev.max() > q_tol:
+            problems.append(f"pose {dev.max():.2e} off the design (> {q_tol:g}): more intervals")
+        if T.min() < params.f_min or T.max() > params.f_max:
+            problems.append(
+                f"tensions {T.min():.1f} to {T.max():.1f} N outside [{params.f_min:g}, "
+                f"{params.f_max:g}] N"
+            )
+        if P.min() < params.P_min or P.max() > params.P_max:
+            problems.append(
+                f"pressure {P.min():.0f} to {P.max():.0f} Pa outside [{params.P_min:g}, "
+                f"{params.P_max:g}] Pa"
+            )
+        return {
+            "ok": not problems,
+            "message": "; ".join(problems) or "the simulator keeps the design",
+            "pose_deviation": dev.tolist(),
+            "tension": [float(T.min()), float(T.max())],
+            "pressure": [float(P.min()), float(P.max())],
+        }
 
     def names(self) -> list[str]:
         """The parameters' names."""
@@ -295,11 +374,13 @@ class ExcitationDesign(Result):
         """The commands sampled every ``dt`` (s; default the options' ``dt_record``):
         ``(t (n,), commands (n, 11))`` in the record's :data:`COMMAND_COLUMNS`."""
         dt = self.options.dt_record if dt is None else float(dt)
-        T = float(self.t[-1])
-        n = int(round(T / dt)) + 1
+        T = float(self.t[-1])  # one period
+        n = int(round(self.options.periods * T / dt)) + 1
         t = np.arange(n) * dt
-        k = np.clip(np.searchsorted(self.t, t + 1e-12, side="right") - 1, 0, self.v.shape[0] - 1)
-        theta = self.theta[k] + self.v[k] * (t - self.t[k])[:, None]
+        tau = np.where(t < n * dt - 0.5 * dt, np.mod(t + 1e-12, T) - 1e-12, T)  # in the period
+        tau = np.clip(tau, 0.0, T)
+        k = np.clip(np.searchsorted(self.t, tau + 1e-12, side="right") - 1, 0, self.v.shape[0] - 1)
+        theta = self.theta[k] + self.v[k] * (tau - self.t[k])[:, None]
         return t, np.column_stack([theta, self.v[k], self.U[k]])
 
     def record(self, dt: float | None = None):
@@ -328,8 +409,10 @@ class ExcitationDesign(Result):
                               t_start=t_start, source="cpppms excite")  # fmt: skip
 
     def summary(self) -> str:
+        periods = self.options.periods if self.options is not None else 1
         rows = [
-            f"{self.criterion}-optimal excitation of {self.t[-1]:.1f} s "
+            f"{self.criterion}-optimal excitation of {periods * self.t[-1]:.1f} s "
+            f"({periods} x {self.t[-1]:.3g} s) "
             f"({self.status.value}, {self.iterations} iterations, {self.solve_time:.1f} s): "
             f"{self.message}",
             "",
@@ -357,6 +440,7 @@ class ExcitationDesign(Result):
             "U": self.U.tolist(),
             "options": self.options.to_dict() if self.options is not None else None,
             "active": self.active,
+            "check": self.check,
         }
 
     def save(self, folder, *, format: str = "csv") -> list[str]:
@@ -517,7 +601,7 @@ class _Transcription:
         Xc = Ws[ns : ns * (1 + d), :]
         U = Ws[ns * (1 + d) :, :]
         XN = W[N * nstage :]
-        h = o.duration / N
+        h = o.duration / o.periods / N
         mapped = self.stage.map(N, "thread", 2)
         z_end, coll, T_rows, Fk, reg = mapped(X, Xc, U, h)
         nxt = ca.horzcat(X[:, 1:], XN)
@@ -526,7 +610,11 @@ class _Transcription:
         # the objective: the criterion on F scaled by its trace at the guess (set in
         # solve), and the mean scaled effort
         Fscale = ca.MX.sym("Fscale")
-        J = self.criterion(F / Fscale) + o.w_effort * ca.sum2(reg) / o.duration
+        J = self.criterion(F / Fscale) + o.w_effort * ca.sum2(reg) / (o.duration / o.periods)
+        if o.w_smooth > 0:  # steps between the intervals' inputs excite the cables' modes
+            su = ca.DM(np.r_[np.full(5, 1 / self.v_max), 1 / self.U_max])
+            dU = (U[:, 1:] - U[:, :-1]) * ca.repmat(su, 1, N - 1)
+            J += o.w_smooth * ca.sumsqr(dU) / N
         g = [ca.vec(nxt - z_end), ca.vec(coll), ca.vec(T_rows)]
         n_gap, n_coll, reps = ns * N, ns * d * N, (d + 1) * N
         lbg = [np.zeros(n_gap), np.zeros(n_coll), np.tile(self.path_lo, reps)]
@@ -543,9 +631,13 @@ class _Transcription:
             g.append(self.acc(XN))
             lbg.append(np.zeros(4))
             ubg.append(np.zeros(4))
+        if o.periods > 1:  # the period ends where it started: the winches too
+            g.append(XN[9:14] - X0[9:14])
+            lbg.append(np.zeros(5))
+            ubg.append(np.zeros(5))
         self.g_names = ["gap", "collocation", "path", "rest_start", "path_end"] + (
             ["rest_end"] if o.return_to_start else []
-        )
+        ) + (["periodic_winches"] if o.periods > 1 else [])
         self.nlp = {"x": W, "p": Fscale, "f": J, "g": ca.vertcat(*g)}
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         # variable bounds
@@ -563,6 +655,8 @@ class _Transcription:
             end = N * nstage
             lbw[end : end + 4] = ubw[end : end + 4] = self.q0
             lbw[end + 4 : end + 8] = ubw[end + 4 : end + 8] = 0.0
+        if o.periods > 1:
+            lbw[end + 8] = ubw[end + 8] = self.P0 / self.sc[8]
         self.lbw, self.ubw = lbw, ubw
 
     # ------------------------------------------------------------------ guess
@@ -594,7 +688,7 @@ class _Transcription:
         ``U`` (N,) from the start, interval by interval (Newton on the collocation
         equations, from the start's state held)."""
         N, d, ns = self.N, self.d, self.ns
-        h = self.options.duration / N
+        h = self.options.duration / self.options.periods / N
         z = np.zeros(ns)
         z[:9] = np.r_[self.q0, np.zeros(4), self.P0] / self.sc[:9]
         z[9:14] = theta0
@@ -639,7 +733,7 @@ def _guess_commands(tr: _Transcription, seed: int) -> tuple[np.ndarray, np.ndarr
     """Smooth multisine commands at a quarter of the limits (seeded), the winches'
     rates integrating to zero (the pose returns)."""
     rng = np.random.default_rng([seed, 4241])
-    N, T = tr.N, tr.options.duration
+    N, T = tr.N, tr.options.duration / tr.options.periods
     t = (np.arange(N) + 0.5) * T / N
     v = np.zeros((N, 5))
     U = np.zeros(N)
@@ -730,7 +824,7 @@ def design_excitation(
     stats = solver.stats()
     w = np.asarray(sol["x"]).ravel()
     g = np.asarray(sol["g"]).ravel()
-    F = np.asarray(tr.F_fn(w))
+    F = options.periods * np.asarray(tr.F_fn(w))
     parts = tr.unpack(w)
     ok_solver = stats.get("return_status") in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     viol = max(
@@ -758,6 +852,7 @@ def design_excitation(
         message = f"IPOPT: {stats.get('return_status')}; largest row violation {viol:.2e}"
     active = _active(tr, parts)
     nodes = [w[k * tr.nstage : k * tr.nstage + tr.ns] for k in range(tr.N)] + [w[-tr.ns :]]
+    check = {}
     ddq = np.vstack([np.asarray(tr.acc(z)).ravel() for z in nodes])
     design = ExcitationDesign(
         status=status,
@@ -767,7 +862,7 @@ def design_excitation(
         active=active,
         parameters=pars,
         criterion=options.criterion,
-        t=np.linspace(0.0, options.duration, tr.N + 1),
+        t=np.linspace(0.0, options.duration / options.periods, tr.N + 1),
         x=parts["x"],
         theta=parts["theta"],
         v=parts["v"],
@@ -778,6 +873,12 @@ def design_excitation(
         value=float(sol["f"]),
         options=options,
     )
+    if status is Status.OPTIMAL:  # the commands on the simulator, as the rig runs them
+        check = design.simulator_check(model_params)
+        design.check = check
+        if not check["ok"]:
+            design.status = Status.SOLVER_FAILED
+            design.message = f"the simulator leaves the design: {check['message']}"
     if strict and status is not Status.OPTIMAL:
         raise SolverError(f"excitation design: {status.value}: {message}")
     return design
