@@ -635,9 +635,11 @@ class _Transcription:
             g.append(XN[9:14] - X0[9:14])
             lbg.append(np.zeros(5))
             ubg.append(np.zeros(5))
-        self.g_names = ["gap", "collocation", "path", "rest_start", "path_end"] + (
-            ["rest_end"] if o.return_to_start else []
-        ) + (["periodic_winches"] if o.periods > 1 else [])
+        self.g_names = (
+            ["gap", "collocation", "path", "rest_start", "path_end"]
+            + (["rest_end"] if o.return_to_start else [])
+            + (["periodic_winches"] if o.periods > 1 else [])
+        )
         self.nlp = {"x": W, "p": Fscale, "f": J, "g": ca.vertcat(*g)}
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         # variable bounds
