@@ -771,8 +771,10 @@ def design_excitation(
     model_params : Params, optional
         The nominal model (default the paper's).
     options : DesignOptions, optional
-        The options; keyword arguments override them (names of
-        :class:`DesignOptions`).
+        The options.
+    **option_values
+        Fields of :class:`DesignOptions` over ``options`` (an unknown name raises
+        with the valid ones).
     sensors : RigSensorOptions, optional
         The sensors' noise and periods (default the rig's).
     seed : int

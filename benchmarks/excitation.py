@@ -1,0 +1,117 @@
+"""Experiment design: a designed excitation against the eq. 54 circle
+(docs/identification.md, "Experiment design").
+
+One simulated rig (a +-10 % error in E, h2, a, b, k_s and A_e, seed ``--seed``; the
+rig's sensors at 1 kHz, zero load-cell offsets and gains, a random IMU rate bias),
+two 10 s records on it: the NMPC along the eq. 54 circle, and the commands of a
+design (``--design``: a folder written by ``cpppms excite``, or designed here with
+``--periods`` and ``--intervals``) replayed open loop from rest at home. Each record
+is identified (E, h2, a, b, k_s, A_e and the IMU's biases); the table gives each
+parameter's relative 95 % half-width and error, and the plant's tensions and
+pressure against their bounds over each record.
+
+Usage::
+
+    python benchmarks/excitation.py [--design DIR] [--seed 0] [--out FILE]
+
+The last line is ``largest relative 95% interval, design vs circle: X.Xe-XX vs
+X.Xe-XX (shrink X.X), bounds kept: yes|no``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import emit, machine_line, markdown_table  # noqa: E402
+
+from cpppms_ocp import CpppmsModel, Params, make_reference  # noqa: E402
+
+FIT = "E,h2,a,b,k_s,A_e,imu_rate_bias"
+PERTURBED = ("E", "h2", "a", "b", "k_s", "A_e")
+
+
+def rig_record(truth: Params, controller, reference, duration, seed):
+    from mpc.estimation import Sensors
+    from mpc.identification import record_experiment
+    from mpc.study.specs import RIG_SENSORS
+
+    model = CpppmsModel(truth)
+    opts = {**RIG_SENSORS, "load_cell_offset": (0.0,) * 5, "seed": seed}
+    sensors = Sensors(model, "rig", **opts)
+    rec, info = record_experiment(model, controller, reference, duration, sensors=sensors)
+    res = info["result"]
+    T, P = np.asarray(res.tensions), np.asarray(res.pressure)
+    kept = (T.min() >= truth.f_min and T.max() <= truth.f_max and P.min() >= truth.P_min
+            and P.max() <= truth.P_max and not res.diverged)  # fmt: skip
+    bounds = f"T {T.min():.0f}..{T.max():.0f} N, P {P.min() / 1e3:.0f}..{P.max() / 1e3:.0f} kPa"
+    return rec, bool(kept), bounds
+
+
+def widths(rec, truth):
+    from mpc.identification import identify
+
+    res = identify(rec, FIT)
+    out = {}
+    for n, (lo, hi) in zip(res.names, res.intervals):
+        if n in PERTURBED:
+            e = res.estimate(n)
+            out[n] = ((hi - lo) / 2 / abs(e), e / getattr(truth, n) - 1)
+    return res.status.value, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--design", help="a cpppms excite folder (default: design here)")
+    ap.add_argument("--periods", type=int, default=10)
+    ap.add_argument("--intervals", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out")
+    args = ap.parse_args()
+
+    from mpc.identification import CommandPlayback, load_commands
+    from mpc.identification.design import design_excitation
+    from mpc.montecarlo import perturbed_params
+    from mpc.nmpc import NMPCController
+
+    nominal = Params()
+    truth, _ = perturbed_params(nominal, dict.fromkeys(PERTURBED, 0.1), args.seed)
+    if args.design:
+        played = load_commands(Path(args.design) / "commands.csv")
+        verdict = "from " + args.design
+    else:
+        d = design_excitation("E,h2,a,b,k_s,A_e", duration=10.0, periods=args.periods,
+                              intervals=args.intervals, criterion_change=1e-3)  # fmt: skip
+        verdict = f"{d.status.value}: {d.message}"
+        played = d.record()
+    model = CpppmsModel(nominal)
+    circle, kept_c, b_c = rig_record(truth, NMPCController(model), make_reference("circle"),
+                                     10.0, args.seed)  # fmt: skip
+    p0 = float(played.channel("pressure")[0])
+    playback = CommandPlayback(model, played.t, played.commands, p0)
+    designed, kept_d, b_d = rig_record(truth, playback, make_reference("step"),
+                                       float(played.t[-1] - played.t[0]), args.seed)  # fmt: skip
+    st_c, w_c = widths(circle, truth)
+    st_d, w_d = widths(designed, truth)
+    rows = [[n, f"{w_c[n][0]:.2e}", f"{w_c[n][1]:+.1e}", f"{w_d[n][0]:.2e}", f"{w_d[n][1]:+.1e}"]
+            for n in PERTURBED if n in w_c and n in w_d]  # fmt: skip
+    table = markdown_table(["parameter", "circle: 95% half-width", "circle: error",
+                            "design: 95% half-width", "design: error"], rows)  # fmt: skip
+    big_c = max(v[0] for v in w_c.values())
+    big_d = max(v[0] for v in w_d.values()) if w_d else float("inf")
+    text = "\n".join([
+        "# Designed excitation against the circle", "", machine_line(), "",
+        f"design: {verdict}", f"circle record: {b_c}; fit {st_c}",
+        f"design record: {b_d}; fit {st_d}", "", table, "",
+        f"largest relative 95% interval, design vs circle: {big_d:.1e} vs {big_c:.1e} "
+        f"(shrink {big_c / big_d:.1f}), bounds kept: {'yes' if kept_c and kept_d else 'no'}",
+    ])  # fmt: skip
+    emit(text, args.out)
+
+
+if __name__ == "__main__":
+    main()
