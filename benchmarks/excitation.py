@@ -2,17 +2,22 @@
 (docs/identification.md, "Experiment design").
 
 One simulated rig (a +-10 % error in E, h2, a, b, k_s and A_e, seed ``--seed``; the
-rig's sensors at 1 kHz, zero load-cell offsets and gains, a random IMU rate bias),
-two 10 s records on it: the NMPC along the eq. 54 circle, and the commands of a
-design (``--design``: a folder written by ``cpppms excite``, or designed here with
-``--periods`` and ``--intervals``) replayed open loop from rest at home. Each record
-is identified (E, h2, a, b, k_s, A_e and the IMU's biases); the table gives each
-parameter's relative 95 % half-width and error, and the plant's tensions and
-pressure against their bounds over each record.
+rig's sensors at 1 kHz with the study's periods and delays, zero load-cell offsets
+and gains, a random IMU rate bias), the sequential workflow of a lab:
+
+1. a 10 s record of the NMPC along the eq. 54 circle, identified from the paper's
+   values (E, h2, a, b, k_s, A_e and the IMU's biases);
+2. the excitation designed at those estimates (``--criterion``, ``--periods`` x
+   ``10 / periods`` s, ``--intervals`` per period; or ``--design``, a folder written
+   by ``cpppms excite``), its commands replayed open loop on the same rig from rest
+   at home for 10 s, identified from the circle's estimates.
+
+The table gives each parameter's relative 95 % half-width and error for both
+records, and the plant's tensions and pressure against their bounds.
 
 Usage::
 
-    python benchmarks/excitation.py [--design DIR] [--seed 0] [--out FILE]
+    python benchmarks/excitation.py [--criterion D] [--design DIR] [--seed 0] [--out FILE]
 
 The last line is ``largest relative 95% interval, design vs circle: X.Xe-XX vs
 X.Xe-XX (shrink X.X), bounds kept: yes|no``.
@@ -52,16 +57,16 @@ def rig_record(truth: Params, controller, reference, duration, seed):
     return rec, bool(kept), bounds
 
 
-def widths(rec, truth):
+def widths(rec, truth, start=None):
     from mpc.identification import identify
 
-    res = identify(rec, FIT)
+    res = identify(rec, FIT, model_params=start)
     out = {}
     for n, (lo, hi) in zip(res.names, res.intervals):
         if n in PERTURBED:
             e = res.estimate(n)
             out[n] = ((hi - lo) / 2 / abs(e), e / getattr(truth, n) - 1)
-    return res.status.value, out
+    return res.status.value, out, res
 
 
 def main() -> None:
@@ -70,33 +75,41 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=10)
     ap.add_argument("--intervals", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--criterion", choices=("D", "A", "E"), default="D")
     ap.add_argument("--out")
     args = ap.parse_args()
 
+    from mpc.estimation.sensors import RigSensorOptions
     from mpc.identification import CommandPlayback, load_commands
     from mpc.identification.design import design_excitation
     from mpc.montecarlo import perturbed_params
     from mpc.nmpc import NMPCController
+    from mpc.study.specs import RIG_SENSORS
 
     nominal = Params()
     truth, _ = perturbed_params(nominal, dict.fromkeys(PERTURBED, 0.1), args.seed)
+    model = CpppmsModel(nominal)
+    circle, kept_c, b_c = rig_record(truth, NMPCController(model), make_reference("circle"),
+                                     10.0, args.seed)  # fmt: skip
+    st_c, w_c, fit_c = widths(circle, truth)
+    estimated = fit_c.params  # the lab's model after the circle
     if args.design:
         played = load_commands(Path(args.design) / "commands.csv")
         verdict = "from " + args.design
     else:
-        d = design_excitation("E,h2,a,b,k_s,A_e", duration=10.0, periods=args.periods,
-                              intervals=args.intervals, criterion_change=1e-3)  # fmt: skip
-        verdict = f"{d.status.value}: {d.message}"
+        sensors = RigSensorOptions(**{**RIG_SENSORS, "load_cell_offset": (0.0,) * 5})
+        d = design_excitation("E,h2,a,b,k_s,A_e", estimated, duration=10.0,
+                              periods=args.periods, intervals=args.intervals,
+                              criterion=args.criterion, sensors=sensors)  # fmt: skip
+        verdict = (
+            f"{d.status.value} after {d.iterations} iterations, {d.solve_time:.0f} s: {d.message}"
+        )
         played = d.record()
-    model = CpppmsModel(nominal)
-    circle, kept_c, b_c = rig_record(truth, NMPCController(model), make_reference("circle"),
-                                     10.0, args.seed)  # fmt: skip
     p0 = float(played.channel("pressure")[0])
-    playback = CommandPlayback(model, played.t, played.commands, p0)
+    playback = CommandPlayback(CpppmsModel(estimated), played.t, played.commands, p0)
     designed, kept_d, b_d = rig_record(truth, playback, make_reference("step"),
                                        float(played.t[-1] - played.t[0]), args.seed)  # fmt: skip
-    st_c, w_c = widths(circle, truth)
-    st_d, w_d = widths(designed, truth)
+    st_d, w_d, _ = widths(designed, truth, start=estimated)
     rows = [[n, f"{w_c[n][0]:.2e}", f"{w_c[n][1]:+.1e}", f"{w_d[n][0]:.2e}", f"{w_d[n][1]:+.1e}"]
             for n in PERTURBED if n in w_c and n in w_d]  # fmt: skip
     table = markdown_table(["parameter", "circle: 95% half-width", "circle: error",

@@ -74,7 +74,7 @@ def test_the_criteria_are_kiefers(criterion):
 
 @pytest.fixture(scope="module")
 def small_design():
-    return design_excitation("a,b,A_e", duration=1.0, intervals=8, max_iter=150,
+    return design_excitation("a,b,A_e", duration=1.0, intervals=6, max_iter=150,
                              compile=False, criterion_change=1e-3, w_smooth=0.0)  # fmt: skip
 
 
@@ -82,14 +82,14 @@ def test_a_design_keeps_its_bounds_and_raises_the_information(small_design):
     """Solved by IPOPT (every row within 1e-8 of its bounds): the tensions, pressure
     and inputs inside their margins at every node, the start and end at rest, and
     more information than the starting multisine (the criterion below its value
-    there); the simulator's check decides the verdict (this grid of 0.125 s is too
+    there); the simulator's check decides the verdict (this grid of 0.17 s is too
     coarse for the cables' modes: the simulator leaves the design, and says so)."""
     d = small_design
     assert d.check, d.message
     assert (d.status is Status.OPTIMAL) == d.check["ok"]
     if not d.check["ok"]:
         assert d.message.startswith("the simulator leaves the design")
-    tr, _ = _transcription(NOMINAL, "a,b,A_e", intervals=8)
+    tr, _ = _transcription(NOMINAL, "a,b,A_e", intervals=6)
     o = d.options
     U_max = (1 - o.input_margin) * NOMINAL.U_max
     assert np.abs(d.U).max() <= U_max + 1e-9

@@ -180,7 +180,7 @@ class DesignOptions:
     tol: float = option(1e-4, gt=0.0)
     max_iter: int = option(300, kind="int", ge=1)
     history: int = option(10, kind="int", ge=1, le=100)
-    criterion_change: float = option(1e-4, gt=0.0, lt=1.0)
+    criterion_change: float = option(1e-3, gt=0.0, lt=1.0)
     acceptable_iter: int = option(10, kind="int", ge=1)
     print_level: int = option(0, kind="int", ge=0, le=12)
     compile: bool | None = option(None, kind="bool", none_ok=True)
@@ -481,7 +481,6 @@ class _Transcription:
         fns = model_functions(params, pars)
         fj, hj = fns["f"], fns["h"]
         p0 = np.array([p.nominal for p in pars])
-        Dp = ca.DM(np.array([p.display for p in pars]))
         self.p0 = p0
         N, d = int(o.intervals), int(o.degree)
         self.N, self.d = N, d
@@ -495,26 +494,31 @@ class _Transcription:
         U_max = float(o.U_max if o.U_max is not None else params.U_max)
         keep = 1.0 - o.input_margin
         self.v_max, self.U_max = keep * o.v_max, keep * U_max
-        w_ch = ca.DM(_channel_weights(sensors, o.dt_record))
-        self.channel_weights = np.asarray(w_ch).ravel()
+        w_ch = _channel_weights(sensors, o.dt_record)
+        self.channel_weights = w_ch
+        # the values the stage reads as data (one compiled stage serves every value
+        # of the designed parameters and every sensor set): p0, display, weights
+        self.pd = np.r_[p0, np.array([p.display for p in pars]), w_ch]
+        PD = ca.SX.sym("pd", self.pd.size)
+        P0, Dv, Wc = PD[:n_p], PD[n_p : 2 * n_p], PD[2 * n_p :]
 
         Z = ca.SX.sym("z", ns)
         u = ca.SX.sym("u", 6)
         Zp = Sc * Z
         x, th = Zp[:9], Zp[9:14]
         S = ca.reshape(Zp[14:], 9, n_p)
-        f, fx, fp = fj(x, th, u[5], ca.DM(p0))
-        dS = ca.mtimes(fx, S) + ca.mtimes(fp, ca.diag(Dp))
+        f, fx, fp = fj(x, th, u[5], P0)
+        dS = ca.mtimes(fx, S) + ca.mtimes(fp, ca.diag(Dv))
         dz = ca.vertcat(f, u[:5], ca.vec(dS)) / Sc
-        self.dyn = ca.Function("design_dyn", [Z, u], [dz])
-        y, yx, yp = hj(x, th, ca.DM(p0))
-        J = ca.mtimes(yx, S) + ca.mtimes(yp, ca.diag(Dp))
-        G = ca.mtimes(J.T, ca.mtimes(ca.diag(w_ch), J))
-        self.info = ca.Function("design_info", [Z], [G])
-        T_taut = model.tensions_taut(x[:4], x[4:8], th)
-        self.tension = ca.Function("design_tension", [Z], [T_taut])
+        self.dyn = ca.Function("design_dyn", [Z, u, PD], [dz])
+        y, yx, yp = hj(x, th, P0)
+        J = ca.mtimes(yx, S) + ca.mtimes(yp, ca.diag(Dv))
+        G = ca.mtimes(J.T, ca.mtimes(ca.diag(Wc), J))
+        self.info = ca.Function("design_info", [Z, PD], [G])
+        T_taut = y[:5]  # the fit's tensions (the load cells' reading at their nominal)
+        self.tension = ca.Function("design_tension", [Z, PD], [T_taut])
         acc = ca.substitute(f[4:8], u, ca.DM.zeros(6))
-        self.acc = ca.Function("design_acc", [Z], [acc])
+        self.acc = ca.Function("design_acc", [Z, PD], [acc])
 
         # bounds of one state (physical -> scaled)
         lo_h, hi_h = params.h1_range
@@ -548,7 +552,7 @@ class _Transcription:
                      x[8] - radius[6], qv + rq, qv - rq]  # fmt: skip
             r_lo += [f_lo * np.ones(10), P_lo * np.ones(2), np.tile(q_lo, 2)]
             r_hi += [f_hi * np.ones(10), P_hi * np.ones(2), np.tile(q_hi, 2)]
-        self.path = ca.Function("design_path", [Z], [ca.vertcat(*rows)])
+        self.path = ca.Function("design_path", [Z, PD], [ca.vertcat(*rows)])
         self.path_lo, self.path_hi = np.concatenate(r_lo), np.concatenate(r_hi)
         self.n_path = self.path_lo.size
 
@@ -556,20 +560,21 @@ class _Transcription:
         C, Dc, B = ca.collocation_coeff(tau)
         Xk, Xc = ca.SX.sym("X", ns), ca.SX.sym("Xc", ns * d)
         uk, h = ca.SX.sym("u", 6), ca.SX.sym("h")
+        pk = ca.SX.sym("pd", self.pd.size)
         Zc = ca.reshape(Xc, ns, d)
         Zall = ca.horzcat(Xk, Zc)
         zdot = ca.mtimes(Zall, C)
-        coll, Fk, T_rows = [], ca.SX(n_p, n_p), [self.path(Xk)]
+        coll, Fk, T_rows = [], ca.SX(n_p, n_p), [self.path(Xk, pk)]
         for j in range(d):
-            coll.append(h * self.dyn(Zc[:, j], uk) - zdot[:, j])
-            Fk += h * float(B[j]) * self.info(Zc[:, j])
-            T_rows.append(self.path(Zc[:, j]))
+            coll.append(h * self.dyn(Zc[:, j], uk, pk) - zdot[:, j])
+            Fk += h * float(B[j]) * self.info(Zc[:, j], pk)
+            T_rows.append(self.path(Zc[:, j], pk))
         z_end = ca.mtimes(Zall, Dc)
         reg = h * (ca.sumsqr(uk[:5] / self.v_max) + (uk[5] / self.U_max) ** 2)
         self.stage = ca.Function(
-            "design_stage", [Xk, Xc, uk, h],
+            "design_stage", [Xk, Xc, uk, h, pk],
             [z_end, ca.vertcat(*coll), ca.vertcat(*T_rows), ca.vec(Fk), reg],
-            ["X", "Xc", "u", "h"], ["X_end", "coll", "path", "F", "reg"],
+            ["X", "Xc", "u", "h", "pd"], ["X_end", "coll", "path", "F", "reg"],
         )  # fmt: skip
         compile_c = o.compile
         if compile_c is None:
@@ -603,7 +608,8 @@ class _Transcription:
         XN = W[N * nstage :]
         h = o.duration / o.periods / N
         mapped = self.stage.map(N, "thread", 2)
-        z_end, coll, T_rows, Fk, reg = mapped(X, Xc, U, h)
+        pd = ca.DM(self.pd)
+        z_end, coll, T_rows, Fk, reg = mapped(X, Xc, U, h, ca.repmat(pd, 1, N))
         nxt = ca.horzcat(X[:, 1:], XN)
         F = ca.reshape(ca.sum2(Fk), n_p, n_p)
         self.F_fn = ca.Function("design_F", [W], [F])
@@ -620,15 +626,15 @@ class _Transcription:
         lbg = [np.zeros(n_gap), np.zeros(n_coll), np.tile(self.path_lo, reps)]
         ubg = [np.zeros(n_gap), np.zeros(n_coll), np.tile(self.path_hi, reps)]
         X0 = X[:, 0]
-        rest0 = self.acc(X0)
+        rest0 = self.acc(X0, pd)
         g.append(rest0)
         lbg.append(np.zeros(4))
         ubg.append(np.zeros(4))
-        g.append(self.path(XN))
+        g.append(self.path(XN, pd))
         lbg.append(self.path_lo)
         ubg.append(self.path_hi)
         if o.return_to_start:
-            g.append(self.acc(XN))
+            g.append(self.acc(XN, pd))
             lbg.append(np.zeros(4))
             ubg.append(np.zeros(4))
         if o.periods > 1:  # the period ends where it started: the winches too
@@ -679,7 +685,7 @@ class _Transcription:
 
         def resid(th):
             z[9:14] = th
-            a = np.asarray(self.acc(z)).ravel()
+            a = np.asarray(self.acc(z, self.pd)).ravel()
             return np.r_[a * 10.0, 1e-3 * (th - th0)]
 
         sol = least_squares(resid, th0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
@@ -697,7 +703,7 @@ class _Transcription:
         if not hasattr(self, "_solve_interval"):
             Xk, Xc, uk = ca.SX.sym("X", ns), ca.SX.sym("Xc", ns * d), ca.SX.sym("u", 6)
             hh = ca.SX.sym("h")
-            z_end, coll = self.stage(Xk, Xc, uk, hh)[:2]
+            z_end, coll = self.stage(Xk, Xc, uk, hh, ca.DM(self.pd))[:2]
             G = ca.Function("design_coll", [Xc, ca.vertcat(Xk, uk, hh)], [coll])
             opts = {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False}
             root = ca.rootfinder("design_coll_root", "newton", G, opts)
@@ -721,7 +727,7 @@ class _Transcription:
         st = w[: N * nstage].reshape(N, nstage)
         Z = np.vstack([st[:, :ns]] + [st[:, ns * (1 + j) : ns * (2 + j)] for j in range(d)])
         ok = np.all(Z >= self.z_lo - 1e-9) and np.all(Z <= self.z_hi + 1e-9)
-        R = np.asarray(self.path.map(Z.shape[0])(Z.T)).T
+        R = np.asarray(self.path.map(Z.shape[0])(Z.T, ca.repmat(ca.DM(self.pd), 1, Z.shape[0]))).T
         return bool(ok and np.all(R >= self.path_lo) and np.all(R <= self.path_hi))
 
     def unpack(self, w: np.ndarray) -> dict[str, np.ndarray]:
@@ -857,7 +863,7 @@ def design_excitation(
     active = _active(tr, parts)
     nodes = [w[k * tr.nstage : k * tr.nstage + tr.ns] for k in range(tr.N)] + [w[-tr.ns :]]
     check = {}
-    ddq = np.vstack([np.asarray(tr.acc(z)).ravel() for z in nodes])
+    ddq = np.vstack([np.asarray(tr.acc(z, tr.pd)).ravel() for z in nodes])
     design = ExcitationDesign(
         status=status,
         message=message,
