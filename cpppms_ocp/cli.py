@@ -1178,6 +1178,8 @@ def _add_excite(sub) -> None:
                    help="IPOPT iterations (default 300)")  # fmt: skip
     p.add_argument("--format", choices=("csv", "npz"), default="csv",
                    help="the commands table's format (default csv)")  # fmt: skip
+    p.add_argument("--no-compile", dest="compile", action="store_false",
+                   help="evaluate the stage in CasADi's virtual machine (no compiler)")  # fmt: skip
     p.add_argument("--config", help="TOML file with [params] (the model) and [sensors]")
     p.add_argument("--out", required=True,
                    help="folder for commands.csv|npz, plan.npz|json, design.json|md")  # fmt: skip
@@ -1194,7 +1196,8 @@ def cmd_excite(args: argparse.Namespace) -> int:
     options = DesignOptions(duration=args.duration, periods=args.periods,
                             intervals=args.intervals, degree=args.degree,
                             criterion=args.criterion, robust=args.robust,
-                            max_iter=args.max_iter)  # fmt: skip
+                            max_iter=args.max_iter,
+                            compile=None if args.compile else False)  # fmt: skip
     files = (f"commands.{args.format}", "plan.npz", "plan.json", "design.json", "design.md")
     check_out(args.out, files=files)
     res = design_excitation(args.params, cfg.params, options=options,

@@ -94,6 +94,8 @@ def check_time(t, name: str = "t") -> float:
     """
     if isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t):
         return float(t)
+    if isinstance(t, (str, bytes, np.str_, np.bytes_)):  # float("0") parses: not a time
+        raise ModelInputError(f"{name} = {t!r} must be a time (s), a finite real number")
     try:
         value = float(t)
     except (TypeError, ValueError):

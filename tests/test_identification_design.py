@@ -152,7 +152,8 @@ def test_cpppms_excite_writes_a_design_or_says_why_not(tmp_path):
 
     out = tmp_path / "d"
     proc = subprocess.run(["cpppms", "excite", "--params", "A_e", "--duration", "0.5",
-                           "--intervals", "6", "--max-iter", "40", "--out", str(out)],
+                           "--intervals", "6", "--max-iter", "40", "--no-compile",
+                           "--out", str(out)],
                           capture_output=True, text=True)  # fmt: skip
     assert proc.returncode in (0, 1), proc.stderr
     assert "D-optimal excitation of 0.5 s" in proc.stdout
