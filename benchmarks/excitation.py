@@ -20,7 +20,7 @@ Usage::
     python benchmarks/excitation.py [--criterion D] [--design DIR] [--seed 0] [--out FILE]
 
 The last line is ``largest relative 95% interval, design vs circle: X.Xe-XX vs
-X.Xe-XX (shrink X.X), bounds kept: yes|no``.
+X.Xe-XX (shrink X.X, or which fit is not optimal), bounds kept: yes|no``.
 """
 
 from __future__ import annotations
@@ -110,18 +110,25 @@ def main() -> None:
     designed, kept_d, b_d = rig_record(truth, playback, make_reference("step"),
                                        float(played.t[-1] - played.t[0]), args.seed)  # fmt: skip
     st_d, w_d, _ = widths(designed, truth, start=estimated)
-    rows = [[n, f"{w_c[n][0]:.2e}", f"{w_c[n][1]:+.1e}", f"{w_d[n][0]:.2e}", f"{w_d[n][1]:+.1e}"]
-            for n in PERTURBED if n in w_c and n in w_d]  # fmt: skip
+
+    def cells(w, st, n):  # a fit that is not optimal has no interval to quote
+        return [f"{w[n][0]:.2e}", f"{w[n][1]:+.1e}"] if st == "optimal" else [st, "-"]
+
+    rows = [[n, *cells(w_c, st_c, n), *cells(w_d, st_d, n)] for n in PERTURBED]
     table = markdown_table(["parameter", "circle: 95% half-width", "circle: error",
                             "design: 95% half-width", "design: error"], rows)  # fmt: skip
-    big_c = max(v[0] for v in w_c.values())
-    big_d = max(v[0] for v in w_d.values()) if w_d else float("inf")
+    big_c = max(v[0] for v in w_c.values()) if st_c == "optimal" else float("nan")
+    big_d = max(v[0] for v in w_d.values()) if st_d == "optimal" else float("nan")
+    if st_c == st_d == "optimal":
+        shrink = f"shrink {big_c / big_d:.1f}"
+    else:
+        shrink = f"the design's fit is {st_d}" if st_d != "optimal" else f"the circle's is {st_c}"
     text = "\n".join([
         "# Designed excitation against the circle", "", machine_line(), "",
         f"design: {verdict}", f"circle record: {b_c}; fit {st_c}",
         f"design record: {b_d}; fit {st_d}", "", table, "",
         f"largest relative 95% interval, design vs circle: {big_d:.1e} vs {big_c:.1e} "
-        f"(shrink {big_c / big_d:.1f}), bounds kept: {'yes' if kept_c and kept_d else 'no'}",
+        f"({shrink}), bounds kept: {'yes' if kept_c and kept_d else 'no'}",
     ])  # fmt: skip
     emit(text, args.out)
 
