@@ -481,7 +481,6 @@ class _Transcription:
         fns = model_functions(params, pars)
         fj, hj = fns["f"], fns["h"]
         p0 = np.array([p.nominal for p in pars])
-        self.p0 = p0
         N, d = int(o.intervals), int(o.degree)
         self.N, self.d = N, d
         ns = 14 + 9 * n_p
@@ -495,7 +494,6 @@ class _Transcription:
         keep = 1.0 - o.input_margin
         self.v_max, self.U_max = keep * o.v_max, keep * U_max
         w_ch = _channel_weights(sensors, o.dt_record)
-        self.channel_weights = w_ch
         # the values the stage reads as data (one compiled stage serves every value
         # of the designed parameters and every sensor set): p0, display, weights
         self.pd = np.r_[p0, np.array([p.display for p in pars]), w_ch]
@@ -516,7 +514,6 @@ class _Transcription:
         G = ca.mtimes(J.T, ca.mtimes(ca.diag(Wc), J))
         self.info = ca.Function("design_info", [Z, PD], [G])
         T_taut = y[:5]  # the fit's tensions (the load cells' reading at their nominal)
-        self.tension = ca.Function("design_tension", [Z, PD], [T_taut])
         acc = ca.substitute(f[4:8], u, ca.DM.zeros(6))
         self.acc = ca.Function("design_acc", [Z, PD], [acc])
 
@@ -532,7 +529,6 @@ class _Transcription:
         if not f_lo < f_hi:
             raise OptionError(f"tension_margin = {o.tension_margin} N leaves no tension range")
         self.f_lo, self.f_hi, self.P_lo, self.P_hi = f_lo, f_hi, P_lo, P_hi
-        self.q_lo, self.q_hi = q_lo, q_hi
         free = np.full(5 + 9 * n_p, np.inf)
         z_lo = np.r_[q_lo, -dq, P_lo, -free] / self.sc
         z_hi = np.r_[q_hi, dq, P_hi, free] / self.sc
@@ -641,11 +637,6 @@ class _Transcription:
             g.append(XN[9:14] - X0[9:14])
             lbg.append(np.zeros(5))
             ubg.append(np.zeros(5))
-        self.g_names = (
-            ["gap", "collocation", "path", "rest_start", "path_end"]
-            + (["rest_end"] if o.return_to_start else [])
-            + (["periodic_winches"] if o.periods > 1 else [])
-        )
         self.nlp = {"x": W, "p": Fscale, "f": J, "g": ca.vertcat(*g)}
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
         # variable bounds
@@ -862,7 +853,6 @@ def design_excitation(
         message = f"IPOPT: {stats.get('return_status')}; largest row violation {viol:.2e}"
     active = _active(tr, parts)
     nodes = [w[k * tr.nstage : k * tr.nstage + tr.ns] for k in range(tr.N)] + [w[-tr.ns :]]
-    check = {}
     ddq = np.vstack([np.asarray(tr.acc(z, tr.pd)).ravel() for z in nodes])
     design = ExcitationDesign(
         status=status,
@@ -884,8 +874,7 @@ def design_excitation(
         options=options,
     )
     if status is Status.OPTIMAL:  # the commands on the simulator, as the rig runs them
-        check = design.simulator_check(model_params)
-        design.check = check
+        design.check = check = design.simulator_check(model_params)
         if not check["ok"]:
             design.status = Status.SOLVER_FAILED
             design.message = f"the simulator leaves the design: {check['message']}"
