@@ -167,3 +167,14 @@ def test_cpppms_excite_writes_a_design_or_says_why_not(tmp_path):
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "zeta" in bad.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_strict_raises_when_the_simulator_leaves_the_design(small_design):
+    """strict follows the final verdict, the simulator check included."""
+    from cpppms_ocp.errors import SolverError
+
+    if small_design.status is Status.OPTIMAL:
+        pytest.skip("this design holds on the simulator")
+    with pytest.raises(SolverError, match="the simulator leaves the design"):
+        design_excitation("a,b,A_e", duration=1.0, intervals=6, max_iter=150, compile=False,
+                          criterion_change=1e-3, w_smooth=0.0, strict=True)  # fmt: skip

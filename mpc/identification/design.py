@@ -878,8 +878,8 @@ def design_excitation(
         if not check["ok"]:
             design.status = Status.SOLVER_FAILED
             design.message = f"the simulator leaves the design: {check['message']}"
-    if strict and status is not Status.OPTIMAL:
-        raise SolverError(f"excitation design: {status.value}: {message}")
+    if strict and design.status is not Status.OPTIMAL:  # the simulator's verdict included
+        raise SolverError(f"excitation design: {design.status.value}: {design.message}")
     return design
 
 
