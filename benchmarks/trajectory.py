@@ -16,7 +16,8 @@
 3. The NMPC (N = 20, 10 ms) on the eq. 54 circle in closed loop with mode ``"sqp"``
    (the converged NMPC) for ``--samples`` samples; the same measured states then go
    to the IPOPT mode (exact Hessian, its tolerance 1e-6, as the study runs it) and
-   to the IPOPT mode at tolerance 1e-10 (the converged reference): median
+   to the IPOPT mode at tolerance 1e-12 (the converged reference; at 1e-10 it is up to
+   1.2e-6 off it), every mode from the same winch state: median
    milliseconds per sample, and the largest difference of the first input
    (rad/s, V) against the reference.
 
@@ -83,9 +84,8 @@ def solver_table(model, target, sizes):
         res = {}
         for solver in ("ipopt", "fatrop"):
             t0 = time.perf_counter()
-            s = TrajectorySolver(
-                TrajectoryOcp(model, TrajectoryOptions(intervals=N, solver=solver))
-            )
+            opts = TrajectoryOptions(intervals=N, solver=solver, tol=1e-9, max_iter=400)
+            s = TrajectorySolver(TrajectoryOcp(model, opts))
             build = time.perf_counter() - t0
             r = s.solve(model.home, target)
             res[solver] = (r, build)
@@ -111,12 +111,13 @@ def converged_nmpc(model, samples):
 
     ref = make_reference("circle", h1=model.params.h1_nominal)
     sqp = NMPCController(model, mode="sqp", inner="none")
-    states, times = [], []
+    states, times, winch = [], [], []
     orig = sqp.solve_sample
 
     def record(t, x, reference):
         states.append(np.array(x, dtype=float))
         times.append(float(t))
+        winch.append(sqp.winch_state)
         return orig(t, x, reference)
 
     orig_reset = sqp.reset
@@ -124,6 +125,7 @@ def converged_nmpc(model, samples):
     def reset():  # the simulator's trial step before the run is forgotten: so is its state
         states.clear()
         times.clear()
+        winch.clear()
         orig_reset()
 
     sqp.solve_sample, sqp.reset = record, reset
@@ -132,12 +134,14 @@ def converged_nmpc(model, samples):
     iters = [s.iterations for s in sqp.stats]
     sqp2 = NMPCController(model, mode="sqp", inner="none")
     ipopt = NMPCController(model, mode="ipopt", inner="none")
-    tight = NMPCController(model, mode="ipopt", inner="none", nlp_tol=1e-10)
+    tight = NMPCController(model, mode="ipopt", inner="none", nlp_tol=1e-12)
     u = {"sqp": [], "ipopt": [], "tight": []}
     ipopt_ms = []
     nx, nu = sqp2.ocp.nx, sqp2.ocp.nu
-    for t, x in zip(times, states):
+    for t, x, theta in zip(times, states, winch):
         for name, c in (("sqp", sqp2), ("ipopt", ipopt), ("tight", tight)):
+            if theta is not None:  # every mode starts the sample from the same winch state
+                c.set_winch_state(theta)
             t0 = time.perf_counter()
             c.solve_sample(t, x, ref)
             if name == "ipopt":
@@ -151,7 +155,7 @@ def converged_nmpc(model, samples):
         ["ipopt (tol 1e-6)", f"{np.median(ipopt_ms):.1f}", f"{np.percentile(ipopt_ms, 90):.1f}",
          "", f"{d_ipopt:.1e}"],
     ]  # fmt: skip
-    header = ["mode", "median ms", "p90 ms", "iterations", "max |u0 - u0(ipopt 1e-10)|"]
+    header = ["mode", "median ms", "p90 ms", "iterations", "max |u0 - u0(ipopt 1e-12)|"]
     return markdown_table(header, rows), float(np.median(sqp_ms)), float(np.median(ipopt_ms))
 
 

@@ -212,6 +212,23 @@ def test_a_run_does_not_depend_on_the_previous_one(model):
     np.testing.assert_array_equal(first.x, again.x)
 
 
+def test_the_winch_state_is_read_and_set_by_value(model):
+    """``winch_state`` is None before a sample, then the angles the next sample starts
+    from (theta + dt * dtheta of the last); setting it moves the next sample's start."""
+    ctrl = NMPCController(model, horizon=5)
+    assert ctrl.winch_state is None
+    circle = make_reference("circle")
+    x = np.r_[model.home, np.zeros(4), model.params.P_mean]
+    cmd = ctrl.solve_sample(0.0, x, circle)
+    theta = ctrl.winch_state
+    np.testing.assert_allclose(theta, cmd.theta + ctrl.dt * cmd.dtheta, rtol=0, atol=1e-12)
+    theta[0] += 1.0  # a copy: the controller's state is not changed through it
+    np.testing.assert_allclose(ctrl.winch_state, cmd.theta + ctrl.dt * cmd.dtheta, atol=1e-12)
+    ctrl.set_winch_state(theta)
+    np.testing.assert_array_equal(ctrl.winch_state, theta)
+    assert ctrl.solve_sample(ctrl.dt, x, circle).theta[0] == pytest.approx(theta[0], abs=1e-12)
+
+
 def test_bad_options_raise(model):
     with pytest.raises(OptionError, match=r"unknown option\(s\) \['horizn'\] for NMPCController"):
         NMPCController(model, horizn=10)

@@ -204,6 +204,12 @@ class NMPCController:
         """Set the winch angles (5,) the next sample starts from (rad)."""
         self._theta = np.asarray(theta, dtype=float).reshape(5).copy()
 
+    @property
+    def winch_state(self) -> np.ndarray | None:
+        """A copy of the winch angles (5, rad) the next sample starts from; None
+        before the first sample (it then starts from the allocation's)."""
+        return None if self._theta is None else self._theta.copy()
+
     def _initial_guess(self, t, x, reference) -> np.ndarray:
         """Plan along the reference with the allocation's winch angles."""
         N, nx, nu, ns, nst = self.ocp.layout
