@@ -9,8 +9,12 @@ and gains, a random IMU rate bias), the sequential workflow of a lab:
    values (E, h2, a, b, k_s, A_e and the IMU's biases);
 2. the excitation designed at those estimates (``--criterion``, ``--periods`` x
    ``10 / periods`` s, ``--intervals`` per period; or ``--design``, a folder written
-   by ``cpppms excite``), its commands replayed open loop on the same rig from rest
-   at home for 10 s, identified from the circle's estimates.
+   by ``cpppms excite``), run on the same rig from rest at home for 10 s and
+   identified from the circle's estimates. ``--realization tracked`` (default): the
+   NMPC (on the circle's estimates) tracks the design's pose with the winches while
+   the valve plays the design's voltage (:class:`mpc.identification.ValveExcitation`,
+   ``cpppms record --excitation``); ``commands``: every command open loop. The
+   other realization is run and identified too, and reported in one line.
 
 The table gives each parameter's relative 95 % half-width and error for both
 records, and the plant's tensions and pressure against their bounds.
@@ -40,7 +44,7 @@ FIT = "E,h2,a,b,k_s,A_e,imu_rate_bias"
 PERTURBED = ("E", "h2", "a", "b", "k_s", "A_e")
 
 
-def rig_record(truth: Params, controller, reference, duration, seed):
+def rig_record(truth: Params, controller, reference, duration, seed, x0=None):
     from mpc.estimation import Sensors
     from mpc.identification import record_experiment
     from mpc.study.specs import RIG_SENSORS
@@ -48,7 +52,7 @@ def rig_record(truth: Params, controller, reference, duration, seed):
     model = CpppmsModel(truth)
     opts = {**RIG_SENSORS, "load_cell_offset": (0.0,) * 5, "seed": seed}
     sensors = Sensors(model, "rig", **opts)
-    rec, info = record_experiment(model, controller, reference, duration, sensors=sensors)
+    rec, info = record_experiment(model, controller, reference, duration, sensors=sensors, x0=x0)
     res = info["result"]
     T, P = np.asarray(res.tensions), np.asarray(res.pressure)
     kept = (T.min() >= truth.f_min and T.max() <= truth.f_max and P.min() >= truth.P_min
@@ -76,11 +80,12 @@ def main() -> None:
     ap.add_argument("--intervals", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--criterion", choices=("D", "A", "E"), default="D")
+    ap.add_argument("--realization", choices=("tracked", "commands"), default="tracked")
     ap.add_argument("--out")
     args = ap.parse_args()
 
     from mpc.estimation.sensors import RigSensorOptions
-    from mpc.identification import CommandPlayback, load_commands
+    from mpc.identification import CommandPlayback, ValveExcitation, load_commands
     from mpc.identification.design import design_excitation
     from mpc.montecarlo import perturbed_params
     from mpc.nmpc import NMPCController
@@ -95,6 +100,7 @@ def main() -> None:
     estimated = fit_c.params  # the lab's model after the circle
     if args.design:
         played = load_commands(Path(args.design) / "commands.csv")
+        path = make_reference("plan", file=args.design)
         verdict = "from " + args.design
     else:
         sensors = RigSensorOptions(**{**RIG_SENSORS, "load_cell_offset": (0.0,) * 5})
@@ -104,12 +110,28 @@ def main() -> None:
         verdict = (
             f"{d.status.value} after {d.iterations} iterations, {d.solve_time:.0f} s: {d.message}"
         )
-        played = d.record()
+        played, path = d.record(), d.reference()
     p0 = float(played.channel("pressure")[0])
-    playback = CommandPlayback(CpppmsModel(estimated), played.t, played.commands, p0)
-    designed, kept_d, b_d = rig_record(truth, playback, make_reference("step"),
-                                       float(played.t[-1] - played.t[0]), args.seed)  # fmt: skip
-    st_d, w_d, _ = widths(designed, truth, start=estimated)
+    lab = CpppmsModel(estimated)
+    span = float(played.t[-1] - played.t[0])
+    runs = {}
+    for realization in ("tracked", "commands"):  # the chosen one last: its fit is the table's
+        if realization == "tracked":
+            run = ValveExcitation(NMPCController(lab), played.t, played.commands[:, 10])
+            q0, dq0, _ = path(0.0)  # at rest at the design's start, at its pressure
+            rec = rig_record(truth, run, path, span, args.seed, np.r_[q0, dq0, p0])
+        else:
+            playback = CommandPlayback(lab, played.t, played.commands, p0)
+            rec = rig_record(truth, playback, make_reference("step"), span, args.seed)
+        runs[realization] = (*rec, *widths(rec[0], truth, start=estimated)[:2])
+    designed, kept_d, b_d, st_d, w_d = runs[args.realization]
+    other = "commands" if args.realization == "tracked" else "tracked"
+    _, kept_o, b_o, st_o, w_o = runs[other]
+    big_o = max(v[0] for v in w_o.values()) if st_o == "optimal" else float("nan")
+    other_line = (
+        f"the same design, {other}: {b_o}; bounds kept: {'yes' if kept_o else 'no'}; fit {st_o}"
+        + (f", largest relative 95% interval {big_o:.1e}" if st_o == "optimal" else "")
+    )
 
     def cells(w, st, n):  # a fit that is not optimal has no interval to quote
         return [f"{w[n][0]:.2e}", f"{w[n][1]:+.1e}"] if st == "optimal" else [st, "-"]
@@ -126,7 +148,7 @@ def main() -> None:
     text = "\n".join([
         "# Designed excitation against the circle", "", machine_line(), "",
         f"design: {verdict}", f"circle record: {b_c}; fit {st_c}",
-        f"design record: {b_d}; fit {st_d}", "", table, "",
+        f"design record ({args.realization}): {b_d}; fit {st_d}", other_line, "", table, "",
         f"largest relative 95% interval, design vs circle: {big_d:.1e} vs {big_c:.1e} "
         f"({shrink}), bounds kept: {'yes' if kept_c and kept_d else 'no'}",
     ])  # fmt: skip

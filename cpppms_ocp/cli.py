@@ -617,7 +617,13 @@ RECORD_FORMATS = ("csv", "npz")
 
 def cmd_record(args: argparse.Namespace) -> int:
     from mpc.estimation import Sensors
-    from mpc.identification import CommandPlayback, load_commands, record_experiment, save_record
+    from mpc.identification import (
+        CommandPlayback,
+        ValveExcitation,
+        load_commands,
+        record_experiment,
+        save_record,
+    )
     from mpc.montecarlo import ALIASES, load_perturb, perturbed_params
     from mpc.plant import Plant
     from mpc.study import DEFAULT_CONTROLLERS, ControllerSpec, StudyConfig
@@ -640,16 +646,31 @@ def cmd_record(args: argparse.Namespace) -> int:
         perturb = {k: args.param_error for k in (perturb or load_perturb(None))}
     record_file = f"record.{args.format}"
     check_out(args.out, files=(record_file, "truth.npz", "truth.json", "truth.toml"))
+    if args.commands and args.excitation:
+        raise ValueError("--commands and --excitation exclude each other: give one")
     played = load_commands(args.commands) if args.commands else None
+    excitation = None
+    if args.excitation:  # a cpppms excite folder: its commands and its pose
+        from .references import make_reference
+
+        folder = Path(args.excitation)
+        table = next((folder / f"commands.{e}" for e in RECORD_FORMATS
+                      if (folder / f"commands.{e}").is_file()), None)  # fmt: skip
+        if table is None:
+            raise ValueError(f"--excitation {folder}: no commands.csv or commands.npz there "
+                             "(a folder written by cpppms excite)")  # fmt: skip
+        excitation = load_commands(table)
+        path = make_reference("plan", file=str(folder), t_step=0.0)
     duration = args.duration
     if duration is None:
-        duration = 10.0 if played is None else float(played.t[-1] - played.t[0])
+        source = played if played is not None else excitation
+        duration = 10.0 if source is None else float(source.t[-1] - source.t[0])
     nominal = CpppmsModel(cfg.params)
     study = cfg.study
     for key in _REFERENCE_KEYS:
         if getattr(args, key) is not None:
             study = study.replace(**{key: getattr(args, key)})
-    reference = study.make_reference(nominal)
+    reference = study.make_reference(nominal) if excitation is None else path
     true_params, factors = perturbed_params(cfg.params, perturb, args.seed)
     truth_model = CpppmsModel(true_params)
     unmodelled = {
@@ -670,11 +691,23 @@ def cmd_record(args: argparse.Namespace) -> int:
         name, controller = "commands", CommandPlayback(nominal, played.t, played.commands, p0)
     else:
         controller = specs[name].build(nominal)
-    meta = {"controller": name, "reference": study.reference, "seed": args.seed, **unmodelled}
+    x0 = None
+    if excitation is not None:  # the winches track the pose, the valve plays the voltage
+        controller = ValveExcitation(controller, excitation.t - excitation.t[0],
+                                     excitation.commands[:, 10])  # fmt: skip
+        p0 = excitation.channel("pressure")[:1]
+        q0, dq0, _ = reference(0.0)
+        P0 = float(p0[0]) if p0.size and np.isfinite(p0[0]) else cfg.params.P_mean
+        x0 = np.r_[q0, dq0, P0]  # at rest at the design's start, at its pressure
+    reference_name = study.reference if excitation is None else "excitation"
+    meta = {"controller": name, "reference": reference_name, "seed": args.seed, **unmodelled}
     if played is not None:
         meta["commands"] = str(args.commands)
+    if excitation is not None:
+        meta["excitation"] = str(args.excitation)
     rec, truth = record_experiment(truth_model, controller, reference, duration,
-                                   sensors=sensors, plant=plant, metadata=meta)  # fmt: skip
+                                   sensors=sensors, plant=plant, metadata=meta,
+                                   x0=x0)  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     files = [save_record(out / record_file, rec)]
@@ -689,11 +722,12 @@ def cmd_record(args: argparse.Namespace) -> int:
     atomic_write_text(out / "truth.toml", "\n".join([head, "[params]", *toml]) + "\n")
     files += [str(out / "truth.npz"), str(out / "truth.json"), str(out / "truth.toml")]
     res = truth["result"]
-    along = (
-        f"commands from {args.commands}"
-        if played is not None
-        else f"{name} along " + (study.reference)
-    )
+    if played is not None:
+        along = f"commands from {args.commands}"
+    elif excitation is not None:
+        along = f"{name} along the excitation of {args.excitation}, its valve voltage played"
+    else:
+        along = f"{name} along " + study.reference
     print(f"{rec.t.size} rows over {rec.t[-1] - rec.t[0]:.3f} s, {along}: {res.status.value}")
     print(f"written: {', '.join(files)}")
     return 0 if not res.diverged else 1
@@ -1106,6 +1140,10 @@ def _add_record(sub) -> None:
         "--commands", help="raw commands to replay open loop instead of a controller: a record "
         "or a table of t [s], theta 1..5 [rad], dtheta 1..5 [rad/s], U [V] (CSV or NPZ)",
     )  # fmt: skip
+    p.add_argument(
+        "--excitation", help="a folder written by cpppms excite: the controller tracks its pose "
+        "with the winches while the valve plays its voltage (the reference options are ignored)",
+    )  # fmt: skip
     p.add_argument("--duration", type=POSITIVE,
                    help="seconds recorded (default 10, or the commands' span)")  # fmt: skip
     p.add_argument("--sensors", choices=("rig", "ideal"), default="rig", help="default rig")
@@ -1174,6 +1212,12 @@ def _add_excite(sub) -> None:
     p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="default D")
     p.add_argument("--robust", type=NONNEGATIVE, default=0.1,
                    help="parameter error the bounds survive, relative (default 0.1)")  # fmt: skip
+    p.add_argument(
+        "--check", choices=("tracked", "commands"), default="tracked",
+        help="how the simulator check runs the design: the NMPC tracking its pose while the "
+        "valve plays its voltage (default, what record --excitation runs), or every command "
+        "open loop",
+    )  # fmt: skip
     p.add_argument("--max-iter", dest="max_iter", type=COUNT, default=300,
                    help="IPOPT iterations (default 300)")  # fmt: skip
     p.add_argument("--format", choices=("csv", "npz"), default="csv",
@@ -1196,7 +1240,7 @@ def cmd_excite(args: argparse.Namespace) -> int:
     options = DesignOptions(duration=args.duration, periods=args.periods,
                             intervals=args.intervals, degree=args.degree,
                             criterion=args.criterion, robust=args.robust,
-                            max_iter=args.max_iter,
+                            max_iter=args.max_iter, check=args.check,
                             compile=None if args.compile else False)  # fmt: skip
     files = (f"commands.{args.format}", "plan.npz", "plan.json", "design.json", "design.md")
     check_out(args.out, files=files)
@@ -1204,7 +1248,7 @@ def cmd_excite(args: argparse.Namespace) -> int:
                             sensors=cfg.study.rig_sensor_options())  # fmt: skip
     print(res.summary())
     if res.check:
-        print(f"simulator check: {res.check['message']}")
+        print(f"simulator check ({res.check['mode']}): {res.check['message']}")
     written = res.save(args.out, format=args.format)
     print(f"written: {', '.join(written)}")
     return 0 if res.status.ok else 1

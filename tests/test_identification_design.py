@@ -74,6 +74,15 @@ def test_the_criteria_are_kiefers(criterion):
 
 @pytest.fixture(scope="module")
 def small_design():
+    # judged open loop (check "commands"): the tests below show that check's verdict
+    return design_excitation("a,b,A_e", duration=1.0, intervals=6, max_iter=150,
+                             compile=False, criterion_change=1e-3, w_smooth=0.0,
+                             check="commands")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tracked_design():
+    # the same design judged as a rig runs it (the default check, "tracked")
     return design_excitation("a,b,A_e", duration=1.0, intervals=6, max_iter=150,
                              compile=False, criterion_change=1e-3, w_smooth=0.0)  # fmt: skip
 
@@ -134,6 +143,8 @@ def test_a_designs_files_are_what_record_and_the_references_read(small_design, t
 def test_bad_design_options_name_the_valid_values():
     with pytest.raises(OptionError, match="D, A, E"):
         DesignOptions(criterion="G")
+    with pytest.raises(OptionError, match="tracked, commands"):
+        DesignOptions(check="open")
     with pytest.raises(OptionError, match="intervals"):
         design_excitation("a", intervals=2, compile=False)
     with pytest.raises(OptionError, match="nonsense"):
@@ -177,4 +188,90 @@ def test_strict_raises_when_the_simulator_leaves_the_design(small_design):
         pytest.skip("this design holds on the simulator")
     with pytest.raises(SolverError, match="the simulator leaves the design"):
         design_excitation("a,b,A_e", duration=1.0, intervals=6, max_iter=150, compile=False,
-                          criterion_change=1e-3, w_smooth=0.0, strict=True)  # fmt: skip
+                          criterion_change=1e-3, w_smooth=0.0, check="commands",
+                          strict=True)  # fmt: skip
+
+
+def test_a_tracked_design_keeps_the_bounds_and_plays_its_valve_voltage(tracked_design, tmp_path):
+    """The default verdict runs the design as a rig does: the NMPC tracks its pose with
+    the winches while the valve plays its voltage. The 0.17 s grid that fails open loop
+    holds tracked (tensions and pressure in their bounds, the pose within 5 mm/5 mrad
+    of the design); the valve gets exactly the design's voltage; ``cpppms record
+    --excitation`` records that run, its U column the design's."""
+    import subprocess
+
+    from cpppms_ocp import CpppmsModel, make_reference
+    from mpc import PDController, simulate
+    from mpc.identification import ValveExcitation, load_record
+
+    d = tracked_design
+    assert d.status is Status.OPTIMAL, d.message
+    assert d.check["mode"] == "tracked" and d.check["ok"]
+    lo, hi = d.check["tension"]
+    assert NOMINAL.f_min <= lo and hi <= NOMINAL.f_max
+    assert max(d.check["pose_deviation"]) <= 5e-3
+    # the wrapper: the inner controller's winch command, the design's voltage
+    model = CpppmsModel()
+    run = d.excitation(PDController(model))
+    assert isinstance(run, ValveExcitation) and run.sample_time is None
+    res = simulate(model, run, d.reference(), 0.3, 1e-3, uncertainty="none", x0=d.x[0])
+    t, cmd = d.commands()
+    k = np.searchsorted(t, np.asarray(res.t) + 1e-9, side="right") - 1
+    np.testing.assert_array_equal(np.asarray(res.U), cmd[k, 10])
+    assert np.ptp(res.U) > 1.0  # the design moves the valve
+    with pytest.raises(ModelInputError, match="U has 2 values, t 3"):
+        ValveExcitation(PDController(model), [0.0, 0.1, 0.2], [1.0, 2.0])
+    with pytest.raises(ModelInputError, match="row 1 is nan"):
+        ValveExcitation(PDController(model), [0.0, 0.1], [1.0, np.nan])
+    with pytest.raises(TypeError, match="Controller"):
+        ValveExcitation(object(), [0.0], [0.0])
+    # the files: the reference of the whole experiment, the CLI's record
+    d.save(tmp_path / "design")
+    ref = make_reference("plan", file=str(tmp_path / "design"), t_step=0.0)
+    q, _, _ = ref(0.5)
+    k = int(np.argmin(np.abs(d.t - 0.5)))
+    np.testing.assert_allclose(q, d.x[k, :4], atol=1e-9)
+    out = tmp_path / "rec"
+    proc = subprocess.run(["cpppms", "record", "--excitation", str(tmp_path / "design"),
+                           "--controller", "pd", "--sensors", "ideal", "--param-error", "0",
+                           "--out", str(out)], capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "along the excitation of" in proc.stdout
+    rec = load_record(out / "record.csv")
+    assert rec.metadata["reference"] == "excitation"
+    k = np.searchsorted(t, rec.t - rec.t[0] + 1e-9, side="right") - 1
+    np.testing.assert_array_equal(rec.commands[:, 10], cmd[np.clip(k, 0, t.size - 1), 10])
+    folder = tmp_path / "design"
+    both = subprocess.run(["cpppms", "record", "--excitation", str(folder), "--commands",
+                           str(folder / "commands.csv"), "--out", str(tmp_path / "x")],
+                          capture_output=True, text=True)  # fmt: skip
+    assert both.returncode == 2 and both.stderr.count("\n") == 1 and "exclude" in both.stderr
+
+
+def test_a_periodic_designs_reference_and_plan_cover_every_period():
+    """``reference()`` and ``plan.npz`` run the whole experiment: the period's nodes
+    repeated ``periods`` times, one node shared at each joint."""
+    from cpppms_ocp.references import make_reference
+    from mpc.identification.design import ExcitationDesign
+
+    rng = np.random.default_rng(4)
+    t = np.linspace(0.0, 0.5, 6)
+    x = np.tile(np.r_[0.0, 0.0, 0.0, 0.25, np.zeros(4), 3e5], (6, 1))
+    x[1:-1, :4] += 0.01 * rng.standard_normal((4, 4))
+    d = ExcitationDesign(status=Status.OPTIMAL, t=t, x=x, theta=np.zeros((6, 5)),
+                         v=np.zeros((5, 5)), U=np.ones(5), ddq=np.zeros((6, 4)),
+                         options=DesignOptions(duration=1.5, periods=3))  # fmt: skip
+    ref = d.reference()
+    for k in range(3):
+        for j in range(6):
+            q, dq, _ = ref(k * 0.5 + t[j])
+            np.testing.assert_allclose(q, x[j, :4], atol=1e-12)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        d.save(tmp)
+        with np.load(f"{tmp}/plan.npz") as plan:
+            assert plan["t"].size == 16 and plan["t"][-1] == pytest.approx(1.5)
+        q, _, _ = make_reference("plan", file=tmp, t_step=0.0)(1.2)
+        np.testing.assert_allclose(q, ref(1.2)[0], atol=1e-12)

@@ -69,6 +69,8 @@ __all__ = [
 
 Criterion = Literal["D", "A", "E"]
 CRITERIA = get_args(Criterion)
+Check = Literal["tracked", "commands"]
+CHECKS = get_args(Check)
 
 
 @options_class
@@ -154,6 +156,12 @@ class DesignOptions:
         Compile the stage Function and its Jacobian with the system C compiler
         (default: if one is found; the library is cached, about 50 s the first
         time for five parameters).
+    check : {"tracked", "commands"}
+        How the simulator check runs the design before it can be called optimal
+        (:meth:`ExcitationDesign.simulator_check`): ``"tracked"`` (default), the
+        NMPC tracks the design's pose with the winches while the valve plays its
+        voltage (:class:`~mpc.identification.ValveExcitation`, what ``cpppms record
+        --excitation`` runs); ``"commands"``, every command open loop.
     """
 
     duration: float = option(10.0, gt=0.0, le=600.0, unit="s")
@@ -184,6 +192,7 @@ class DesignOptions:
     acceptable_iter: int = option(10, kind="int", ge=1)
     print_level: int = option(0, kind="int", ge=0, le=12)
     compile: bool | None = option(None, kind="bool", none_ok=True)
+    check: str = option("tracked", kind="choice", choices=CHECKS)
 
     def _check(self) -> None:
         if self.periods > 1 and not self.return_to_start:
@@ -307,24 +316,31 @@ class ExcitationDesign(Result):
     options: Any = None
     check: dict = field(default_factory=dict)
 
-    def simulator_check(self, params: Params | None = None, *, q_tol: float = 5e-3) -> dict:
-        """The commands (one period) run on the project's simulator (RK4, 0.25 ms) at
-        ``params`` (default the paper's): the largest pose deviation from the
-        design's nodes, and the tensions and pressure against their bounds.
+    def simulator_check(
+        self, params: Params | None = None, *, q_tol: float = 5e-3, controller=None
+    ) -> dict:
+        """The design run on the project's simulator (RK4, 0.25 ms) at ``params``
+        (default the paper's): the largest pose deviation from the design's path,
+        and the tensions and pressure against their bounds.
 
         Parameters
         ----------
         params : Params, optional
             The model.
         q_tol : float
-            The largest pose deviation (rad, m) the design may have from the
-            simulator: beyond it the collocation grid is too coarse for the model.
+            The largest pose deviation (rad, m) the run may have from the design:
+            open loop, beyond it the collocation grid is too coarse for the model;
+            tracked, the controller cannot follow the path.
+        controller : Controller, optional
+            None: every command (one period) open loop. A controller: it tracks the
+            design's pose over the whole experiment while the valve plays the
+            design's voltage (:meth:`excitation`).
 
         Returns
         -------
         dict
-            ``ok``, ``message``, ``pose_deviation`` (4), ``tension`` and ``pressure``
-            ranges.
+            ``ok``, ``message``, ``mode`` ("commands" or "tracked"),
+            ``pose_deviation`` (4), ``tension`` and ``pressure`` ranges.
         """
         from cpppms_ocp.references import make_reference
 
@@ -333,21 +349,30 @@ class ExcitationDesign(Result):
 
         params = Params() if params is None else params
         model = CpppmsModel(params)
-        t, cmd = self.commands()
-        T1 = float(self.t[-1])
-        keep = t <= T1 + 1e-12
-        ctrl = CommandPlayback(model, t[keep], cmd[keep], float(self.x[0, 8]))
         dt = self.options.dt_record
-        res = simulate(model, ctrl, make_reference("step", h1=float(self.x[0, 3])), T1, dt,
-                       dt_log=dt, uncertainty="none", progress=False)  # fmt: skip
+        if controller is None:
+            t, cmd = self.commands()
+            T1 = float(self.t[-1])
+            keep = t <= T1 + 1e-12
+            ctrl = CommandPlayback(model, t[keep], cmd[keep], float(self.x[0, 8]))
+            ref = make_reference("step", h1=float(self.x[0, 3]))
+            t_nodes, q_nodes = self.t, self.x[:, :4]
+        else:
+            ctrl, ref = self.excitation(controller), self.reference()
+            T1 = float(self.options.periods * self.t[-1])
+            t_nodes, q_nodes = self._tiled()[:2]
+        x0 = None if controller is None else self.x[0]  # at rest, the design's pressure
+        res = simulate(model, ctrl, ref, T1, dt, dt_log=dt, uncertainty="none",
+                       progress=False, x0=x0)  # fmt: skip
         q, T, P = np.asarray(res.q), np.asarray(res.tensions), np.asarray(res.pressure)
-        idx = np.clip(np.rint(self.t / dt).astype(int), 0, q.shape[0] - 1)
-        dev = np.abs(q[idx] - self.x[:, :4]).max(axis=0)
+        idx = np.clip(np.rint(t_nodes / dt).astype(int), 0, q.shape[0] - 1)
+        dev = np.abs(q[idx] - q_nodes).max(axis=0)
         problems = []
         if res.diverged:
             problems.append(f"the run stopped: {res.reason}")
         if dev.max() > q_tol:
-            problems.append(f"pose {dev.max():.2e} off the design (> {q_tol:g}): more intervals")
+            why = "more intervals" if controller is None else "the controller cannot follow it"
+            problems.append(f"pose {dev.max():.2e} off the design (> {q_tol:g}): {why}")
         if T.min() < params.f_min or T.max() > params.f_max:
             problems.append(
                 f"tensions {T.min():.1f} to {T.max():.1f} N outside [{params.f_min:g}, "
@@ -361,6 +386,7 @@ class ExcitationDesign(Result):
         return {
             "ok": not problems,
             "message": "; ".join(problems) or "the simulator keeps the design",
+            "mode": "commands" if controller is None else "tracked",
             "pose_deviation": dev.tolist(),
             "tension": [float(T.min()), float(T.max())],
             "pressure": [float(P.min()), float(P.max())],
@@ -400,13 +426,36 @@ class ExcitationDesign(Result):
         }
         return ExperimentRecord(t=t, commands=cmd, channels=ch, metadata=meta)
 
+    def _tiled(self) -> tuple[np.ndarray, ...]:
+        """``t, q, dq, ddq, P, theta`` at the nodes of every period (a period's last
+        node is the next one's first)."""
+        periods = self.options.periods if self.options is not None else 1
+        T1 = float(self.t[-1])
+        parts = [self.t, self.x[:, :4], self.x[:, 4:8], self.ddq, self.x[:, 8], self.theta]
+        tiled = [[] for _ in parts]
+        for k in range(periods):
+            first = 0 if k == 0 else 1
+            for out, a in zip(tiled, parts):
+                out.append(a[first:] + k * T1 if a is self.t else a[first:])
+        return tuple(np.concatenate(a) for a in tiled)
+
     def reference(self, t_start: float = 0.0):
-        """The pose trajectory as a reference (quintic Hermite pieces through the
-        nodes' ``q, dq, ddq``), for a controller or the study."""
+        """The pose trajectory of the whole experiment (every period) as a reference
+        (quintic Hermite pieces through the nodes' ``q, dq, ddq``), for a
+        controller, :meth:`excitation` or the study."""
         from cpppms_ocp.references import plan_reference
 
-        return plan_reference(self.t, self.x[:, :4], self.x[:, 4:8], self.ddq,
-                              t_start=t_start, source="cpppms excite")  # fmt: skip
+        t, q, dq, ddq = self._tiled()[:4]
+        return plan_reference(t, q, dq, ddq, t_start=t_start, source="cpppms excite")
+
+    def excitation(self, controller):
+        """The design as a rig runs it: ``controller`` tracks :meth:`reference` with
+        the winches, the valve plays the design's voltage
+        (:class:`~mpc.identification.ValveExcitation`)."""
+        from .record import ValveExcitation
+
+        t, cmd = self.commands()
+        return ValveExcitation(controller, t, cmd[:, 10])
 
     def summary(self) -> str:
         periods = self.options.periods if self.options is not None else 1
@@ -455,12 +504,12 @@ class ExcitationDesign(Result):
         out = Path(folder)
         out.mkdir(parents=True, exist_ok=True)
         files = [save_record(out / f"commands.{format}", self.record())]
-        atomic_savez(out / "plan.npz", t=self.t, q=self.x[:, :4], dq=self.x[:, 4:8],
-                     ddq=self.ddq, pressure=self.x[:, 8], theta=self.theta)  # fmt: skip
+        t, q, dq, ddq, P, theta = self._tiled()  # every period: the whole experiment
+        atomic_savez(out / "plan.npz", t=t, q=q, dq=dq, ddq=ddq, pressure=P, theta=theta)
         atomic_write_json(out / "plan.json", {
             "format": "cpppms-plan-1", "source": "cpppms excite",
             "status": self.status.value, "message": self.message,
-            "duration": float(self.t[-1]),
+            "duration": float(t[-1]),
         })  # fmt: skip
         files += [str(out / "plan.npz"), str(out / "plan.json")]
         atomic_write_json(out / "design.json", self.to_dict())
@@ -814,7 +863,7 @@ def design_excitation(
         "ipopt.acceptable_tol": 1e10,
         "ipopt.acceptable_dual_inf_tol": 1e10,
         "ipopt.acceptable_compl_inf_tol": 1e-6,
-        "ipopt.acceptable_constr_viol_tol": 1e-8,
+        "ipopt.acceptable_constr_viol_tol": 1e-6,
         "ipopt.acceptable_obj_change_tol": options.criterion_change,
         "ipopt.acceptable_iter": options.acceptable_iter,
         "ipopt.constr_viol_tol": 1e-8,
@@ -873,8 +922,13 @@ def design_excitation(
         value=float(sol["f"]),
         options=options,
     )
-    if status is Status.OPTIMAL:  # the commands on the simulator, as the rig runs them
-        design.check = check = design.simulator_check(model_params)
+    if status is Status.OPTIMAL:  # on the simulator, as the rig runs it
+        tracker = None
+        if options.check == "tracked":
+            from ..nmpc import NMPCController
+
+            tracker = NMPCController(CpppmsModel(model_params))
+        design.check = check = design.simulator_check(model_params, controller=tracker)
         if not check["ok"]:
             design.status = Status.SOLVER_FAILED
             design.message = f"the simulator leaves the design: {check['message']}"

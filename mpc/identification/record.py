@@ -42,6 +42,7 @@ __all__ = [
     "FORMAT",
     "CommandPlayback",
     "ExperimentRecord",
+    "ValveExcitation",
     "load_commands",
     "load_record",
     "record_experiment",
@@ -424,6 +425,75 @@ class CommandPlayback:
                 "span_s": float(self.t[-1] - self.t[0])}  # fmt: skip
 
 
+class ValveExcitation:
+    """A designed excitation run on a rig: ``controller`` tracks the design's pose
+    with the winches while the valve plays the design's voltage.
+
+    The cables are stiff: winch angles replayed open loop on a rig whose geometry or
+    stiffness differs from the design's model let a cable go slack or overload it
+    (docs/identification.md, "Experiment design"). The valve's voltage is what
+    carries the information on the muscle and the valve (``a``, ``b``, ``A_e``), and
+    the pressure is the slow state, so the valve is played open loop and the
+    controller keeps the pose on the design's path and the cables in their bounds.
+    The record holds the voltage applied (this one), as a fit reads it.
+
+    Parameters
+    ----------
+    controller : Controller
+        Tracks the reference (the design's pose,
+        :meth:`~mpc.identification.design.ExcitationDesign.reference`).
+    t : array (n,)
+        Row times of the voltage (s), strictly increasing, from 0.
+    U : array (n,)
+        The valve voltage from each row to the next (V), finite.
+    """
+
+    name = "excitation"
+
+    def __init__(self, controller, t, U):
+        for attr in ("step", "reset", "solve_times", "describe"):
+            if not callable(getattr(controller, attr, None)):
+                raise TypeError(f"controller must be a Controller (it has no {attr}())")
+        self.controller = controller
+        self.model = controller.model
+        self.t = np.asarray(t, dtype=float).ravel()
+        self.U = np.asarray(U, dtype=float).ravel()
+        if self.t.size == 0 or self.U.shape != self.t.shape:
+            raise ModelInputError(
+                f"U has {self.U.size} values, t {self.t.size}: one voltage per row, at least one"
+            )
+        if not (np.all(np.isfinite(self.t)) and np.all(np.diff(self.t) > 0)):
+            raise ModelInputError("t (s) must be finite and strictly increasing")
+        bad = np.flatnonzero(~np.isfinite(self.U))
+        if bad.size:
+            raise ModelInputError(f"U (V) at row {bad[0]} is {self.U[bad[0]]}: must be finite")
+
+    @property
+    def sample_time(self):
+        return self.controller.sample_time
+
+    @property
+    def offset_free(self) -> bool:
+        return self.controller.offset_free
+
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def step(self, t, x, reference, disturbance=None):
+        import dataclasses
+
+        cmd = self.controller.step(t, x, reference, disturbance)
+        k = int(np.clip(np.searchsorted(self.t, t + 1e-9, side="right") - 1, 0, self.t.size - 1))
+        return dataclasses.replace(cmd, U=float(self.U[k]))
+
+    def solve_times(self) -> list[float]:
+        return self.controller.solve_times()
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "excitation", "controller": self.controller.describe(),
+                "rows": int(self.t.size), "span_s": float(self.t[-1] - self.t[0])}  # fmt: skip
+
+
 class _Tap(Sensors):
     """Ideal sensors to the loop (full-state feedback) and, beside them, the rig's
     readings of the same instants, kept for the record."""
@@ -446,7 +516,7 @@ class _Tap(Sensors):
 @checked_keywords
 def record_experiment(plant_model, controller, reference, duration: float, *,
                       sensors: Sensors, plant=None, dt: float = 1e-3,
-                      metadata: dict | None = None):  # fmt: skip
+                      metadata: dict | None = None, x0=None):  # fmt: skip
     """Run ``controller`` along ``reference`` on the simulated rig and record it.
 
     The controller runs on full-state feedback (the excitation is what is being
@@ -474,6 +544,9 @@ def record_experiment(plant_model, controller, reference, duration: float, *,
         Control and record step (s).
     metadata : dict, optional
         Extra metadata entries.
+    x0 : array (9,), optional
+        The plant's state at the start (default: the reference's at the pressure the
+        controller allocates, :func:`~mpc.simulate.simulate`).
 
     Returns
     -------
@@ -488,7 +561,7 @@ def record_experiment(plant_model, controller, reference, duration: float, *,
     tap = _Tap(plant_model, sensors)
     res = simulate(
         plant_model, controller, reference, duration, dt, dt_log=dt, plant=plant,
-        sensors=tap, uncertainty="none", progress=False,
+        sensors=tap, uncertainty="none", progress=False, x0=x0,
     )  # fmt: skip
     t = np.asarray(res.t, dtype=float)
     n = t.size
