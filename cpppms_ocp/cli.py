@@ -469,7 +469,12 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         if args.identify_duration is not None:
             identify["duration"] = args.identify_duration
         if args.identify_excitation and args.identify_excitation != "circle":
-            load_commands(args.identify_excitation)  # a bad file: before the work
+            if Path(args.identify_excitation).is_dir():  # a cpppms excite folder
+                from mpc.identification import load_excitation
+
+                load_excitation(args.identify_excitation)  # a bad folder: before the work
+            else:
+                load_commands(args.identify_excitation)  # a bad file: before the work
             identify["excitation"] = str(Path(args.identify_excitation).resolve())
         identify_settings(identify)
     elif args.identify_duration is not None or args.identify_excitation:
@@ -621,6 +626,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         CommandPlayback,
         ValveExcitation,
         load_commands,
+        load_excitation,
         record_experiment,
         save_record,
     )
@@ -650,17 +656,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise ValueError("--commands and --excitation exclude each other: give one")
     played = load_commands(args.commands) if args.commands else None
     excitation = None
-    if args.excitation:  # a cpppms excite folder: its commands and its pose
-        from .references import make_reference
-
-        folder = Path(args.excitation)
-        table = next((folder / f"commands.{e}" for e in RECORD_FORMATS
-                      if (folder / f"commands.{e}").is_file()), None)  # fmt: skip
-        if table is None:
-            raise ValueError(f"--excitation {folder}: no commands.csv or commands.npz there "
-                             "(a folder written by cpppms excite)")  # fmt: skip
-        excitation = load_commands(table)
-        path = make_reference("plan", file=str(folder), t_step=0.0)
+    if args.excitation:  # a cpppms excite folder: its commands, its pose, its start
+        excitation, path, x0_excitation, _ = load_excitation(args.excitation)
     duration = args.duration
     if duration is None:
         source = played if played is not None else excitation
@@ -695,10 +692,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if excitation is not None:  # the winches track the pose, the valve plays the voltage
         controller = ValveExcitation(controller, excitation.t - excitation.t[0],
                                      excitation.commands[:, 10])  # fmt: skip
-        p0 = excitation.channel("pressure")[:1]
-        q0, dq0, _ = reference(0.0)
-        P0 = float(p0[0]) if p0.size and np.isfinite(p0[0]) else cfg.params.P_mean
-        x0 = np.r_[q0, dq0, P0]  # at rest at the design's start, at its pressure
+        x0 = x0_excitation  # at rest at the design's start, at its pressure
     reference_name = study.reference if excitation is None else "excitation"
     meta = {"controller": name, "reference": reference_name, "seed": args.seed, **unmodelled}
     if played is not None:
@@ -1091,8 +1085,9 @@ def _add_montecarlo(sub) -> None:
     p.add_argument("--identify-duration", dest="identify_duration", type=POSITIVE,
                    help="seconds of the identification's record (default 10)")  # fmt: skip
     p.add_argument("--identify-excitation", dest="identify_excitation",
-                   help="'circle' (default: the NMPC along eq. 54) or a commands file "
-                   "(cpppms excite's commands.csv)")  # fmt: skip
+                   help="'circle' (default: the NMPC along eq. 54), a cpppms excite folder "
+                   "(the NMPC tracks its pose, the valve plays its voltage) or a commands file "
+                   "replayed open loop")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_montecarlo)
 

@@ -298,11 +298,29 @@ IDENTIFY_DEFAULTS: dict[str, Any] = {
     "duration": 10.0,
     "excitation": "circle",
     "loss": "huber",
+    # the excitation's files' content (set by identify_settings): a resumed sweep
+    # re-runs when a design or a commands file changed under the same path
+    "excitation_sha256": None,
 }
 
 
+def _excitation_digest(path: str) -> str:
+    """SHA-256 of an excitation's files (a commands file, or a cpppms excite folder's
+    commands and plan)."""
+    p = Path(path)
+    files = sorted(f for f in p.iterdir() if f.name.startswith(("commands.", "plan."))) \
+        if p.is_dir() else [p]  # fmt: skip
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def identify_settings(identify: dict | None) -> dict[str, Any]:
-    """:data:`IDENTIFY_DEFAULTS` updated by ``identify`` (unknown keys raise).
+    """:data:`IDENTIFY_DEFAULTS` updated by ``identify`` (unknown keys raise), with the
+    SHA-256 of an excitation file or folder (``excitation_sha256``: a run is keyed on
+    its content, not only its path).
 
     Parameters
     ----------
@@ -322,6 +340,10 @@ def identify_settings(identify: dict | None) -> dict[str, Any]:
     out.update(identify or {})
     if not (isinstance(out["duration"], (int, float)) and 0 < out["duration"] <= 3600):
         raise OptionError(f"identify duration = {out['duration']!r} s must be in (0, 3600]")
+    if out["excitation"] != "circle":
+        if not Path(out["excitation"]).exists():
+            raise OptionError(f"identify excitation {out['excitation']!r}: no such file or folder")
+        out["excitation_sha256"] = _excitation_digest(out["excitation"])
     return out
 
 
@@ -357,7 +379,7 @@ def identify_on_plant(plant_model, nominal: Params, settings, seed: int,
     from cpppms_ocp.references import make_reference
 
     from .estimation import Sensors
-    from .identification import CommandPlayback, load_commands, record_experiment
+    from .identification import CommandPlayback, load_commands, load_excitation, record_experiment
     from .identification import identify as fit
     from .plant import Plant
 
@@ -368,10 +390,15 @@ def identify_on_plant(plant_model, nominal: Params, settings, seed: int,
         plant_model, "rig", **settings.rig_sensor_options().replace(seed=seed).to_dict()
     )
     plant = Plant(plant_model, **settings.plant_options().to_dict())
+    x0 = None
     if ident["excitation"] == "circle":
         from .nmpc import NMPCController
 
         controller, reference = NMPCController(model), make_reference("circle")
+    elif Path(ident["excitation"]).is_dir():  # cpppms excite's: tracked, valve played
+        from .nmpc import NMPCController
+
+        _, reference, x0, controller = load_excitation(ident["excitation"], NMPCController(model))
     else:
         played = load_commands(ident["excitation"])
         p0 = played.channel("pressure")[:1]
@@ -379,7 +406,7 @@ def identify_on_plant(plant_model, nominal: Params, settings, seed: int,
         controller = CommandPlayback(model, played.t, played.commands, p0)
         reference = make_reference("step")  # at rest at home: where the commands start
     rec, truth = record_experiment(plant_model, controller, reference, float(ident["duration"]),
-                                   sensors=sensors, plant=plant)  # fmt: skip
+                                   sensors=sensors, plant=plant, x0=x0)  # fmt: skip
     if truth["result"].diverged:
         return {
             "status": "diverged", "message": truth["result"].summary(), "params": {},

@@ -5,7 +5,7 @@ bounds of a solved design, its files as the other commands read them, bad option
 import numpy as np
 import pytest
 
-from cpppms_ocp import OptionError, Params
+from cpppms_ocp import CpppmsModel, OptionError, Params
 from cpppms_ocp.errors import ModelInputError
 from cpppms_ocp.results import Status
 from mpc.estimation.sensors import RigSensorOptions
@@ -275,3 +275,40 @@ def test_a_periodic_designs_reference_and_plan_cover_every_period():
             assert plan["t"].size == 16 and plan["t"][-1] == pytest.approx(1.5)
         q, _, _ = make_reference("plan", file=tmp, t_step=0.0)(1.2)
         np.testing.assert_allclose(q, ref(1.2)[0], atol=1e-12)
+
+
+@pytest.mark.slow
+def test_a_design_folder_feeds_record_and_the_identified_monte_carlo(tracked_design, tmp_path):
+    """load_excitation reads a cpppms excite folder (commands, the pose over every
+    period, the start at rest at the design's pressure); the Monte-Carlo's
+    identification runs it tracked on each run's plant, keyed on the folder's content."""
+    from cpppms_ocp.errors import OptionError
+    from mpc import PDController
+    from mpc.identification import ValveExcitation, load_excitation
+    from mpc.montecarlo import identify_settings, run_montecarlo
+
+    folder = tmp_path / "design"
+    tracked_design.save(folder)
+    played, path, x0, run = load_excitation(folder, PDController(CpppmsModel()))
+    assert isinstance(run, ValveExcitation)
+    np.testing.assert_allclose(x0, tracked_design.x[0], atol=1e-9)
+    np.testing.assert_allclose(path(0.0)[0], tracked_design.x[0, :4], atol=1e-12)
+    assert played.t.size == tracked_design.commands()[0].size
+    with pytest.raises(ModelInputError, match="no commands.csv"):
+        load_excitation(tmp_path)
+    first = identify_settings({"excitation": str(folder)})["excitation_sha256"]
+    with np.load(folder / "plan.npz") as z:
+        arrays = dict(z)
+    arrays["q"] = arrays["q"] + 1e-6
+    np.savez(folder / "plan.npz", **arrays)
+    assert identify_settings({"excitation": str(folder)})["excitation_sha256"] != first
+    with pytest.raises(OptionError, match="no such file or folder"):
+        identify_settings({"excitation": str(tmp_path / "nowhere")})
+    tracked_design.save(folder)  # the design as it was
+    ident = {"params": "a,A_e", "duration": 1.0, "excitation": str(folder)}
+    res = run_montecarlo({"nmpc": {"kind": "nmpc"}}, 1, tmp_path / "mc", identify=ident,
+                         perturb={"a": 0.1, "A_e": 0.1}, study={"t_final": 0.3})  # fmt: skip
+    r = res.records[0]
+    assert r["status"] == "completed", r["error"]
+    rel = r["metrics"]["identified"]["relative_error"]
+    assert abs(rel["a"]) < 0.01 and abs(rel["A_e"]) < 0.01

@@ -43,6 +43,7 @@ __all__ = [
     "CommandPlayback",
     "ExperimentRecord",
     "ValveExcitation",
+    "load_excitation",
     "load_commands",
     "load_record",
     "record_experiment",
@@ -492,6 +493,51 @@ class ValveExcitation:
     def describe(self) -> dict[str, Any]:
         return {"kind": "excitation", "controller": self.controller.describe(),
                 "rows": int(self.t.size), "span_s": float(self.t[-1] - self.t[0])}  # fmt: skip
+
+
+def load_excitation(folder, controller=None):
+    """A folder written by ``cpppms excite``, ready to run on a rig.
+
+    Parameters
+    ----------
+    folder : path-like
+        Holds ``commands.csv`` (or ``.npz``) and ``plan.npz``/``plan.json`` (an
+        optimal design: :func:`~cpppms_ocp.references.make_reference` refuses a plan
+        that is not).
+    controller : Controller, optional
+        Wrapped in a :class:`ValveExcitation` (None: only the files are read).
+
+    Returns
+    -------
+    (ExperimentRecord, Reference, ndarray (9,), ValveExcitation or None)
+        The commands, the pose of the whole experiment, the start (at rest at the
+        design's first pose and pressure) and the wrapped controller.
+
+    Raises
+    ------
+    ModelInputError
+        A folder without the files, or files the readers refuse.
+    """
+    from cpppms_ocp.references import make_reference
+
+    folder = Path(folder)
+    table = next((folder / f"commands.{e}" for e in ("csv", "npz")
+                  if (folder / f"commands.{e}").is_file()), None)  # fmt: skip
+    if table is None:
+        raise ModelInputError(
+            f"{folder}: no commands.csv or commands.npz (not a folder written by cpppms excite)"
+        )
+    played = load_commands(table)
+    path = make_reference("plan", file=str(folder), t_step=0.0)
+    q0, dq0, _ = path(0.0)
+    p0 = played.channel("pressure")[:1]
+    if not (p0.size and np.isfinite(p0[0]) and p0[0] > 0):
+        raise ModelInputError(f"{table}: its first row has no pressure (Pa) to start from")
+    x0 = np.r_[q0, dq0, float(p0[0])]
+    run = None
+    if controller is not None:
+        run = ValveExcitation(controller, played.t - played.t[0], played.commands[:, 10])
+    return played, path, x0, run
 
 
 class _Tap(Sensors):
