@@ -9,10 +9,10 @@
 2. IPOPT and fatrop on the same OCP (the minimum-time problem above) at N = 50, 100,
    200 (both at tolerance 1e-9, at most 400 iterations): wall time of the solve,
    iterations, objective; the ratio fatrop / IPOPT and the objectives' relative
-   difference. IPOPT gets the stage-wise exact derivatives
-   compiled; CasADi's fatrop interface takes no user derivatives, so fatrop
-   evaluates the NLP expanded to SX (interpreted): the same transcription, each
-   solver with what its interface accepts.
+   difference. Both get the same stage-wise exact derivatives compiled: IPOPT
+   through its derivative options, fatrop (whose plugin takes none) from one library
+   holding the NLP and its derivatives (:meth:`TrajectoryOcp.nlp_library`, what
+   ``casadi.nlpsol`` reads from a library).
 3. The NMPC (N = 20, 10 ms) on the eq. 54 circle in closed loop with mode ``"sqp"``
    (the converged NMPC) for ``--samples`` samples; the same measured states then go
    to the IPOPT mode (exact Hessian, its tolerance 1e-6, as the study runs it) and

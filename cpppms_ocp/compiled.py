@@ -136,6 +136,7 @@ def compile_function(
     link: tuple[str, ...] = (),
     load: bool = True,
     with_jacobian: bool = False,
+    extra: tuple[ca.Function, ...] | list[ca.Function] = (),
 ) -> ca.Function | Path:
     """Compile ``function`` to a shared library (cached) and load it.
 
@@ -156,6 +157,9 @@ def compile_function(
     with_jacobian : bool
         Also compile its Jacobian (``jac_<name>``, CasADi's convention): the loaded
         Function's derivatives are then compiled too.
+    extra : sequence of casadi.Function
+        More Functions in the same library, under their own names (e.g. the
+        ``nlp_*`` functions ``casadi.nlpsol`` reads from a library).
 
     Returns
     -------
@@ -171,6 +175,8 @@ def compile_function(
         cg.add(function)
         if with_jacobian:
             cg.add(function.jacobian())
+        for f in extra:
+            cg.add(f)
         src_path = Path(cg.generate(tmp + os.sep))
         source = src_path.read_bytes()
     if patch is not None:

@@ -139,6 +139,47 @@ def test_fatrop_and_ipopt_agree_on_the_same_ocp(small_plan):
     assert fat.objective == pytest.approx(res.objective, rel=1e-6)
 
 
+def test_the_nlp_library_functions_are_the_nlps_derivatives():
+    """What fatrop reads from the compiled library (TrajectoryOcp.nlp_functions):
+    the NLP, its gradient, Jacobian, the full symmetric Hessian of the Lagrangian and
+    its gradients in x and p, each equal to CasADi's AD of the same NLP at a random
+    point (seeded), with the names and sparsity the plugin asks for."""
+    ocp = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4, compile=False))
+    fns = {f.name(): f for f in ocp.nlp_functions()}
+    assert set(fns) == {"nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l",
+                        "nlp_grad"}  # fmt: skip
+    nlp = ocp.nlp()
+    oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]],
+                         ["x", "p"], ["f", "g"])  # fmt: skip
+    aux = {"gamma": ["f", "g"]}
+    ref = {
+        "nlp_grad_f": oracle.factory("r1", ["x", "p"], ["grad:f:x"]),
+        "nlp_jac_g": oracle.factory("r2", ["x", "p"], ["g", "jac:g:x"]),
+        "nlp_hess_l": oracle.factory(
+            "r3", ["x", "p", "lam:f", "lam:g"], ["grad:gamma:x", "hess:gamma:x:x"], aux
+        ),  # fmt: skip
+        "nlp_grad": oracle.factory(
+            "r4", ["x", "p", "lam:f", "lam:g"], ["f", "g", "grad:gamma:x", "grad:gamma:p"], aux
+        ),  # fmt: skip
+    }
+    rng = np.random.default_rng(7)
+    w = ocp.guess(HOME, TARGET, 0.3) * (1 + 0.01 * rng.standard_normal(ocp.nw))
+    par = ocp.parameters(HOME, TARGET, 0.3)
+    lam = [0.7, rng.standard_normal(len(ocp.lbg))]
+    for name, r in ref.items():
+        args = [w, par] + (lam if r.n_in() == 4 else [])
+        got, want = fns[name](*args), r(*args)
+        for i in range(r.n_out()):
+            g_i, w_i = ca.DM(got[i]).full(), ca.DM(want[i]).full()
+            np.testing.assert_allclose(g_i, w_i, rtol=1e-9, atol=1e-9 * np.abs(w_i).max())
+    H = fns["nlp_hess_l"].sparsity_out(1)
+    assert H.is_symmetric()
+    assert fns["nlp_jac_g"].sparsity_out(1) == ref["nlp_jac_g"].sparsity_out(1)
+    f, g = fns["nlp"](w, par)
+    assert float(f) == pytest.approx(float(oracle(w, par)[0]), rel=1e-12)
+    np.testing.assert_allclose(ca.DM(g).full(), ca.DM(oracle(w, par)[1]).full(), atol=1e-12)
+
+
 def test_unreachable_targets_name_the_bound():
     solver = TrajectorySolver(
         TrajectoryOcp(MODEL, TrajectoryOptions(intervals=6, solver="ipopt", compile=False))

@@ -389,6 +389,55 @@ class TrajectoryOcp:
         )  # fmt: skip
         return {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
 
+    def nlp_functions(self) -> list[ca.Function]:
+        """The NLP and its exact derivatives in the form ``casadi.nlpsol(name, solver,
+        library)`` reads from a library (:meth:`nlp_library`): the oracle
+        ``nlp`` ``(x, p) -> (f, g)`` and ``nlp_f``, ``nlp_g``, ``nlp_grad_f``,
+        ``nlp_jac_g``, ``nlp_hess_l`` (the full symmetric Hessian of the Lagrangian
+        and its gradient) and ``nlp_grad`` (the Lagrangian's gradient in x and p),
+        which the solver's plugin takes from the library instead of differentiating
+        the oracle. The stage-wise derivatives of
+        :meth:`derivatives` inside; the library depends on N.
+
+        Returns
+        -------
+        list of casadi.Function
+            ``nlp`` first.
+        """
+        d = self.derivatives(compiled=False)  # SX stages: generated into the library
+        w, par = ca.MX.sym("x", self.nw), ca.MX.sym("p", self.n_par)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(self.lbg))
+        f, grad = d["grad_f"](w, par)
+        g, J = d["jac_g"](w, par)
+        H = ca.triu2symm(d["hess_lag"](w, par, lam_f, lam_g))
+        grad_x = lam_f * grad + ca.mtimes(J.T, lam_g)
+        nlp = self.nlp()  # the Lagrangian's gradient in p (the multipliers of p): by AD
+        lag = ca.Function("lag", [nlp["x"], nlp["p"], lam_f, lam_g],
+                          [lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"])])  # fmt: skip
+        grad_p = ca.gradient(lag(w, par, lam_f, lam_g), par)
+        fns = [
+            ca.Function("nlp", [w, par], [f, g], ["x", "p"], ["f", "g"]),
+            ca.Function("nlp_f", [w, par], [f], ["x", "p"], ["f"]),
+            ca.Function("nlp_g", [w, par], [g], ["x", "p"], ["g"]),
+            ca.Function("nlp_grad_f", [w, par], [grad], ["x", "p"], ["grad_f_x"]),
+            ca.Function("nlp_jac_g", [w, par], [g, J], ["x", "p"], ["g", "jac_g_x"]),
+            ca.Function(
+                "nlp_hess_l", [w, par, lam_f, lam_g], [grad_x, H],
+                ["x", "p", "lam_f", "lam_g"], ["grad_gamma_x", "hess_gamma_x_x"],
+            ),
+            ca.Function(
+                "nlp_grad", [w, par, lam_f, lam_g], [f, g, grad_x, grad_p],
+                ["x", "p", "lam_f", "lam_g"], ["f", "g", "grad_gamma_x", "grad_gamma_p"],
+            ),
+        ]  # fmt: skip
+        return fns
+
+    def nlp_library(self) -> str:
+        """:meth:`nlp_functions` compiled into one shared library (cached by its
+        source; about 3 minutes of gcc the first time for each N). Returns its path."""
+        fns = self.nlp_functions()
+        return str(compile_function(fns[0], extra=fns[1:], flags=("-O1",), load=False))
+
     def pinned_pose(self, start, target) -> np.ndarray:
         """The minimum-jerk step's pose at the nodes (N + 1, 4)."""
         s = min_jerk_profile(np.linspace(0.0, 1.0, self.N + 1))

@@ -251,7 +251,9 @@ class TrajectorySolver:
     -----
     IPOPT gets the NLP's exact derivatives assembled from the stages' (compiled when
     ``compile`` and a C compiler); fatrop detects the OCP structure of the same NLP
-    (expanded to SX; CasADi's fatrop interface takes no user derivatives).
+    and reads the same derivatives, with the NLP, from one compiled library
+    (:meth:`TrajectoryOcp.nlp_library`; its plugin takes no derivative options),
+    or, without ``compile``, differentiates the NLP expanded to SX itself.
     """
 
     def __init__(self, ocp: TrajectoryOcp):
@@ -272,9 +274,13 @@ class TrajectorySolver:
             }  # fmt: skip
         else:
             opts.update({
-                "expand": True, "structure_detection": "auto", "equality": ocp.equality,
+                "structure_detection": "auto", "equality": ocp.equality,
                 "fatrop": {"print_level": 0, "tol": o.tol, "max_iter": o.max_iter},
             })  # fmt: skip
+            if compiled:  # the NLP and its derivatives from one compiled library
+                nlp = ocp.nlp_library()
+            else:  # the plugin differentiates the NLP itself (expanded, interpreted)
+                opts["expand"] = True
         with quiet_stdout():
             self._nlp = ca.nlpsol("trajectory_nlp", o.solver, nlp, opts)
         self._fine = _fine_check_function(ocp)
