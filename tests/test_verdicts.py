@@ -442,7 +442,8 @@ def test_ctrl_c_ends_every_command_within_a_second(tmp_path):
         method = "realtime" if i % 2 else "nlp"
         code, dt, err = _interrupt([sys.executable, "-c", LOOP, method], rng.uniform(0.0, 1.0),
                                    tmp_path)  # fmt: skip
-        assert code == 130 and dt < 1.0, (method, code, dt, err[-3000:])
+        # a message string, not a tuple: pytest prints it whole (the child's stack)
+        assert code == 130 and dt < 1.0, f"{method}: exit {code} after {dt:.2f} s\n{err[-6000:]}"
     for i in range(20):
         cmd = ["cpppms", "compare", "--t-final", "2", "--quiet", "--out", str(tmp_path / f"c{i}")]
         code, dt, err = _interrupt(cmd, rng.uniform(0.0, 4.0), tmp_path)
