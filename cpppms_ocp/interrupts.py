@@ -49,14 +49,7 @@ _state = {
     "announced": False,
     "first": None,
     "again": None,
-    "depth": 0,  # calls of call() in progress
-    "repeat": None,  # the timer of the next re-delivery into a running call
-    "raised_at": None,  # when call() or check() last raised the interrupt
 }
-#: seconds between re-deliveries of an interrupt to a call still running
-_REPEAT = 0.05
-#: a re-delivery that lands this soon after the interrupt was raised is stale
-_STALE = 0.2
 
 #: seconds an interrupt may be deferred out of CasADi's argument conversion: after
 #: that it is raised wherever it lands (the wrappers and the CLI turn the conversion
@@ -72,15 +65,10 @@ _CASADI = os.sep + "casadi" + os.sep
 
 
 def _handler(signum, frame):
-    if _state["announced"] or _exiting:  # the command is ending: nothing more to interrupt
+    if _state["announced"]:  # the command is ending: nothing more to interrupt
         return
-    now = time.monotonic()
-    raised = _state["raised_at"]
-    if _state["depth"] == 0 and raised is not None and now - raised < _STALE:
-        return  # a re-delivery that missed the call it was for: already raised
     _state["tripped"] = True
-    if _state["depth"] > 0:  # inside a solver call: again until it returns
-        _arm_repeat()
+    now = time.monotonic()
     if _state["first"] is None:
         _state["first"] = now
     grace = _state["grace"]
@@ -113,36 +101,6 @@ def _redeliver() -> None:
             return
         _state["again"] = None
     _thread.interrupt_main(signal.SIGINT)
-
-
-def _arm_repeat() -> None:
-    """Deliver the interrupt again in :data:`_REPEAT` s while a :func:`call` runs.
-
-    CasADi runs Python's handler only when it polls and a signal is pending: a solver
-    that took the first interrupt as a failed evaluation runs on (an interrupted loop
-    of IPOPT allocations ran 10 s past its Ctrl-C in three clean-clone runs)."""
-    with _lock:
-        if _state["repeat"] is not None:
-            return
-        timer = threading.Timer(_REPEAT, _repeat)
-        timer.daemon = True
-        _state["repeat"] = timer
-        timer.start()
-
-
-def _repeat() -> None:
-    with _lock:
-        _state["repeat"] = None
-        if _state["depth"] == 0 or _state["announced"] or _exiting or not _state["tripped"]:
-            return
-    _thread.interrupt_main(signal.SIGINT)
-
-
-def _cancel_repeat() -> None:
-    with _lock:
-        timer, _state["repeat"] = _state["repeat"], None
-    if timer is not None:
-        timer.cancel()
 
 
 def _cancel_redelivery() -> None:
@@ -239,20 +197,14 @@ def clear() -> None:
     """Forget a handled interrupt (after its ``KeyboardInterrupt`` was handled)."""
     _state["tripped"] = False
     _state["first"] = None
-    _state["raised_at"] = None
-
-
-def _raise() -> None:
-    _cancel_redelivery()
-    _state["raised_at"] = time.monotonic()
-    raise KeyboardInterrupt
 
 
 def check() -> None:
     """Raise ``KeyboardInterrupt`` if a SIGINT arrived (and was swallowed by a solver)
     since the last :func:`clear`."""
     if _state["tripped"]:
-        _raise()
+        _cancel_redelivery()
+        raise KeyboardInterrupt
 
 
 def call(fn, *args, **arguments):
@@ -272,33 +224,17 @@ def call(fn, *args, **arguments):
     object
         What ``fn`` returns.
     """
-    _state["depth"] += 1
     try:
         out = fn(*args, **arguments)
     except Exception:
         if _state["tripped"]:
-            _state["depth"] -= 1
-            _cancel_repeat()
-            _raise_from_none()
-        _state["depth"] -= 1
+            _cancel_redelivery()
+            raise KeyboardInterrupt from None
         raise
-    except BaseException:
-        _state["depth"] -= 1
-        _cancel_repeat()
-        _state["raised_at"] = time.monotonic()
-        raise
-    _state["depth"] -= 1
-    if _state["depth"] == 0:
-        _cancel_repeat()
     if _state["tripped"]:
-        _raise()
+        _cancel_redelivery()
+        raise KeyboardInterrupt
     return out
-
-
-def _raise_from_none() -> None:
-    _cancel_redelivery()
-    _state["raised_at"] = time.monotonic()
-    raise KeyboardInterrupt from None
 
 
 @contextlib.contextmanager
