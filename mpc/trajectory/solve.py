@@ -263,9 +263,9 @@ class TrajectorySolver:
         o = ocp.options
         self.solver_name = o.solver
         compiled = have_compiler() if o.compile is None else bool(o.compile)
-        nlp = ocp.nlp()
         opts: dict[str, Any] = {"print_time": False, "error_on_fail": False}
         if o.solver == "ipopt":
+            nlp = ocp.nlp()
             opts.update(ocp.derivatives(compiled=compiled))
             opts["expand"] = True  # the objective and the rows as SX (cheap to evaluate)
             opts["ipopt"] = {
@@ -280,6 +280,7 @@ class TrajectorySolver:
             if compiled:  # the NLP and its derivatives from one compiled library
                 nlp = ocp.nlp_library()
             else:  # the plugin differentiates the NLP itself (expanded, interpreted)
+                nlp = ocp.nlp()
                 opts["expand"] = True
         with quiet_stdout():
             self._nlp = ca.nlpsol("trajectory_nlp", o.solver, nlp, opts)
