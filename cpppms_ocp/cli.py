@@ -1185,7 +1185,8 @@ def _add_identify(sub) -> None:
     p.add_argument("--segment", type=POSITIVE, default=0.05,
                    help="multiple-shooting segment (s, default 0.05)")  # fmt: skip
     p.add_argument("--max-iter", dest="max_iter", type=_number(int, low=0, name="integer >= 1"),
-                   default=30, help="Gauss-Newton iterations per horizon (default 30)")  # fmt: skip
+                   default=60,
+                   help="Gauss-Newton iterations on the whole record (default 60)")  # fmt: skip
     p.add_argument("--write-params", dest="write_params",
                    help="write the identified [params] table here (TOML)")  # fmt: skip
     p.add_argument("--config", help="TOML file with [params]: the model and the start")

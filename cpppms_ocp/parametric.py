@@ -78,6 +78,11 @@ class ParametricModel:
         ``(x[9], u[6], p, kappa[5]) -> dx``: the exact plant ODE of
         :attr:`CpppmsModel.ode` with cable i's axial stiffness ``E A_a`` scaled by
         ``1 + kappa_i`` (a per-cable stiffness error; zero gives ``ode``).
+    ode_forced : casadi.Function
+        ``(x, u, p, kappa, df_p) -> dx``: :attr:`ode` with the force ``df_p`` (N)
+        added to the support's ``f_p`` (eqs. 12-26), e.g. the muscle's hysteresis.
+    muscle_force : casadi.Function
+        ``(q, P, p) -> F_m`` (N): the muscle's force (eqs. 12-26; >= 0, pulling).
     tensions : casadi.Function
         ``(q, dq, theta, p, kappa) -> T`` (N): the exact cable law
         (:attr:`CpppmsModel.tensions`).
@@ -116,6 +121,19 @@ class ParametricModel:
         rhs = ca.substitute(rhs, ca.vertcat(v.q, v.dq, v.P, v.theta, v.U), ca.vertcat(v.x, v.u))
         self.ode = ca.Function(
             "ode_parametric", [v.x, v.u, self.p, kappa], [rhs], ["x", "u", "p", "kappa"], ["dx"]
+        )
+        # the same ODE with a force df_p (N) added to the support's (e.g. a hysteresis)
+        df_p = SX.sym("df_p")
+        tau_f = v.H @ ca.vertcat(v.T_exact, v.f_p + df_p) - v.bias
+        rhs_f = ca.vertcat(v.dq, ca.solve(v.M, tau_f), v.dP)
+        rhs_f = ca.substitute(rhs_f, ca.vertcat(v.q, v.dq, v.P, v.theta, v.U),
+                              ca.vertcat(v.x, v.u))  # fmt: skip
+        self.ode_forced = ca.Function(
+            "ode_parametric_forced", [v.x, v.u, self.p, kappa, df_p], [rhs_f],
+            ["x", "u", "p", "kappa", "df_p"], ["dx"],
+        )  # fmt: skip
+        self.muscle_force = ca.Function(
+            "muscle_force_parametric", [v.q, v.P, self.p], [v.F_m], ["q", "P", "p"], ["F_m"]
         )
         self.tensions = ca.Function(
             "tensions_parametric", [v.q, v.dq, v.theta, self.p, kappa], [v.T_exact],

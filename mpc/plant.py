@@ -54,6 +54,7 @@ from .protocols import COMMAND
 __all__ = [
     "DEFAULT_SUBSTEP",
     "HOLDS",
+    "HYSTERESIS_SIGMA",
     "PLANT_TEMPLATES",
     "Plant",
     "PlantOptions",
@@ -62,6 +63,10 @@ __all__ = [
     "plant_group",
     "rk4_stability_margin",
 ]
+
+#: the Bouc-Wen loop's shape parameter ``sigma`` in ``dz/dt`` (module docstring);
+#: the identification's hysteresis model uses the same (mpc.identification.fit)
+HYSTERESIS_SIGMA = 0.5
 
 #: the folder of the plant's (and the controllers') C templates
 PLANT_TEMPLATES = Path(__file__).resolve().parent / "templates"
@@ -171,8 +176,8 @@ class Plant:
         bias = model.bias(q, dq) * (1 + 0.05 * r[1])
         support = model.support_force(q, P)
         extra = []
-        if eta > 0:  # Bouc-Wen, n = 1, sigma = 0.5 (module docstring)
-            z, dh1, sigma = x[9], dq[3], 0.5
+        if eta > 0:  # Bouc-Wen, n = 1 (module docstring)
+            z, dh1, sigma = x[9], dq[3], HYSTERESIS_SIGMA
             support = support - eta * model.muscle_force(q, P) * z
             dz = (dh1 - sigma * ca.fabs(dh1) * z - (1 - sigma) * dh1 * ca.fabs(z)) / width
             extra = [dz]

@@ -221,3 +221,84 @@ def test_every_force_and_the_load_cells_common_gain_scale_together(rig_record):
         assert abs(abs(coef[name]) - 1) < 0.1, (name, combo)
     for i in range(1, 6):
         assert abs(coef[f"load_cell_gain_{i}"] + np.sign(coef["E"])) < 0.1, combo
+
+
+def test_the_fits_hysteresis_is_the_plants():
+    """With ``hysteresis`` the fit's ODE has the plant's Bouc-Wen state: at the
+    plant's eta, width and dead zone it is the plant's ODE (no model uncertainty),
+    and its Jacobians are the ODE's central differences."""
+    from mpc.identification.fit import model_functions, state_size
+    from mpc.plant import Plant
+
+    eta, width, dead = 0.03, 2e-3, 0.3
+    pars = parameter_set("a,dead_zone,hysteresis,hysteresis_width", NOMINAL)
+    assert state_size(pars) == 10 and state_size(pars[:2]) == 9
+    f = model_functions(NOMINAL, pars)["f"]
+    model = CpppmsModel(NOMINAL)
+    plant = Plant(model, hysteresis=eta, hysteresis_width=width, valve_dead_zone=dead)
+    p = np.array([NOMINAL.a, dead, eta, width])
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        x = np.r_[rng.uniform(-0.05, 0.05, 3), 0.39, rng.uniform(-0.2, 0.2, 4), 3.1e5,
+                  rng.uniform(-0.9, 0.9)]  # fmt: skip
+        theta = np.array(model.winch_angles(x[:4], x[4:8], np.full(5, 100.0))).ravel()
+        U = rng.uniform(-4.0, 4.0)
+        dx, f_x, f_p = (np.array(v) for v in f(x, theta, U, p))
+        np.testing.assert_allclose(dx.ravel(), np.array(plant.ode(x, theta, U, 0)).ravel(),
+                                   rtol=1e-10, atol=1e-9)  # fmt: skip
+        for j, h in ((9, 1e-6), (7, 1e-7), (3, 1e-7)):
+            e = np.zeros(10)
+            e[j] = h
+            fd = (np.array(f(x + e, theta, U, p)[0]) - np.array(f(x - e, theta, U, p)[0])) / 2 / h
+            np.testing.assert_allclose(f_x[:, j], fd.ravel(), rtol=1e-5, atol=1e-6)
+        for j, h in ((2, 1e-6), (3, 1e-9)):
+            e = np.zeros(4)
+            e[j] = h
+            fd = (np.array(f(x, theta, U, p + e)[0]) - np.array(f(x, theta, U, p - e)[0])) / 2 / h
+            np.testing.assert_allclose(f_p[:, j], fd.ravel(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(OptionError, match="hysteresis_width needs hysteresis"):
+        parameter_set("a,hysteresis_width", NOMINAL)
+
+
+def test_a_record_with_hysteresis_and_a_dead_zone_gives_them_back():
+    """2 s of the NMPC along the circle on a plant with the muscle's 3 % Bouc-Wen loop
+    and a 0.3 V dead zone: with both in the fit it converges at a residual scale of
+    1 and every truth lies within 4 standard errors; without the loop the same fit
+    cannot follow the record (its residual scale is above 1.5, or it fails)."""
+    from mpc.plant import Plant
+
+    truth = CpppmsModel(_truth_params())
+    ctrl = make_controller(CpppmsModel(NOMINAL), DEFAULT_CONTROLLERS["nmpc (rti)"])
+    sensors = Sensors(truth, "rig", pressure_period=0.005, length_period=0.002, seed=2)
+    plant = Plant(truth, hysteresis=0.03, valve_dead_zone=0.3)
+    rec, info = record_experiment(truth, ctrl, make_reference("circle"), 2.0, sensors=sensors,
+                                  plant=plant)  # fmt: skip
+    assert info["result"].status is Status.COMPLETED, info["result"].summary()
+    fit = "E,k_s,a,b,A_e,m_u,imu_rate_bias,dead_zone,hysteresis"
+    res = identify(rec, fit)
+    assert res.status is Status.OPTIMAL, res.message
+    assert 0.95 < res.residual_scale < 1.05
+    values = {n: getattr(truth.params, n) for n in FACTORS}
+    values.update({"dead_zone": 0.3, "hysteresis": 0.03})
+    values.update({f"imu_rate_bias_{a}": b for a, b in zip("xyz", sensors.bias)})
+    z = {n: (res.estimate(n) - v) / res.std[res.names.index(n)] for n, v in values.items()}
+    assert max(abs(v) for v in z.values()) < 4.0, z
+    plain = identify(rec, fit.removesuffix(",hysteresis"))
+    assert plain.status is not Status.OPTIMAL or plain.residual_scale > 1.5, (
+        plain.message, plain.residual_scale)  # fmt: skip
+
+
+def test_a_parameter_held_at_its_bound_does_not_stop_the_fit(rig_record):
+    """A plant without hysteresis or dead zone: both start at their lower bound 0.
+    The fit converges with each at its bound or within 4 standard errors of 0 (a
+    step that leaves a bound holds that parameter there; clipping it instead broke
+    the line search), the others as without them."""
+    rec, _ = rig_record
+    res = identify(rec, FIT + ",dead_zone,hysteresis")
+    assert res.status is Status.OPTIMAL, res.message
+    for name in ("dead_zone", "hysteresis"):
+        v, s = res.estimate(name), res.std[res.names.index(name)]
+        assert name in res.active_bounds or abs(v) < 4 * s, (name, v, s, res.active_bounds)
+    ref = identify(rec, FIT)
+    for name in ("E", "k_s", "m_u"):
+        assert res.estimate(name) == pytest.approx(ref.estimate(name), rel=2e-3), name

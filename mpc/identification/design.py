@@ -839,6 +839,12 @@ def design_excitation(
         options = options.replace(**option_values)
     sensors = RigSensorOptions() if sensors is None else sensors
     pars = parameter_set(params, model_params)
+    hyst = [p.name for p in pars if p.group in ("hysteresis", "hysteresis_width")]
+    if hyst:
+        raise OptionError(
+            f"parameters {hyst} cannot be designed for (the design's model has no "
+            "hysteresis state); design for the others and fit the hysteresis from the record"
+        )
     tr = _Transcription(model_params, pars, options, sensors)
     theta0 = tr.rest_theta()
     v, U = _guess_commands(tr, seed)

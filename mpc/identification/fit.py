@@ -7,7 +7,9 @@ RK4 (``substeps`` per row, the winch command applied as the simulator applies it
 ``theta_k + dtheta_k (t - t_k)`` over row k) and every sensor sample taken there
 is compared with the model's reading, weighted by the sensor's noise
 (``1 / sigma``). Continuity of the segments is a constraint. The unknowns are the
-segments' initial states and the parameters (:mod:`.parameters`).
+segments' initial states and the parameters (:mod:`.parameters`). With the
+``hysteresis`` parameter the muscle's Bouc-Wen loop is modelled as the plant models
+it (:mod:`mpc.plant`): its state ``z`` is a tenth state of the fit.
 
 Gauss-Newton, exactly: a CasADi Function evaluates one row (the RK4 steps with
 their sensitivities, from the exact Jacobian of the ODE, and the row's residuals
@@ -45,7 +47,7 @@ from cpppms_ocp.parametric import SYMBOLIC_FIELDS, ParametricModel
 from cpppms_ocp.results import Result, Status
 
 from ..estimation.sensors import CHANNELS, RigSensorOptions
-from .parameters import IdentParameter, parameter_set
+from .parameters import GROUPS, IdentParameter, parameter_set
 from .record import ExperimentRecord
 
 __all__ = ["FIT_CHANNELS", "LOSSES", "IdentificationResult", "identify"]
@@ -57,8 +59,14 @@ FIT_CHANNELS: tuple[str, ...] = CHANNELS[5:]
 _NY = len(FIT_CHANNELS)
 #: the default noise of each channel when a record's metadata has none (the rig's)
 _DEFAULT_SIGMAS = dict(zip(CHANNELS, RigSensorOptions().sigmas().tolist()))
-#: state scales (rad, m, rad/s, m/s, Pa) of the fit's variables
-_X_SCALE = np.array([0.1, 0.1, 0.1, 0.01, 1.0, 1.0, 1.0, 0.1, 1e5])
+#: state scales (rad, m, rad/s, m/s, Pa; the hysteresis state, -) of the fit's variables
+_X_SCALE = np.array([0.1, 0.1, 0.1, 0.01, 1.0, 1.0, 1.0, 0.1, 1e5, 1.0])
+
+
+def state_size(pars: list[IdentParameter]) -> int:
+    """The fit's states: the model's 9, and the hysteresis state ``z`` when
+    ``hysteresis`` is among ``pars``."""
+    return 10 if any(p.group == "hysteresis" for p in pars) else 9
 
 
 def model_functions(params: Params, pars: list[IdentParameter]) -> dict[str, ca.Function]:
@@ -74,8 +82,10 @@ def model_functions(params: Params, pars: list[IdentParameter]) -> dict[str, ca.
     Returns
     -------
     dict
-        ``f``: ``(x (9), theta (5), U, p) -> (dx/dt, d/dx, d/dp)``, the ODE with the
-        winch offsets and the valve's dead zone applied to the commands; ``h``:
+        ``f``: ``(x (9, or 10 with the hysteresis state), theta (5), U, p) -> (dx/dt,
+        d/dx, d/dp)``, the ODE with the winch offsets and the valve's dead zone applied
+        to the commands (and the muscle's Bouc-Wen loop, :data:`mpc.plant.HYSTERESIS_SIGMA`,
+        with ``hysteresis``); ``h``:
         ``(x, theta, p) -> (y, dy/dx, dy/dp)``, the fitted channels
         (:data:`FIT_CHANNELS`) with the load cells' gains and offsets and the IMU's
         rate bias; ``rates_matrix``: ``q -> d omega_b / d dq`` (3 x 4).
@@ -98,10 +108,24 @@ def model_functions(params: Params, pars: list[IdentParameter]) -> dict[str, ca.
     lc_off, lc_gain = member("load_cell_offset", 5), member("load_cell_gain", 5)
     bias = member("imu_rate_bias", 3)
     dz = member("dead_zone", 1)
-    x = ca.SX.sym("x", 9)
+    nx = state_size(pars)
+    x = ca.SX.sym("x", nx)
     th, U = ca.SX.sym("theta", 5), ca.SX.sym("U")
     u_eff = ca.vertcat(th + offset, U - ca.fmin(ca.fmax(U, -dz), dz))
-    f = pm.ode(x, u_eff, p_model, kappa)
+    if nx == 9:
+        f = pm.ode(x, u_eff, p_model, kappa)
+    else:  # the plant's Bouc-Wen loop (mpc.plant): f_p - eta F_m z, z driven by dh1
+        from mpc.plant import HYSTERESIS_SIGMA as sigma
+
+        eta = member("hysteresis", 1)
+        widths = [P[i] for i, p in enumerate(pars) if p.group == "hysteresis_width"]
+        width = widths[0] if widths else GROUPS["hysteresis_width"][2]
+        z, dh1 = x[9], x[7]
+        F_m = pm.muscle_force(x[:4], x[8], p_model)
+        f = ca.vertcat(
+            pm.ode_forced(x[:9], u_eff, p_model, kappa, -eta * F_m * z),
+            (dh1 - sigma * ca.fabs(dh1) * z - (1 - sigma) * dh1 * ca.fabs(z)) / width,
+        )
     fj = ca.Function("ident_f", [x, th, U, P], [f, ca.jacobian(f, x), ca.jacobian(f, P)],
                      ["x", "theta", "U", "p"], ["f", "f_x", "f_p"])  # fmt: skip
     T = pm.tensions(x[:4], x[4:8], th + offset, p_model, kappa)
@@ -123,7 +147,8 @@ class _Functions:
         fns = model_functions(params, pars)
         fj, hj = fns["f"], fns["h"]
         n_p = len(pars)
-        nz = 9 + n_p
+        self.nx = nx = state_size(pars)
+        nz = nx + n_p
         #: ``q -> d omega_b / d dq`` (3 x 4): the IMU's rates in dq (initial states)
         self.rates_matrix = fns["rates_matrix"]
         if compile_c:
@@ -131,13 +156,13 @@ class _Functions:
 
             fj, hj = compile_function(fj), compile_function(hj)
         h = dt / n_sub
-        # one row: RK4 substeps with sensitivities S = dx/d[x0, p] (9 x nz)
-        X, S = ca.MX.sym("x", 9), ca.MX.sym("S", 9, nz)
+        # one row: RK4 substeps with sensitivities S = dx/d[x0, p] (nx x nz)
+        X, S = ca.MX.sym("x", nx), ca.MX.sym("S", nx, nz)
         TH, DTH, UU = ca.MX.sym("theta", 5), ca.MX.sym("dtheta", 5), ca.MX.sym("U")
         THM, Y, W = ca.MX.sym("theta_m", 5), ca.MX.sym("y", _NY), ca.MX.sym("w", _NY)
         PP, DELTA = ca.MX.sym("p", n_p), ca.MX.sym("delta")
         Hacc, gacc, cacc = ca.MX.sym("H", nz, nz), ca.MX.sym("g", nz), ca.MX.sym("c")
-        Ep = ca.horzcat(ca.MX.zeros(n_p, 9), ca.MX.eye(n_p))
+        Ep = ca.horzcat(ca.MX.zeros(n_p, nx), ca.MX.eye(n_p))
         # the row's residuals at its start x_k, read with the angles then in force
         yk, Hx, Hp = hj(X, THM, PP)
         r = W * (Y - yk)
@@ -165,7 +190,7 @@ class _Functions:
             [xs, Ss, H_next, g_next, c_next, r],
         )  # fmt: skip
         # the cheap row for trial points: the state and the cost only
-        Xe, ce = ca.MX.sym("x", 9), ca.MX.sym("c")
+        Xe, ce = ca.MX.sym("x", nx), ca.MX.sym("c")
         ye = hj(Xe, THM, PP)[0]
         re = W * (Y - ye)
         ae = ca.fabs(re)
@@ -478,7 +503,7 @@ def identify(
     loss: Loss = "least_squares",
     huber: float = 3.0,
     sigmas: dict | None = None,
-    max_iter: int = 30,
+    max_iter: int = 60,
     tol: float = 1e-6,
     compile: bool | None = None,
     strict: bool = False,
@@ -512,7 +537,8 @@ def identify(
         Channel name to noise standard deviation (its unit), over the record's
         metadata ``sigmas``.
     max_iter : int
-        Gauss-Newton iterations at most.
+        Gauss-Newton iterations at most on the whole record (10 on each shorter
+        horizon before it).
     tol : float
         Converged when the step in every scaled unknown and every scaled
         continuity gap is below ``tol``.
@@ -569,9 +595,10 @@ def identify(
     Y = record.channels[:, 5:]
     W = np.where(np.isfinite(Y), 1.0 / sig, 0.0)
     m = int(np.count_nonzero(W)) + len(prior_list)
-    if m <= 9 + len(pars):
+    if m <= state_size(pars) + len(pars):
         raise ModelInputError(
-            f"the record has {m} samples to fit for {9 + len(pars)} unknowns: too few"
+            f"the record has {m} samples to fit for {state_size(pars) + len(pars)} unknowns: "
+            "too few"
         )
     cmd = record.commands
     theta, dtheta, U = cmd[:, :5], cmd[:, 5:10], cmd[:, 10]
@@ -589,17 +616,24 @@ def identify(
     }  # fmt: skip
     compile_c = have_compiler() if compile is None else bool(compile)
     fns = _functions(base, pars, dt, substeps, rows, compile_c)
-    nz, n_p = fns.nz, fns.n_p
+    nz, n_p, nx = fns.nz, fns.n_p, fns.nx
+    XS = _X_SCALE[:nx]
     delta = huber if loss == "huber" else math.inf
     DELTA = np.full((1, n_seg * rows), delta)
     p_scale = np.array([p.scale for p in pars])
     lower, upper = np.array([p.lower for p in pars]), np.array([p.upper for p in pars])
-    D = np.r_[_X_SCALE, p_scale]
-    S0 = np.tile(np.hstack([np.eye(9), np.zeros((9, n_p))]), (1, n_seg))
+    D = np.r_[XS, p_scale]
+    S0 = np.tile(np.hstack([np.eye(nx), np.zeros((nx, n_p))]), (1, n_seg))
+
+    #: the early horizons' anchor: a prior of one scale per parameter at the start
+    anchor: list = [None]
 
     def prior_terms(p):
         c, g, H = 0.0, np.zeros(n_p), np.zeros(n_p)
-        for j, mean, std in prior_list:
+        terms = list(prior_list)
+        if anchor[0] is not None:
+            terms += [(j, anchor[0][j], p_scale[j]) for j in range(n_p)]
+        for j, mean, std in terms:
             r = (p[j] - mean) / std
             c += 0.5 * r * r
             g[j] += r / std
@@ -625,7 +659,7 @@ def identify(
         zeros = (np.zeros((nz, nz * ns)), np.zeros((nz, ns)), np.zeros((1, ns)))
         out = fns.mapped(ns, True)(X.T, S0[:, : ns * nz], *zeros, *inputs(ns, p))
         x_end = np.array(out[0])
-        S_end = np.array(out[1]).T.reshape(ns, nz, 9).transpose(0, 2, 1)
+        S_end = np.array(out[1]).T.reshape(ns, nz, nx).transpose(0, 2, 1)
         H = np.array(out[2]).T.reshape(ns, nz, nz).transpose(0, 2, 1)
         g = np.array(out[3]).T
         cost = float(np.sum(np.array(out[4])))
@@ -633,12 +667,14 @@ def identify(
         return x_end, S_end, H, g, cost, r
 
     def gaps(X, x_end):
-        return (x_end[:, :-1].T - X[1:]) / _X_SCALE  # scaled, (n_seg - 1, 9)
+        return (x_end[:, :-1].T - X[1:]) / XS  # scaled, (n_seg - 1, nx)
 
-    def kkt_step(X, p, lin, lam):
+    def kkt_step(X, p, lin, lam, fixed):
+        """The Gauss-Newton step (dX, dp, multipliers), the parameters ``fixed``
+        (a mask) held where they are."""
         x_end, S_end, H, g, cost, _ = lin
         ns = X.shape[0]
-        N = 9 * ns + n_p
+        N = nx * ns + n_p
         Hs = H * D[None, :, None] * D[None, None, :]
         gs = g * D[None, :]
         rows_i, cols_i, vals = [], [], []
@@ -651,36 +687,42 @@ def identify(
 
         pp = np.zeros((n_p, n_p))
         grad = np.zeros(N)
-        ip = 9 * ns
+        ip = nx * ns
         for k in range(ns):
-            put(9 * k, 9 * k, Hs[k, :9, :9] + lam * np.eye(9))
-            put(9 * k, ip, Hs[k, :9, 9:])
-            put(ip, 9 * k, Hs[k, 9:, :9])
-            pp += Hs[k, 9:, 9:]
-            grad[9 * k : 9 * k + 9] += gs[k, :9]
-            grad[ip:] += gs[k, 9:]
+            put(nx * k, nx * k, Hs[k, :nx, :nx] + lam * np.eye(nx))
+            put(nx * k, ip, Hs[k, :nx, nx:])
+            put(ip, nx * k, Hs[k, nx:, :nx])
+            pp += Hs[k, nx:, nx:]
+            grad[nx * k : nx * k + nx] += gs[k, :nx]
+            grad[ip:] += gs[k, nx:]
         _, pg, pH = prior_terms(p)
         pp += np.diag(pH * p_scale**2) + lam * np.eye(n_p)
         grad[ip:] += pg * p_scale
         put(ip, ip, pp)
         # continuity: dX'_{k+1} - A'_k dX'_k - B'_k dp' = gap'_k
-        nc = 9 * (ns - 1)
+        nc = nx * (ns - 1)
         for k in range(ns - 1):
-            A = S_end[k][:, :9] * D[None, :9] / _X_SCALE[:, None]
-            B = S_end[k][:, 9:] * p_scale[None, :] / _X_SCALE[:, None]
-            r0 = N + 9 * k
-            put(r0, 9 * k, -A)
-            put(r0, 9 * (k + 1), np.eye(9))
+            A = S_end[k][:, :nx] * D[None, :nx] / XS[:, None]
+            B = S_end[k][:, nx:] * p_scale[None, :] / XS[:, None]
+            r0 = N + nx * k
+            put(r0, nx * k, -A)
+            put(r0, nx * (k + 1), np.eye(nx))
             put(r0, ip, -B)
-            put(9 * k, r0, -A.T)
-            put(9 * (k + 1), r0, np.eye(9))
+            put(nx * k, r0, -A.T)
+            put(nx * (k + 1), r0, np.eye(nx))
             put(ip, r0, -B.T)
         K = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows_i),
                            np.concatenate(cols_i))), shape=(N + nc, N + nc)).tocsc()  # fmt: skip
         rhs = np.r_[-grad, gaps(X, x_end).ravel()]
+        if fixed.any():  # dp_j = 0: its row and column replaced by the identity's
+            keep = np.ones(N + nc)
+            keep[ip + np.flatnonzero(fixed)] = 0.0
+            Pk = sp.diags(keep)
+            K = (Pk @ K @ Pk + sp.diags(1.0 - keep)).tocsc()
+            rhs = rhs * keep
         sol = spla.splu(K).solve(rhs)
-        dz = sol[:N] * np.r_[np.tile(_X_SCALE, ns), p_scale]
-        return dz[: 9 * ns].reshape(ns, 9), dz[9 * ns :], sol[N:]
+        dz = sol[:N] * np.r_[np.tile(XS, ns), p_scale]
+        return dz[: nx * ns].reshape(ns, nx), dz[nx * ns :], sol[N:]
 
     def gauss_newton(X, p, iters):
         """Gauss-Newton on the first X.shape[0] segments: (X, p, lin, status,
@@ -689,17 +731,28 @@ def identify(
         mu, lam = 1.0, 1e-8
         status, message = Status.ITERATION_LIMIT, f"{iters} iterations without convergence"
         for it in range(1, iters + 2):  # the last one only tests convergence
+            # a parameter at a bound whose step leaves it stays there (its row of the
+            # step fixed): a clipped step would not close the linearised gaps, and the
+            # merit would not descend along it
+            at_lo = p <= lower + 1e-12 * p_scale
+            at_hi = p >= upper - 1e-12 * p_scale
+            fixed = np.zeros(n_p, bool)
             try:
-                dX, dp, nu = kkt_step(X, p, lin, lam)
+                for _ in range(n_p + 1):
+                    dX, dp, nu = kkt_step(X, p, lin, lam, fixed)
+                    leaving = ((at_lo & (dp < 0)) | (at_hi & (dp > 0))) & ~fixed
+                    if not leaving.any():
+                        break
+                    fixed |= leaving
             except RuntimeError as exc:  # a singular KKT system
                 return X, p, lin, Status.SOLVER_FAILED, (
                     f"the Gauss-Newton system is singular ({exc})"), it  # fmt: skip
             gap0 = float(np.sum(np.abs(gaps(X, lin[0]))))
-            full_step = max(float(np.max(np.abs(dX / _X_SCALE))),
+            full_step = max(float(np.max(np.abs(dX / XS))),
                             float(np.max(np.abs(dp / p_scale))))  # fmt: skip
             gap_max = float(np.max(np.abs(gaps(X, lin[0])))) if X.shape[0] > 1 else 0.0
             # the cost's predicted decrease along the step (its directional derivative)
-            slope_cost = float(np.sum(lin[3][:, :9] * dX) + np.sum(lin[3][:, 9:] @ dp))
+            slope_cost = float(np.sum(lin[3][:, :nx] * dX) + np.sum(lin[3][:, nx:] @ dp))
             slope_cost += float(prior_terms(p)[1] @ dp)
             cost0 = lin[4] + prior_terms(p)[0]
             # converged: the step is nil, or it would lower the cost by no more than
@@ -747,16 +800,18 @@ def identify(
 
     _TRACE.clear()  # diagnostics of this fit only
     X_all = _initial_states(fns.rates_matrix, t, Y, rows, base)
+    if nx > 9:  # the hysteresis state: 0 (the record starts from rest on the loop's middle)
+        X_all = np.hstack([X_all, np.zeros((X_all.shape[0], nx - 9))])
     p = np.array([p_.nominal for p_ in pars])
     # identifiability first, on the whole record at the starting point
     lin = linearise(X_all, p)
-    ident = _identifiability(lin, D, n_seg, n_p, prior_terms(p)[2] * p_scale**2, pars)
+    ident = _identifiability(lin, D, n_seg, n_p, nx, prior_terms(p)[2] * p_scale**2, pars)
     if ident["undetermined"]:
         message = "the record cannot separate the parameters: " + "; ".join(
             ident["combinations"][: ident["undetermined"]]
         )
         return _result(Status.UNIDENTIFIABLE, message, pars, p, ident, lin, m, 0, t_start, [],
-                       record, sig, base, strict)  # fmt: skip
+                       record, sig, base, strict, nx)  # fmt: skip
     # a growing horizon: the first second, then three times as long, ..., the whole record,
     # each fit starting from the last one's parameters and states (the new segments'
     # states from the measurements): far from the answer, a long record's first
@@ -767,22 +822,29 @@ def identify(
         stages.append(ns)
         ns *= 3
     stages.append(n_seg)
-    # (a first horizon's fit need not converge: it only brings the next one near)
+    # (a first horizon's fit need not converge: it only brings the next one near). A
+    # short horizon may not fix some parameters at all (the valve's area and the
+    # muscle's volume law along the circle's first second): its fit is anchored at the
+    # start by a prior of one scale per parameter, which a parameter the data fix
+    # does not feel, so that those do not wander to their bounds before the record
+    # that fixes them is in
     X, total = X_all[: stages[0]].copy(), 0
+    p_start = p.copy()
     for k, ns in enumerate(stages):
         X = np.vstack([X, X_all[X.shape[0] : ns]])
         last = k == len(stages) - 1
+        anchor[0] = None if last else p_start
         X, p, lin, status, message, its = gauss_newton(X, p, max_iter if last else 10)
         total += its
     if status is Status.OPTIMAL:
         message = f"converged in {total} iterations over {len(stages)} horizons ({message})"
     active = [p_.name for p_, v in zip(pars, p)
               if v <= p_.lower + 1e-9 * p_.scale or v >= p_.upper - 1e-9 * p_.scale]  # fmt: skip
-    ident = _identifiability(lin, D, n_seg, n_p, prior_terms(p)[2] * p_scale**2, pars)
+    ident = _identifiability(lin, D, n_seg, n_p, nx, prior_terms(p)[2] * p_scale**2, pars)
     if status is Status.OPTIMAL and active:
         message += f"; at a bound: {', '.join(active)} (its interval is not meaningful)"
     return _result(status, message, pars, p, ident, lin, m, total, t_start, active, record,
-                   sig, base, strict)  # fmt: skip
+                   sig, base, strict, nx)  # fmt: skip
 
 
 def fns_rates(params: Params) -> ca.Function:
@@ -792,29 +854,29 @@ def fns_rates(params: Params) -> ca.Function:
     return ca.Function("rates_matrix", [q], [ca.jacobian(pm.body_rates(q, dq), dq)])
 
 
-def _fisher(lin, D, n_seg, n_p, prior_H):
-    """The Fisher information of [x_0 (9), p] in scaled units, the segments' states
+def _fisher(lin, D, n_seg, n_p, nx, prior_H):
+    """The Fisher information of [x_0 (nx), p] in scaled units, the segments' states
     eliminated along the linearised continuity (condensing)."""
     _, S_end, H, _, _, _ = lin
-    nz, n_seg = 9 + n_p, H.shape[0]
+    nz, n_seg = nx + n_p, H.shape[0]
     Hs = H * D[None, :, None] * D[None, None, :]
-    T = np.hstack([np.eye(9), np.zeros((9, n_p))])
+    T = np.hstack([np.eye(nx), np.zeros((nx, n_p))])
     F = np.zeros((nz, nz))
-    bottom = np.hstack([np.zeros((n_p, 9)), np.eye(n_p)])
+    bottom = np.hstack([np.zeros((n_p, nx)), np.eye(n_p)])
     for s in range(n_seg):
         E = np.vstack([T, bottom])
         F += E.T @ Hs[s] @ E
         if s < n_seg - 1:
-            A = S_end[s][:, :9] * D[None, :9] / D[:9, None]
-            B = S_end[s][:, 9:] * D[None, 9:] / D[:9, None]
-            T = A @ T + np.hstack([np.zeros((9, 9)), B])
-    F[9:, 9:] += np.diag(prior_H)
+            A = S_end[s][:, :nx] * D[None, :nx] / D[:nx, None]
+            B = S_end[s][:, nx:] * D[None, nx:] / D[:nx, None]
+            T = A @ T + np.hstack([np.zeros((nx, nx)), B])
+    F[nx:, nx:] += np.diag(prior_H)
     return F
 
 
-def _identifiability(lin, D, n_seg, n_p, prior_H, pars) -> dict:
-    F = _fisher(lin, D, n_seg, n_p, prior_H)
-    Fxx, Fxp, Fpp = F[:9, :9], F[:9, 9:], F[9:, 9:]
+def _identifiability(lin, D, n_seg, n_p, nx, prior_H, pars) -> dict:
+    F = _fisher(lin, D, n_seg, n_p, nx, prior_H)
+    Fxx, Fxp, Fpp = F[:nx, :nx], F[:nx, nx:], F[nx:, nx:]
     red = Fpp - Fxp.T @ np.linalg.lstsq(Fxx, Fxp, rcond=1e-14)[0]
     red = 0.5 * (red + red.T)
     lam, V = np.linalg.eigh(red)
@@ -856,14 +918,14 @@ def _identifiability(lin, D, n_seg, n_p, prior_H, pars) -> dict:
 
 
 def _result(status, message, pars, p, ident, lin, m, iterations, t_start, active, record,
-            sig, base, strict) -> IdentificationResult:  # fmt: skip
+            sig, base, strict, nx=9) -> IdentificationResult:  # fmt: skip
     from cpppms_ocp.errors import SolverError
 
     n_p = len(pars)
     p_scale = np.array([q.scale for q in pars])
     red = ident.pop("reduced_fisher")
     cost = float(lin[4])
-    dof = max(m - 9 - n_p, 1)
+    dof = max(m - nx - n_p, 1)
     s2 = 2.0 * cost / dof
     if status is Status.UNIDENTIFIABLE:
         cov = np.full((n_p, n_p), np.nan)

@@ -12,7 +12,12 @@ axis:
   ``(1 + gain_i) T_i + offset_i`` (N, -);
 - ``imu_rate_bias``: the IMU's constant body-rate bias per axis (rad/s);
 - ``dead_zone``: the valve's dead zone (V): a command ``U`` acts as
-  ``U - clip(U, -dead_zone, dead_zone)``.
+  ``U - clip(U, -dead_zone, dead_zone)``;
+- ``hysteresis``: the half-height ``eta`` (-) of the muscle's Bouc-Wen loop as a
+  fraction of its force (the plant's model, :mod:`mpc.plant`): the support's force
+  is ``f_p - eta F_m z`` with the loop's state ``z`` a state of the fit;
+- ``hysteresis_width``: the loop's width (m), the travel over which ``z``
+  saturates (fixed at its nominal 1 mm unless fitted; only with ``hysteresis``).
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ GROUPS: dict[str, tuple[tuple[str, ...], str, float, float, tuple[float, float]]
     "load_cell_gain": (tuple("12345"), "-", 0.0, 0.01, (-0.5, 0.5)),
     "imu_rate_bias": (tuple("xyz"), "rad/s", 0.0, 0.01, (-0.5, 0.5)),
     "dead_zone": ((), "V", 0.0, 0.1, (0.0, 5.0)),
+    "hysteresis": ((), "-", 0.0, 0.01, (0.0, 0.45)),
+    "hysteresis_width": ((), "m", 1e-3, 1e-3, (1e-4, 1e-2)),
 }
 
 
@@ -137,6 +144,10 @@ def parameter_set(names, params: Params, bounds: dict | None = None) -> list[Ide
             index = all_members.index(m) if m else 0
             full = f"{group}_{m}" if m else group
             out.append(IdentParameter(full, group, index, unit, nominal, scale, lo, hi))
+    if any(p.group == "hysteresis_width" for p in out) and not any(
+        p.group == "hysteresis" for p in out
+    ):
+        raise OptionError("parameter hysteresis_width needs hysteresis in the parameters too")
     seen: set[str] = set()
     for p in out:
         if p.name in seen:
