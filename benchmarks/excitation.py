@@ -79,13 +79,14 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=10)
     ap.add_argument("--intervals", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--starts", type=int, default=3, help="design starts (initial guesses)")
     ap.add_argument("--criterion", choices=("D", "A", "E"), default="D")
     ap.add_argument("--realization", choices=("tracked", "commands"), default="tracked")
     ap.add_argument("--out")
     args = ap.parse_args()
 
     from mpc.estimation.sensors import RigSensorOptions
-    from mpc.identification import CommandPlayback, ValveExcitation, load_commands
+    from mpc.identification import CommandPlayback, load_excitation
     from mpc.identification.design import design_excitation
     from mpc.montecarlo import perturbed_params
     from mpc.nmpc import NMPCController
@@ -98,28 +99,35 @@ def main() -> None:
                                      10.0, args.seed)  # fmt: skip
     st_c, w_c, fit_c = widths(circle, truth)
     estimated = fit_c.params  # the lab's model after the circle
-    if args.design:
-        played = load_commands(Path(args.design) / "commands.csv")
-        path = make_reference("plan", file=args.design)
+    lab = CpppmsModel(estimated)
+    if args.design:  # as cpppms record --excitation runs it
+        played, path, x0, run = load_excitation(args.design, NMPCController(lab))
         verdict = "from " + args.design
     else:
         sensors = RigSensorOptions(**{**RIG_SENSORS, "load_cell_offset": (0.0,) * 5})
-        d = design_excitation("E,h2,a,b,k_s,A_e", estimated, duration=10.0,
-                              periods=args.periods, intervals=args.intervals,
-                              criterion=args.criterion, sensors=sensors)  # fmt: skip
+        # the design is a non-convex NLP: --starts initial guesses (seeds 0, 1, ...),
+        # the optimal one with the best criterion kept (before any record is seen)
+        designs = [design_excitation("E,h2,a,b,k_s,A_e", estimated, duration=10.0,
+                                     periods=args.periods, intervals=args.intervals,
+                                     criterion=args.criterion, sensors=sensors, seed=k)
+                   for k in range(args.starts)]  # fmt: skip
+        optimal = [d for d in designs if d.status.value == "optimal"] or designs
+        d = min(optimal, key=lambda d: d.value)
         verdict = (
-            f"{d.status.value} after {d.iterations} iterations, {d.solve_time:.0f} s: {d.message}"
+            f"{d.status.value} after {d.iterations} iterations, {d.solve_time:.0f} s "
+            f"(start {designs.index(d)} of {args.starts}; criterion "
+            + ", ".join(f"{q.value:.4g} {q.status.value}" for q in designs)
+            + f"): {d.message}"
         )
-        played, path = d.record(), d.reference()
-    p0 = float(played.channel("pressure")[0])
-    lab = CpppmsModel(estimated)
+        played, path, run = d.record(), d.reference(), d.excitation(NMPCController(lab))
+        q0, dq0, _ = path(0.0)  # at rest at the design's start, at its pressure
+        x0 = np.r_[q0, dq0, float(played.channel("pressure")[0])]
+    p0 = float(x0[8])
     span = float(played.t[-1] - played.t[0])
     runs = {}
     for realization in ("tracked", "commands"):  # the chosen one last: its fit is the table's
-        if realization == "tracked":
-            run = ValveExcitation(NMPCController(lab), played.t, played.commands[:, 10])
-            q0, dq0, _ = path(0.0)  # at rest at the design's start, at its pressure
-            rec = rig_record(truth, run, path, span, args.seed, np.r_[q0, dq0, p0])
+        if realization == "tracked":  # the NMPC tracks the pose, the valve plays its voltage
+            rec = rig_record(truth, run, path, span, args.seed, x0)
         else:
             playback = CommandPlayback(lab, played.t, played.commands, p0)
             rec = rig_record(truth, playback, make_reference("step"), span, args.seed)
