@@ -116,20 +116,22 @@ class ParametricModel:
         )  # fmt: skip
         for stage in ("_kinematics", "_rigid_body", "_cables", "_support", "_valve"):
             getattr(builder, stage)(v)
-        tau = v.H @ ca.vertcat(v.T_exact, v.f_p) - v.bias
-        rhs = ca.vertcat(v.dq, ca.solve(v.M, tau), v.dP)
-        rhs = ca.substitute(rhs, ca.vertcat(v.q, v.dq, v.P, v.theta, v.U), ca.vertcat(v.x, v.u))
+
+        def rhs_of(f_p):
+            """The ODE's right-hand side with the support's force ``f_p``."""
+            tau = v.H @ ca.vertcat(v.T_exact, f_p) - v.bias
+            rhs = ca.vertcat(v.dq, ca.solve(v.M, tau), v.dP)
+            return ca.substitute(rhs, ca.vertcat(v.q, v.dq, v.P, v.theta, v.U),
+                                 ca.vertcat(v.x, v.u))  # fmt: skip
+
         self.ode = ca.Function(
-            "ode_parametric", [v.x, v.u, self.p, kappa], [rhs], ["x", "u", "p", "kappa"], ["dx"]
-        )
+            "ode_parametric", [v.x, v.u, self.p, kappa], [rhs_of(v.f_p)],
+            ["x", "u", "p", "kappa"], ["dx"],
+        )  # fmt: skip
         # the same ODE with a force df_p (N) added to the support's (e.g. a hysteresis)
         df_p = SX.sym("df_p")
-        tau_f = v.H @ ca.vertcat(v.T_exact, v.f_p + df_p) - v.bias
-        rhs_f = ca.vertcat(v.dq, ca.solve(v.M, tau_f), v.dP)
-        rhs_f = ca.substitute(rhs_f, ca.vertcat(v.q, v.dq, v.P, v.theta, v.U),
-                              ca.vertcat(v.x, v.u))  # fmt: skip
         self.ode_forced = ca.Function(
-            "ode_parametric_forced", [v.x, v.u, self.p, kappa, df_p], [rhs_f],
+            "ode_parametric_forced", [v.x, v.u, self.p, kappa, df_p], [rhs_of(v.f_p + df_p)],
             ["x", "u", "p", "kappa", "df_p"], ["dx"],
         )  # fmt: skip
         self.muscle_force = ca.Function(
