@@ -1216,6 +1216,9 @@ def _add_excite(sub) -> None:
     )  # fmt: skip
     p.add_argument("--max-iter", dest="max_iter", type=COUNT, default=300,
                    help="IPOPT iterations (default 300)")  # fmt: skip
+    p.add_argument("--row-tol", dest="row_tol", type=POSITIVE, default=1e-6,
+                   help="largest row violation of a solved design (default 1e-6, "
+                        "at most 1e-2)")  # fmt: skip
     p.add_argument("--format", choices=("csv", "npz"), default="csv",
                    help="the commands table's format (default csv)")  # fmt: skip
     p.add_argument("--no-compile", dest="compile", action="store_false",
@@ -1236,7 +1239,7 @@ def cmd_excite(args: argparse.Namespace) -> int:
     options = DesignOptions(duration=args.duration, periods=args.periods,
                             intervals=args.intervals, degree=args.degree,
                             criterion=args.criterion, robust=args.robust,
-                            max_iter=args.max_iter, check=args.check,
+                            max_iter=args.max_iter, check=args.check, row_tol=args.row_tol,
                             compile=None if args.compile else False)  # fmt: skip
     files = (f"commands.{args.format}", "plan.npz", "plan.json", "design.json", "design.md")
     check_out(args.out, files=files)

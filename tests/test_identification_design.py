@@ -153,6 +153,8 @@ def test_bad_design_options_name_the_valid_values():
         design_excitation("a,zeta", compile=False)
     with pytest.raises(OptionError, match="tension_margin"):
         design_excitation("a", tension_margin=200.0, compile=False)
+    with pytest.raises(OptionError, match=r"row_tol = 0.5 must be in \(0, 0.01\]"):
+        DesignOptions(row_tol=0.5)
 
 
 def test_cpppms_excite_writes_a_design_or_says_why_not(tmp_path):
@@ -312,3 +314,28 @@ def test_a_design_folder_feeds_record_and_the_identified_monte_carlo(tracked_des
     assert r["status"] == "completed", r["error"]
     rel = r["metrics"]["identified"]["relative_error"]
     assert abs(rel["a"]) < 0.01 and abs(rel["A_e"]) < 0.01
+
+
+def test_a_design_stopped_at_its_iteration_limit_continues_from_its_point(small_design):
+    """``initial=`` warm-starts IPOPT from a design's primal-dual point: a design
+    stopped after 4 iterations continues to a criterion at least as good as the
+    design solved in one go's (measured: 0.602 against 0.661), and a design of another
+    problem is refused with the option that differs."""
+    opts = dict(duration=1.0, intervals=6, compile=False, criterion_change=1e-3,
+                w_smooth=0.0, check="commands")  # fmt: skip
+    stopped = design_excitation("a,b,A_e", max_iter=4, **opts)
+    assert stopped.status is Status.ITERATION_LIMIT
+    assert stopped.iterations == 4
+    more = design_excitation("a,b,A_e", max_iter=150, initial=stopped, **opts)
+    assert more.iterations > 0 and np.isfinite(more.value)
+    assert more.value < stopped.value - 1.0
+    assert more.value <= small_design.value + 5e-3
+    with pytest.raises(OptionError, match=r"intervals \(6 != 8\)"):
+        design_excitation("a,b,A_e", max_iter=4, initial=stopped, **{**opts, "intervals": 8})
+    with pytest.raises(OptionError, match="initial designs"):
+        design_excitation("a,b", max_iter=4, initial=stopped, **opts)
+    with pytest.raises(OptionError, match="another model"):
+        design_excitation("a,b,A_e", NOMINAL.replace(m_u=1.1 * NOMINAL.m_u), max_iter=4,
+                          initial=stopped, **opts)  # fmt: skip
+    with pytest.raises(OptionError, match="ExcitationDesign"):
+        design_excitation("a,b,A_e", max_iter=4, initial="design", **opts)

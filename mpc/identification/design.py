@@ -147,9 +147,15 @@ class DesignOptions:
     criterion_change, acceptable_iter : float, int
         Also converged (IPOPT's "solved to acceptable level") when the criterion
         changes by less than ``criterion_change`` (relative) over
-        ``acceptable_iter`` feasible iterations (rows within 1e-8): the
+        ``acceptable_iter`` feasible iterations (rows within ``row_tol``): the
         limited-memory Hessian rarely brings the gradient of a nonconvex criterion
         down to ``tol``, the information stops growing well before.
+    row_tol : float
+        The largest row violation a solved design may keep, in (0, 1e-2]: IPOPT's
+        acceptable level and the verdict's bound. The rows are the scaled gaps and
+        collocation equations (angles in rad, rates in rad/s and m/s, the pressure
+        in units of ``P_mean``, the sensitivities alike) and the path rows (N, Pa,
+        rad, m); the simulator check judges the design on the plant besides.
     print_level : int
         IPOPT's output, 0 (none) to 12.
     compile : bool or None
@@ -190,6 +196,7 @@ class DesignOptions:
     history: int = option(10, kind="int", ge=1, le=100)
     criterion_change: float = option(1e-3, gt=0.0, lt=1.0)
     acceptable_iter: int = option(10, kind="int", ge=1)
+    row_tol: float = option(1e-6, gt=0.0, le=1e-2)
     print_level: int = option(0, kind="int", ge=0, le=12)
     compile: bool | None = option(None, kind="bool", none_ok=True)
     check: str = option("tracked", kind="choice", choices=CHECKS)
@@ -258,7 +265,7 @@ class ExcitationDesign(Result):
     ----------
     status : Status
         ``OPTIMAL`` only when IPOPT converged, every value is finite, every row
-        holds (1e-6) and the simulator keeps the design (:attr:`check`).
+        holds (``options.row_tol``) and the simulator keeps the design (:attr:`check`).
     message : str
         The largest predicted interval, or why it failed.
     iterations : int
@@ -315,6 +322,9 @@ class ExcitationDesign(Result):
     value: float = float("nan")
     options: Any = None
     check: dict = field(default_factory=dict)
+    #: the NLP's primal-dual point (``w``, ``lam_x``, ``lam_g``, ``fscale``): what
+    #: ``design_excitation(..., initial=design)`` continues from
+    solution: dict = field(default_factory=dict, repr=False)
 
     def simulator_check(
         self, params: Params | None = None, *, q_tol: float = 5e-3, controller=None
@@ -805,6 +815,7 @@ def design_excitation(
     options: DesignOptions | None = None,
     sensors: RigSensorOptions | None = None,
     seed: int = 0,
+    initial: ExcitationDesign | None = None,
     strict: bool = False,
     **option_values,
 ) -> ExcitationDesign:
@@ -825,6 +836,11 @@ def design_excitation(
         The sensors' noise and periods (default the rig's).
     seed : int
         Seed of the starting guess (a multisine).
+    initial : ExcitationDesign, optional
+        Continue from this design's primal-dual point (IPOPT warm-started at its
+        last barrier parameter, with a fresh limited-memory Hessian), e.g. one that
+        stopped at ``max_iter``: the same parameters, model and transcription
+        options (else ``OptionError``).
     strict : bool
         Raise :class:`~cpppms_ocp.errors.SolverError` unless the status is OPTIMAL.
 
@@ -846,18 +862,35 @@ def design_excitation(
             "hysteresis state); design for the others and fit the hysteresis from the record"
         )
     tr = _Transcription(model_params, pars, options, sensors)
-    theta0 = tr.rest_theta()
-    v, U = _guess_commands(tr, seed)
-    for _ in range(12):  # a guess inside the tension and state bounds: smaller until it is
-        w0 = tr.simulate_guess(v, U, theta0)
-        if tr.inside(w0):
-            break
-        v, U = 0.5 * v, 0.5 * U
-    F0 = np.asarray(tr.F_fn(w0))
-    fscale = float(np.trace(F0) / tr.n_p)
-    if not (np.isfinite(fscale) and fscale > 0):
-        raise SolverError(f"the starting guess holds no information on {[p.name for p in pars]}")
+    warm: dict[str, Any] = {}
+    if initial is not None:
+        w0, fscale, warm = _continued(initial, tr, pars, model_params)
+    else:
+        theta0 = tr.rest_theta()
+        v, U = _guess_commands(tr, seed)
+        for _ in range(12):  # a guess inside the tension and state bounds: smaller until it is
+            w0 = tr.simulate_guess(v, U, theta0)
+            if tr.inside(w0):
+                break
+            v, U = 0.5 * v, 0.5 * U
+        F0 = np.asarray(tr.F_fn(w0))
+        fscale = float(np.trace(F0) / tr.n_p)
+        if not (np.isfinite(fscale) and fscale > 0):
+            names = [p.name for p in pars]
+            raise SolverError(f"the starting guess holds no information on {names}")
+    warm_opts = {}
+    if warm:  # IPOPT continues from the point and its multipliers, the barrier small
+        warm_opts = {
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-9,
+            "ipopt.warm_start_bound_frac": 1e-9,
+            "ipopt.warm_start_slack_bound_push": 1e-9,
+            "ipopt.warm_start_slack_bound_frac": 1e-9,
+            "ipopt.warm_start_mult_bound_push": 1e-9,
+            "ipopt.mu_init": warm.pop("mu"),
+        }
     solver = ca.nlpsol("design", "ipopt", tr.nlp, {
+        **warm_opts,
         "ipopt.hessian_approximation": "limited-memory",
         "ipopt.tol": options.tol,
         "ipopt.max_iter": options.max_iter,
@@ -869,14 +902,14 @@ def design_excitation(
         "ipopt.acceptable_tol": 1e10,
         "ipopt.acceptable_dual_inf_tol": 1e10,
         "ipopt.acceptable_compl_inf_tol": 1e-6,
-        "ipopt.acceptable_constr_viol_tol": 1e-6,
+        "ipopt.acceptable_constr_viol_tol": options.row_tol,
         "ipopt.acceptable_obj_change_tol": options.criterion_change,
         "ipopt.acceptable_iter": options.acceptable_iter,
-        "ipopt.constr_viol_tol": 1e-8,
+        "ipopt.constr_viol_tol": min(1e-8, options.row_tol),
         "print_time": False,
     })  # fmt: skip
     w0 = np.clip(w0, tr.lbw, tr.ubw)
-    sol = solver(x0=w0, p=fscale, lbx=tr.lbw, ubx=tr.ubw, lbg=tr.lbg, ubg=tr.ubg)
+    sol = solver(x0=w0, p=fscale, lbx=tr.lbw, ubx=tr.ubw, lbg=tr.lbg, ubg=tr.ubg, **warm)
     stats = solver.stats()
     w = np.asarray(sol["x"]).ravel()
     g = np.asarray(sol["g"]).ravel()
@@ -893,7 +926,7 @@ def design_excitation(
         widths = 1.96 * np.sqrt(np.clip(np.diag(Finv), 0.0, None))
     except np.linalg.LinAlgError:
         widths = np.full(tr.n_p, np.inf)
-    if ok_solver and finite and viol < 1e-6:
+    if ok_solver and finite and viol < options.row_tol:
         status = Status.OPTIMAL
         message = (
             f"largest predicted relative 95% interval {widths.max():.3e} "
@@ -927,6 +960,15 @@ def design_excitation(
         predicted_intervals=widths,
         value=float(sol["f"]),
         options=options,
+        solution={
+            "w": w,
+            "lam_x": np.asarray(sol["lam_x"]).ravel(),
+            "lam_g": np.asarray(sol["lam_g"]).ravel(),
+            "fscale": fscale,
+            "mu": _last_mu(stats),
+            "names": [p.name for p in pars],
+            "params": model_params,
+        },  # fmt: skip
     )
     if status is Status.OPTIMAL:  # on the simulator, as the rig runs it
         tracker = None
@@ -941,6 +983,43 @@ def design_excitation(
     if strict and design.status is not Status.OPTIMAL:  # the simulator's verdict included
         raise SolverError(f"excitation design: {design.status.value}: {design.message}")
     return design
+
+
+def _last_mu(stats: dict) -> float:
+    """IPOPT's barrier parameter at its last iteration (0.1, its default start, if the
+    statistics hold none)."""
+    mu = stats.get("iterations", {}).get("mu", [])
+    return float(mu[-1]) if len(mu) and np.isfinite(mu[-1]) and mu[-1] > 0 else 0.1
+
+
+#: the options that shape the design's NLP: a continued design must share them
+_SHAPE = ("duration", "intervals", "degree", "periods", "return_to_start", "robust",
+          "criterion", "e_power", "tension_margin", "pressure_margin")  # fmt: skip
+
+
+def _continued(initial, tr: _Transcription, pars, model_params):
+    """The start of a design continued from ``initial`` (its point, multipliers and
+    objective scale), checked against the problem."""
+    if not isinstance(initial, ExcitationDesign):
+        raise OptionError(f"initial must be an ExcitationDesign, got {type(initial).__name__}")
+    sol = initial.solution
+    if not sol:
+        raise OptionError("initial holds no solution to continue from (a loaded design?)")
+    names = [p.name for p in pars]
+    if sol["names"] != names:
+        raise OptionError(f"initial designs {sol['names']}, this design {names}")
+    if sol["params"] != model_params:
+        raise OptionError("initial was designed on another model's parameters")
+    o, oi = tr.options, initial.options
+    differ = [k for k in _SHAPE if getattr(o, k) != getattr(oi, k)]
+    if differ:
+        raise OptionError(
+            "initial has other "
+            + ", ".join(f"{k} ({getattr(oi, k)} != {getattr(o, k)})" for k in differ)  # fmt: skip
+        )
+    w0 = np.clip(np.asarray(sol["w"], float), tr.lbw, tr.ubw)
+    warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"], "mu": float(sol["mu"])}
+    return w0, float(sol["fscale"]), warm
 
 
 def _active(tr: _Transcription, parts: dict) -> dict:
