@@ -8,13 +8,15 @@ and gains, a random IMU rate bias), the sequential workflow of a lab:
 1. a 10 s record of the NMPC along the eq. 54 circle, identified from the paper's
    values (E, h2, a, b, k_s, A_e and the IMU's biases);
 2. the excitation designed at those estimates (``--criterion``, ``--periods`` x
-   ``10 / periods`` s, ``--intervals`` per period; or ``--design``, a folder written
-   by ``cpppms excite``), run on the same rig from rest at home for 10 s and
-   identified from the circle's estimates. ``--realization tracked`` (default): the
-   NMPC (on the circle's estimates) tracks the design's pose with the winches while
-   the valve plays the design's voltage (:class:`mpc.identification.ValveExcitation`,
-   ``cpppms record --excitation``); ``commands``: every command open loop. The
-   other realization is run and identified too, and reported in one line.
+   ``10 / periods`` s, ``--intervals`` per period, its bounds robust to every designed
+   parameter off by ``--robust``, by default three times the circle's largest relative
+   95 % half-width; or ``--design``, a folder written by ``cpppms excite``), run on
+   the same rig from rest at home for 10 s and identified from the circle's
+   estimates. ``--realization tracked`` (default): the NMPC (on the circle's
+   estimates) tracks the design's pose with the winches while the valve plays the
+   design's voltage (:class:`mpc.identification.ValveExcitation`, ``cpppms record
+   --excitation``); ``commands``: every command open loop. The other realization is
+   run and identified too, and reported in one line.
 
 The table gives each parameter's relative 95 % half-width and error for both
 records, and the plant's tensions and pressure against their bounds.
@@ -76,11 +78,21 @@ def widths(rec, truth, start=None):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--design", help="a cpppms excite folder (default: design here)")
-    ap.add_argument("--periods", type=int, default=10)
+    ap.add_argument("--periods", type=int, default=5)
     ap.add_argument("--intervals", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--starts", type=int, default=3, help="design starts (initial guesses)")
     ap.add_argument("--criterion", choices=("D", "A", "E"), default="D")
+    ap.add_argument(
+        "--robust",
+        type=float,
+        default=None,
+        help="the design's robust error (default: 3x the circle's largest "
+        "relative 95%% half-width)",
+    )
+    ap.add_argument("--row-tol", type=float, default=1e-3, help="the design's row_tol")
+    ap.add_argument("--max-iter", type=int, default=600, help="the design's IPOPT iterations")
+    ap.add_argument("--acceptable-iter", type=int, default=3, help="the design's acceptable_iter")
     ap.add_argument("--realization", choices=("tracked", "commands"), default="tracked")
     ap.add_argument("--out")
     args = ap.parse_args()
@@ -99,6 +111,9 @@ def main() -> None:
                                      10.0, args.seed)  # fmt: skip
     st_c, w_c, fit_c = widths(circle, truth)
     estimated = fit_c.params  # the lab's model after the circle
+    # the bounds must survive the error the lab still has after the circle: three times
+    # its largest relative 95% half-width, for every designed parameter (first order)
+    robust = args.robust if args.robust is not None else 3.0 * max(v[0] for v in w_c.values())
     lab = CpppmsModel(estimated)
     if args.design:  # as cpppms record --excitation runs it
         played, path, x0, run = load_excitation(args.design, NMPCController(lab))
@@ -109,12 +124,15 @@ def main() -> None:
         # the optimal one with the best criterion kept (before any record is seen)
         designs = [design_excitation("E,h2,a,b,k_s,A_e", estimated, duration=10.0,
                                      periods=args.periods, intervals=args.intervals,
-                                     criterion=args.criterion, sensors=sensors, seed=k)
+                                     criterion=args.criterion, robust=robust, sensors=sensors,
+                                     row_tol=args.row_tol, max_iter=args.max_iter,
+                                     acceptable_iter=args.acceptable_iter, seed=k)
                    for k in range(args.starts)]  # fmt: skip
         optimal = [d for d in designs if d.status.value == "optimal"] or designs
         d = min(optimal, key=lambda d: d.value)
         verdict = (
-            f"{d.status.value} after {d.iterations} iterations, {d.solve_time:.0f} s "
+            f"{d.status.value} after {d.iterations} iterations, {d.solve_time:.0f} s, robust "
+            f"{robust:.3f}, row_tol {args.row_tol:g}, acceptable_iter {args.acceptable_iter} "
             f"(start {designs.index(d)} of {args.starts}; criterion "
             + ", ".join(f"{q.value:.4g} {q.status.value}" for q in designs)
             + f"): {d.message}"

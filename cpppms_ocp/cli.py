@@ -1219,6 +1219,9 @@ def _add_excite(sub) -> None:
     p.add_argument("--row-tol", dest="row_tol", type=POSITIVE, default=1e-6,
                    help="largest row violation of a solved design (default 1e-6, "
                         "at most 1e-2)")  # fmt: skip
+    p.add_argument("--acceptable-iter", dest="acceptable_iter", type=COUNT, default=10,
+                   help="iterations within --row-tol with the criterion settled that "
+                        "end the solve (default 10)")  # fmt: skip
     p.add_argument("--format", choices=("csv", "npz"), default="csv",
                    help="the commands table's format (default csv)")  # fmt: skip
     p.add_argument("--no-compile", dest="compile", action="store_false",
@@ -1240,6 +1243,7 @@ def cmd_excite(args: argparse.Namespace) -> int:
                             intervals=args.intervals, degree=args.degree,
                             criterion=args.criterion, robust=args.robust,
                             max_iter=args.max_iter, check=args.check, row_tol=args.row_tol,
+                            acceptable_iter=args.acceptable_iter,
                             compile=None if args.compile else False)  # fmt: skip
     files = (f"commands.{args.format}", "plan.npz", "plan.json", "design.json", "design.md")
     check_out(args.out, files=files)
