@@ -302,6 +302,9 @@ class ExcitationDesign(Result):
         The criterion at the solution.
     options : DesignOptions
         The options it was made with.
+    solution : dict
+        The NLP's primal-dual point and what continuing from it needs
+        (``design_excitation(..., initial=design)``).
     """
 
     status: Status = Status.SOLVER_FAILED
@@ -322,7 +325,8 @@ class ExcitationDesign(Result):
     value: float = float("nan")
     options: Any = None
     check: dict = field(default_factory=dict)
-    #: the NLP's primal-dual point (``w``, ``lam_x``, ``lam_g``, ``fscale``): what
+    #: the NLP's primal-dual point (``w``, ``lam_x``, ``lam_g``), its objective scale
+    #: and last barrier parameter, the parameters' names and the model: what
     #: ``design_excitation(..., initial=design)`` continues from
     solution: dict = field(default_factory=dict, repr=False)
 
@@ -879,7 +883,7 @@ def design_excitation(
             names = [p.name for p in pars]
             raise SolverError(f"the starting guess holds no information on {names}")
     warm_opts = {}
-    if warm:  # IPOPT continues from the point and its multipliers, the barrier small
+    if warm:  # IPOPT continues from the point, its multipliers and its last barrier
         warm_opts = {
             "ipopt.warm_start_init_point": "yes",
             "ipopt.warm_start_bound_push": 1e-9,
@@ -1004,7 +1008,7 @@ def _continued(initial, tr: _Transcription, pars, model_params):
         raise OptionError(f"initial must be an ExcitationDesign, got {type(initial).__name__}")
     sol = initial.solution
     if not sol:
-        raise OptionError("initial holds no solution to continue from (a loaded design?)")
+        raise OptionError("initial holds no solution to continue from")
     names = [p.name for p in pars]
     if sol["names"] != names:
         raise OptionError(f"initial designs {sol['names']}, this design {names}")
