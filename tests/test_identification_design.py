@@ -319,14 +319,14 @@ def test_a_design_folder_feeds_record_and_the_identified_monte_carlo(tracked_des
 def test_a_design_stopped_at_its_iteration_limit_continues_from_its_point(small_design):
     """``initial=`` warm-starts IPOPT from a design's primal-dual point: a design
     stopped after 4 iterations continues to a criterion at least as good as the
-    design solved in one go's (measured: 0.602 against 0.661), and a design of another
+    design solved in one go's (0.661), and a design of another
     problem is refused with the option that differs."""
     opts = dict(duration=1.0, intervals=6, compile=False, criterion_change=1e-3,
                 w_smooth=0.0, check="commands")  # fmt: skip
     stopped = design_excitation("a,b,A_e", max_iter=4, **opts)
     assert stopped.status is Status.ITERATION_LIMIT
     assert stopped.iterations == 4
-    more = design_excitation("a,b,A_e", max_iter=150, initial=stopped, **opts)
+    more = design_excitation("a,b,A_e", max_iter=60, initial=stopped, **opts)
     assert more.iterations > 0 and np.isfinite(more.value)
     assert more.value < stopped.value - 1.0
     assert more.value <= small_design.value + 5e-3

@@ -865,10 +865,12 @@ def design_excitation(
             f"parameters {hyst} cannot be designed for (the design's model has no "
             "hysteresis state); design for the others and fit the hysteresis from the record"
         )
+    if initial is not None:  # before any work
+        _check_initial(initial, pars, model_params, options)
     tr = _Transcription(model_params, pars, options, sensors)
     warm: dict[str, Any] = {}
     if initial is not None:
-        w0, fscale, warm = _continued(initial, tr, pars, model_params)
+        w0, fscale, warm = _continued(initial, tr)
     else:
         theta0 = tr.rest_theta()
         v, U = _guess_commands(tr, seed)
@@ -1001,9 +1003,8 @@ _SHAPE = ("duration", "intervals", "degree", "periods", "return_to_start", "robu
           "criterion", "e_power", "tension_margin", "pressure_margin")  # fmt: skip
 
 
-def _continued(initial, tr: _Transcription, pars, model_params):
-    """The start of a design continued from ``initial`` (its point, multipliers and
-    objective scale), checked against the problem."""
+def _check_initial(initial, pars, model_params, options) -> None:
+    """Refuse a design to continue from that is not of this problem."""
     if not isinstance(initial, ExcitationDesign):
         raise OptionError(f"initial must be an ExcitationDesign, got {type(initial).__name__}")
     sol = initial.solution
@@ -1014,13 +1015,20 @@ def _continued(initial, tr: _Transcription, pars, model_params):
         raise OptionError(f"initial designs {sol['names']}, this design {names}")
     if sol["params"] != model_params:
         raise OptionError("initial was designed on another model's parameters")
-    o, oi = tr.options, initial.options
-    differ = [k for k in _SHAPE if getattr(o, k) != getattr(oi, k)]
+    differ = [k for k in _SHAPE if getattr(options, k) != getattr(initial.options, k)]
     if differ:
         raise OptionError(
             "initial has other "
-            + ", ".join(f"{k} ({getattr(oi, k)} != {getattr(o, k)})" for k in differ)  # fmt: skip
+            + ", ".join(
+                f"{k} ({getattr(initial.options, k)} != {getattr(options, k)})" for k in differ
+            )  # fmt: skip
         )
+
+
+def _continued(initial, tr: _Transcription):
+    """The start of a design continued from ``initial`` (checked by
+    :func:`_check_initial`): its point, objective scale, multipliers and barrier."""
+    sol = initial.solution
     w0 = np.clip(np.asarray(sol["w"], float), tr.lbw, tr.ubw)
     warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"], "mu": float(sol["mu"])}
     return w0, float(sol["fscale"]), warm
