@@ -868,9 +868,21 @@ def design_excitation(
     if initial is not None:  # before any work
         _check_initial(initial, pars, model_params, options)
     tr = _Transcription(model_params, pars, options, sensors)
-    warm: dict[str, Any] = {}
-    if initial is not None:
-        w0, fscale, warm = _continued(initial, tr)
+    multipliers: dict[str, Any] = {}
+    warm_opts: dict[str, Any] = {}
+    if initial is not None:  # its point, objective scale, multipliers and last barrier
+        start = initial.solution
+        w0, fscale = np.asarray(start["w"], float), float(start["fscale"])
+        multipliers = {"lam_x0": start["lam_x"], "lam_g0": start["lam_g"]}
+        warm_opts = {
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-9,
+            "ipopt.warm_start_bound_frac": 1e-9,
+            "ipopt.warm_start_slack_bound_push": 1e-9,
+            "ipopt.warm_start_slack_bound_frac": 1e-9,
+            "ipopt.warm_start_mult_bound_push": 1e-9,
+            "ipopt.mu_init": float(start["mu"]),
+        }
     else:
         theta0 = tr.rest_theta()
         v, U = _guess_commands(tr, seed)
@@ -884,17 +896,6 @@ def design_excitation(
         if not (np.isfinite(fscale) and fscale > 0):
             names = [p.name for p in pars]
             raise SolverError(f"the starting guess holds no information on {names}")
-    warm_opts = {}
-    if warm:  # IPOPT continues from the point, its multipliers and its last barrier
-        warm_opts = {
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.warm_start_bound_push": 1e-9,
-            "ipopt.warm_start_bound_frac": 1e-9,
-            "ipopt.warm_start_slack_bound_push": 1e-9,
-            "ipopt.warm_start_slack_bound_frac": 1e-9,
-            "ipopt.warm_start_mult_bound_push": 1e-9,
-            "ipopt.mu_init": warm.pop("mu"),
-        }
     solver = ca.nlpsol("design", "ipopt", tr.nlp, {
         **warm_opts,
         "ipopt.hessian_approximation": "limited-memory",
@@ -915,7 +916,7 @@ def design_excitation(
         "print_time": False,
     })  # fmt: skip
     w0 = np.clip(w0, tr.lbw, tr.ubw)
-    sol = solver(x0=w0, p=fscale, lbx=tr.lbw, ubx=tr.ubw, lbg=tr.lbg, ubg=tr.ubg, **warm)
+    sol = solver(x0=w0, p=fscale, lbx=tr.lbw, ubx=tr.ubw, lbg=tr.lbg, ubg=tr.ubg, **multipliers)
     stats = solver.stats()
     w = np.asarray(sol["x"]).ravel()
     g = np.asarray(sol["g"]).ravel()
@@ -1023,15 +1024,6 @@ def _check_initial(initial, pars, model_params, options) -> None:
                 f"{k} ({getattr(initial.options, k)} != {getattr(options, k)})" for k in differ
             )  # fmt: skip
         )
-
-
-def _continued(initial, tr: _Transcription):
-    """The start of a design continued from ``initial`` (checked by
-    :func:`_check_initial`): its point, objective scale, multipliers and barrier."""
-    sol = initial.solution
-    w0 = np.clip(np.asarray(sol["w"], float), tr.lbw, tr.ubw)
-    warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"], "mu": float(sol["mu"])}
-    return w0, float(sol["fscale"]), warm
 
 
 def _active(tr: _Transcription, parts: dict) -> dict:
