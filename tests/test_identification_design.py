@@ -339,3 +339,22 @@ def test_a_design_stopped_at_its_iteration_limit_continues_from_its_point(small_
                           initial=stopped, **opts)  # fmt: skip
     with pytest.raises(OptionError, match="ExcitationDesign"):
         design_excitation("a,b,A_e", max_iter=4, initial="design", **opts)
+
+
+def test_an_acceptable_stop_is_a_solved_design_only_if_the_criterion_settled():
+    """IPOPT's "acceptable level" counts as solved only when the criterion changed by
+    less than ``criterion_change`` (relative) at each of the last ``acceptable_iter``
+    iterations: a stop on tiny steps while the criterion still moves is not."""
+    from mpc.identification.design import _settled
+
+    opts = DesignOptions(acceptable_iter=3, criterion_change=1e-3)
+    settled = {"iterations": {"obj": [2.0, 1.0, -0.3628, -0.36283, -0.36298, -0.36280]}}
+    moving = {"iterations": {"obj": [2.0, 1.0, 0.5, 0.45, 0.40, 0.3999]}}
+    short = {"iterations": {"obj": [0.5, 0.5]}}
+    nan = {"iterations": {"obj": [0.5, np.nan, 0.5, 0.5, 0.5]}}
+    assert _settled(settled, opts)
+    assert not _settled(moving, opts)
+    assert not _settled(short, opts)
+    assert not _settled(nan, opts)
+    assert not _settled({}, opts)
+    assert _settled(moving, opts.replace(criterion_change=0.2))

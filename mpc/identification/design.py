@@ -146,10 +146,12 @@ class DesignOptions:
         ``limited_memory_max_history``).
     criterion_change, acceptable_iter : float, int
         Also converged (IPOPT's "solved to acceptable level") when the criterion
-        changes by less than ``criterion_change`` (relative) over
-        ``acceptable_iter`` feasible iterations (rows within ``row_tol``): the
-        limited-memory Hessian rarely brings the gradient of a nonconvex criterion
-        down to ``tol``, the information stops growing well before.
+        changes by less than ``criterion_change`` (relative) at each of
+        ``acceptable_iter`` iterations in a row with the rows within ``row_tol``
+        and the complementarity within 1e-2 (IPOPT's default): the limited-memory
+        Hessian rarely brings the gradient of a nonconvex criterion down to
+        ``tol``, the information stops growing well before. An acceptable stop on
+        tiny steps, the criterion still moving, is not a solved design.
     row_tol : float
         The largest row violation a solved design may keep, in (0, 1e-2]: IPOPT's
         acceptable level and the verdict's bound. The rows are the scaled gaps and
@@ -908,7 +910,7 @@ def design_excitation(
         "ipopt.mumps_pivot_order": 5,  # METIS: half the auto choice's time here
         "ipopt.acceptable_tol": 1e10,
         "ipopt.acceptable_dual_inf_tol": 1e10,
-        "ipopt.acceptable_compl_inf_tol": 1e-6,
+        "ipopt.acceptable_compl_inf_tol": 1e-2,  # IPOPT's default (1e-6 blocked every stop)
         "ipopt.acceptable_constr_viol_tol": options.row_tol,
         "ipopt.acceptable_obj_change_tol": options.criterion_change,
         "ipopt.acceptable_iter": options.acceptable_iter,
@@ -922,7 +924,9 @@ def design_excitation(
     g = np.asarray(sol["g"]).ravel()
     F = options.periods * np.asarray(tr.F_fn(w))
     parts = tr.unpack(w)
-    ok_solver = stats.get("return_status") in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    ok_solver = stats.get("return_status") == "Solve_Succeeded" or (
+        stats.get("return_status") == "Solved_To_Acceptable_Level" and _settled(stats, options)
+    )
     viol = max(
         float(np.max(np.maximum(tr.lbg - g, 0.0), initial=0.0)),
         float(np.max(np.maximum(g - tr.ubg, 0.0), initial=0.0)),
@@ -990,6 +994,20 @@ def design_excitation(
     if strict and design.status is not Status.OPTIMAL:  # the simulator's verdict included
         raise SolverError(f"excitation design: {design.status.value}: {design.message}")
     return design
+
+
+def _settled(stats: dict, options: DesignOptions) -> bool:
+    """Whether IPOPT's "acceptable level" is the criterion's settling (its relative
+    change below ``criterion_change`` at each of the last ``acceptable_iter``
+    iterations), not a stall: IPOPT also stops at an acceptable point when its steps
+    become tiny, and the dual infeasibility is not bounded at that level here."""
+    obj = np.asarray(stats.get("iterations", {}).get("obj", []), float)
+    k = int(options.acceptable_iter)
+    if obj.size < k + 1 or not np.all(np.isfinite(obj[-(k + 1) :])):
+        return False
+    tail = obj[-(k + 1) :]
+    change = np.abs(np.diff(tail)) / np.maximum(1.0, np.abs(tail[1:]))
+    return bool(np.all(change < options.criterion_change))
 
 
 def _last_mu(stats: dict) -> float:
