@@ -117,7 +117,7 @@ def main() -> None:
     lab = CpppmsModel(estimated)
     if args.design:  # as cpppms record --excitation runs it
         played, path, x0, run = load_excitation(args.design, NMPCController(lab))
-        verdict = "from " + args.design
+        verdict, starts = "from " + args.design, []
     else:
         sensors = RigSensorOptions(**{**RIG_SENSORS, "load_cell_offset": (0.0,) * 5})
         # the design is a non-convex NLP: --starts initial guesses (seeds 0, 1, ...),
@@ -137,6 +137,11 @@ def main() -> None:
             + ", ".join(f"{q.value:.4g} {q.status.value}" for q in designs)
             + f"): {d.message}"
         )
+        starts = [
+            f"start {k}: {q.status.value}, {q.iterations} iterations, {q.solve_time:.0f} s, "
+            f"criterion {q.value:.4g}: {q.message}"
+            for k, q in enumerate(designs)
+        ]
         played, path, run = d.record(), d.reference(), d.excitation(NMPCController(lab))
         q0, dq0, _ = path(0.0)  # at rest at the design's start, at its pressure
         x0 = np.r_[q0, dq0, float(played.channel("pressure")[0])]
@@ -173,7 +178,7 @@ def main() -> None:
         shrink = f"the design's fit is {st_d}" if st_d != "optimal" else f"the circle's is {st_c}"
     text = "\n".join([
         "# Designed excitation against the circle", "", machine_line(), "",
-        f"design: {verdict}", f"circle record: {b_c}; fit {st_c}",
+        f"design: {verdict}", *starts, f"circle record: {b_c}; fit {st_c}",
         f"design record ({args.realization}): {b_d}; fit {st_d}", other_line, "", table, "",
         f"largest relative 95% interval, design vs circle: {big_d:.1e} vs {big_c:.1e} "
         f"({shrink}), bounds kept: {'yes' if kept_c and kept_d else 'no'}",

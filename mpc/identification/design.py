@@ -950,6 +950,14 @@ def design_excitation(
             "Infeasible_Problem_Detected": Status.INFEASIBLE,
         }.get(rs, Status.SOLVER_FAILED)
         message = f"IPOPT: {stats.get('return_status')}; largest row violation {viol:.2e}"
+        if rs == "Solved_To_Acceptable_Level" and not _settled(stats, options):
+            change = _last_change(stats, options.acceptable_iter)
+            message = (
+                f"IPOPT stopped at its acceptable level, but the criterion still changed by "
+                f"{change:.1e} (relative) within its last {options.acceptable_iter} iterations "
+                f"(criterion_change {options.criterion_change:g}); largest row violation "
+                f"{viol:.2e}"
+            )
     active = _active(tr, parts)
     nodes = [w[k * tr.nstage : k * tr.nstage + tr.ns] for k in range(tr.N)] + [w[-tr.ns :]]
     ddq = np.vstack([np.asarray(tr.acc(z, tr.pd)).ravel() for z in nodes])
@@ -1000,14 +1008,20 @@ def _settled(stats: dict, options: DesignOptions) -> bool:
     """Whether IPOPT's "acceptable level" is the criterion's settling (its relative
     change below ``criterion_change`` at each of the last ``acceptable_iter``
     iterations), not a stall: IPOPT also stops at an acceptable point when its steps
-    become tiny, and the dual infeasibility is not bounded at that level here."""
+    become tiny, and its own test reads the objective as it scales it."""
+    return bool(_last_change(stats, options.acceptable_iter) < options.criterion_change)
+
+
+def _last_change(stats: dict, k: int) -> float:
+    """The largest relative change of the objective, ``|f_i - f_{i-1}| / max(1,
+    |f_i|)``, over IPOPT's last ``k`` iterations (inf if it holds fewer or a
+    non-finite one)."""
     obj = np.asarray(stats.get("iterations", {}).get("obj", []), float)
-    k = int(options.acceptable_iter)
+    k = int(k)
     if obj.size < k + 1 or not np.all(np.isfinite(obj[-(k + 1) :])):
-        return False
+        return math.inf
     tail = obj[-(k + 1) :]
-    change = np.abs(np.diff(tail)) / np.maximum(1.0, np.abs(tail[1:]))
-    return bool(np.all(change < options.criterion_change))
+    return float(np.max(np.abs(np.diff(tail)) / np.maximum(1.0, np.abs(tail[1:]))))
 
 
 def _last_mu(stats: dict) -> float:
