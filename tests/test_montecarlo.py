@@ -82,7 +82,10 @@ def test_killed_sweep_resumes_to_the_same_files(tmp_path):
     proc.wait()
     done = len(list((killed / "runs").glob("*.json")))
     assert 2 <= done < 6, f"{done} runs done when killed"
-    assert not list((killed / "runs").glob(".*.tmp"))  # atomic writes: no partial file left
+    # atomic writes: every run file is whole (a SIGKILL between the temp file's
+    # creation and its rename may leave a hidden .tmp, never a partial run file)
+    for f in (killed / "runs").glob("*.json"):
+        assert "metrics" in json.loads(f.read_text()), f.name
     out = subprocess.run(cmd + ["--out", str(killed)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert f"({done} already done)" in out.stdout
