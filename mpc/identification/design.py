@@ -924,9 +924,9 @@ def design_excitation(
     g = np.asarray(sol["g"]).ravel()
     F = options.periods * np.asarray(tr.F_fn(w))
     parts = tr.unpack(w)
-    ok_solver = stats.get("return_status") == "Solve_Succeeded" or (
-        stats.get("return_status") == "Solved_To_Acceptable_Level" and _settled(stats, options)
-    )
+    rs = stats.get("return_status")
+    unsettled = rs == "Solved_To_Acceptable_Level" and not _settled(stats, options)
+    ok_solver = rs in ("Solve_Succeeded", "Solved_To_Acceptable_Level") and not unsettled
     viol = max(
         float(np.max(np.maximum(tr.lbg - g, 0.0), initial=0.0)),
         float(np.max(np.maximum(g - tr.ubg, 0.0), initial=0.0)),
@@ -944,13 +944,12 @@ def design_excitation(
             f"({pars[int(np.argmax(widths))].name})"
         )
     else:
-        rs = stats.get("return_status")
         status = {
             "Maximum_Iterations_Exceeded": Status.ITERATION_LIMIT,
             "Infeasible_Problem_Detected": Status.INFEASIBLE,
         }.get(rs, Status.SOLVER_FAILED)
-        message = f"IPOPT: {stats.get('return_status')}; largest row violation {viol:.2e}"
-        if rs == "Solved_To_Acceptable_Level" and not _settled(stats, options):
+        message = f"IPOPT: {rs}; largest row violation {viol:.2e}"
+        if unsettled:
             change = _last_change(stats, options.acceptable_iter)
             message = (
                 f"IPOPT stopped at its acceptable level, but the criterion still changed by "
