@@ -6,13 +6,14 @@
    :func:`mpc.trajectory.shortest_min_jerk`, same intervals, margins and limits):
    their durations and ratio; then the NMPC (5 ms, N = 40) tracks the minimum-time
    plan on the plant.
-2. IPOPT and fatrop on the same OCP (the minimum-time problem above) at N = 50, 100,
-   200 (both at tolerance 1e-9, at most 400 iterations): wall time of the solve,
-   iterations, objective; the ratio fatrop / IPOPT and the objectives' relative
-   difference. Both get the same stage-wise exact derivatives compiled: IPOPT
-   through its derivative options, fatrop (whose plugin takes none) from one library
-   holding the NLP and its derivatives (:meth:`TrajectoryOcp.nlp_library`, what
-   ``casadi.nlpsol`` reads from a library).
+2. IPOPT and fatrop on the same OCP (the minimum-time problem above) at ``--sizes``
+   (default N = 50, 100, 200; both at tolerance 1e-9, at most ``--max-iter`` 150
+   iterations): wall time of the solve, iterations, status, objective; the ratio
+   fatrop / IPOPT and the objectives' relative difference. Both get the same
+   stage-wise exact derivatives, compiled once for every N: IPOPT through its
+   derivative options, fatrop (whose plugin takes none) from a library holding the
+   NLP and its derivatives (:meth:`TrajectoryOcp.nlp_library`, what
+   ``casadi.nlpsol`` reads from a library) linked to the stages'.
 3. The NMPC (N = 20, 10 ms) on the eq. 54 circle in closed loop with mode ``"sqp"``
    (the converged NMPC) for ``--samples`` samples; the same measured states then go
    to the IPOPT mode (exact Hessian, its tolerance 1e-6, as the study runs it) and
@@ -23,7 +24,7 @@
 
 Usage::
 
-    python benchmarks/trajectory.py [--samples 10] [--out FILE]
+    python benchmarks/trajectory.py [--samples 10] [--sizes 50,100,200] [--out FILE]
 
 The last three lines are ``min-time vs bound-feasible min-jerk: X.XX`` (duration
 ratio), ``ratio fatrop/ipopt N=100: X.XX`` and ``converged NMPC N=20 median ms: X.XX,
@@ -76,7 +77,7 @@ def track(model, plan, folder):
     }  # fmt: skip
 
 
-def solver_table(model, target, sizes):
+def solver_table(model, target, sizes, max_iter):
     from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver
 
     rows, ratio = [], {}
@@ -84,7 +85,7 @@ def solver_table(model, target, sizes):
         res = {}
         for solver in ("ipopt", "fatrop"):
             t0 = time.perf_counter()
-            opts = TrajectoryOptions(intervals=N, solver=solver, tol=1e-9, max_iter=400)
+            opts = TrajectoryOptions(intervals=N, solver=solver, tol=1e-9, max_iter=max_iter)
             s = TrajectorySolver(TrajectoryOcp(model, opts))
             build = time.perf_counter() - t0
             r = s.solve(model.home, target)
@@ -164,6 +165,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=10, help="NMPC samples (default 10)")
     ap.add_argument("--intervals", type=int, default=50, help="plan intervals (default 50)")
     ap.add_argument("--sizes", default="50,100,200", help="N of the solver table")
+    ap.add_argument("--max-iter", type=int, default=150, help="iteration limit of the table")
     ap.add_argument("--target", default="0,0.4,0,0.38", help="ALPHA,BETA,GAMMA,H1")
     ap.add_argument("--out", help="write the report (markdown) here")
     args = ap.parse_args(argv)
@@ -194,7 +196,7 @@ def main(argv=None) -> int:
         f"pressure {tr['P'][0] / 1e3:.1f}-{tr['P'][1] / 1e3:.1f} kPa "
         f"(bounds {p.P_min / 1e3:g}-{p.P_max / 1e3:g})"
     )
-    t_solvers, ratio = solver_table(model, target, sizes)
+    t_solvers, ratio = solver_table(model, target, sizes, args.max_iter)
     t_nmpc, sqp_ms, ipopt_ms = converged_nmpc(model, args.samples)
     key = 100 if 100 in ratio else sizes[0]
     lines = [

@@ -342,3 +342,20 @@ def test_plan_figure_is_written(small_plan, tmp_path):
     files = plan_figure(res, tmp_path, bounds={"f_min": 10, "f_max": 200, "P_min": 1e5,
                                               "P_max": 5e5})  # fmt: skip
     assert files == [str(tmp_path / "plan.png")] and (tmp_path / "plan.png").stat().st_size > 1000
+
+
+def test_the_stage_functions_do_not_depend_on_the_number_of_intervals():
+    # the compiled stage libraries are keyed by their source: one serves every N
+    a = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4)).stage_functions()
+    b = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=7)).stage_functions()
+    assert a.keys() == b.keys()
+    for name in a:
+        assert a[name].serialize() == b[name].serialize(), name
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_an_iteration_limit_is_reported_as_such(solver):
+    opts = TrajectoryOptions(intervals=4, solver=solver, compile=False, max_iter=3)
+    res = TrajectorySolver(TrajectoryOcp(MODEL, opts)).solve(HOME, TARGET)
+    assert res.status is Status.ITERATION_LIMIT, res.message
+    assert not res.status.ok

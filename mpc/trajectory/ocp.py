@@ -27,6 +27,7 @@ The same NLP goes to IPOPT and to fatrop (:class:`~mpc.trajectory.TrajectorySolv
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 import numpy as np
@@ -87,7 +88,8 @@ class TrajectoryOcp:
         ``[q, dq, P, theta] = scale * z``.
     stage0, stage, terminal : casadi.Function
         ``(x, u, p, tau) -> (x_next, rows, cost)`` of the first and the other
-        stages (``tau = k / N``), ``(x, p) -> rows`` of the last node.
+        stages (``tau = [k / N, 1 / N]``: they do not depend on N), ``(x, p) -> rows``
+        of the last node.
     dynamics : casadi.Function
         ``(z, u) -> dz/dt`` (scaled, u the 6 physical inputs).
     acceleration, tension : casadi.Function
@@ -187,7 +189,8 @@ class TrajectoryOcp:
         u = ca.SX.sym("u", self.nu)
         z0, T = x[:nz], x[nz]
         uu = u[:6]
-        h = T / self.N
+        tk = ca.SX.sym("tau", 2)  # [k / N, 1 / N]: the stages do not depend on N
+        h = T * tk[1]
         cost = ca.SX(0)
         rows: list[ca.SX] = []
         if self.d:
@@ -217,9 +220,8 @@ class TrajectoryOcp:
         x_next = ca.vertcat(z_end, T)
         par = ca.SX.sym("p", self.n_par)
         q_s, q_t, T_fix = par[:4], par[4:8], par[8]
-        tk = ca.SX.sym("tau")  # k / N
         rest = ca.vertcat(z0[:4] - q_s, z0[4:8], self.acceleration(z0))
-        pin = z0[:4] - (q_s + (q_t - q_s) * min_jerk_profile(tk))
+        pin = z0[:4] - (q_s + (q_t - q_s) * min_jerk_profile(tk[0]))
         fixed = o.duration is not None or self.path == "min-jerk"
         first = rows + T_rows + [rest] + ([T - T_fix] if fixed else [])
         middle = rows + T_rows
@@ -296,67 +298,134 @@ class TrajectoryOcp:
         self.lbg, self.ubg, self.equality = np.concatenate(lbg), np.concatenate(ubg), eq
 
     # ------------------------------------------------------------- transcription
-    def nlp(self) -> dict:
-        """The NLP ``{"x", "p", "f", "g"}`` over ``w`` (stage-wise; see the module)."""
+    def stage_functions(self, compiled: bool = False) -> dict[str, ca.Function]:
+        """The stages' functions the NLP and its derivatives are assembled from,
+        built once in SX: ``traj_stage0``, ``traj_stage``, ``traj_terminal`` and, for
+        each, the Jacobian of its rows ``[x_next; rows]`` in ``(x, u)``
+        (``..._jac``), its cost and gradient (``..._grad``), the upper triangle of the
+        Hessian of its Lagrangian (``..._hess``) and the Lagrangian's gradient in the
+        parameters (``..._lag_p``).
+
+        Parameters
+        ----------
+        compiled : bool
+            Compile them (two shared libraries, cached by their source; a few minutes
+            of gcc the first time): they do not depend on the number of intervals, so
+            every N reuses them.
+
+        Returns
+        -------
+        dict of str to casadi.Function
+        """
+        if compiled and getattr(self, "_compiled_stages", None) is not None:
+            return self._compiled_stages
+        fns = {f.name(): f for f in (self.stage0, self.stage, self.terminal)}
+        for stage in (self.stage0, self.stage):
+            fns.update({f.name(): f for f in _stage_derivatives(stage, stage.name())})
+        zt = ca.SX.sym("x", self.nx)
+        pt = ca.SX.sym("p", self.n_par)
+        lt = ca.SX.sym("lam", self.terminal.numel_out(0))
+        end = self.terminal(zt, pt)
+        lag = ca.dot(lt, end)
+        fns["traj_terminal_jac"] = ca.Function(
+            "traj_terminal_jac", [zt, pt], [ca.jacobian(end, zt)], ["x", "p"], ["J"]
+        )
+        fns["traj_terminal_hess"] = ca.Function(
+            "traj_terminal_hess", [zt, pt, lt], [ca.triu(ca.hessian(lag, zt)[0])],
+            ["x", "p", "lam"], ["H"],
+        )  # fmt: skip
+        fns["traj_terminal_lag_p"] = ca.Function(
+            "traj_terminal_lag_p", [zt, pt, lt], [ca.gradient(lag, pt)], ["x", "p", "lam"],
+            ["grad_p"],
+        )  # fmt: skip
+        if not compiled:
+            return fns
+        # two libraries (the first stage with the last node's, the middle stage), made
+        # side by side: gcc takes minutes on each
+        groups = [[f for n, f in fns.items() if not n.startswith("traj_stage_")],
+                  [f for n, f in fns.items() if n.startswith("traj_stage_")]]  # fmt: skip
+        with ThreadPoolExecutor(len(groups)) as pool:
+            libs = list(pool.map(
+                lambda g: str(compile_function(g[0], extra=g[1:], flags=("-O1",), load=False)),
+                groups,
+            ))  # fmt: skip
+        self._stage_libraries = tuple(libs)
+        self._compiled_stages = {
+            f.name(): ca.external(f.name(), lib) for g, lib in zip(groups, libs) for f in g
+        }
+        return self._compiled_stages
+
+    def _layout(self, w: ca.MX, lam_g: ca.MX | None = None):
+        """The stage slices of ``w`` (and of the multipliers ``lam_g``)."""
         N, nx, nstage = self.N, self.nx, self.nstage
+        xs = [w[k * nstage : k * nstage + nx] for k in range(N + 1)]
+        us = [w[k * nstage + nx : (k + 1) * nstage] for k in range(N)]
+        if lam_g is None:
+            return xs, us, None
+        n0 = nx + self.stage0.numel_out(1)
+        n1 = nx + self.stage.numel_out(1)
+        offs = [0, n0] + [n0 + k * n1 for k in range(1, N)]
+        lam_rows = [lam_g[offs[k] : offs[k] + (n0 if k == 0 else n1)] for k in range(N)]
+        lam_rows.append(lam_g[offs[N] :])
+        return xs, us, lam_rows
+
+    def nlp(self, functions: dict[str, ca.Function] | None = None) -> dict:
+        """The NLP ``{"x", "p", "f", "g"}`` over ``w`` (stage-wise; see the module),
+        calling ``functions`` (default: the SX stages of :meth:`stage_functions`)."""
+        fs = functions or {f.name(): f for f in (self.stage0, self.stage, self.terminal)}
+        N, nstage = self.N, self.nstage
         w = ca.MX.sym("w", self.nw)
         par = ca.MX.sym("p", self.n_par)
+        xs, us, _ = self._layout(w)
         g, f = [], 0
         for k in range(N):
-            xk = w[k * nstage : k * nstage + nx]
-            uk = w[k * nstage + nx : (k + 1) * nstage]
-            x1 = w[(k + 1) * nstage : (k + 1) * nstage + nx]
-            stage = self.stage0 if k == 0 else self.stage
-            x_next, rows, cost = stage(xk, uk, par, k / N)
-            g += [x1 - x_next, rows]
+            stage = fs["traj_stage0"] if k == 0 else fs["traj_stage"]
+            x_next, rows, cost = stage(xs[k], us[k], par, ca.DM([k / N, 1 / N]))
+            g += [xs[k + 1] - x_next, rows]
             f += cost
-        g.append(self.terminal(w[N * nstage :], par))
+        g.append(fs["traj_terminal"](w[N * nstage :], par))
         return {"x": w, "p": par, "f": f, "g": ca.vertcat(*g)}
 
     def derivatives(self, compiled: bool = False) -> dict[str, ca.Function]:
         """The NLP's derivatives assembled from the stages' (exact; each stage's
         Jacobian and Hessian built once in SX, compiled with ``compiled``: the same
-        libraries serve every number of intervals): ``{"grad_f", "jac_g",
+        library serves every number of intervals): ``{"grad_f", "jac_g",
         "hess_lag"}`` with the signatures of ``casadi.nlpsol``'s options of those
         names."""
+        fs = self.stage_functions(compiled)
+        w, par = ca.MX.sym("w", self.nw), ca.MX.sym("p", self.n_par)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(self.lbg))
+        f, grad, g, J, H, _ = self._assembled(fs, w, par, lam_f, lam_g)
+        grad_f = ca.Function("traj_grad_f", [w, par], [f, grad], ["x", "p"], ["f", "grad_f_x"])
+        jac_g = ca.Function("traj_jac_g", [w, par], [g, J], ["x", "p"], ["g", "jac_g_x"])
+        hess_lag = ca.Function(
+            "traj_hess_lag", [w, par, lam_f, lam_g], [H],
+            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
+        )  # fmt: skip
+        return {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
+
+    def _assembled(self, fs, w, par, lam_f, lam_g):
+        """Objective, gradient, rows, Jacobian, upper Hessian triangle of the
+        Lagrangian and its gradient in ``p``, from the stage functions ``fs`` (the
+        middle stages through one map each)."""
         N, nx, nstage, nw = self.N, self.nx, self.nstage, self.nw
-        w = ca.MX.sym("w", nw)
-        par = ca.MX.sym("p", self.n_par)
-        lam_f = ca.MX.sym("lam_f")
-        ng = len(self.lbg)
-        lam_g = ca.MX.sym("lam_g", ng)
-        jac0, grad0, hess0 = _stage_derivatives(self.stage0, "traj_stage0")
-        jac, grad, hess = _stage_derivatives(self.stage, "traj_stage")
-        zt = ca.SX.sym("x", nx)
-        pt = ca.SX.sym("p", self.n_par)
-        lt = ca.SX.sym("lam", self.terminal.numel_out(0))
-        end = self.terminal(zt, pt)
-        jac_t = ca.Function("traj_terminal_jac", [zt, pt], [ca.jacobian(end, zt)])
-        hess_t = ca.Function(
-            "traj_terminal_hess", [zt, pt, lt], [ca.triu(ca.hessian(ca.dot(lt, end), zt)[0])]
-        )
-        if compiled:
-            fns = [jac0, grad0, hess0, jac, grad, hess, jac_t, hess_t]
-            jac0, grad0, hess0, jac, grad, hess, jac_t, hess_t = (
-                compile_function(f, flags=("-O1",)) for f in fns
-            )
+        xs, us, lam = self._layout(w, lam_g)
         n0 = nx + self.stage0.numel_out(1)
         n1 = nx + self.stage.numel_out(1)
-        # per-stage blocks, the middle stages through one map
-        xs = [w[k * nstage : k * nstage + nx] for k in range(N + 1)]
-        us = [w[k * nstage + nx : (k + 1) * nstage] for k in range(N)]
-        taus = ca.DM([[k / N for k in range(1, N)]])
-        X1, U1 = ca.horzcat(*xs[1:N]), ca.horzcat(*us[1:])
-        J0 = jac0(xs[0], us[0], par, 0.0)
-        Jm = jac.map(N - 1)(X1, U1, ca.repmat(par, 1, N - 1), taus)
-        c0, g0 = grad0(xs[0], us[0], par, 0.0)
-        cm, gm = grad.map(N - 1)(X1, U1, ca.repmat(par, 1, N - 1), taus)
-        offs = [0, n0] + [n0 + k * n1 for k in range(1, N)]
-        lam_rows = [lam_g[offs[k] : offs[k] + (n0 if k == 0 else n1)] for k in range(N)]
-        L = ca.horzcat(*lam_rows[1:])
-        H0 = hess0(xs[0], us[0], par, 0.0, lam_f, lam_rows[0][:nx], lam_rows[0][nx:])
-        Hm = hess.map(N - 1)(X1, U1, ca.repmat(par, 1, N - 1), taus, lam_f, L[:nx, :], L[nx:, :])
-        Ht = hess_t(xs[N], par, lam_g[offs[N] :])
+        taus = ca.DM([[k / N for k in range(1, N)], [1 / N] * (N - 1)])
+        tau0 = ca.DM([0.0, 1 / N])
+        X1, U1, P1 = ca.horzcat(*xs[1:N]), ca.horzcat(*us[1:]), ca.repmat(par, 1, N - 1)
+        L = ca.horzcat(*lam[1:N])
+        J0 = fs["traj_stage0_jac"](xs[0], us[0], par, tau0)
+        Jm = fs["traj_stage_jac"].map(N - 1)(X1, U1, P1, taus)
+        c0, g0 = fs["traj_stage0_grad"](xs[0], us[0], par, tau0)
+        cm, gm = fs["traj_stage_grad"].map(N - 1)(X1, U1, P1, taus)
+        H0 = fs["traj_stage0_hess"](xs[0], us[0], par, tau0, lam_f, lam[0][:nx], lam[0][nx:])
+        Hm = fs["traj_stage_hess"].map(N - 1)(X1, U1, P1, taus, lam_f, L[:nx, :], L[nx:, :])
+        Ht = fs["traj_terminal_hess"](xs[N], par, lam[N])
+        lp0 = fs["traj_stage0_lag_p"](xs[0], us[0], par, tau0, lam_f, lam[0][:nx], lam[0][nx:])
+        lpm = fs["traj_stage_lag_p"].map(N - 1)(X1, U1, P1, taus, lam_f, L[:nx, :], L[nx:, :])
+        lpt = fs["traj_terminal_lag_p"](xs[N], par, lam[N])
         eye = ca.MX(ca.DM.eye(nx))
         blocks, hblocks = [], [H0]
         for k in range(N):
@@ -373,48 +442,38 @@ class TrajectoryOcp:
             blocks += [gap, own]
             if k > 0:
                 hblocks.append(Hm[:, (k - 1) * nstage : k * nstage])
-        blocks.append(ca.horzcat(ca.MX(self.terminal.numel_out(0), N * nstage), jac_t(xs[N], par)))
+        n_end = self.terminal.numel_out(0)
+        blocks.append(ca.horzcat(ca.MX(n_end, N * nstage), fs["traj_terminal_jac"](xs[N], par)))
         hblocks.append(Ht)
-        nlp = self.nlp()
-        g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(w, par)
+        g = self.nlp(fs)
+        g = ca.Function("g", [g["x"], g["p"]], [g["g"]])(w, par)
         f = c0 + ca.sum2(cm)
         gradient = ca.vertcat(g0, ca.vec(gm), ca.MX.zeros(nx))
-        grad_f = ca.Function("traj_grad_f", [w, par], [f, gradient], ["x", "p"], ["f", "grad_f_x"])
-        jac_g = ca.Function(
-            "traj_jac_g", [w, par], [g, ca.vertcat(*blocks)], ["x", "p"], ["g", "jac_g_x"]
-        )
-        hess_lag = ca.Function(
-            "traj_hess_lag", [w, par, lam_f, lam_g], [ca.diagcat(*hblocks)],
-            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
-        )  # fmt: skip
-        return {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
+        grad_p = lp0 + ca.sum2(lpm) + lpt
+        return f, gradient, g, ca.vertcat(*blocks), ca.diagcat(*hblocks), grad_p
 
-    def nlp_functions(self) -> list[ca.Function]:
+    def nlp_functions(self, compiled: bool = False) -> list[ca.Function]:
         """The NLP and its exact derivatives in the form ``casadi.nlpsol(name, solver,
         library)`` reads from a library (:meth:`nlp_library`): the oracle
         ``nlp`` ``(x, p) -> (f, g)`` and ``nlp_f``, ``nlp_g``, ``nlp_grad_f``,
         ``nlp_jac_g``, ``nlp_hess_l`` (the full symmetric Hessian of the Lagrangian
         and its gradient) and ``nlp_grad`` (the Lagrangian's gradient in x and p),
         which the solver's plugin takes from the library instead of differentiating
-        the oracle. The stage-wise derivatives of
-        :meth:`derivatives` inside; the library depends on N.
+        the oracle. Every one is assembled from the stages' functions
+        (:meth:`stage_functions`, compiled with ``compiled``): what depends on N is
+        only their calls and the placement of their blocks.
 
         Returns
         -------
         list of casadi.Function
             ``nlp`` first.
         """
-        d = self.derivatives(compiled=False)  # SX stages: generated into the library
+        fs = self.stage_functions(compiled)
         w, par = ca.MX.sym("x", self.nw), ca.MX.sym("p", self.n_par)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(self.lbg))
-        f, grad = d["grad_f"](w, par)
-        g, J = d["jac_g"](w, par)
-        H = ca.triu2symm(d["hess_lag"](w, par, lam_f, lam_g))
+        f, grad, g, J, H, grad_p = self._assembled(fs, w, par, lam_f, lam_g)
+        H = ca.triu2symm(H)
         grad_x = lam_f * grad + ca.mtimes(J.T, lam_g)
-        nlp = self.nlp()  # the Lagrangian's gradient in p (the multipliers of p): by AD
-        lag = ca.Function("lag", [nlp["x"], nlp["p"], lam_f, lam_g],
-                          [lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"])])  # fmt: skip
-        grad_p = ca.gradient(lag(w, par, lam_f, lam_g), par)
         fns = [
             ca.Function("nlp", [w, par], [f, g], ["x", "p"], ["f", "g"]),
             ca.Function("nlp_f", [w, par], [f], ["x", "p"], ["f"]),
@@ -433,10 +492,13 @@ class TrajectoryOcp:
         return fns
 
     def nlp_library(self) -> str:
-        """:meth:`nlp_functions` compiled into one shared library (cached by its
-        source; about 3 minutes of gcc the first time for each N). Returns its path."""
-        fns = self.nlp_functions()
-        return str(compile_function(fns[0], extra=fns[1:], flags=("-O1",), load=False))
+        """:meth:`nlp_functions` compiled into a shared library linked to the
+        compiled stages (:meth:`stage_functions`; their library, the large one, is
+        compiled once for every N; this one holds only the calls and the placement
+        of the blocks, a short compile for each N). Returns its path."""
+        fns = self.nlp_functions(compiled=True)
+        return str(compile_function(fns[0], extra=fns[1:], flags=("-O1",),
+                                    link=self._stage_libraries, load=False))  # fmt: skip
 
     def pinned_pose(self, start, target) -> np.ndarray:
         """The minimum-jerk step's pose at the nodes (N + 1, 4)."""
@@ -507,8 +569,9 @@ class TrajectoryOcp:
 
 def _stage_derivatives(stage: ca.Function, name: str) -> tuple[ca.Function, ...]:
     """The Jacobian of a stage's rows ``[x_next; rows]`` in ``(x, u)``, its cost and
-    gradient, and the upper triangle of the Hessian of its Lagrangian
-    ``sigma cost - lam_gap' x_next + lam_rows' rows`` (SX, built once)."""
+    gradient, the upper triangle of the Hessian of its Lagrangian
+    ``sigma cost - lam_gap' x_next + lam_rows' rows`` and that Lagrangian's gradient in
+    the parameters (SX, built once)."""
     x, u, p, tau = (
         ca.SX.sym(n, stage.sparsity_in(i)) for i, n in enumerate(["x", "u", "p", "tau"])
     )
@@ -525,8 +588,13 @@ def _stage_derivatives(stage: ca.Function, name: str) -> tuple[ca.Function, ...]
         f"{name}_grad", [x, u, p, tau], [cost, ca.gradient(cost, v)],
         ["x", "u", "p", "tau"], ["cost", "grad"],
     )  # fmt: skip
+    lam_in = ["x", "u", "p", "tau", "sigma", "lam_gap", "lam_rows"]
     hess = ca.Function(
         f"{name}_hess", [x, u, p, tau, sigma, lam_gap, lam_rows], [ca.triu(ca.hessian(lag, v)[0])],
-        ["x", "u", "p", "tau", "sigma", "lam_gap", "lam_rows"], ["H"],
+        lam_in, ["H"],
     )  # fmt: skip
-    return jac, grad, hess
+    lag_p = ca.Function(
+        f"{name}_lag_p", [x, u, p, tau, sigma, lam_gap, lam_rows], [ca.gradient(lag, p)], lam_in,
+        ["grad_p"],
+    )  # fmt: skip
+    return jac, grad, hess, lag_p

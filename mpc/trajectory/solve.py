@@ -251,9 +251,10 @@ class TrajectorySolver:
     -----
     IPOPT gets the NLP's exact derivatives assembled from the stages' (compiled when
     ``compile`` and a C compiler); fatrop detects the OCP structure of the same NLP
-    and reads the same derivatives, with the NLP, from one compiled library
-    (:meth:`TrajectoryOcp.nlp_library`; its plugin takes no derivative options),
-    or, without ``compile``, differentiates the NLP expanded to SX itself.
+    and reads the same derivatives, with the NLP, from a compiled library
+    (:meth:`TrajectoryOcp.nlp_library`; its plugin takes no derivative options):
+    a short compile for each N, linked to the stages' libraries, which every N
+    shares. Without ``compile`` fatrop differentiates the NLP expanded to SX itself.
     """
 
     def __init__(self, ocp: TrajectoryOcp):
@@ -412,7 +413,10 @@ class TrajectorySolver:
             status, message = Status.SOLVER_FAILED, "the solver returned non-finite values"
         elif not solver_ok:
             reason = str(st.get("return_status", "failed"))
-            if "Maximum" in reason or "max_iter" in reason.lower():
+            if reason.lstrip("-").isdigit():  # fatrop reports a bare return code
+                reason = f"return code {reason} after {iterations} iterations"
+            limit = iterations >= self.ocp.options.max_iter
+            if limit or "Maximum" in reason or "max_iter" in reason.lower():
                 status = Status.ITERATION_LIMIT
             else:
                 status = Status.INFEASIBLE
@@ -555,8 +559,11 @@ def _describe_row(ocp: TrajectoryOcp, i: int, value: float) -> str:
             nc = ocp.n_colloc_rows
             if j < nc:
                 return f"the collocation equations of interval {k} are not met ({value:.3g})"
-            if j >= nc + ocp.n_tension_rows:
-                return f"the start's rest or the pinned path at node {k} is off by {value:.3g}"
+            if j >= nc + ocp.n_tension_rows:  # stage 0: rest at the start, a fixed duration
+                i = j - nc - ocp.n_tension_rows
+                if i < 12:
+                    return f"the start's rest condition on {rest_labels[i]} is off by {value:.3g}"
+                return f"the duration is {value:.3g} s off its fixed value"
             cable = (j - nc) % 5 + 1
         if value > ocp.f_hi:
             bound = f"> f_max - margin {ocp.f_hi:.1f} N"
