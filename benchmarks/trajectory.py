@@ -27,13 +27,17 @@ Usage::
     python benchmarks/trajectory.py [--samples 10] [--sizes 50,100,200] [--out FILE]
 
 The last three lines are ``min-time vs bound-feasible min-jerk: X.XX`` (duration
-ratio), ``ratio fatrop/ipopt N=100: X.XX`` and ``converged NMPC N=20 median ms: X.XX,
-vs ipopt mode: X.XX`` (the IPOPT mode's median ms per sample on the same states).
+ratio), ``ratio fatrop/ipopt N=100: X.XX`` (``nan`` unless both solvers solved the
+OCP and their objectives agree to 1e-6: a speed ratio of a failed solve would not be
+one of the same OCP; the table gives both times and statuses) and ``converged NMPC
+N=20 median ms: X.XX, vs ipopt mode: X.XX`` (the IPOPT mode's median ms per sample on
+the same states).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 import time
@@ -80,7 +84,7 @@ def track(model, plan, folder):
 def solver_table(model, target, sizes, max_iter):
     from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver
 
-    rows, ratio = [], {}
+    rows, ratio, ratio_same = [], {}, {}
     for N in sizes:
         res = {}
         for solver in ("ipopt", "fatrop"):
@@ -93,8 +97,12 @@ def solver_table(model, target, sizes, max_iter):
             print(f"  N = {N} {solver}: {r.solve_time:.2f} s, {r.iterations} iterations, "
                   f"{r.status.value}", file=sys.stderr, flush=True)  # fmt: skip
         ri, rf = res["ipopt"][0], res["fatrop"][0]
-        ratio[N] = rf.solve_time / ri.solve_time
         rel = abs(rf.objective - ri.objective) / abs(ri.objective)
+        ratio[N] = rf.solve_time / ri.solve_time
+        # a speed ratio only of two solves of the same optimum: both solved, their
+        # objectives equal to 1e-6 (else nan; the table says why)
+        same = ri.status.ok and rf.status.ok and rel <= 1e-6
+        ratio_same[N] = ratio[N] if same else math.nan
         rows.append([
             N, f"{ri.solve_time:.2f}", ri.iterations, f"{rf.solve_time:.2f}", rf.iterations,
             f"{ratio[N]:.2f}", f"{ri.objective:.8f}", f"{rel:.1e}",
@@ -103,7 +111,7 @@ def solver_table(model, target, sizes, max_iter):
         ])  # fmt: skip
     header = ["N", "IPOPT s", "it", "fatrop s", "it", "fatrop/IPOPT", "objective (s)",
               "rel. diff", "status", "build s (I/F)"]  # fmt: skip
-    return markdown_table(header, rows), ratio
+    return markdown_table(header, rows), ratio_same
 
 
 def converged_nmpc(model, samples):
