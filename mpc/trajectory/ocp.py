@@ -143,6 +143,8 @@ class TrajectoryOcp:
         self.scale = np.ones(self.nz)
         self.scale[8] = p.P_mean
         self._stage_cost = stage_cost
+        self._sx_stages: dict[str, ca.Function] | None = None  # stage_functions(), built once
+        self._compiled: tuple[dict[str, ca.Function], tuple[str, ...]] | None = None
         self._functions()
         self._bounds()
 
@@ -317,8 +319,14 @@ class TrajectoryOcp:
         -------
         dict of str to casadi.Function
         """
-        if compiled and getattr(self, "_compiled_stages", None) is not None:
-            return self._compiled_stages
+        if compiled:
+            return self._compiled_stages()[0]
+        if self._sx_stages is None:
+            self._sx_stages = self._build_stage_functions()
+        return self._sx_stages
+
+    def _build_stage_functions(self) -> dict[str, ca.Function]:
+        """:meth:`stage_functions` in SX."""
         fns = {f.name(): f for f in (self.stage0, self.stage, self.terminal)}
         for stage in (self.stage0, self.stage):
             fns.update({f.name(): f for f in _stage_derivatives(stage, stage.name())})
@@ -338,8 +346,14 @@ class TrajectoryOcp:
             "traj_terminal_lag_p", [zt, pt, lt], [ca.gradient(lag, pt)], ["x", "p", "lam"],
             ["grad_p"],
         )  # fmt: skip
-        if not compiled:
-            return fns
+        return fns
+
+    def _compiled_stages(self) -> tuple[dict[str, ca.Function], tuple[str, ...]]:
+        """The stage functions compiled (loaded from their libraries) and the
+        libraries' paths; made once."""
+        if self._compiled is not None:
+            return self._compiled
+        fns = self.stage_functions()
         # two libraries (the first stage with the last node's, the middle stage), made
         # side by side: gcc takes minutes on each
         groups = [[f for n, f in fns.items() if not n.startswith("traj_stage_")],
@@ -349,11 +363,9 @@ class TrajectoryOcp:
                 lambda g: str(compile_function(g[0], extra=g[1:], flags=("-O1",), load=False)),
                 groups,
             ))  # fmt: skip
-        self._stage_libraries = tuple(libs)
-        self._compiled_stages = {
-            f.name(): ca.external(f.name(), lib) for g, lib in zip(groups, libs) for f in g
-        }
-        return self._compiled_stages
+        loaded = {f.name(): ca.external(f.name(), lib) for g, lib in zip(groups, libs) for f in g}
+        self._compiled = (loaded, tuple(libs))
+        return self._compiled
 
     def _layout(self, w: ca.MX, lam_g: ca.MX | None = None):
         """The stage slices of ``w`` (and of the multipliers ``lam_g``)."""
@@ -498,7 +510,7 @@ class TrajectoryOcp:
         of the blocks, a short compile for each N). Returns its path."""
         fns = self.nlp_functions(compiled=True)
         return str(compile_function(fns[0], extra=fns[1:], flags=("-O1",),
-                                    link=self._stage_libraries, load=False))  # fmt: skip
+                                    link=self._compiled_stages()[1], load=False))  # fmt: skip
 
     def pinned_pose(self, start, target) -> np.ndarray:
         """The minimum-jerk step's pose at the nodes (N + 1, 4)."""
