@@ -359,3 +359,26 @@ def test_an_iteration_limit_is_reported_as_such(solver):
     res = TrajectorySolver(TrajectoryOcp(MODEL, opts)).solve(HOME, TARGET)
     assert res.status is Status.ITERATION_LIMIT, res.message
     assert not res.status.ok
+
+
+def test_an_acceptable_stop_is_not_called_optimal(small_plan):
+    solver, res = small_plan
+    assert res.status is Status.OPTIMAL, res.message
+    nlp = solver.ocp.nlp()
+    g_of = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+    g = np.array(g_of(res.w, solver.ocp.parameters(HOME, TARGET)).full()).ravel()
+    stats = {"success": True, "return_status": "Solved_To_Acceptable_Level", "iter_count": 7}
+    again = solver._result(HOME, TARGET, res.w, g, res.objective, stats, 0.1)
+    assert again.status is Status.SOLVER_FAILED
+    assert "acceptable" in again.message and "tol = 1e-10" in again.message
+    solved = dict(stats, return_status="Solve_Succeeded")
+    assert solver._result(HOME, TARGET, res.w, g, res.objective, solved, 0.1).status.ok
+
+
+def test_solver_stats_are_the_last_solves(small_plan):
+    solver, res = small_plan
+    st = solver.stats()
+    assert st["iter_count"] == res.iterations
+    assert st["return_status"] == "Solve_Succeeded"
+    evals = [v for k, v in st.items() if k.startswith("t_wall_nlp")]
+    assert evals and 0 < sum(evals) < res.solve_time

@@ -269,14 +269,25 @@ class TrajectorySolver:
             nlp = ocp.nlp()
             opts.update(ocp.derivatives(compiled=compiled))
             opts["expand"] = True  # the objective and the rows as SX (cheap to evaluate)
+            # acceptable_iter 0: no stop at IPOPT's looser "acceptable" tolerance; a
+            # solve ends converged to tol or at max_iter
             opts["ipopt"] = {
                 "print_level": 0, "sb": "yes", "tol": o.tol, "max_iter": o.max_iter,
-                "constr_viol_tol": 1e-8, "mu_strategy": "adaptive",
+                "constr_viol_tol": 1e-8, "mu_strategy": "adaptive", "acceptable_iter": 0,
             }  # fmt: skip
         else:
             opts.update({
                 "structure_detection": "auto", "equality": ocp.equality,
-                "fatrop": {"print_level": 0, "tol": o.tol, "max_iter": o.max_iter},
+                "fatrop": {
+                    "print_level": 0, "tol": o.tol, "max_iter": o.max_iter,
+                    # no stop at fatrop's "acceptable" tolerance (as for IPOPT)
+                    "acceptable_iter": o.max_iter + 1,
+                    # the barrier started at 1e-3 (not 0.1, whose barrier optimum is a
+                    # motion of several seconds) and a dual regularisation of 1e-2
+                    # mu^(1/4) (not 1e-8) where the constraint Jacobian loses rank:
+                    # fatrop then nears the optimum at N = 100 (docs/trajectory.md)
+                    "mu_init": 1e-3, "delta_c_stripe": 1e-2,
+                },
             })  # fmt: skip
             if compiled:  # the NLP and its derivatives from one compiled library
                 nlp = ocp.nlp_library()
@@ -337,6 +348,14 @@ class TrajectorySolver:
         w = np.array(sol["x"].full()).ravel()
         g = np.array(sol["g"].full()).ravel()
         return self._result(start, target, w, g, float(sol["f"]), st, wall)
+
+    def stats(self) -> dict:
+        """The NLP solver's statistics of the last solve, as CasADi reports them: the
+        return status, the iteration count and the wall time (s) spent in each of the
+        NLP's functions (``t_wall_nlp_f``, ``t_wall_nlp_g``, ``t_wall_nlp_grad_f``,
+        ``t_wall_nlp_jac_g``, ``t_wall_nlp_hess_l``), the rest of a solve being the
+        solver's own work."""
+        return dict(self._nlp.stats())
 
     # ------------------------------------------------------------------ checks
     def _precheck(self, start, target) -> str:
@@ -400,7 +419,11 @@ class TrajectorySolver:
         ddq = np.array(self._accel(z.T).full()).T
         tensions = np.array(self._tension(z.T).full()).T
         iterations = int(st.get("iter_count", 0) or 0)
-        solver_ok = bool(st.get("success", False))
+        # a solver's "acceptable" stop (a looser tolerance than tol) is not converged
+        solver_ok = (
+            bool(st.get("success", False))
+            and "acceptable" not in str(st.get("return_status", "")).lower()
+        )
         finite = bool(np.all(np.isfinite(w)))
         violation, where = self._worst_violation(w, g)
         check = self._check(z, u, T) if finite else {}
@@ -418,6 +441,11 @@ class TrajectorySolver:
             limit = iterations >= self.ocp.options.max_iter
             if limit or "Maximum" in reason or "max_iter" in reason.lower():
                 status = Status.ITERATION_LIMIT
+            elif "acceptable" in reason.lower():
+                status = Status.SOLVER_FAILED
+                reason = (f"{reason}: stopped at the solver's looser acceptable tolerance "
+                          f"after {iterations} iterations, not converged to tol = "
+                          f"{self.ocp.options.tol:g}")  # fmt: skip
             else:
                 status = Status.INFEASIBLE
             message = f"{self.solver_name}: {reason}; {where}" if where else reason
@@ -606,6 +634,7 @@ def shortest_min_jerk(
     bracket: tuple[float, float] = (0.05, 0.5),
     rel_tol: float = 1e-3,
     max_iter: int = 300,
+    tol: float = 1e-6,
 ) -> tuple[float, PlanResult]:
     """The shortest duration of the quintic minimum-jerk step from ``start`` to
     ``target`` for which inputs exist that keep every bound of the trajectory OCP
@@ -625,6 +654,12 @@ def shortest_min_jerk(
         Relative width of the final bracket.
     max_iter : int
         The solver's iteration limit per duration tried (at most the options').
+    tol : float
+        The solver's tolerance for each duration tried (> 0). A verdict of
+        feasibility: the bounds, the pose's distance from the step and the check at
+        10x are tested on the solution itself, and the step pulled on by a weight of
+        :data:`~mpc.trajectory.ocp.PIN_WEIGHT` leaves the NLP too ill-conditioned
+        for the options' default of 1e-10.
 
     Returns
     -------
@@ -643,8 +678,9 @@ def shortest_min_jerk(
     # an infeasible duration ends at the iteration limit: a lower one keeps the
     # bisection's failures short
     opts = dataclasses.replace(
-        options, objective="effort", duration=hi, max_iter=min(options.max_iter, max_iter)
-    )
+        options, objective="effort", duration=hi, max_iter=min(options.max_iter, max_iter),
+        tol=tol,
+    )  # fmt: skip
     solver = TrajectorySolver(TrajectoryOcp(model, opts, path="min-jerk"))
     best = solver.solve(start, target, duration=hi)
     if not best.status.ok:
