@@ -9,7 +9,9 @@
 2. IPOPT and fatrop on the same OCP (the minimum-time problem above) at ``--sizes``
    (default N = 50, 100, 200; both at tolerance 1e-9, at most ``--max-iter`` 150
    iterations): wall time of the solve, iterations, status, objective; the ratio
-   fatrop / IPOPT and the objectives' relative difference. Both get the same
+   fatrop / IPOPT and the objectives' relative difference; the time each spent
+   evaluating the NLP's functions (the rest is its own linear algebra and
+   bookkeeping). Both get the same
    stage-wise exact derivatives, compiled once for every N: IPOPT through its
    derivative options, fatrop (whose plugin takes none) from a library holding the
    NLP and its derivatives (:meth:`TrajectoryOcp.nlp_library`, what
@@ -93,7 +95,9 @@ def solver_table(model, target, sizes, max_iter):
             s = TrajectorySolver(TrajectoryOcp(model, opts))
             build = time.perf_counter() - t0
             r = s.solve(model.home, target)
-            res[solver] = (r, build)
+            st = s.stats()
+            evals = sum(v for k, v in st.items() if k.startswith("t_wall_nlp"))
+            res[solver] = (r, build, evals)
             print(f"  N = {N} {solver}: {r.solve_time:.2f} s, {r.iterations} iterations, "
                   f"{r.status.value}", file=sys.stderr, flush=True)  # fmt: skip
         ri, rf = res["ipopt"][0], res["fatrop"][0]
@@ -107,10 +111,11 @@ def solver_table(model, target, sizes, max_iter):
             N, f"{ri.solve_time:.2f}", ri.iterations, f"{rf.solve_time:.2f}", rf.iterations,
             f"{ratio[N]:.2f}", f"{ri.objective:.8f}", f"{rel:.1e}",
             f"{ri.status.value}/{rf.status.value}",
+            f"{res['ipopt'][2]:.2f}/{res['fatrop'][2]:.2f}",
             f"{res['ipopt'][1]:.0f}/{res['fatrop'][1]:.0f}",
         ])  # fmt: skip
     header = ["N", "IPOPT s", "it", "fatrop s", "it", "fatrop/IPOPT", "objective (s)",
-              "rel. diff", "status", "build s (I/F)"]  # fmt: skip
+              "rel. diff", "status", "evals s (I/F)", "build s (I/F)"]  # fmt: skip
     return markdown_table(header, rows), ratio_same
 
 
