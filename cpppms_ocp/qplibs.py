@@ -46,14 +46,17 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from . import io
 from .errors import CpppmsError, OptionError
 from .options import checked_keywords
 
 __all__ = [
+    "CASADI_BLASFEO",
     "COND_HORIZON",
     "ENV",
     "KINDS",
     "QPLibraries",
+    "casadi_blasfeo",
     "cpu_features",
     "install",
     "installed",
@@ -580,3 +583,100 @@ def qp_libraries(kind: str | None = None) -> QPLibraries:
 
 
 qp_libraries.cache_clear = _select.cache_clear  # type: ignore[attr-defined]
+
+
+# ------------------------------------------------------------- CasADi's own plugins
+#: the soname under which CasADi's HPIPM and fatrop plugins load BLASFEO
+CASADI_BLASFEO = "libblasfeo.so.0"
+_casadi_loaded: dict[str, object] = {}  # the line of the first call, the library's handle
+
+
+def _casadi_blasfeo_mapped() -> bool:
+    """Whether CasADi's own ``libblasfeo.so.0`` is already mapped in this process."""
+    import casadi
+
+    folder = str(Path(casadi.__file__).resolve().parent)
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:  # no procfs: assume the worst
+        return True
+    return any(
+        line.rstrip().endswith(f"/{CASADI_BLASFEO}") and folder in line
+        for line in maps.splitlines()
+    )
+
+
+def casadi_blasfeo(kind: str | None = None) -> str:
+    """Give CasADi's own HPIPM and fatrop plugins (``casadi.conic(..., "hpipm")``,
+    ``casadi.nlpsol(..., "fatrop")``) the optimised BLASFEO, in this process.
+
+    Those plugins load BLASFEO by its soname ``libblasfeo.so.0`` (CasADi's generic
+    build). When :func:`qp_libraries` selects the optimised build, a copy of its
+    BLASFEO with that soname (made once in the package folder with ``patchelf``) is
+    loaded first, so the loader binds the plugins to it: same API and matrix layout
+    (BLASFEO's ``struct blasfeo_dmat``, panel size 4 in both builds), AVX2/FMA
+    kernels. It must come before any of those plugins is created in the process;
+    after, CasADi's generic BLASFEO stays, and the line says so. The first call
+    decides for the process.
+
+    Parameters
+    ----------
+    kind : {"auto", "generic", "optimised"}, optional
+        As :func:`qp_libraries` (default ``$CPPPMS_QP_LIBRARIES``, else ``auto``).
+
+    Returns
+    -------
+    str
+        Which BLASFEO CasADi's plugins use, and why.
+
+    Raises
+    ------
+    CpppmsError
+        ``optimised`` when it cannot be used (with the reason).
+    """
+    if "line" in _casadi_loaded:
+        return str(_casadi_loaded["line"])
+    libs = qp_libraries(kind)
+    explicit = (kind or os.environ.get(ENV, "").strip() or "auto") == "optimised"
+
+    def generic(reason: str) -> str:
+        if explicit:
+            raise CpppmsError(f"{ENV}=optimised, but {reason}")
+        line = f"CasADi's plugins: CasADi's generic BLASFEO ({reason})"
+        _casadi_loaded["line"] = line
+        return line
+
+    if libs.kind != "optimised":
+        return generic(libs.reason)
+    if _casadi_blasfeo_mapped():
+        return generic("CasADi's own was loaded before the optimised one could be")
+    copy = libs.package_dir / "casadi" / CASADI_BLASFEO
+    if not copy.exists():
+        tool = shutil.which("patchelf")
+        if tool is None:
+            return generic(
+                "patchelf, needed once to give the optimised BLASFEO CasADi's soname, "
+                "is not on PATH (apt install patchelf, or pip install patchelf)"
+            )
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=copy.parent, prefix=f".{copy.name}.")
+        os.close(fd)
+        try:
+            shutil.copyfile(libs.package_dir / "lib" / "libblasfeo.so", tmp)
+            subprocess.run(
+                [tool, "--set-soname", CASADI_BLASFEO, tmp], check=True, timeout=60,
+                capture_output=True,
+            )  # fmt: skip
+            if sonames(tmp)["soname"] != [CASADI_BLASFEO]:
+                return generic(f"patchelf did not set the soname {CASADI_BLASFEO}")
+            os.chmod(tmp, 0o755 & ~io._umask())
+            os.replace(tmp, copy)
+        except (OSError, subprocess.SubprocessError) as exc:
+            return generic(f"the copy with CasADi's soname could not be made: {exc}")
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+    _casadi_loaded["handle"] = ctypes.CDLL(str(copy), mode=ctypes.RTLD_GLOBAL)
+    line = f"CasADi's plugins: optimised BLASFEO ({libs.target}; {libs.reason})"
+    _casadi_loaded["line"] = line
+    return line

@@ -292,3 +292,67 @@ def test_the_package_on_the_optimised_build_builds_anywhere(optimised, tmp_path)
         demo = subprocess.run([str(moved / "demo")], capture_output=True, text=True, timeout=300)
         assert demo.returncode == 0 and "QPs not optimal 0" in demo.stdout, demo.stdout[-500:]
         built = moved
+
+
+CASADI_RUN = textwrap.dedent(
+    """
+    import json, sys
+    from pathlib import Path
+    import casadi as ca
+    import numpy as np
+    from cpppms_ocp import CpppmsModel, qplibs
+    from cpppms_ocp.references import make_reference
+    from mpc import simulate
+    from mpc.nmpc import NMPCController
+
+    def conic():  # the NMPC's QP through CasADi's HPIPM plugin (its BLASFEO user)
+        model = CpppmsModel()
+        ctrl = NMPCController(model, horizon=10, inner="none", qp_solver="hpipm",
+                              generated_step=False, compile=False)
+        res = simulate(model, ctrl, make_reference("circle"), 0.05, 1e-3, uncertainty="none")
+        return np.asarray(res.U).tolist()
+
+    line = qplibs.casadi_blasfeo() if sys.argv[1] == "blasfeo-first" else None
+    u = conic()
+    line = line or qplibs.casadi_blasfeo()
+    maps = [m.split()[-1] for m in Path("/proc/self/maps").read_text().splitlines()
+            if m.rstrip().endswith("/libblasfeo.so.0")]
+    own = str(Path(ca.__file__).resolve().parent / "libblasfeo.so.0")
+    print(json.dumps({"line": line, "u": u, "maps": sorted(set(maps)), "own": own}))
+    """
+)
+
+
+def test_casadis_plugins_get_the_optimised_blasfeo_only_when_first(optimised):
+    """casadi_blasfeo() before CasADi's HPIPM plugin: the plugin runs on the optimised
+    BLASFEO (CasADi's own is never mapped) and the closed loop's inputs are CasADi's
+    generic build's; after the plugin: CasADi's stays, and the line says why."""
+    if (
+        shutil.which("patchelf") is None
+        and not (optimised.package_dir / "casadi" / qplibs.CASADI_BLASFEO).exists()
+    ):
+        pytest.skip("patchelf is not on PATH (the copy with CasADi's soname needs it once)")
+
+    def run(first, kind, fails=False):
+        env = dict(os.environ, **{qplibs.ENV: kind})
+        proc = subprocess.run([sys.executable, "-c", CASADI_RUN, first], env=env,
+                              capture_output=True, text=True, timeout=600)  # fmt: skip
+        if fails:
+            assert proc.returncode != 0
+            return proc.stderr
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    generic = run("blasfeo-first", "generic")
+    assert generic["line"].startswith("CasADi's plugins: CasADi's generic BLASFEO (forced")
+    assert generic["maps"] == [generic["own"]]
+    fast = run("blasfeo-first", "auto")
+    assert fast["line"].startswith("CasADi's plugins: optimised BLASFEO (X64_INTEL_HASWELL")
+    assert fast["maps"] == [str(optimised.package_dir / "casadi" / qplibs.CASADI_BLASFEO)]
+    assert qplibs.sonames(fast["maps"][0])["soname"] == [qplibs.CASADI_BLASFEO]
+    np.testing.assert_allclose(fast["u"], generic["u"], rtol=0, atol=1e-7)
+    late = run("conic-first", "auto")
+    assert "CasADi's own was loaded before the optimised one could be" in late["line"]
+    assert late["maps"] == [late["own"]]
+    err = run("conic-first", "optimised", fails=True)
+    assert f"CpppmsError: {qplibs.ENV}=optimised, but CasADi's own was loaded before" in err

@@ -28,6 +28,7 @@ import numpy as np
 from cpppms_ocp import interrupts
 from cpppms_ocp.codegen import HPIPM_STATUS
 from cpppms_ocp.compiled import compile_function, quiet_stdout
+from cpppms_ocp.qplibs import casadi_blasfeo
 from cpppms_ocp.results import Status
 
 from .native import NativeRTI
@@ -317,6 +318,9 @@ class SQPSolver(SampleSolver):
         data = compile_function(data, flags=("-O3", "-march=native")) if compiled else data
         self._step_map = compile_function(ocp.step_map) if compiled else ocp.step_map
         tol = options.sqp_qp_tol
+        #: CasADi's HPIPM plugin on the optimised BLASFEO when it is set up (the first
+        #: of CasADi's BLASFEO users in the process decides; docs/qp-libraries.md)
+        self.blasfeo = casadi_blasfeo()
         qp_opts: dict[str, Any] = {"error_on_fail": False, **ocp.hpipm_structure()}
         qp_opts["hpipm"] = {
             "iter_max": 25, "mode": "speed", "res_g_max": tol, "res_b_max": tol,

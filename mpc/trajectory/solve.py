@@ -29,6 +29,7 @@ from cpppms_ocp.compiled import have_compiler, quiet_stdout
 from cpppms_ocp.errors import ModelInputError, SolverError
 from cpppms_ocp.io import atomic_savez, atomic_write_json, json_default
 from cpppms_ocp.options import checked_keywords
+from cpppms_ocp.qplibs import casadi_blasfeo
 from cpppms_ocp.references import Reference, plan_files, plan_reference
 from cpppms_ocp.results import Result, Status, save_folder
 
@@ -265,6 +266,8 @@ class TrajectorySolver:
         self.solver_name = o.solver
         compiled = have_compiler() if o.compile is None else bool(o.compile)
         opts: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+        #: which BLASFEO fatrop runs on (:func:`cpppms_ocp.qplibs.casadi_blasfeo`)
+        self.blasfeo: str | None = None
         if o.solver == "ipopt":
             nlp = ocp.nlp()
             opts.update(ocp.derivatives(compiled=compiled))
@@ -276,6 +279,8 @@ class TrajectorySolver:
                 "constr_viol_tol": 1e-8, "mu_strategy": "adaptive", "acceptable_iter": 0,
             }  # fmt: skip
         else:
+            # fatrop on the optimised BLASFEO when it is set up (docs/qp-libraries.md)
+            self.blasfeo = casadi_blasfeo()
             opts.update({
                 "structure_detection": "auto", "equality": ocp.equality,
                 "fatrop": {
