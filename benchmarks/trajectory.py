@@ -24,6 +24,10 @@
    milliseconds per sample, and the largest difference of the first input
    (rad/s, V) against the reference.
 
+fatrop and CasADi's HPIPM plugin (the SQP's QPs) run on the optimised BLASFEO when
+it is set up (:func:`cpppms_ocp.qplibs.casadi_blasfeo`, docs/qp-libraries.md); the
+report's second line says which.
+
 Usage::
 
     python benchmarks/trajectory.py [--samples 10] [--sizes 50,100,200] [--out FILE]
@@ -212,8 +216,11 @@ def main(argv=None) -> int:
     t_solvers, ratio = solver_table(model, target, sizes, args.max_iter)
     t_nmpc, sqp_ms, ipopt_ms = converged_nmpc(model, args.samples)
     key = 100 if 100 in ratio else sizes[0]
+    from cpppms_ocp.qplibs import casadi_blasfeo
+
     lines = [
         machine_line(),
+        casadi_blasfeo(),  # fatrop's and the SQP's HPIPM's (decided by the first of them)
         "",
         f"Plans home -> {target.tolist()} on {args.intervals} intervals (checked at 10x):",
         t_plan,
