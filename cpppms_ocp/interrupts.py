@@ -62,6 +62,9 @@ _lock = threading.RLock()  # the SIGINT handler may run while the main thread ho
 #: CasADi's Python module: an interrupt raised while its wrappers convert arguments
 #: (SWIG's overload checks) comes out as a "Wrong number or type of arguments" error
 _CASADI = os.sep + "casadi" + os.sep
+#: the import machinery: an interrupt raised in its module locks' weakref callbacks is
+#: printed as "Exception ignored in ..." with a traceback, and lost
+_IMPORTLIB = "<frozen importlib"
 
 
 def _handler(signum, frame):
@@ -79,10 +82,12 @@ def _handler(signum, frame):
         timer.start()
     code = frame.f_code if frame is not None else None
     deferrable = now - _state["first"] < _DEFER
-    if deferrable and code is not None and _CASADI in code.co_filename and code.co_name != "call":
-        # inside CasADi's argument conversion: deliver it again in 5 ms, once the
-        # conversion is over (an evaluation, "call", is interrupted at once: CasADi
-        # stops the solver and check() raises when it returns)
+    in_casadi = code is not None and _CASADI in code.co_filename and code.co_name != "call"
+    in_import = code is not None and code.co_filename.startswith(_IMPORTLIB)
+    if deferrable and (in_casadi or in_import):
+        # inside CasADi's argument conversion or the import machinery: deliver it
+        # again in 5 ms, once that is over (an evaluation, "call", is interrupted at
+        # once: CasADi stops the solver and check() raises when it returns)
         _cancel_redelivery()
         again = threading.Timer(0.005, _redeliver)
         again.daemon = True

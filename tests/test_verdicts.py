@@ -484,3 +484,29 @@ def test_a_long_compile_is_announced(caplog):
     assert [r.getMessage() for r in caplog.records] == [
         "compiling cpppms_nmpc (90000 lines of C), about 30 s, once: the cache keeps it"
     ]
+
+
+def test_an_interrupt_in_the_import_machinery_is_deferred():
+    """A SIGINT landing in importlib's frames (a module lock's weakref callback, where
+    Python prints a raised KeyboardInterrupt as "Exception ignored" and drops it) is
+    delivered again 5 ms later instead; one in the project's own code is raised."""
+    import types
+
+    from cpppms_ocp import interrupts
+
+    saved = dict(interrupts._state)
+    try:
+        interrupts._state.update(tripped=False, grace=None, timer=None, first=None,
+                                 announced=False, again=None)  # fmt: skip
+        code = types.SimpleNamespace(co_filename="<frozen importlib._bootstrap>", co_name="cb")
+        interrupts._handler(signal.SIGINT, types.SimpleNamespace(f_code=code))  # no raise
+        assert interrupts._state["again"] is not None and interrupts._state["tripped"]
+        interrupts._cancel_redelivery()
+        assert interrupts._state["again"] is None
+        ours = types.SimpleNamespace(co_filename=interrupts.__file__, co_name="check")
+        with pytest.raises(KeyboardInterrupt):
+            interrupts._handler(signal.SIGINT, types.SimpleNamespace(f_code=ours))
+    finally:
+        interrupts._cancel_redelivery()
+        interrupts._state.clear()
+        interrupts._state.update(saved)
