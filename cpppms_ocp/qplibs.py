@@ -575,8 +575,7 @@ def qp_libraries(kind: str | None = None) -> QPLibraries:
     """
     from .compiled import cache_dir
 
-    if kind is None:
-        kind = os.environ.get(ENV, "").strip() or "auto"
+    kind = _kind(kind)
     if kind not in KINDS:
         raise OptionError(f"{ENV} {kind!r} is not one of: {', '.join(KINDS)}")
     return _select(kind, str(cache_dir()))
@@ -585,25 +584,15 @@ def qp_libraries(kind: str | None = None) -> QPLibraries:
 qp_libraries.cache_clear = _select.cache_clear  # type: ignore[attr-defined]
 
 
+def _kind(kind: str | None) -> str:
+    """``kind``, else ``$CPPPMS_QP_LIBRARIES``, else ``auto``."""
+    return kind if kind is not None else (os.environ.get(ENV, "").strip() or "auto")
+
+
 # ------------------------------------------------------------- CasADi's own plugins
 #: the soname under which CasADi's HPIPM and fatrop plugins load BLASFEO
 CASADI_BLASFEO = "libblasfeo.so.0"
 _casadi_loaded: dict[str, object] = {}  # the line of the first call, the library's handle
-
-
-def _casadi_blasfeo_mapped() -> bool:
-    """Whether CasADi's own ``libblasfeo.so.0`` is already mapped in this process."""
-    import casadi
-
-    folder = str(Path(casadi.__file__).resolve().parent)
-    try:
-        maps = Path("/proc/self/maps").read_text()
-    except OSError:  # no procfs: assume the worst
-        return True
-    return any(
-        line.rstrip().endswith(f"/{CASADI_BLASFEO}") and folder in line
-        for line in maps.splitlines()
-    )
 
 
 def casadi_blasfeo(kind: str | None = None) -> str:
@@ -637,7 +626,7 @@ def casadi_blasfeo(kind: str | None = None) -> str:
     if "line" in _casadi_loaded:
         return str(_casadi_loaded["line"])
     libs = qp_libraries(kind)
-    explicit = (kind or os.environ.get(ENV, "").strip() or "auto") == "optimised"
+    explicit = _kind(kind) == "optimised"
 
     def generic(reason: str) -> str:
         if explicit:
@@ -648,7 +637,7 @@ def casadi_blasfeo(kind: str | None = None) -> str:
 
     if libs.kind != "optimised":
         return generic(libs.reason)
-    if _casadi_blasfeo_mapped():
+    if _loaded_file(CASADI_BLASFEO) is not None:  # the loader would bind the plugins to it
         return generic("CasADi's own was loaded before the optimised one could be")
     copy = libs.package_dir / "casadi" / CASADI_BLASFEO
     if not copy.exists():

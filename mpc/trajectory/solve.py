@@ -425,10 +425,8 @@ class TrajectorySolver:
         tensions = np.array(self._tension(z.T).full()).T
         iterations = int(st.get("iter_count", 0) or 0)
         # a solver's "acceptable" stop (a looser tolerance than tol) is not converged
-        solver_ok = (
-            bool(st.get("success", False))
-            and "acceptable" not in str(st.get("return_status", "")).lower()
-        )
+        acceptable = "acceptable" in str(st.get("return_status", "")).lower()
+        solver_ok = bool(st.get("success", False)) and not acceptable
         finite = bool(np.all(np.isfinite(w)))
         violation, where = self._worst_violation(w, g)
         check = self._check(z, u, T) if finite else {}
@@ -446,7 +444,7 @@ class TrajectorySolver:
             limit = iterations >= self.ocp.options.max_iter
             if limit or "Maximum" in reason or "max_iter" in reason.lower():
                 status = Status.ITERATION_LIMIT
-            elif "acceptable" in reason.lower():
+            elif acceptable:
                 status = Status.SOLVER_FAILED
                 reason = (f"{reason}: stopped at the solver's looser acceptable tolerance "
                           f"after {iterations} iterations, not converged to tol = "
