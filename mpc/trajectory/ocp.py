@@ -46,6 +46,13 @@ __all__ = ["PATHS", "TrajectoryOcp", "min_jerk_profile"]
 PATHS = ("free", "min-jerk")
 #: weight of the pose's distance from the minimum-jerk step (path "min-jerk"; 1/(rad^2 s))
 PIN_WEIGHT = 1e8
+#: The tension rows hold ``T / TENSION_ROW_SCALE`` (N) and the rest rows
+#: ``ddq / ACCELERATION_ROW_SCALE`` (rad/s^2, m/s^2): their Jacobians' largest entries
+#: (about 2.4e4 and 1.1e5 unscaled) come to a few hundred, as the collocation rows'.
+#: fatrop, which scales nothing itself, converges in about half the iterations with
+#: them; IPOPT scales rows its own way (docs/trajectory.md).
+TENSION_ROW_SCALE = 100.0
+ACCELERATION_ROW_SCALE = 1000.0
 
 
 def min_jerk_profile(s):
@@ -96,6 +103,10 @@ class TrajectoryOcp:
         ``z -> ddq`` (rad/s^2, m/s^2) and ``z -> T`` (N, taut law) at a state.
     lbw, ubw, lbg, ubg : ndarray
         Variable and row bounds; ``equality`` flags the equality rows.
+    row_scale : ndarray
+        A row's value in its units is ``row_scale`` times the NLP's (the tension
+        rows hold ``T / TENSION_ROW_SCALE``, the rest accelerations
+        ``ddq / ACCELERATION_ROW_SCALE``; every other row 1).
     """
 
     @checked_keywords
@@ -162,6 +173,9 @@ class TrajectoryOcp:
         self.acceleration = ca.Function("traj_acceleration", [z], [acc], ["z"], ["ddq"])
         T_taut = m.tensions_taut(xa[:4], xa[4:8], xa[9:])
         self.tension = ca.Function("traj_tension", [z], [T_taut], ["z"], ["T"])
+        # the rows of the tensions and of the rest accelerations, scaled
+        tension_rows = ca.Function("traj_tension_rows", [z], [T_taut / TENSION_ROW_SCALE])
+        rest_acc = ca.Function("traj_rest_acc", [z], [acc / ACCELERATION_ROW_SCALE])
         jerk = ca.jtimes(acc, z, f)
         self.jerk = ca.Function("traj_jerk", [z, u6], [jerk], ["z", "u"], ["dddq"])
 
@@ -205,7 +219,7 @@ class TrajectoryOcp:
                 rows.append(h * self.dynamics(Zc[:, j], uu) - zdot[:, j])
                 cost += h * B[j] * self.integrand(Zc[:, j], uu, T)
             z_end = Z @ D
-            T_rows = [self.tension(z0)] + [self.tension(Zc[:, j]) for j in range(self.d)]
+            T_rows = [tension_rows(z0)] + [tension_rows(Zc[:, j]) for j in range(self.d)]
         else:
             hs = h / o.substeps
             zz = z0
@@ -217,12 +231,12 @@ class TrajectoryOcp:
                 zz = zz + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             z_end = zz
             cost += h * self.integrand(z0, uu, T)
-            T_rows = [self.tension(z0)]
+            T_rows = [tension_rows(z0)]
         self.n_colloc_rows = nz * self.d
         x_next = ca.vertcat(z_end, T)
         par = ca.SX.sym("p", self.n_par)
         q_s, q_t, T_fix = par[:4], par[4:8], par[8]
-        rest = ca.vertcat(z0[:4] - q_s, z0[4:8], self.acceleration(z0))
+        rest = ca.vertcat(z0[:4] - q_s, z0[4:8], rest_acc(z0))
         pin = z0[:4] - (q_s + (q_t - q_s) * min_jerk_profile(tk[0]))
         fixed = o.duration is not None or self.path == "min-jerk"
         first = rows + T_rows + [rest] + ([T - T_fix] if fixed else [])
@@ -238,7 +252,7 @@ class TrajectoryOcp:
             "traj_stage", [x, u, par, tk], [x_next, ca.vertcat(*middle), cost], *names
         )
         zN = x[:nz]
-        end = ca.vertcat(self.tension(zN), zN[:4] - q_t, zN[4:8], self.acceleration(zN))
+        end = ca.vertcat(tension_rows(zN), zN[:4] - q_t, zN[4:8], rest_acc(zN))
         self.terminal = ca.Function("traj_terminal", [x, par], [end], ["x", "p"], ["rows"])
         self.n_tension_rows = 5 * len(T_rows)
         self.fixed_duration = fixed
@@ -277,27 +291,35 @@ class TrajectoryOcp:
         self.ubw = np.r_[np.tile(np.r_[x_hi, u_hi], N), x_hi]
         self.z_lo, self.z_hi = z_lo, z_hi
 
-        def rows(n_eq_colloc, n_T, n_eq_after):
-            lo = np.r_[np.zeros(n_eq_colloc), f_lo * np.ones(n_T), np.zeros(n_eq_after)]
-            hi = np.r_[np.zeros(n_eq_colloc), f_hi * np.ones(n_T), np.zeros(n_eq_after)]
-            eq = [True] * n_eq_colloc + [False] * n_T + [True] * n_eq_after
-            return lo, hi, eq
+        sT = TENSION_ROW_SCALE
 
-        gap = (np.zeros(self.nx), np.zeros(self.nx), [True] * self.nx)
+        def rows(n_eq_colloc, n_T, n_eq_after, n_acc):
+            lo = np.r_[np.zeros(n_eq_colloc), f_lo / sT * np.ones(n_T), np.zeros(n_eq_after)]
+            hi = np.r_[np.zeros(n_eq_colloc), f_hi / sT * np.ones(n_T), np.zeros(n_eq_after)]
+            eq = [True] * n_eq_colloc + [False] * n_T + [True] * n_eq_after
+            unit = np.ones(n_eq_colloc + n_T + n_eq_after)
+            unit[n_eq_colloc : n_eq_colloc + n_T] = sT
+            unit[n_eq_colloc + n_T + 8 : n_eq_colloc + n_T + 8 + n_acc] = ACCELERATION_ROW_SCALE
+            return lo, hi, eq, unit
+
+        gap = (np.zeros(self.nx), np.zeros(self.nx), [True] * self.nx, np.ones(self.nx))
         nc, nT = self.n_colloc_rows, self.n_tension_rows
-        first = rows(nc, nT, 12 + (1 if self.fixed_duration else 0))
-        middle = rows(nc, nT, 0)
-        last = rows(0, 5, 12)
-        lbg, ubg, eq = [], [], []
+        first = rows(nc, nT, 12 + (1 if self.fixed_duration else 0), 4)
+        middle = rows(nc, nT, 0, 0)
+        last = rows(0, 5, 12, 4)
+        lbg, ubg, eq, unit = [], [], [], []
         for k in range(N):
             for part in (gap, first if k == 0 else middle):
                 lbg.append(part[0])
                 ubg.append(part[1])
                 eq += part[2]
+                unit.append(part[3])
         lbg.append(last[0])
         ubg.append(last[1])
         eq += last[2]
+        unit.append(last[3])
         self.lbg, self.ubg, self.equality = np.concatenate(lbg), np.concatenate(ubg), eq
+        self.row_scale = np.concatenate(unit)
 
     # ------------------------------------------------------------- transcription
     def stage_functions(self, compiled: bool = False) -> dict[str, ca.Function]:

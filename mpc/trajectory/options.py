@@ -67,7 +67,9 @@ class TrajectoryOptions:
         ``"jerk"``.
     w_regularization : float
         Effort weight added to ``"time"`` (it makes the bang-bang optimum unique),
-        >= 0.
+        >= 0. The default 1e-2 lengthens the home-to-edge motion of
+        docs/trajectory.md by 0.04 % against 1e-4 (N = 50), at which the optimum
+        lies in a flat valley where neither IPOPT nor fatrop converges at N = 100.
     solver : {"fatrop", "ipopt"}
         The NLP solver on the same transcription (fatrop with its OCP structure
         detected).
@@ -100,7 +102,7 @@ class TrajectoryOptions:
     w_time: float = option(1.0, ge=0.0)
     w_effort: float = option(1e-3, ge=0.0)
     w_jerk: float = option(1e-8, ge=0.0)
-    w_regularization: float = option(1e-4, ge=0.0)
+    w_regularization: float = option(1e-2, ge=0.0)
     solver: str = option("fatrop", kind="choice", choices=SOLVERS)
     tol: float = option(1e-10, gt=0.0)
     max_iter: int = option(1000, kind="int", ge=1)

@@ -521,13 +521,14 @@ class TrajectorySolver:
         ocp = self.ocp
         if not (np.all(np.isfinite(g)) and np.all(np.isfinite(w))):
             return math.inf, "non-finite values"
-        viol_g = np.maximum(ocp.lbg - g, g - ocp.ubg)
+        # the rows in their units (N, rad/s^2, ...), not as the solver saw them scaled
+        viol_g = np.maximum(ocp.lbg - g, g - ocp.ubg) * ocp.row_scale
         viol_w = np.maximum(ocp.lbw - w, w - ocp.ubw)
         ig, iw = int(np.argmax(viol_g)), int(np.argmax(viol_w))
         if max(viol_g[ig], viol_w[iw]) <= 0:
             return 0.0, ""
         if viol_g[ig] >= viol_w[iw]:
-            return float(viol_g[ig]), _describe_row(ocp, ig, g[ig])
+            return float(viol_g[ig]), _describe_row(ocp, ig, g[ig] * ocp.row_scale[ig])
         return float(viol_w[iw]), _describe_variable(ocp, iw, w[iw])
 
 
