@@ -385,3 +385,37 @@ def test_solver_stats_are_the_last_solves(small_plan):
     assert st["return_status"] == "Solve_Succeeded"
     evals = [v for k, v in st.items() if k.startswith("t_wall_nlp")]
     assert evals and 0 < sum(evals) < res.solve_time
+
+
+def test_scaled_rows_read_back_in_their_units():
+    # the tension and rest-acceleration rows are scaled for the solvers; row_scale
+    # gives them back in N and rad/s^2, as the failure messages report them
+    from types import SimpleNamespace
+
+    from mpc.trajectory.solve import TrajectorySolver as Solver
+    from mpc.trajectory.solve import _stage_rows
+
+    ocp = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=4, compile=False))
+    nlp = ocp.nlp()
+    rows = ca.Function("rows", [nlp["x"], nlp["p"]], [nlp["g"]])
+    w = ocp.guess(HOME, TARGET, 0.3)
+    g = np.array(rows(w, ocp.parameters(HOME, TARGET, 0.0)).full()).ravel()
+    z = ocp.unpack(w)["z"]
+    blocks = {kind: (first, n) for first, n, kind in _stage_rows(ocp)}
+    first = blocks["stage:2"][0] + ocp.n_colloc_rows  # the node's five tension rows
+    T_node = np.array(ocp.tension(z[2]).full()).ravel()
+    np.testing.assert_allclose(g[first : first + 5] * ocp.row_scale[first : first + 5], T_node,
+                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(ocp.lbg[first : first + 5] * ocp.row_scale[first : first + 5],
+                               ocp.f_lo)  # fmt: skip
+    end = blocks[f"terminal:{ocp.N}"][0]  # the target's rest accelerations: ddq in rad/s^2
+    acc = np.array(ocp.acceleration(z[-1]).full()).ravel()
+    np.testing.assert_allclose(g[end + 13 : end + 17] * ocp.row_scale[end + 13 : end + 17], acc,
+                               rtol=1e-12, atol=1e-9)  # fmt: skip
+    # a tension 231 N over its bound is reported in N, not in the solver's units
+    w_ok = np.clip(w, ocp.lbw, ocp.ubw)
+    g_bad = np.clip(g, ocp.lbg, ocp.ubg)
+    g_bad[first + 2] = 231.0 / ocp.row_scale[first + 2]
+    viol, where = Solver._worst_violation(SimpleNamespace(ocp=ocp), w_ok, g_bad)
+    assert viol == pytest.approx(231.0 - ocp.f_hi)
+    assert where == f"cable 3 would need 231.0 N > f_max - margin {ocp.f_hi:.1f} N (node 2)"
