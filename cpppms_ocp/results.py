@@ -17,7 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Layout", "Result", "RunRecord", "Status"]
+__all__ = ["Layout", "Result", "RunRecord", "Status", "acceptable_stop", "converged"]
 
 
 class Status(str, enum.Enum):
@@ -51,6 +51,39 @@ class Status(str, enum.Enum):
     def ok(self) -> bool:
         """True for OPTIMAL and COMPLETED."""
         return self in (Status.OPTIMAL, Status.COMPLETED)
+
+
+def acceptable_stop(stats: dict) -> bool:
+    """Whether a CasADi solver's ``stats()`` report IPOPT's (or fatrop's) stop at its
+    looser "acceptable" tolerance (``Solved_To_Acceptable_Level``), which CasADi
+    counts as ``success``.
+
+    Parameters
+    ----------
+    stats : dict
+        The solver's ``stats()``.
+
+    Returns
+    -------
+    bool
+    """
+    return "acceptable" in str(stats.get("return_status", "")).lower()
+
+
+def converged(stats: dict) -> bool:
+    """Whether a CasADi solver's ``stats()`` report convergence to its own tolerance:
+    ``success``, an acceptable stop (:func:`acceptable_stop`) excluded.
+
+    Parameters
+    ----------
+    stats : dict
+        The solver's ``stats()``.
+
+    Returns
+    -------
+    bool
+    """
+    return bool(stats.get("success", False)) and not acceptable_stop(stats)
 
 
 class Result:

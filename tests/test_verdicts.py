@@ -510,3 +510,49 @@ def test_an_interrupt_in_the_import_machinery_is_deferred():
         interrupts._cancel_redelivery()
         interrupts._state.clear()
         interrupts._state.update(saved)
+
+
+def test_an_acceptable_stop_is_not_convergence():
+    # known answers: CasADi reports IPOPT's acceptable stop as success
+    from cpppms_ocp.results import acceptable_stop, converged
+
+    assert converged({"success": True, "return_status": "Solve_Succeeded"})
+    stop = {"success": True, "return_status": "Solved_To_Acceptable_Level"}
+    assert acceptable_stop(stop) and not converged(stop)
+    assert not converged({"success": False, "return_status": "Maximum_Iterations_Exceeded"})
+    assert not converged({})
+
+
+def test_an_allocation_nlp_stopped_at_ipopts_acceptable_level_is_not_optimal():
+    # IPOPT made to stop at its acceptable level (tol out of reach, one acceptable
+    # iterate enough): a solver failure saying so, not an optimum; strict raises
+    opts = {"acceptable_iter": 1, "acceptable_tol": 1e3, "tol": 1e-30}
+    alloc = Allocator(MODEL, "nlp", ipopt_options=opts)
+    res = alloc.solve(HOME, np.zeros(4), G, strict=False)
+    assert res.status is Status.SOLVER_FAILED
+    assert "Solved_To_Acceptable_Level" in res.message and "not converged" in res.message
+    with pytest.raises(Exception, match="Solved_To_Acceptable_Level"):
+        alloc.solve(HOME, np.zeros(4), G, strict=True)
+    # without it the same demand is solved to tol
+    assert Allocator(MODEL, "nlp").solve(HOME, np.zeros(4), G).status is Status.OPTIMAL
+
+
+def test_the_nmpc_ipopt_mode_does_not_call_an_acceptable_stop_optimal():
+    # the sample's IPOPT replaced by one that reports its acceptable stop
+    ctrl = NMPCController(MODEL, mode="ipopt", horizon=4, inner="none", compile=False)
+    solver, ocp = ctrl.solver, ctrl.ocp
+
+    class Acceptable:
+        def __call__(self, **kw):
+            return {"x": ca.DM(kw["x0"]), "lam_g": ca.DM.zeros(len(ocp.lbg)),
+                    "lam_x": ca.DM.zeros(ocp.nw)}  # fmt: skip
+
+        def stats(self):
+            return {"success": True, "return_status": "Solved_To_Acceptable_Level",
+                    "iter_count": 7}  # fmt: skip
+
+    solver._nlp = Acceptable()
+    out = solver.solve(np.zeros(ocp.nw), np.zeros(1), ocp.lbw, ocp.ubw)
+    assert out.status is Status.SOLVER_FAILED and out.iterations == 7
+    assert out.message.startswith("Solved_To_Acceptable_Level: IPOPT's looser acceptable")
+    assert "not converged to nlp_tol = 1e-06" in out.message

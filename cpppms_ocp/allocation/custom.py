@@ -47,6 +47,7 @@ from ..compiled import quiet_stdout
 from ..errors import ModelInputError, OptionError
 from ..model import CpppmsModel
 from ..options import check_number, checked_keywords
+from ..results import converged
 from .base import AllocationBackend, Attempt
 from .kernels import check_vector, iterations_of
 from .problem import RECOVERY, AllocationProblem
@@ -354,6 +355,7 @@ class CustomBackend(AllocationBackend):
                     "tol": 1e-10,
                     "constr_viol_tol": 1e-10,
                     "bound_relax_factor": 0.0,
+                    "acceptable_iter": 0,  # converged to tol, or not (no looser stop)
                     **opts.get("ipopt", {}),
                 }
             self._solver = ca.nlpsol(fname, plugin, {"x": x, "p": par, "f": f, "g": g}, opts)
@@ -404,7 +406,7 @@ class CustomBackend(AllocationBackend):
         stats = self._solver.stats()
         xs = np.array(sol["x"].full()).ravel()
         y = xs[: self._n_y]
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(xs)))
+        ok = converged(stats) and bool(np.all(np.isfinite(xs)))
         violation, violated = self._violation(xs, np.array(sol["g"].full()).ravel())
         if ok:
             self._warm = {"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}

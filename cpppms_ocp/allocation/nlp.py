@@ -8,6 +8,7 @@ import numpy as np
 
 from .. import interrupts
 from ..compiled import BufferedFunction
+from ..results import acceptable_stop, converged
 from .base import AllocationBackend, Attempt
 from .problem import RECOVERY
 
@@ -55,6 +56,8 @@ class NLPBackend(AllocationBackend):
             "mu_strategy": "adaptive",
             "bound_relax_factor": 0.0,
             "constr_viol_tol": 1e-10,
+            # no stop at IPOPT's looser "acceptable" tolerance: converged to tol or not
+            "acceptable_iter": 0,
             **(options.ipopt_options or {}),
         }
         nlp_opts = {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
@@ -97,10 +100,14 @@ class NLPBackend(AllocationBackend):
         stats = self._nlp.stats()
         out, y = self._unpack(sol, par)
         iters = int(stats.get("iter_count", 0))
-        if stats.get("success", False):
+        if converged(stats):
             self._warm = {"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
             return Attempt(out, y, iters, True, "")
         self._warm = None
+        if acceptable_stop(stats):  # feasible but not converged: no least-violation solve
+            detail = (f"ipopt: {stats.get('return_status', '')}, its looser acceptable "
+                      f"tolerance, not converged to tol = {self.options.ipopt_tol:g}")  # fmt: skip
+            return Attempt(out, y, iters, False, detail)
         sol = interrupts.call(
             self._nlp_lv,
             p=par,
@@ -112,6 +119,6 @@ class NLPBackend(AllocationBackend):
         )
         stats_lv = self._nlp_lv.stats()
         out, y = self._unpack(sol, par)
-        lv_ok = bool(stats_lv.get("success", False))
+        lv_ok = converged(stats_lv)
         detail = "infeasible" if lv_ok else f"ipopt: {stats.get('return_status', '')}"
         return Attempt(out, y, iters + int(stats_lv.get("iter_count", 0)), lv_ok, detail)

@@ -35,7 +35,7 @@ from ..errors import OptionError
 from ..model import CpppmsModel
 from ..options import check_number, checked_keywords
 from ..references import Reference
-from ..results import Result, Status
+from ..results import Result, Status, converged
 from .allocator import Allocator
 
 __all__ = ["TrajectoryAllocation", "allocate_trajectory"]
@@ -208,7 +208,13 @@ def allocate_trajectory(
         "ipopt",
         {"x": x, "f": f, "g": ca.vertcat(*g)},
         {
-            "ipopt": {"print_level": 0, "sb": "yes", "max_iter": int(max_iter), "tol": 1e-8},
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "max_iter": int(max_iter),
+                "tol": 1e-8,
+                "acceptable_iter": 0,
+            },
             "print_time": False,
             "error_on_fail": False,
         },
@@ -231,11 +237,11 @@ def allocate_trajectory(
             for q, T, P, w in zip(qs, tensions, pressure, ws)
         ]
     )
-    converged = bool(stats.get("success", False)) and bool(np.all(np.isfinite(xs)))
+    solved = converged(stats) and bool(np.all(np.isfinite(xs)))
     worst = int(np.argmax(residual))
-    if converged and residual[worst] <= tol:
+    if solved and residual[worst] <= tol:
         status, message = Status.OPTIMAL, "optimal: every sample balanced"
-    elif converged:
+    elif solved:
         status = Status.INFEASIBLE
         message = (
             f"infeasible: {int(np.sum(residual > tol))} of {n} samples cannot be balanced "

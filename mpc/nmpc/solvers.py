@@ -29,7 +29,7 @@ from cpppms_ocp import interrupts
 from cpppms_ocp.codegen import HPIPM_STATUS
 from cpppms_ocp.compiled import compile_function, quiet_stdout
 from cpppms_ocp.qplibs import casadi_blasfeo
-from cpppms_ocp.results import Status
+from cpppms_ocp.results import Status, acceptable_stop, converged
 
 from .native import NativeRTI
 from .ocp import NMPCOcp
@@ -242,6 +242,7 @@ class IpoptSolver(SampleSolver):
 
     def __init__(self, ocp: NMPCOcp, options: NMPCOptions):
         self.ocp = ocp
+        self._tol = options.nlp_tol
         ipopt = {
             "print_level": 0,
             "sb": "yes",
@@ -257,6 +258,7 @@ class IpoptSolver(SampleSolver):
             "mu_init": 1e-4,
             "warm_start_bound_push": 1e-6,
             "warm_start_mult_bound_push": 1e-6,
+            "acceptable_iter": 0,  # converged to nlp_tol, or not (no looser stop)
         }
         self._nlp = ca.nlpsol(
             "nmpc_nlp",
@@ -279,8 +281,13 @@ class IpoptSolver(SampleSolver):
         st = self._nlp.stats()
         self._lam = (sol["lam_g"], sol["lam_x"])
         message = str(st.get("return_status", ""))
-        if st.get("success", False):
+        if converged(st):
             status = Status.OPTIMAL
+        elif acceptable_stop(st):
+            status = Status.SOLVER_FAILED
+            message += (
+                f": IPOPT's looser acceptable tolerance, not converged to nlp_tol = {self._tol:g}"
+            )
         elif message == "Maximum_Iterations_Exceeded":
             status = Status.ITERATION_LIMIT
         else:

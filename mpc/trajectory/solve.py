@@ -31,7 +31,7 @@ from cpppms_ocp.io import atomic_savez, atomic_write_json, json_default
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.qplibs import casadi_blasfeo
 from cpppms_ocp.references import Reference, plan_files, plan_reference
-from cpppms_ocp.results import Result, Status, save_folder
+from cpppms_ocp.results import Result, Status, acceptable_stop, converged, save_folder
 
 from .ocp import TrajectoryOcp
 from .options import TrajectoryOptions
@@ -425,8 +425,8 @@ class TrajectorySolver:
         tensions = np.array(self._tension(z.T).full()).T
         iterations = int(st.get("iter_count", 0) or 0)
         # a solver's "acceptable" stop (a looser tolerance than tol) is not converged
-        acceptable = "acceptable" in str(st.get("return_status", "")).lower()
-        solver_ok = bool(st.get("success", False)) and not acceptable
+        acceptable = acceptable_stop(st)
+        solver_ok = converged(st)
         finite = bool(np.all(np.isfinite(w)))
         violation, where = self._worst_violation(w, g)
         check = self._check(z, u, T) if finite else {}
