@@ -1103,7 +1103,7 @@ def _add_plan(sub) -> None:
     p.add_argument("--objective", choices=PLAN_OBJECTIVES, help="default time")
     p.add_argument("--duration", type=POSITIVE, help="fixed duration (s; needed by effort, jerk)")
     p.add_argument("--intervals", type=COUNT, help="shooting intervals (default 50)")
-    p.add_argument("--solver", choices=PLAN_SOLVERS, help="default fatrop")
+    p.add_argument("--solver", choices=PLAN_SOLVERS, help="default ipopt")
     p.add_argument("--integrator", choices=PLAN_INTEGRATORS, help="default collocation")
     p.add_argument(
         "--tension-margin", dest="tension_margin", type=NONNEGATIVE,

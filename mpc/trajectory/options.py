@@ -70,9 +70,11 @@ class TrajectoryOptions:
         >= 0. The default 1e-2 lengthens the home-to-edge motion of
         docs/trajectory.md by 0.04 % against 1e-4 (N = 50), at which the optimum
         lies in a flat valley where neither IPOPT nor fatrop converges at N = 100.
-    solver : {"fatrop", "ipopt"}
+    solver : {"ipopt", "fatrop"}
         The NLP solver on the same transcription (fatrop with its OCP structure
-        detected).
+        detected). IPOPT by default, the more robust of the two here: at N = 200 it
+        converges where fatrop stops at its iteration limit; where both converge
+        fatrop is about 1.5-2x faster (docs/trajectory.md).
     tol : float
         The solver's tolerance, > 0.
     max_iter : int
@@ -103,7 +105,7 @@ class TrajectoryOptions:
     w_effort: float = option(1e-3, ge=0.0)
     w_jerk: float = option(1e-8, ge=0.0)
     w_regularization: float = option(1e-2, ge=0.0)
-    solver: str = option("fatrop", kind="choice", choices=SOLVERS)
+    solver: str = option("ipopt", kind="choice", choices=SOLVERS)
     tol: float = option(1e-10, gt=0.0)
     max_iter: int = option(1000, kind="int", ge=1)
     compile: bool | None = option(None, kind="bool", none_ok=True)
