@@ -17,7 +17,15 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Layout", "Result", "RunRecord", "Status", "acceptable_stop", "converged"]
+__all__ = [
+    "Layout",
+    "Result",
+    "RunRecord",
+    "Status",
+    "acceptable_reason",
+    "acceptable_stop",
+    "converged",
+]
 
 
 class Status(str, enum.Enum):
@@ -68,6 +76,32 @@ def acceptable_stop(stats: dict) -> bool:
     bool
     """
     return "acceptable" in str(stats.get("return_status", "")).lower()
+
+
+def acceptable_reason(stats: dict, solver: str, tol: float, tol_name: str = "tol") -> str:
+    """The message of an acceptable stop (:func:`acceptable_stop`), one wording for
+    every solver family.
+
+    Parameters
+    ----------
+    stats : dict
+        The solver's ``stats()``.
+    solver : str
+        The solver's name as the message shows it.
+    tol : float
+        The tolerance it was not converged to.
+    tol_name : str
+        That tolerance's option name.
+
+    Returns
+    -------
+    str
+        ``"<return status>: <solver>'s looser acceptable tolerance, not converged to
+        <tol_name> = <tol>"``.
+    """
+    status = stats.get("return_status", "")
+    why = f"{solver}'s looser acceptable tolerance"
+    return f"{status}: {why}, not converged to {tol_name} = {tol:g}"
 
 
 def converged(stats: dict) -> bool:

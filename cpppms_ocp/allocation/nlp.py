@@ -8,7 +8,7 @@ import numpy as np
 
 from .. import interrupts
 from ..compiled import BufferedFunction
-from ..results import acceptable_stop, converged
+from ..results import acceptable_reason, acceptable_stop, converged
 from .base import AllocationBackend, Attempt
 from .problem import RECOVERY
 
@@ -105,8 +105,7 @@ class NLPBackend(AllocationBackend):
             return Attempt(out, y, iters, True, "")
         self._warm = None
         if acceptable_stop(stats):  # feasible but not converged: no least-violation solve
-            detail = (f"ipopt: {stats.get('return_status', '')}, its looser acceptable "
-                      f"tolerance, not converged to tol = {self.options.ipopt_tol:g}")  # fmt: skip
+            detail = "ipopt: " + acceptable_reason(stats, "IPOPT", self.options.ipopt_tol)
             return Attempt(out, y, iters, False, detail)
         sol = interrupts.call(
             self._nlp_lv,

@@ -29,7 +29,7 @@ from cpppms_ocp import interrupts
 from cpppms_ocp.codegen import HPIPM_STATUS
 from cpppms_ocp.compiled import compile_function, quiet_stdout
 from cpppms_ocp.qplibs import casadi_blasfeo
-from cpppms_ocp.results import Status, acceptable_stop, converged
+from cpppms_ocp.results import Status, acceptable_reason, acceptable_stop, converged
 
 from .native import NativeRTI
 from .ocp import NMPCOcp
@@ -285,9 +285,7 @@ class IpoptSolver(SampleSolver):
             status = Status.OPTIMAL
         elif acceptable_stop(st):
             status = Status.SOLVER_FAILED
-            message += (
-                f": IPOPT's looser acceptable tolerance, not converged to nlp_tol = {self._tol:g}"
-            )
+            message = acceptable_reason(st, "IPOPT", self._tol, "nlp_tol")
         elif message == "Maximum_Iterations_Exceeded":
             status = Status.ITERATION_LIMIT
         else:

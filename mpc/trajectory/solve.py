@@ -31,7 +31,14 @@ from cpppms_ocp.io import atomic_savez, atomic_write_json, json_default
 from cpppms_ocp.options import checked_keywords
 from cpppms_ocp.qplibs import casadi_blasfeo
 from cpppms_ocp.references import Reference, plan_files, plan_reference
-from cpppms_ocp.results import Result, Status, acceptable_stop, converged, save_folder
+from cpppms_ocp.results import (
+    Result,
+    Status,
+    acceptable_reason,
+    acceptable_stop,
+    converged,
+    save_folder,
+)
 
 from .ocp import TrajectoryOcp
 from .options import TrajectoryOptions
@@ -446,9 +453,7 @@ class TrajectorySolver:
                 status = Status.ITERATION_LIMIT
             elif acceptable:
                 status = Status.SOLVER_FAILED
-                reason = (f"{reason}: stopped at the solver's looser acceptable tolerance "
-                          f"after {iterations} iterations, not converged to tol = "
-                          f"{self.ocp.options.tol:g}")  # fmt: skip
+                reason = acceptable_reason(st, self.solver_name, self.ocp.options.tol)
             else:
                 status = Status.INFEASIBLE
             message = f"{self.solver_name}: {reason}; {where}" if where else reason
