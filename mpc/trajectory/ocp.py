@@ -360,9 +360,10 @@ class TrajectoryOcp:
         fns["traj_terminal_jac"] = ca.Function(
             "traj_terminal_jac", [zt, pt], [ca.jacobian(end, zt)], ["x", "p"], ["J"]
         )
+        H_end, grad_end = ca.hessian(lag, zt)
         fns["traj_terminal_hess"] = ca.Function(
-            "traj_terminal_hess", [zt, pt, lt], [ca.triu(ca.hessian(lag, zt)[0])],
-            ["x", "p", "lam"], ["H"],
+            "traj_terminal_hess", [zt, pt, lt], [ca.triu(H_end), grad_end],
+            ["x", "p", "lam"], ["H", "grad"],
         )  # fmt: skip
         fns["traj_terminal_lag_p"] = ca.Function(
             "traj_terminal_lag_p", [zt, pt, lt], [ca.gradient(lag, pt)], ["x", "p", "lam"],
@@ -429,7 +430,7 @@ class TrajectoryOcp:
         fs = self.stage_functions(compiled)
         w, par = ca.MX.sym("w", self.nw), ca.MX.sym("p", self.n_par)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(self.lbg))
-        f, grad, g, J, H, _ = self._assembled(fs, w, par, lam_f, lam_g)
+        f, grad, g, J, H, _, _ = self._assembled(fs, w, par, lam_f, lam_g)
         grad_f = ca.Function("traj_grad_f", [w, par], [f, grad], ["x", "p"], ["f", "grad_f_x"])
         jac_g = ca.Function("traj_jac_g", [w, par], [g, J], ["x", "p"], ["g", "jac_g_x"])
         hess_lag = ca.Function(
@@ -454,9 +455,11 @@ class TrajectoryOcp:
         Jm = fs["traj_stage_jac"].map(N - 1)(X1, U1, P1, taus)
         c0, g0 = fs["traj_stage0_grad"](xs[0], us[0], par, tau0)
         cm, gm = fs["traj_stage_grad"].map(N - 1)(X1, U1, P1, taus)
-        H0 = fs["traj_stage0_hess"](xs[0], us[0], par, tau0, lam_f, lam[0][:nx], lam[0][nx:])
-        Hm = fs["traj_stage_hess"].map(N - 1)(X1, U1, P1, taus, lam_f, L[:nx, :], L[nx:, :])
-        Ht = fs["traj_terminal_hess"](xs[N], par, lam[N])
+        H0, gl0 = fs["traj_stage0_hess"](xs[0], us[0], par, tau0, lam_f, lam[0][:nx],
+                                         lam[0][nx:])  # fmt: skip
+        Hm, glm = fs["traj_stage_hess"].map(N - 1)(X1, U1, P1, taus, lam_f, L[:nx, :],
+                                                  L[nx:, :])  # fmt: skip
+        Ht, glt = fs["traj_terminal_hess"](xs[N], par, lam[N])
         lp0 = fs["traj_stage0_lag_p"](xs[0], us[0], par, tau0, lam_f, lam[0][:nx], lam[0][nx:])
         lpm = fs["traj_stage_lag_p"].map(N - 1)(X1, U1, P1, taus, lam_f, L[:nx, :], L[nx:, :])
         lpt = fs["traj_terminal_lag_p"](xs[N], par, lam[N])
@@ -484,7 +487,12 @@ class TrajectoryOcp:
         f = c0 + ca.sum2(cm)
         gradient = ca.vertcat(g0, ca.vec(gm), ca.MX.zeros(nx))
         grad_p = lp0 + ca.sum2(lpm) + lpt
-        return f, gradient, g, ca.vertcat(*blocks), ca.diagcat(*hblocks), grad_p
+        # the Lagrangian's gradient in w: the stages' (their rows, the gaps' -x_next),
+        # the gaps' +x_{k+1} and the last node's rows; no Jacobian needed
+        gap_lam = ca.vertcat(*[ca.vertcat(ca.MX.zeros(nstage - nx), lam[k][:nx])
+                               for k in range(N)])  # fmt: skip
+        grad_lag = ca.vertcat(ca.MX.zeros(nx), gap_lam) + ca.vertcat(gl0, ca.vec(glm), glt)
+        return f, gradient, g, ca.vertcat(*blocks), ca.diagcat(*hblocks), grad_p, grad_lag
 
     def nlp_functions(self, compiled: bool = False) -> list[ca.Function]:
         """The NLP and its exact derivatives in the form ``casadi.nlpsol(name, solver,
@@ -505,9 +513,8 @@ class TrajectoryOcp:
         fs = self.stage_functions(compiled)
         w, par = ca.MX.sym("x", self.nw), ca.MX.sym("p", self.n_par)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(self.lbg))
-        f, grad, g, J, H, grad_p = self._assembled(fs, w, par, lam_f, lam_g)
+        f, grad, g, J, H, grad_p, grad_x = self._assembled(fs, w, par, lam_f, lam_g)
         H = ca.triu2symm(H)
-        grad_x = lam_f * grad + ca.mtimes(J.T, lam_g)
         fns = [
             ca.Function("nlp", [w, par], [f, g], ["x", "p"], ["f", "g"]),
             ca.Function("nlp_f", [w, par], [f], ["x", "p"], ["f"]),
@@ -623,9 +630,10 @@ def _stage_derivatives(stage: ca.Function, name: str) -> tuple[ca.Function, ...]
         ["x", "u", "p", "tau"], ["cost", "grad"],
     )  # fmt: skip
     lam_in = ["x", "u", "p", "tau", "sigma", "lam_gap", "lam_rows"]
+    H, grad_lag = ca.hessian(lag, v)  # the gradient comes with the Hessian's sweep
     hess = ca.Function(
-        f"{name}_hess", [x, u, p, tau, sigma, lam_gap, lam_rows], [ca.triu(ca.hessian(lag, v)[0])],
-        lam_in, ["H"],
+        f"{name}_hess", [x, u, p, tau, sigma, lam_gap, lam_rows], [ca.triu(H), grad_lag],
+        lam_in, ["H", "grad"],
     )  # fmt: skip
     lag_p = ca.Function(
         f"{name}_lag_p", [x, u, p, tau, sigma, lam_gap, lam_rows], [ca.gradient(lag, p)], lam_in,

@@ -276,9 +276,16 @@ class TrajectorySolver:
         #: which BLASFEO fatrop runs on (:func:`cpppms_ocp.qplibs.casadi_blasfeo`)
         self.blasfeo: str | None = None
         if o.solver == "ipopt":
-            nlp = ocp.nlp()
             opts.update(ocp.derivatives(compiled=compiled))
-            opts["expand"] = True  # the objective and the rows as SX (cheap to evaluate)
+            if compiled:  # the objective and the rows through the compiled stages
+                nlp = ocp.nlp(ocp.stage_functions(compiled=True))
+                # IPOPT's own f, g and multipliers at the end, not the Lagrangian's
+                # gradient from CasADi's AD (which compiled functions do not have)
+                opts.update({"no_nlp_grad": True, "calc_lam_p": False, "calc_lam_x": False,
+                             "calc_f": False, "calc_g": False})  # fmt: skip
+            else:  # as SX, expanded (interpreted)
+                nlp = ocp.nlp()
+                opts["expand"] = True
             # acceptable_iter 0: no stop at IPOPT's looser "acceptable" tolerance; a
             # solve ends converged to tol or at max_iter
             opts["ipopt"] = {
