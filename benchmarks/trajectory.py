@@ -10,8 +10,10 @@
    (default N = 50, 100, 200; both at tolerance 1e-9, at most ``--max-iter`` 150
    iterations): wall time of the solve, iterations, status, objective; the ratio
    fatrop / IPOPT and the objectives' relative difference; the time each spent
-   evaluating the NLP's functions (the rest is its own linear algebra and
-   bookkeeping). Both get the same
+   evaluating the NLP's functions and, per iteration, that time and the rest (its
+   own linear algebra and bookkeeping); the ratio of the solvers' own times per
+   iteration bounds fatrop's speed-up if evaluating cost nothing and it took IPOPT's
+   iterations. Both get the same
    stage-wise exact derivatives, compiled once for every N: IPOPT through its
    derivative options, fatrop (whose plugin takes none) from a library holding the
    NLP and its derivatives (:meth:`TrajectoryOcp.nlp_library`, what
@@ -90,7 +92,7 @@ def track(model, plan, folder):
 def solver_table(model, target, sizes, max_iter):
     from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver
 
-    rows, ratio, ratio_same = [], {}, {}
+    rows, ratio, ratio_same, own_ratio = [], {}, {}, {}
     for N in sizes:
         res = {}
         for solver in ("ipopt", "fatrop"):
@@ -111,16 +113,25 @@ def solver_table(model, target, sizes, max_iter):
         # objectives equal to 1e-6 (else nan; the table says why)
         same = ri.status.ok and rf.status.ok and rel <= 1e-6
         ratio_same[N] = ratio[N] if same else math.nan
+        # per iteration: the time evaluating the NLP's functions and the rest (the
+        # solver's own linear algebra and bookkeeping), in ms
+        per_it = {k: (1e3 * res[k][2] / max(res[k][0].iterations, 1),
+                      1e3 * (res[k][0].solve_time - res[k][2]) / max(res[k][0].iterations, 1))
+                  for k in res}  # fmt: skip
+        own_ratio[N] = per_it["ipopt"][1] / per_it["fatrop"][1]
         rows.append([
             N, f"{ri.solve_time:.2f}", ri.iterations, f"{rf.solve_time:.2f}", rf.iterations,
             f"{ratio[N]:.2f}", f"{ri.objective:.8f}", f"{rel:.1e}",
             f"{ri.status.value}/{rf.status.value}",
             f"{res['ipopt'][2]:.2f}/{res['fatrop'][2]:.2f}",
+            f"{per_it['ipopt'][0]:.1f}/{per_it['fatrop'][0]:.1f}",
+            f"{per_it['ipopt'][1]:.1f}/{per_it['fatrop'][1]:.1f}",
             f"{res['ipopt'][1]:.0f}/{res['fatrop'][1]:.0f}",
         ])  # fmt: skip
     header = ["N", "IPOPT s", "it", "fatrop s", "it", "fatrop/IPOPT", "objective (s)",
-              "rel. diff", "status", "evals s (I/F)", "build s (I/F)"]  # fmt: skip
-    return markdown_table(header, rows), ratio_same
+              "rel. diff", "status", "evals s (I/F)", "evals ms/it (I/F)", "own ms/it (I/F)",
+              "build s (I/F)"]  # fmt: skip
+    return markdown_table(header, rows), ratio_same, own_ratio
 
 
 def converged_nmpc(model, samples):
@@ -213,7 +224,7 @@ def main(argv=None) -> int:
         f"pressure {tr['P'][0] / 1e3:.1f}-{tr['P'][1] / 1e3:.1f} kPa "
         f"(bounds {p.P_min / 1e3:g}-{p.P_max / 1e3:g})"
     )
-    t_solvers, ratio = solver_table(model, target, sizes, args.max_iter)
+    t_solvers, ratio, own_ratio = solver_table(model, target, sizes, args.max_iter)
     t_nmpc, sqp_ms, ipopt_ms = converged_nmpc(model, args.samples)
     key = 100 if 100 in ratio else sizes[0]
     from cpppms_ocp.qplibs import casadi_blasfeo
@@ -229,6 +240,10 @@ def main(argv=None) -> int:
         "",
         "IPOPT and fatrop on the same minimum-time OCP:",
         t_solvers,
+        "",
+        "IPOPT's own time per iteration over fatrop's (what fatrop's speed-up would be with "
+        "free function evaluations and IPOPT's iteration count): "
+        + ", ".join(f"N = {n}: {v:.2f}" for n, v in own_ratio.items()),
         "",
         f"NMPC N = 20 on the circle, {args.samples} samples (same states for every mode):",
         t_nmpc,
