@@ -327,8 +327,8 @@ class TrajectoryOcp:
         built once in SX: ``traj_stage0``, ``traj_stage``, ``traj_terminal`` and, for
         each, the Jacobian of its rows ``[x_next; rows]`` in ``(x, u)``
         (``..._jac``), its cost and gradient (``..._grad``), the upper triangle of the
-        Hessian of its Lagrangian (``..._hess``) and the Lagrangian's gradient in the
-        parameters (``..._lag_p``).
+        Hessian of its Lagrangian with that Lagrangian's gradient (``..._hess``) and
+        the Lagrangian's gradient in the parameters (``..._lag_p``).
 
         Parameters
         ----------
@@ -611,8 +611,8 @@ class TrajectoryOcp:
 def _stage_derivatives(stage: ca.Function, name: str) -> tuple[ca.Function, ...]:
     """The Jacobian of a stage's rows ``[x_next; rows]`` in ``(x, u)``, its cost and
     gradient, the upper triangle of the Hessian of its Lagrangian
-    ``sigma cost - lam_gap' x_next + lam_rows' rows`` and that Lagrangian's gradient in
-    the parameters (SX, built once)."""
+    ``sigma cost - lam_gap' x_next + lam_rows' rows`` with its gradient in ``(x, u)``,
+    and that Lagrangian's gradient in the parameters (SX, built once)."""
     x, u, p, tau = (
         ca.SX.sym(n, stage.sparsity_in(i)) for i, n in enumerate(["x", "u", "p", "tau"])
     )
