@@ -24,6 +24,7 @@ from mpc.trajectory import (
     TrajectorySolver,
     load_plan,
 )
+from mpc.trajectory.solve import solver_iterations
 
 MODEL = CpppmsModel()
 HOME = MODEL.home
@@ -419,3 +420,30 @@ def test_scaled_rows_read_back_in_their_units():
     viol, where = Solver._worst_violation(SimpleNamespace(ocp=ocp), w_ok, g_bad)
     assert viol == pytest.approx(231.0 - ocp.f_hi)
     assert where == f"cable 3 would need 231.0 N > f_max - margin {ocp.f_hi:.1f} N (node 2)"
+
+
+def test_fatrops_restoration_iterations_count_toward_its_limit(small_plan):
+    # fatrop's C interface reports failure only, and its iteration count leaves out
+    # a restoration phase's iterations; one Hessian per iteration of either phase
+    # counts them (the N = 100 case of docs/trajectory.md, in numbers)
+    _, res = small_plan
+    opts = TrajectoryOptions(intervals=10, solver="fatrop", compile=False, max_iter=150)
+    fat = TrajectorySolver(TrajectoryOcp(MODEL, opts))
+    nlp = fat.ocp.nlp()
+    g_of = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+    g = np.array(g_of(res.w, fat.ocp.parameters(HOME, TARGET)).full()).ravel()
+    stats = {"success": False, "return_status": 1, "iter_count": 54, "n_call_nlp_hess_l": 151}
+    stopped = fat._result(HOME, TARGET, res.w, g, res.objective, stats, 1.0)
+    assert stopped.status is Status.ITERATION_LIMIT, stopped.message
+    assert stopped.iterations == 151
+    assert (
+        "max_iter = 150" in stopped.message and "97 of them in its restoration" in stopped.message
+    )
+    # a failed stop on a point that keeps every bound is a failure, not infeasibility
+    early = dict(stats, iter_count=20, n_call_nlp_hess_l=20)
+    failed = fat._result(HOME, TARGET, res.w, g, res.objective, early, 1.0)
+    assert failed.status is Status.SOLVER_FAILED, failed.message
+    assert "not converged after 20 iterations" in failed.message and "within 1e-5" in failed.message
+    # IPOPT's count has its restoration iterations: taken as it is
+    assert solver_iterations({"iter_count": 7, "n_call_nlp_hess_l": 9}, "ipopt") == (7, 0)
+    assert solver_iterations({"iter_count": 7, "n_call_nlp_hess_l": 9}, "fatrop") == (9, 2)

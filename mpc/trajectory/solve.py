@@ -209,6 +209,37 @@ class PlanResult(Result):
 _ARRAYS = ("t", "q", "dq", "ddq", "pressure", "theta", "tensions", "v", "U", "w")
 
 
+def solver_iterations(stats: dict, solver: str) -> tuple[int, int]:
+    """A solve's iterations, restoration included, and how many were restoration's.
+
+    IPOPT's ``iter_count`` counts its restoration phase's iterations. fatrop's (its C
+    interface's ``iterations_count``) does not: after a restoration phase it is the
+    count at which the phase started, and the limit ``max_iter`` is reached on the
+    iterations of both. fatrop evaluates the Hessian of the Lagrangian once per
+    iteration of either phase, so its total is CasADi's ``n_call_nlp_hess_l`` when
+    that is larger (a solve of the home to edge motion at N = 100: ``iter_count``
+    54, 151 Hessians, stopped at ``max_iter`` 150).
+
+    Parameters
+    ----------
+    stats : dict
+        The solver's ``stats()``.
+    solver : str
+        ``"ipopt"`` or ``"fatrop"``.
+
+    Returns
+    -------
+    (int, int)
+        Total iterations, and fatrop's restoration iterations beyond ``iter_count``
+        (0 for IPOPT, whose count has them).
+    """
+    counted = int(stats.get("iter_count", 0) or 0)
+    if solver != "fatrop":
+        return counted, 0
+    total = max(counted, int(stats.get("n_call_nlp_hess_l", 0) or 0))
+    return total, total - counted
+
+
 def load_plan(path) -> PlanResult:
     """A plan saved by :meth:`PlanResult.save`.
 
@@ -437,7 +468,7 @@ class TrajectorySolver:
         t = np.linspace(0.0, T, N + 1)
         ddq = np.array(self._accel(z.T).full()).T
         tensions = np.array(self._tension(z.T).full()).T
-        iterations = int(st.get("iter_count", 0) or 0)
+        iterations, resto = solver_iterations(st, self.solver_name)
         # a solver's "acceptable" stop (a looser tolerance than tol) is not converged
         acceptable = acceptable_stop(st)
         solver_ok = converged(st)
@@ -452,17 +483,25 @@ class TrajectorySolver:
         if not finite:
             status, message = Status.SOLVER_FAILED, "the solver returned non-finite values"
         elif not solver_ok:
+            max_iter = self.ocp.options.max_iter
             reason = str(st.get("return_status", "failed"))
-            if reason.lstrip("-").isdigit():  # fatrop reports a bare return code
-                reason = f"return code {reason} after {iterations} iterations"
-            limit = iterations >= self.ocp.options.max_iter
+            if reason.lstrip("-").isdigit():  # fatrop's C interface reports failure only
+                reason = f"not converged after {iterations} iterations"
+            if resto:
+                reason += f", {resto} of them in its restoration phase"
+            limit = iterations >= max_iter
             if limit or "Maximum" in reason or "max_iter" in reason.lower():
                 status = Status.ITERATION_LIMIT
+                reason = f"stopped at max_iter = {max_iter} ({reason})"
             elif acceptable:
                 status = Status.SOLVER_FAILED
                 reason = acceptable_reason(st, self.solver_name, self.ocp.options.tol)
-            else:
+            elif violation > 1e-5:
                 status = Status.INFEASIBLE
+            else:  # a stop on a point that keeps every bound: a failure, not infeasibility
+                status = Status.SOLVER_FAILED
+                where = where or "every row and bound holds"
+                where = f"{where} (largest violation {violation:.2g}, within 1e-5)"
             message = f"{self.solver_name}: {reason}; {where}" if where else reason
         elif violation > 1e-5:
             status, message = Status.INFEASIBLE, f"constraint not met: {where}"
