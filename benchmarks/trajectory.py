@@ -13,7 +13,8 @@
    evaluating the NLP's functions and, per iteration, that time and the rest (its
    own linear algebra and bookkeeping); the ratio of the solvers' own times per
    iteration bounds fatrop's speed-up if evaluating cost nothing and it took IPOPT's
-   iterations. Both get the same
+   iterations. The largest N is then solved again by each solver from IPOPT's plan
+   on the size before it, interpolated (mesh refinement). Both get the same
    stage-wise exact derivatives, compiled once for every N: IPOPT through its
    derivative options, fatrop (whose plugin takes none) from a library holding the
    NLP and its derivatives (:meth:`TrajectoryOcp.nlp_library`, what
@@ -92,7 +93,7 @@ def track(model, plan, folder):
 def solver_table(model, target, sizes, max_iter):
     from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver
 
-    rows, ratio, ratio_same, own_ratio = [], {}, {}, {}
+    rows, ratio, ratio_same, own_ratio, cold = [], {}, {}, {}, {}
     for N in sizes:
         res = {}
         for solver in ("ipopt", "fatrop"):
@@ -107,6 +108,7 @@ def solver_table(model, target, sizes, max_iter):
             print(f"  N = {N} {solver}: {r.solve_time:.2f} s, {r.iterations} iterations, "
                   f"{r.status.value}", file=sys.stderr, flush=True)  # fmt: skip
         ri, rf = res["ipopt"][0], res["fatrop"][0]
+        cold[N] = res
         rel = abs(rf.objective - ri.objective) / abs(ri.objective)
         ratio[N] = rf.solve_time / ri.solve_time
         # a speed ratio only of two solves of the same optimum: both solved, their
@@ -131,7 +133,34 @@ def solver_table(model, target, sizes, max_iter):
     header = ["N", "IPOPT s", "it", "fatrop s", "it", "fatrop/IPOPT", "objective (s)",
               "rel. diff", "status", "evals s (I/F)", "evals ms/it (I/F)", "own ms/it (I/F)",
               "build s (I/F)"]  # fmt: skip
-    return markdown_table(header, rows), ratio_same, own_ratio
+    refined = _refined(model, target, sizes, max_iter, cold)
+    return markdown_table(header, rows), ratio_same, own_ratio, refined
+
+
+def _refined(model, target, sizes, max_iter, cold):
+    """The largest N again, each solver warm-started from IPOPT's plan on the size
+    before it, interpolated (mesh refinement, TrajectoryOcp.interpolate)."""
+    from mpc.trajectory import TrajectoryOcp, TrajectoryOptions, TrajectorySolver
+
+    if len(sizes) < 2:
+        return ""
+    N0, N = sizes[-2], sizes[-1]
+    coarse, ref = cold[N0]["ipopt"][0], cold[N]["ipopt"][0]
+    rows = []
+    for solver in ("ipopt", "fatrop"):
+        opts = TrajectoryOptions(intervals=N, solver=solver, tol=1e-9, max_iter=max_iter)
+        r = TrajectorySolver(TrajectoryOcp(model, opts)).solve(model.home, target, initial=coarse)
+        c = cold[N][solver][0]
+        rel = abs(r.objective - ref.objective) / abs(ref.objective)
+        print(f"  N = {N} {solver} from N = {N0}: {r.solve_time:.2f} s, {r.iterations} "
+              f"iterations, {r.status.value}", file=sys.stderr, flush=True)  # fmt: skip
+        rows.append([solver, f"{c.solve_time:.2f}", c.iterations, c.status.value,
+                     f"{r.solve_time:.2f}", r.iterations, r.status.value,
+                     f"{rel:.1e}"])  # fmt: skip
+    header = ["solver", "cold s", "it", "status", f"from N = {N0} s", "it", "status",
+              "rel. diff to cold IPOPT"]  # fmt: skip
+    return (f"N = {N} from the minimum-jerk guess (cold) and from IPOPT's N = {N0} plan "
+            f"interpolated (warm):\n" + markdown_table(header, rows))  # fmt: skip
 
 
 def converged_nmpc(model, samples):
@@ -224,7 +253,7 @@ def main(argv=None) -> int:
         f"pressure {tr['P'][0] / 1e3:.1f}-{tr['P'][1] / 1e3:.1f} kPa "
         f"(bounds {p.P_min / 1e3:g}-{p.P_max / 1e3:g})"
     )
-    t_solvers, ratio, own_ratio = solver_table(model, target, sizes, args.max_iter)
+    t_solvers, ratio, own_ratio, t_refined = solver_table(model, target, sizes, args.max_iter)
     t_nmpc, sqp_ms, ipopt_ms = converged_nmpc(model, args.samples)
     key = 100 if 100 in ratio else sizes[0]
     from cpppms_ocp.qplibs import casadi_blasfeo
@@ -244,6 +273,8 @@ def main(argv=None) -> int:
         "IPOPT's own time per iteration over fatrop's (what fatrop's speed-up would be with "
         "free function evaluations and IPOPT's iteration count): "
         + ", ".join(f"N = {n}: {v:.2f}" for n, v in own_ratio.items()),
+        "",
+        t_refined,
         "",
         f"NMPC N = 20 on the circle, {args.samples} samples (same states for every mode):",
         t_nmpc,

@@ -4,6 +4,7 @@ Small problems (few intervals, interpreted derivatives) so the suite stays fast;
 full-size claims are measured by benchmarks/trajectory.py (docs/trajectory.md).
 """
 
+import dataclasses
 import json
 
 import casadi as ca
@@ -420,6 +421,56 @@ def test_scaled_rows_read_back_in_their_units():
     viol, where = Solver._worst_violation(SimpleNamespace(ocp=ocp), w_ok, g_bad)
     assert viol == pytest.approx(231.0 - ocp.f_hi)
     assert where == f"cable 3 would need 231.0 N > f_max - margin {ocp.f_hi:.1f} N (node 2)"
+
+
+def test_interpolating_a_plan_onto_its_own_grid_returns_it(small_plan):
+    # limit case: the collocation polynomial at its own points is its own states
+    solver, res = small_plan
+    np.testing.assert_allclose(solver.ocp.interpolate(res), res.w, rtol=0, atol=1e-12)
+
+
+def test_a_coarse_plan_warm_starts_a_finer_grid(small_plan):
+    solver, res = small_plan
+    fine = TrajectorySolver(
+        TrajectoryOcp(MODEL, TrajectoryOptions(intervals=20, solver="ipopt", compile=False))
+    )
+    w = fine.ocp.interpolate(res)
+    p = fine.ocp.unpack(w)
+    # every second node is a coarse node, the duration is the plan's
+    np.testing.assert_allclose(p["z"][::2], solver.ocp.unpack(res.w)["z"], atol=1e-12)
+    assert p["duration"] == pytest.approx(res.duration, rel=1e-12)
+    u = solver.ocp.unpack(res.w)["u"]  # held: both halves of an interval get its inputs
+    np.testing.assert_array_equal(p["u"][::2], u)
+    np.testing.assert_array_equal(p["u"][1::2], u)
+    cold = fine.solve(HOME, TARGET)
+    warm = fine.solve(HOME, TARGET, initial=res)
+    assert cold.status is Status.OPTIMAL and warm.status is Status.OPTIMAL, warm.message
+    # the same optimum from either start (fewer iterations is not promised: from this
+    # coarse plan IPOPT takes more than from the minimum-jerk guess, see
+    # docs/trajectory.md)
+    assert warm.objective == pytest.approx(cold.objective, rel=1e-6)
+    # the refined optimum: no longer than the coarse one by more than the grids differ
+    assert abs(warm.duration - res.duration) < 0.05 * res.duration
+
+
+def test_interpolation_crosses_integrators_and_rejects_a_bad_plan(small_plan):
+    solver, res = small_plan
+    rk4 = TrajectoryOcp(MODEL, TrajectoryOptions(intervals=5, integrator="rk4", compile=False))
+    w = rk4.interpolate(res)
+    assert w.size == rk4.nw
+    np.testing.assert_allclose(rk4.unpack(w)["z"], solver.ocp.unpack(res.w)["z"][::2], atol=1e-12)
+    # and back: the straight line between the rk4 nodes at the collocation points
+    back = solver.ocp.unpack(solver.ocp.interpolate(
+        dataclasses.replace(res, w=w, options={**res.options, "intervals": 5, "integrator": "rk4"})
+    ))  # fmt: skip
+    np.testing.assert_allclose(back["z"][1], 0.5 * (rk4.unpack(w)["z"][0] + rk4.unpack(w)["z"][1]),
+                               atol=1e-12)  # fmt: skip
+    with pytest.raises(ModelInputError, match="plan's w has 3 values"):
+        solver.ocp.interpolate(dataclasses.replace(res, w=np.zeros(3)))
+    with pytest.raises(ModelInputError, match="not finite"):
+        solver.ocp.interpolate(dataclasses.replace(res, w=np.full(res.w.size, np.nan)))
+    with pytest.raises(ModelInputError, match="name no grid"):
+        solver.ocp.interpolate(dataclasses.replace(res, options={}))
 
 
 def test_fatrops_restoration_iterations_count_toward_its_limit(small_plan):

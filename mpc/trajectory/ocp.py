@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 
 from cpppms_ocp.compiled import compile_function
-from cpppms_ocp.errors import OptionError
+from cpppms_ocp.errors import ModelInputError, OptionError
 from cpppms_ocp.model import CpppmsModel
 from cpppms_ocp.options import checked_keywords
 
@@ -573,6 +573,84 @@ class TrajectoryOcp:
         X = np.hstack([z, T])
         stages = np.hstack([X[:N], u, np.asarray(colloc, float).reshape(N, nz * self.d)])
         return np.r_[stages.ravel(), X[N]]
+
+    def interpolate(self, plan) -> np.ndarray:
+        """``w`` for this OCP from a plan on another grid (a warm start).
+
+        The plan's state trajectory is its own interpolant: in each of its intervals
+        the collocation polynomial through the node and the collocation states (the
+        straight line between the nodes for ``integrator="rk4"``). This OCP's nodes
+        and collocation states are that trajectory at their times ``(k + tau_j) T /
+        N``; its inputs are the plan's, held over the plan's interval that contains
+        the new interval's midpoint, and its duration the plan's. A plan on a coarse
+        grid so warm-starts a finer one (mesh refinement), and one integrator's plan
+        the other's.
+
+        Parameters
+        ----------
+        plan : PlanResult
+            A plan of a trajectory OCP of the same model (solved here or loaded with
+            :func:`~mpc.trajectory.load_plan`); its ``options`` give its grid.
+
+        Returns
+        -------
+        ndarray (nw,)
+
+        Raises
+        ------
+        ModelInputError
+            When the plan's ``w`` does not fit the grid its options name, or is not
+            finite.
+        """
+        opts = getattr(plan, "options", None) or {}
+        try:
+            N0 = int(opts["intervals"])
+            d0 = int(opts["degree"]) if opts["integrator"] == "collocation" else 0
+        except (KeyError, TypeError, ValueError):
+            raise ModelInputError(
+                f"plan's options name no grid (intervals, integrator, degree): got {sorted(opts)}"
+            ) from None
+        w0 = np.asarray(getattr(plan, "w", ()), dtype=float).ravel()
+        nz, nx = self.nz, self.nx
+        nstage0 = nx + 6 + nz * d0
+        if N0 < 1 or w0.size != N0 * nstage0 + nx:
+            raise ModelInputError(
+                f"plan's w has {w0.size} values; its grid (N = {N0}, degree {d0}) "
+                f"needs {max(N0, 0) * nstage0 + nx}"
+            )
+        if not np.all(np.isfinite(w0)):
+            raise ModelInputError("plan's w is not finite: no warm start from it")
+        stages = w0[: N0 * nstage0].reshape(N0, nstage0)
+        z0 = np.vstack([stages[:, :nz], w0[N0 * nstage0 : N0 * nstage0 + nz]])
+        u0 = stages[:, nx : nx + 6]
+        colloc0 = stages[:, nx + 6 :].reshape(N0, d0, nz) if d0 else None
+        tau0 = np.r_[0.0, np.asarray(ca.collocation_points(d0, "legendre"))] if d0 else None
+        duration = float(w0[nz])
+
+        def state(s: float) -> np.ndarray:
+            """The plan's scaled state at normalised time s in [0, 1]."""
+            k = min(int(np.floor(s * N0)), N0 - 1)
+            a = s * N0 - k
+            if not d0:
+                return (1 - a) * z0[k] + a * z0[k + 1]
+            pts = np.vstack([z0[k], colloc0[k]])
+            basis = np.ones(d0 + 1)
+            for j in range(d0 + 1):
+                for r in range(d0 + 1):
+                    if r != j:
+                        basis[j] *= (a - tau0[r]) / (tau0[j] - tau0[r])
+            return basis @ pts
+
+        N = self.N
+        z = np.array([state(k / N) for k in range(N)] + [z0[-1]])
+        mid = np.minimum(((np.arange(N) + 0.5) / N * N0).astype(int), N0 - 1)
+        u = u0[mid]
+        colloc = None
+        if self.d:
+            tau = np.asarray(ca.collocation_points(self.d, "legendre"))
+            colloc = np.array([np.concatenate([state((k + t) / N) for t in tau])
+                               for k in range(N)])  # fmt: skip
+        return self.pack(z, u, duration, colloc)
 
     def guess(self, start, target, duration: float) -> np.ndarray:
         """A first guess: the minimum-jerk step from start to target over ``duration``,

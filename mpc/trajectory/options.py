@@ -72,9 +72,10 @@ class TrajectoryOptions:
         lies in a flat valley where neither IPOPT nor fatrop converges at N = 100.
     solver : {"ipopt", "fatrop"}
         The NLP solver on the same transcription (fatrop with its OCP structure
-        detected). IPOPT by default, the more robust of the two here: at N = 200 it
-        converges where fatrop stops at its iteration limit; where both converge
-        fatrop is about 1.5-2x faster (docs/trajectory.md).
+        detected). IPOPT by default, the more robust of the two here: at N = 200,
+        and at N = 100 in some runs, it converges where fatrop stops at its
+        iteration limit; where both converge fatrop is about 1.5-1.9x faster
+        (docs/trajectory.md).
     tol : float
         The solver's tolerance, > 0.
     max_iter : int

@@ -364,7 +364,10 @@ class TrajectorySolver:
             The fixed duration (s) of an OCP with a fixed end time (default: the
             options' ``duration``); ignored when the duration is free.
         initial : PlanResult or ndarray, optional
-            Warm start: a previous plan (same number of intervals) or a vector ``w``.
+            Warm start: a previous plan or a vector ``w`` of this OCP. A plan on
+            another grid (intervals, integrator or degree) is interpolated onto this
+            one (:meth:`TrajectoryOcp.interpolate`), e.g. a coarse plan as the
+            start of a finer OCP.
 
         Returns
         -------
@@ -383,6 +386,8 @@ class TrajectorySolver:
         par = ocp.parameters(start, target, duration if ocp.fixed_duration else 0.0)
         if initial is None:
             w0 = ocp.guess(start, target, duration if ocp.fixed_duration else 0.3)
+        elif isinstance(initial, PlanResult) and not self._same_grid(initial):
+            w0 = ocp.interpolate(initial)
         else:
             w0 = np.asarray(initial.w if isinstance(initial, PlanResult) else initial, float)
             if w0.size != ocp.nw:
@@ -398,6 +403,11 @@ class TrajectorySolver:
         w = np.array(sol["x"].full()).ravel()
         g = np.array(sol["g"].full()).ravel()
         return self._result(start, target, w, g, float(sol["f"]), st, wall)
+
+    def _same_grid(self, plan: PlanResult) -> bool:
+        o, p = self.ocp.options, plan.options or {}
+        return (p.get("intervals") == o.intervals and p.get("integrator") == o.integrator
+                and (o.integrator != "collocation" or p.get("degree") == o.degree))  # fmt: skip
 
     def stats(self) -> dict:
         """The NLP solver's statistics of the last solve, as CasADi reports them: the
