@@ -627,29 +627,34 @@ class TrajectoryOcp:
         tau0 = np.r_[0.0, np.asarray(ca.collocation_points(d0, "legendre"))] if d0 else None
         duration = float(w0[nz])
 
-        def state(s: float) -> np.ndarray:
-            """The plan's scaled state at normalised time s in [0, 1]."""
-            k = min(int(np.floor(s * N0)), N0 - 1)
-            a = s * N0 - k
+        N = self.N
+
+        def state(k: int, t: float = 0.0) -> np.ndarray:
+            """The plan's scaled state at this grid's time (k + t) T / N. The plan's
+            interval and the place in it come from integer arithmetic, so a node of
+            both grids is the plan's node exactly."""
+            k0, r = divmod(k * N0, N)
+            a = (r + t * N0) / N
+            k0, a = k0 + int(a), a - int(a)
+            if k0 >= N0:  # the last node
+                return z0[N0]
             if not d0:
-                return (1 - a) * z0[k] + a * z0[k + 1]
-            pts = np.vstack([z0[k], colloc0[k]])
+                return (1 - a) * z0[k0] + a * z0[k0 + 1]
+            pts = np.vstack([z0[k0], colloc0[k0]])
             basis = np.ones(d0 + 1)
             for j in range(d0 + 1):
-                for r in range(d0 + 1):
-                    if r != j:
-                        basis[j] *= (a - tau0[r]) / (tau0[j] - tau0[r])
+                for i in range(d0 + 1):
+                    if i != j:
+                        basis[j] *= (a - tau0[i]) / (tau0[j] - tau0[i])
             return basis @ pts
 
-        N = self.N
-        z = np.array([state(k / N) for k in range(N)] + [z0[-1]])
+        z = np.array([state(k) for k in range(N + 1)])
         mid = np.minimum(((np.arange(N) + 0.5) / N * N0).astype(int), N0 - 1)
         u = u0[mid]
         colloc = None
         if self.d:
             tau = np.asarray(ca.collocation_points(self.d, "legendre"))
-            colloc = np.array([np.concatenate([state((k + t) / N) for t in tau])
-                               for k in range(N)])  # fmt: skip
+            colloc = np.array([np.concatenate([state(k, t) for t in tau]) for k in range(N)])
         return self.pack(z, u, duration, colloc)
 
     def guess(self, start, target, duration: float) -> np.ndarray:

@@ -25,6 +25,7 @@ import numpy as np
 
 from cpppms_ocp import interrupts
 from cpppms_ocp.allocation import Allocator
+from cpppms_ocp.allocation.kernels import iterations_of
 from cpppms_ocp.compiled import have_compiler, quiet_stdout
 from cpppms_ocp.errors import ModelInputError, SolverError
 from cpppms_ocp.io import atomic_savez, atomic_write_json, json_default
@@ -233,7 +234,7 @@ def solver_iterations(stats: dict, solver: str) -> tuple[int, int]:
         Total iterations, and fatrop's restoration iterations beyond ``iter_count``
         (0 for IPOPT, whose count has them).
     """
-    counted = int(stats.get("iter_count", 0) or 0)
+    counted = iterations_of(stats)
     if solver != "fatrop":
         return counted, 0
     total = max(counted, int(stats.get("n_call_nlp_hess_l", 0) or 0))
@@ -386,7 +387,7 @@ class TrajectorySolver:
         par = ocp.parameters(start, target, duration if ocp.fixed_duration else 0.0)
         if initial is None:
             w0 = ocp.guess(start, target, duration if ocp.fixed_duration else 0.3)
-        elif isinstance(initial, PlanResult) and not self._same_grid(initial):
+        elif isinstance(initial, PlanResult):  # on its own grid: its w (to rounding)
             w0 = ocp.interpolate(initial)
         else:
             w0 = np.asarray(initial.w if isinstance(initial, PlanResult) else initial, float)
@@ -403,11 +404,6 @@ class TrajectorySolver:
         w = np.array(sol["x"].full()).ravel()
         g = np.array(sol["g"].full()).ravel()
         return self._result(start, target, w, g, float(sol["f"]), st, wall)
-
-    def _same_grid(self, plan: PlanResult) -> bool:
-        o, p = self.ocp.options, plan.options or {}
-        return (p.get("intervals") == o.intervals and p.get("integrator") == o.integrator
-                and (o.integrator != "collocation" or p.get("degree") == o.degree))  # fmt: skip
 
     def stats(self) -> dict:
         """The NLP solver's statistics of the last solve, as CasADi reports them: the
