@@ -65,6 +65,12 @@ _CASADI = os.sep + "casadi" + os.sep
 #: the import machinery: an interrupt raised in its module locks' weakref callbacks is
 #: printed as "Exception ignored in ..." with a traceback, and lost
 _IMPORTLIB = "<frozen importlib"
+#: weakref callbacks anywhere (a WeakSet's ``_remove``, seen in 1 of 20 interrupted
+#: ``cpppms compare`` runs): the same "Exception ignored in ..." and loss. Raising
+#: there is never of use, so an interrupt landing there is always deferred (a
+#: teardown runs many of them in a row, past ``_DEFER``); the CLI's deadline still
+#: ends the process in time, and :func:`check` raises it at the next evaluation
+_WEAKREF = (os.sep + "_weakrefset.py", os.sep + "weakref.py")
 
 
 def _handler(signum, frame):
@@ -84,8 +90,10 @@ def _handler(signum, frame):
     deferrable = now - _state["first"] < _DEFER
     in_casadi = code is not None and _CASADI in code.co_filename and code.co_name != "call"
     in_import = code is not None and code.co_filename.startswith(_IMPORTLIB)
-    if deferrable and (in_casadi or in_import):
-        # inside CasADi's argument conversion or the import machinery: deliver it
+    in_weakref = code is not None and code.co_filename.endswith(_WEAKREF)
+    if (deferrable and (in_casadi or in_import)) or in_weakref:
+        # inside CasADi's argument conversion, the import machinery or a weakref
+        # callback (where a raised interrupt is printed and lost): deliver it
         # again in 5 ms, once that is over (an evaluation, "call", is interrupted at
         # once: CasADi stops the solver and check() raises when it returns)
         _cancel_redelivery()

@@ -487,7 +487,7 @@ def test_a_long_compile_is_announced(caplog):
 
 
 def test_an_interrupt_in_the_import_machinery_is_deferred():
-    """A SIGINT landing in importlib's frames (a module lock's weakref callback, where
+    """A SIGINT landing in importlib's frames or a WeakSet's (weakref callbacks, where
     Python prints a raised KeyboardInterrupt as "Exception ignored" and drops it) is
     delivered again 5 ms later instead; one in the project's own code is raised."""
     import types
@@ -503,6 +503,15 @@ def test_an_interrupt_in_the_import_machinery_is_deferred():
         assert interrupts._state["again"] is not None and interrupts._state["tripped"]
         interrupts._cancel_redelivery()
         assert interrupts._state["again"] is None
+        # a WeakSet's callback, where one landed in 1 of 20 interrupted compares:
+        # deferred even past the window (a teardown runs many in a row)
+        import _weakrefset
+
+        interrupts._state["first"] = time.monotonic() - 1.0
+        weak = types.SimpleNamespace(co_filename=_weakrefset.__file__, co_name="_remove")
+        interrupts._handler(signal.SIGINT, types.SimpleNamespace(f_code=weak))  # no raise
+        assert interrupts._state["again"] is not None
+        interrupts._cancel_redelivery()
         ours = types.SimpleNamespace(co_filename=interrupts.__file__, co_name="check")
         with pytest.raises(KeyboardInterrupt):
             interrupts._handler(signal.SIGINT, types.SimpleNamespace(f_code=ours))
